@@ -1,0 +1,339 @@
+"""Finite POMDPs and MDPs as immutable pytrees, with validation and stacking.
+
+Conventions (every module of fabric_jax uses them):
+
+- ``T[a, s, s']`` = P(s' | s, a), shape ``(A, S, S)``.
+- ``O[a, s', z]`` = P(z | s', a), shape ``(A, S, Z)``: the observation is emitted
+  by the *next* state, after action ``a``.
+- ``R[a, s, s']`` = reward for taking ``a`` in ``s`` and landing in ``s'``,
+  shape ``(A, S, S)``. The reference POMDPX files give rewards on
+  (action, next state): those are broadcast over ``s``. Cassandra files that
+  give rewards on (action, state) are broadcast over ``s'``.
+  ``expected_reward(model)[a, s]`` = sum_s' T[a,s,s'] R[a,s,s'].
+- ``gamma`` in (0, 1]; ``b0`` the initial belief (POMDP) or initial state
+  distribution (MDP), shape ``(S,)``.
+- State / action / observation names are static metadata (tuples of str),
+  not pytree leaves, so a stacked batch of models shares them.
+
+A batch of models with equal shapes and names is one pytree whose array leaves
+carry a leading batch axis (``stack``); ``jax.vmap`` maps over it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "POMDP",
+    "MDP",
+    "ModelError",
+    "Problem",
+    "validate",
+    "check",
+    "stack",
+    "unstack",
+    "expected_reward",
+    "normalise_rows",
+    "DEFAULT_ATOL",
+]
+
+DEFAULT_ATOL = 1e-6
+
+
+class ModelError(ValueError):
+    """A model failed validation. ``problems`` lists every problem found."""
+
+    def __init__(self, problems: Sequence["Problem"], source: str | None = None):
+        self.problems = list(problems)
+        self.source = source
+        head = f"{source}: " if source else ""
+        lines = [f"{head}invalid model, {len(self.problems)} problem(s):"]
+        lines += [f"  - {p}" for p in self.problems]
+        super().__init__("\n".join(lines))
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """One validation problem: where (``field`` and index names) and what."""
+
+    field: str
+    location: str
+    message: str
+
+    def __str__(self) -> str:
+        loc = f"[{self.location}]" if self.location else ""
+        return f"{self.field}{loc}: {self.message}"
+
+
+def _register(cls, data_fields, meta_fields):
+    jax.tree_util.register_dataclass(cls, data_fields=data_fields, meta_fields=meta_fields)
+    return cls
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class POMDP:
+    """A finite POMDP. Arrays may carry leading batch axes (see ``stack``).
+
+    T: (..., A, S, S); O: (..., A, S, Z); R: (..., A, S, S); gamma: (...,); b0: (..., S).
+    """
+
+    T: Any
+    O: Any
+    R: Any
+    gamma: Any
+    b0: Any
+    states: tuple[str, ...] = ()
+    actions: tuple[str, ...] = ()
+    observations: tuple[str, ...] = ()
+    name: str = ""
+
+    @property
+    def n_states(self) -> int:
+        return int(np.shape(self.T)[-1])
+
+    @property
+    def n_actions(self) -> int:
+        return int(np.shape(self.T)[-3])
+
+    @property
+    def n_obs(self) -> int:
+        return int(np.shape(self.O)[-1])
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(np.shape(self.T)[:-3])
+
+    def replace(self, **kw) -> "POMDP":
+        return dataclasses.replace(self, **kw)
+
+    def state_index(self, name: str) -> int:
+        return _index(self.states, name, "state")
+
+    def action_index(self, name: str) -> int:
+        return _index(self.actions, name, "action")
+
+    def obs_index(self, name: str) -> int:
+        return _index(self.observations, name, "observation")
+
+    def as_numpy(self, dtype=np.float64) -> "POMDP":
+        return self.replace(
+            T=np.asarray(self.T, dtype), O=np.asarray(self.O, dtype), R=np.asarray(self.R, dtype),
+            gamma=np.asarray(self.gamma, dtype), b0=np.asarray(self.b0, dtype),
+        )
+
+    def as_jax(self, dtype=jnp.float32) -> "POMDP":
+        return self.replace(
+            T=jnp.asarray(self.T, dtype), O=jnp.asarray(self.O, dtype), R=jnp.asarray(self.R, dtype),
+            gamma=jnp.asarray(self.gamma, dtype), b0=jnp.asarray(self.b0, dtype),
+        )
+
+
+_register(POMDP, ["T", "O", "R", "gamma", "b0"], ["states", "actions", "observations", "name"])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MDP:
+    """A finite MDP. T: (..., A, S, S); R: (..., A, S, S); gamma: (...,); b0: (..., S)."""
+
+    T: Any
+    R: Any
+    gamma: Any
+    b0: Any
+    states: tuple[str, ...] = ()
+    actions: tuple[str, ...] = ()
+    name: str = ""
+
+    @property
+    def n_states(self) -> int:
+        return int(np.shape(self.T)[-1])
+
+    @property
+    def n_actions(self) -> int:
+        return int(np.shape(self.T)[-3])
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(np.shape(self.T)[:-3])
+
+    def replace(self, **kw) -> "MDP":
+        return dataclasses.replace(self, **kw)
+
+    def state_index(self, name: str) -> int:
+        return _index(self.states, name, "state")
+
+    def action_index(self, name: str) -> int:
+        return _index(self.actions, name, "action")
+
+    def as_numpy(self, dtype=np.float64) -> "MDP":
+        return self.replace(
+            T=np.asarray(self.T, dtype), R=np.asarray(self.R, dtype),
+            gamma=np.asarray(self.gamma, dtype), b0=np.asarray(self.b0, dtype),
+        )
+
+    def as_jax(self, dtype=jnp.float32) -> "MDP":
+        return self.replace(
+            T=jnp.asarray(self.T, dtype), R=jnp.asarray(self.R, dtype),
+            gamma=jnp.asarray(self.gamma, dtype), b0=jnp.asarray(self.b0, dtype),
+        )
+
+
+_register(MDP, ["T", "R", "gamma", "b0"], ["states", "actions", "name"])
+
+
+def _index(names: Sequence[str], name: str, kind: str) -> int:
+    try:
+        return list(names).index(name)
+    except ValueError:
+        raise KeyError(f"unknown {kind} {name!r}; known: {', '.join(names)}") from None
+
+
+def expected_reward(model: POMDP | MDP):
+    """r[..., a, s] = sum_s' T[a,s,s'] R[a,s,s'] (same array library as the model)."""
+    xp = jnp if isinstance(model.T, jax.Array) else np
+    return xp.sum(model.T * model.R, axis=-1)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _names_for(names: Sequence[str], n: int, prefix: str) -> list[str]:
+    return list(names) if len(names) == n else [f"{prefix}{i}" for i in range(n)]
+
+
+def _check_table(problems, field, arr, dims, labels, atol, stochastic=True):
+    """Negative/NaN entries and rows not summing to one in a stochastic table."""
+    arr = np.asarray(arr, dtype=np.float64)
+    bad_nan = ~np.isfinite(arr)
+    for idx in zip(*np.nonzero(bad_nan)):
+        problems.append(Problem(field, _loc(dims, labels, idx), f"entry is {arr[idx]} (expected a finite number)"))
+    if not stochastic:
+        return
+    bad_neg = np.isfinite(arr) & (arr < 0)
+    for idx in zip(*np.nonzero(bad_neg)):
+        problems.append(Problem(field, _loc(dims, labels, idx), f"entry is {arr[idx]:g} (expected >= 0)"))
+    sums = np.where(bad_nan, 0.0, arr).sum(axis=-1)
+    bad_rows = np.abs(sums - 1.0) > atol
+    for idx in zip(*np.nonzero(bad_rows)):
+        problems.append(
+            Problem(field, _loc(dims[:-1], labels[:-1], idx), f"row sums to {sums[idx]:.9g} (expected 1 ± {atol:g})")
+        )
+
+
+def _loc(dims, labels, idx):
+    return ", ".join(f"{d}={lab[i]}" for d, lab, i in zip(dims, labels, idx))
+
+
+def validate(model: POMDP | MDP, atol: float = DEFAULT_ATOL) -> list[Problem]:
+    """Every problem of an (unbatched) model, each with its location. Empty if valid."""
+    problems: list[Problem] = []
+    T = np.asarray(model.T)
+    if T.ndim != 3 or T.shape[1] != T.shape[2]:
+        problems.append(Problem("T", "", f"shape {T.shape} (expected (A, S, S))"))
+        return problems
+    A, S, _ = T.shape
+    is_pomdp = isinstance(model, POMDP)
+    sn = _names_for(model.states, S, "s")
+    an = _names_for(model.actions, A, "a")
+    for field, names, n in (("states", model.states, S), ("actions", model.actions, A)):
+        if names and len(names) != n:
+            problems.append(Problem(field, "", f"{len(names)} names for {n} entries"))
+        if len(set(names)) != len(names):
+            dup = sorted({x for x in names if list(names).count(x) > 1})
+            problems.append(Problem(field, "", f"duplicate names {dup}"))
+    _check_table(problems, "T", T, ("a", "s", "s'"), (an, sn, sn), atol)
+    if is_pomdp:
+        O = np.asarray(model.O)
+        if O.ndim != 3 or O.shape[:2] != (A, S):
+            problems.append(Problem("O", "", f"shape {O.shape} (expected (A={A}, S={S}, Z))"))
+        else:
+            Z = O.shape[2]
+            if model.observations and len(model.observations) != Z:
+                problems.append(Problem("observations", "", f"{len(model.observations)} names for {Z} entries"))
+            zn = _names_for(model.observations, Z, "z")
+            _check_table(problems, "O", O, ("a", "s'", "z"), (an, sn, zn), atol)
+    R = np.asarray(model.R)
+    if R.shape != (A, S, S):
+        problems.append(Problem("R", "", f"shape {R.shape} (expected (A={A}, S={S}, S={S}))"))
+    else:
+        _check_table(problems, "R", R, ("a", "s", "s'"), (an, sn, sn), atol, stochastic=False)
+    g = np.asarray(model.gamma, dtype=np.float64)
+    if g.shape != () or not np.isfinite(g) or not (0.0 < float(g) <= 1.0):
+        problems.append(Problem("gamma", "", f"discount is {g} (expected a scalar in (0, 1])"))
+    b0 = np.asarray(model.b0, dtype=np.float64)
+    if b0.shape != (S,):
+        problems.append(Problem("b0", "", f"shape {b0.shape} (expected (S={S},))"))
+    else:
+        if not np.all(np.isfinite(b0)) or np.any(b0 < 0) or abs(b0.sum() - 1.0) > atol:
+            problems.append(
+                Problem("b0", "", f"not a distribution (min {np.nanmin(b0):g}, sum {b0.sum():.9g}, expected >= 0 and sum 1 ± {atol:g})")
+            )
+    return problems
+
+
+def check(model: POMDP | MDP, atol: float = DEFAULT_ATOL, source: str | None = None):
+    """Raise ``ModelError`` listing every problem; return the model if it is valid."""
+    problems = validate(model, atol)
+    if problems:
+        raise ModelError(problems, source or model.name or None)
+    return model
+
+
+def normalise_rows(model: POMDP | MDP, atol: float = DEFAULT_ATOL):
+    """Rescale T (and O) rows that are non-negative but do not sum to one.
+
+    Returns ``(model, fixed)`` where ``fixed`` lists ``Problem`` records naming
+    every rescaled row. Rows with a negative/NaN entry or summing to zero are not
+    touched (``check`` still refuses them).
+    """
+    fixed: list[Problem] = []
+    sn = _names_for(model.states, model.n_states, "s")
+    an = _names_for(model.actions, model.n_actions, "a")
+
+    def fix(field, arr, labels):
+        arr = np.array(arr, dtype=np.float64, copy=True)
+        sums = arr.sum(-1)
+        ok = np.all(np.isfinite(arr) & (arr >= 0), axis=-1) & (sums > 0)
+        bad = ok & (np.abs(sums - 1.0) > atol)
+        for idx in zip(*np.nonzero(bad)):
+            fixed.append(Problem(field, _loc(("a", "s" if field == "T" else "s'"), labels, idx),
+                                 f"row summed to {sums[idx]:.9g}; rescaled to 1"))
+        arr[bad] /= sums[bad][:, None]
+        return arr
+
+    kw = {"T": fix("T", model.T, (an, sn))}
+    if isinstance(model, POMDP):
+        kw["O"] = fix("O", model.O, (an, sn))
+    return model.replace(**kw), fixed
+
+
+# --------------------------------------------------------------------------- batching
+
+
+def stack(models: Sequence[POMDP | MDP]):
+    """Stack models of equal shapes and names into one pytree with a leading axis."""
+    if not models:
+        raise ValueError("stack: no models given")
+    first = models[0]
+    leaves0, treedef0 = jax.tree_util.tree_flatten(first)
+    for i, m in enumerate(models[1:], start=1):
+        leaves, treedef = jax.tree_util.tree_flatten(m)
+        if treedef != treedef0:
+            raise ValueError(f"stack: model {i} ({m.name!r}) has other names or type than model 0 ({first.name!r})")
+        for j, (a, b) in enumerate(zip(leaves0, leaves)):
+            if np.shape(a) != np.shape(b):
+                field = [f.name for f in dataclasses.fields(first)][j]
+                raise ValueError(f"stack: model {i} field {field} has shape {np.shape(b)}, model 0 has {np.shape(a)}")
+    xp = jnp if any(isinstance(x, jax.Array) for x in leaves0) else np
+    return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *models)
+
+
+def unstack(batch: POMDP | MDP) -> list:
+    """Inverse of ``stack``: a list of unbatched models."""
+    n = batch.batch_shape[0]
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i], batch) for i in range(n)]

@@ -1,0 +1,24 @@
+# fabric_jax default run: end to end on a laptop CPU in a few minutes.
+defaults:
+  - base_config
+  - model: user_study
+  - humans: default
+  - solver: default
+  - library: default
+  - sim: event
+  - abps: default
+  - scenario: switching
+  - _self_
+  - optional experiment: null
+
+seed: 0
+run_name: default
+
+hydra:
+  run:
+    dir: outputs/${run_name}
+  sweep:
+    dir: multirun/${run_name}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

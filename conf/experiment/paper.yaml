@@ -1,0 +1,15 @@
+# @package _global_
+# The paper's scale: K = 20 policies from N = 1024 candidates, 16 known types, 90 tasks per pair.
+defaults:
+  - override /sim: mjx
+library:
+  n_candidates: 1024
+  n_eval_humans: 64
+  k: 20
+abps:
+  n_tasks: 90
+scenario:
+  n_tasks: 90
+  switch_every: 10
+  n_seeds: 16
+run_name: paper

@@ -1,0 +1,2 @@
+name: user_study
+path: null

@@ -1,0 +1,2 @@
+backend: event
+recognition_accuracy: 0.9

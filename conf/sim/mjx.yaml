@@ -1,0 +1,2 @@
+backend: mjx
+recognition_accuracy: 0.9

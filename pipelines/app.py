@@ -1,0 +1,56 @@
+"""Hydra entry points: one per stage (``python -m pipelines.<stage>``) and ``pipelines.train`` for all."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from pipelines import config as _config  # noqa: F401  (registers the schemas)
+from pipelines import engine
+
+log = logging.getLogger("fabric_jax.pipeline")
+
+STAGE_MODULES = ("humans", "library", "abps_models", "evaluate", "export", "report", "fit")
+PIPELINE = ("humans", "library", "abps_models", "evaluate", "export", "report")
+
+
+def load_stages() -> None:
+    for mod in STAGE_MODULES:
+        try:
+            importlib.import_module(f"pipelines.{mod}")
+        except ModuleNotFoundError as e:  # a stage module not written yet
+            if e.name != f"pipelines.{mod}":
+                raise
+
+
+def run_dir() -> Path:
+    return Path(HydraConfig.get().runtime.output_dir)
+
+
+def run_stages(cfg: DictConfig, targets: tuple[str, ...]) -> dict[str, str]:
+    load_stages()
+    rd = run_dir()
+    keys: dict[str, str] = {}
+    for t in targets:
+        if t in engine.stages():
+            engine.run_stage(t, cfg, rd, keys)
+    return keys
+
+
+def entry(targets: tuple[str, ...]):
+    """A Hydra main function that runs ``targets`` (and their upstream stages)."""
+
+    @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+    def _main(cfg: DictConfig) -> None:
+        keys = run_stages(cfg, targets)
+        rd = run_dir()
+        from pipelines.summary import print_summary
+
+        print_summary(rd, list(keys))
+
+    return _main

@@ -1,0 +1,1 @@
+"""Learning models from logged interactions: supervised counts, unsupervised maximum likelihood, type fitting."""

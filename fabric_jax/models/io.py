@@ -1,0 +1,125 @@
+"""Load and save model files: POMDPX (APPL/DESPOT XML) and Cassandra ``.pomdp``.
+
+``load_model(path)`` picks the format by suffix (case-insensitive):
+``.pomdpx`` -> POMDPX (``fabric_jax.models.pomdpx``), ``.pomdp`` -> Cassandra
+(``fabric_jax.models.cassandra``). Every loaded model goes through the same
+finishing step (``finish``):
+
+1. Stochastic rows (T, O) that are non-negative but do not sum to 1 within
+   ``atol``: with ``normalise=True`` they are rescaled and one
+   ``warnings.warn`` names the file and every rescaled row; with
+   ``normalise=False`` the load is refused with ``ModelError``.
+2. ``models.pomdp.check`` validates the result; ``ModelError.source`` is the file.
+
+Arrays come back as float64 numpy; names are always filled (numbered variables
+get ``s0..``, ``a0..``, ``o0..``) so that export -> import round-trips exactly.
+
+Syntax errors raise ``ModelFormatError`` (a ``ValueError``) whose message names
+the file, the line (where known), the element or keyword, the bad token and
+what was expected, e.g.::
+
+    beginner_tired_collaborative_typo.POMDPx:127: bad number '0s' in <ProbTable> (expected a probability)
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, check, normalise_rows, validate
+
+__all__ = ["ModelFormatError", "load_model", "save_model", "finish", "format_of"]
+
+
+class ModelFormatError(ValueError):
+    """A model file could not be parsed.
+
+    Attributes: ``path`` (str), ``line`` (int or None), ``element`` (XML element
+    or Cassandra keyword, or None), ``token`` (the offending text, or None),
+    ``expected`` (what would have been accepted, or None).
+    """
+
+    def __init__(self, what: str, *, path, line: int | None = None, element: str | None = None,
+                 token: str | None = None, expected: str | None = None):
+        self.path = str(path)
+        self.line = line
+        self.element = element
+        self.token = token
+        self.expected = expected
+        self.what = what
+        where = self.path + (f":{line}" if line is not None else "")
+        msg = f"{where}: {what}"
+        if element:
+            msg += f" in <{element}>" if not element.endswith(":") else f" in '{element}'"
+        if expected:
+            msg += f" (expected {expected})"
+        super().__init__(msg)
+
+
+def format_of(path) -> str:
+    """'pomdpx' or 'cassandra' from the file suffix (case-insensitive); ValueError otherwise."""
+    suffix = Path(path).suffix.lower()
+    if suffix == ".pomdpx":
+        return "pomdpx"
+    if suffix == ".pomdp":
+        return "cassandra"
+    raise ValueError(f"{path}: unknown model file suffix {Path(path).suffix!r} (expected .pomdpx or .pomdp)")
+
+
+def finish(model: POMDP | MDP, source: str, *, normalise: bool = True, atol: float = DEFAULT_ATOL):
+    """Normalise (with a warning) or refuse rows not summing to 1, then validate. See module doc."""
+    model = model.as_numpy()
+    problems = validate(model, atol)
+    row_problems = [p for p in problems if p.field in ("T", "O") and "row sums to" in p.message]
+    if row_problems:
+        if not normalise:
+            raise ModelError(problems, source)
+        model, fixed = normalise_rows(model, atol)
+        if fixed:
+            rows = "\n".join(f"  - {p}" for p in fixed)
+            warnings.warn(f"{source}: {len(fixed)} row(s) did not sum to 1 within {atol:g} and were rescaled:\n{rows}",
+                          stacklevel=3)
+    return check(model, atol, source=source)
+
+
+def load_model(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:
+    """Read a POMDPX or Cassandra file into a validated float64 ``POMDP`` (or ``MDP``)."""
+    fmt = format_of(path)
+    if fmt == "pomdpx":
+        from .pomdpx import read_pomdpx
+
+        return read_pomdpx(path, normalise=normalise, atol=atol)
+    from .cassandra import read_pomdp
+
+    return read_pomdp(path, normalise=normalise, atol=atol)
+
+
+def save_model(model: POMDP | MDP, path) -> str:
+    """Write ``model`` to ``path`` in the format its suffix names; returns the text written."""
+    fmt = format_of(path)
+    if fmt == "pomdpx":
+        from .pomdpx import write_pomdpx
+
+        return write_pomdpx(model, path)
+    from .cassandra import write_pomdp
+
+    return write_pomdp(model, path)
+
+
+def _write_text(text: str, path, encoding: str = "utf-8") -> None:
+    """Write atomically (temp file + rename) so a crash never leaves half a model file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text, encoding=encoding)
+    os.replace(tmp, path)
+
+
+def _num(x: float) -> str:
+    """Shortest text that reads back as exactly the same float64."""
+    x = float(x)
+    if x == 0.0:
+        return "0"
+    if x.is_integer() and abs(x) < 1e15:
+        return str(int(x))
+    return repr(x)

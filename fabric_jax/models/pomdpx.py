@@ -1,0 +1,464 @@
+"""POMDPX (APPL / DESPOT XML) import and export, for flat (one-state-variable) models.
+
+Supported subset (what the reference files and SARSOP's examples use):
+
+- one ``<StateVar vnamePrev vnameCurr fullyObs>``, at most one ``<ObsVar>``,
+  one ``<ActionVar>``, ``<RewardVar>``s; values as ``<ValueEnum>`` (names) or
+  ``<NumValues>`` (numbered: states ``s0..``, actions ``a0..``, observations
+  ``o0..``; ``s<i>`` is accepted for any numbered variable in an Instance).
+- ``<CondProb>`` / ``<Func>`` with ``<Parameter type="TBL">`` entries. In an
+  ``<Instance>`` (one token per ``<Parent>`` variable, then the ``<Var>``): a
+  value name, ``*`` (every value, same number) or ``-`` (every value, the
+  table lists one number per value, row-major over the ``-`` positions).
+  ``<ProbTable>`` holds numbers, ``identity`` (two ``-`` positions of equal
+  size) or ``uniform``. Later entries overwrite earlier ones; cells no entry
+  mentions are 0.
+- ``fullyObs="true"`` without an ``<ObsVar>`` gives an ``MDP``.
+- Rewards: ``<Func>`` parents among action, ``vnamePrev``, ``vnameCurr``; the
+  result is ``R[a, s, s']`` broadcast over the missing ones (the reference
+  files give (action, next state)). Several ``<Func>`` add up.
+
+``parse_pomdpx`` returns the model as written (not normalised or validated);
+``read_pomdpx`` applies ``io.finish`` (normalise-with-warning or refuse, then
+``check``). Errors: ``io.ModelFormatError`` naming file, line, element, token.
+
+Export (``write_pomdpx``) writes every number with round-trip precision, T and
+O as one ``a - -`` table per action, the reward on the most compact exact
+parents ((a, s') if it does not vary with s, (a, s) if it does not vary with
+s', else (a, s, s')), so export -> import gives identical arrays and names.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import xml.parsers.expat
+from pathlib import Path
+
+import numpy as np
+
+from .io import ModelFormatError, _num, _write_text, finish
+from .pomdp import DEFAULT_ATOL, MDP, POMDP
+
+__all__ = ["parse_pomdpx", "read_pomdpx", "write_pomdpx"]
+
+
+# --------------------------------------------------------------------------- XML tree with line numbers
+
+
+class _Node:
+    __slots__ = ("tag", "attrs", "line", "children", "parts", "text_line")
+
+    def __init__(self, tag, attrs, line):
+        self.tag, self.attrs, self.line = tag, attrs, line
+        self.children: list[_Node] = []
+        self.parts: list[str] = []
+        self.text_line: int | None = None
+
+    @property
+    def text(self) -> str:
+        return "".join(self.parts)
+
+    def find(self, tag):
+        for c in self.children:
+            if c.tag == tag:
+                return c
+        return None
+
+    def findall(self, tag):
+        return [c for c in self.children if c.tag == tag]
+
+    def tokens(self):
+        """(token, line) for every whitespace-separated token of the direct text."""
+        text = self.text
+        base = self.text_line if self.text_line is not None else self.line
+        out = []
+        for m in re.finditer(r"\S+", text):
+            out.append((m.group(0), base + text.count("\n", 0, m.start())))
+        return out
+
+
+def _parse_xml(data, source) -> _Node:
+    if isinstance(data, str):
+        parser = xml.parsers.expat.ParserCreate(encoding="utf-8")
+        data = data.encode("utf-8")
+    else:
+        parser = xml.parsers.expat.ParserCreate()
+    stack: list[_Node] = []
+    root: list[_Node] = []
+
+    def start(tag, attrs):
+        node = _Node(tag, attrs, parser.CurrentLineNumber)
+        if stack:
+            stack[-1].children.append(node)
+        else:
+            root.append(node)
+        stack.append(node)
+
+    def end(tag):
+        stack.pop()
+
+    def chars(text):
+        if stack:
+            node = stack[-1]
+            if node.text_line is None:
+                node.text_line = parser.CurrentLineNumber
+            node.parts.append(text)
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.CharacterDataHandler = chars
+    parser.buffer_text = False  # so CurrentLineNumber in chars() is where each chunk starts
+    try:
+        parser.Parse(data, True)
+    except xml.parsers.expat.ExpatError as e:
+        raise ModelFormatError(f"XML is not well-formed: {xml.parsers.expat.ErrorString(e.code)}",
+                               path=source, line=e.lineno, expected="well-formed POMDPX XML") from None
+    if not root or root[0].tag != "pomdpx":
+        tag = root[0].tag if root else None
+        raise ModelFormatError(f"root element is <{tag}>", path=source, line=root[0].line if root else None,
+                               expected="<pomdpx>")
+    return root[0]
+
+
+# --------------------------------------------------------------------------- reader
+
+
+class _Var:
+    def __init__(self, kind, names, numbered):
+        self.kind, self.names, self.numbered = kind, list(names), numbered
+        self.index = {n: i for i, n in enumerate(self.names)}
+        if numbered:
+            for i in range(len(self.names)):
+                self.index.setdefault(f"s{i}", i)
+
+    @property
+    def size(self):
+        return len(self.names)
+
+
+_PREFIX = {"state": "s", "action": "a", "obs": "o"}
+
+
+def _values(node: _Node, kind: str, source) -> _Var:
+    enum, num = node.find("ValueEnum"), node.find("NumValues")
+    if enum is not None:
+        names = [t for t, _ in enum.tokens()]
+        if not names:
+            raise ModelFormatError("empty value list", path=source, line=enum.line, element="ValueEnum",
+                                   expected="at least one value name")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ModelFormatError(f"duplicate value names {dup}", path=source, line=enum.line,
+                                   element="ValueEnum", expected="distinct names")
+        return _Var(kind, names, False)
+    if num is not None:
+        toks = num.tokens()
+        if len(toks) != 1 or not re.fullmatch(r"[0-9]+", toks[0][0]) or int(toks[0][0]) < 1:
+            tok = toks[0][0] if toks else ""
+            raise ModelFormatError(f"bad count {tok!r}", path=source, line=toks[0][1] if toks else num.line,
+                                   element="NumValues", token=tok, expected="a positive integer")
+        n = int(toks[0][0])
+        return _Var(kind, [f"{_PREFIX[kind]}{i}" for i in range(n)], True)
+    raise ModelFormatError("no values", path=source, line=node.line, element=node.tag,
+                           expected="<ValueEnum> or <NumValues>")
+
+
+def _number(tok, line, source, element, expected):
+    try:
+        x = float(tok)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x) or (expected == "a probability" and x < 0):
+        raise ModelFormatError(f"bad number {tok!r}", path=source, line=line, element=element, token=tok,
+                               expected=expected)
+    return x
+
+
+def _fill_table(param: _Node, dims, vars_, source, *, prob: bool):
+    """Array over ``dims`` (parents..., var) filled from the TBL entries of ``param``."""
+    shape = tuple(v.size for v in vars_)
+    arr = np.zeros(shape, dtype=np.float64)
+    ptype = param.attrs.get("type", "TBL")
+    if ptype != "TBL":
+        raise ModelFormatError(f"unsupported parameter type {ptype!r}", path=source, line=param.line,
+                               element="Parameter", token=ptype, expected='type="TBL"')
+    table_tag = "ProbTable" if prob else "ValueTable"
+    for entry in param.findall("Entry"):
+        inst = entry.find("Instance")
+        table = entry.find(table_tag)
+        if inst is None or table is None:
+            missing = "Instance" if inst is None else table_tag
+            raise ModelFormatError(f"<Entry> without <{missing}>", path=source, line=entry.line, element="Entry",
+                                   expected=f"<Instance> and <{table_tag}>")
+        itoks = inst.tokens()
+        if len(itoks) != len(vars_):
+            raise ModelFormatError(f"{len(itoks)} token(s) in instance '{' '.join(t for t, _ in itoks)}'",
+                                   path=source, line=inst.text_line or inst.line, element="Instance",
+                                   expected=f"{len(vars_)}, one per variable: {' '.join(dims)}")
+        index, marks = [], []
+        for (tok, line), var, dim in zip(itoks, vars_, dims):
+            if tok in ("*", "-"):
+                index.append(slice(None))
+                marks.append(tok)
+            elif tok in var.index:
+                index.append(var.index[tok])
+            else:
+                known = " ".join(var.names[:20]) + (" ..." if var.size > 20 else "")
+                raise ModelFormatError(f"unknown {var.kind} {tok!r} for variable {dim}", path=source, line=line,
+                                       element="Instance", token=tok, expected=f"one of: {known}, '*' or '-'")
+        free = [i for i, tok in enumerate(t for t, _ in itoks) if tok in ("*", "-")]
+        sub_shape = [shape[i] for i in free]
+        dash_shape = [shape[i] if itoks[i][0] == "-" else 1 for i in free]
+        n_expected = int(np.prod([s for s, m in zip(sub_shape, marks) if m == "-"], dtype=np.int64))
+        vtoks = table.tokens()
+        tline = table.text_line or table.line
+        if not vtoks:
+            raise ModelFormatError("empty table", path=source, line=tline, element=table_tag,
+                                   expected=f"{n_expected} number(s)")
+        word = vtoks[0][0]
+        if prob and word in ("identity", "uniform") and len(vtoks) == 1:
+            if word == "uniform":
+                vals = np.full(sub_shape, 1.0 / shape[-1])
+            else:
+                dash = [k for k, m in enumerate(marks) if m == "-"]
+                if len(dash) != 2 or sub_shape[dash[0]] != sub_shape[dash[1]]:
+                    raise ModelFormatError("'identity' needs exactly two '-' positions of equal size",
+                                           path=source, line=tline, element=table_tag, token=word,
+                                           expected="an instance such as 'a - -'")
+                n = sub_shape[dash[0]]
+                eye_shape = [n if k in dash else 1 for k in range(len(sub_shape))]
+                vals = np.broadcast_to(np.eye(n).reshape(eye_shape), sub_shape)
+            arr[tuple(index)] = vals
+            continue
+        if re.fullmatch(r"[A-Za-z_]\w*", word) and len(vtoks) == 1 and word not in ("nan", "inf", "infinity"):
+            exp = "numbers, 'identity' or 'uniform'" if prob else "numbers"
+            raise ModelFormatError(f"unknown shorthand {word!r}", path=source, line=vtoks[0][1],
+                                   element=table_tag, token=word, expected=exp)
+        expected = "a probability" if prob else "a number"
+        vals = np.array([_number(t, ln, source, table_tag, expected) for t, ln in vtoks])
+        if vals.size != n_expected:
+            raise ModelFormatError(f"{vals.size} number(s) for instance '{' '.join(t for t, _ in itoks)}'",
+                                   path=source, line=tline, element=table_tag,
+                                   expected=f"{n_expected}, one per value of the '-' positions")
+        arr[tuple(index)] = np.broadcast_to(vals.reshape(dash_shape), sub_shape)
+    return arr
+
+
+def _to_canonical(arr, dims, canon, sizes):
+    """Transpose ``arr`` over ``dims`` into ``canon`` order, broadcasting missing dims."""
+    present = [d for d in canon if d in dims]
+    arr = np.transpose(arr, [dims.index(d) for d in present])
+    shape = [sizes[d] if d in dims else 1 for d in canon]
+    return np.array(np.broadcast_to(arr.reshape(shape), [sizes[d] for d in canon]), dtype=np.float64)
+
+
+def _condprob(section: _Node, tag, var_name, allowed, varmap, source, *, prob=True):
+    """(array, dims) for the single CondProb/Func of ``section`` defining ``var_name``."""
+    items = [c for c in section.children if c.tag == tag]
+    if not items:
+        raise ModelFormatError(f"no <{tag}>", path=source, line=section.line, element=section.tag,
+                               expected=f"a <{tag}> for {var_name}")
+    out = []
+    for item in items:
+        var = item.find("Var")
+        par = item.find("Parent")
+        param = item.find("Parameter")
+        for node, name in ((var, "Var"), (par, "Parent"), (param, "Parameter")):
+            if node is None:
+                raise ModelFormatError(f"<{tag}> without <{name}>", path=source, line=item.line, element=tag,
+                                       expected="<Var>, <Parent> and <Parameter>")
+        vtoks = var.tokens()
+        vname = vtoks[0][0] if vtoks else ""
+        if len(vtoks) != 1 or vname not in var_name:
+            raise ModelFormatError(f"variable {vname!r}", path=source, line=var.text_line or var.line, element="Var",
+                                   token=vname, expected=" or ".join(var_name))
+        parents = [t for t, _ in par.tokens()]
+        if parents == ["null"]:
+            parents = []
+        dims = []
+        for p, line in [(t, ln) for t, ln in par.tokens() if t != "null"]:
+            if p not in varmap or varmap[p][0] not in allowed:
+                raise ModelFormatError(f"parent {p!r}", path=source, line=line, element="Parent", token=p,
+                                       expected="one of: " + " ".join(k for k, v in varmap.items() if v[0] in allowed))
+            dims.append(varmap[p][0])
+        vars_ = [varmap[p][1] for p in parents]
+        if prob:  # a CondProb's instance ends with the child variable; a Func's names only the parents
+            dims.append(varmap[vname][0])
+            vars_.append(varmap[vname][1])
+        out.append((_fill_table(param, dims, vars_, source, prob=prob), dims))
+    return out
+
+
+def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
+    """Parse POMDPX text into a float64 POMDP (or MDP), as written: no normalisation or validation."""
+    root = _parse_xml(text, source)
+    disc = root.find("Discount")
+    if disc is None:
+        raise ModelFormatError("missing <Discount>", path=source, line=root.line, element="pomdpx",
+                               expected="a <Discount> element with the discount factor")
+    dt = disc.tokens()
+    if len(dt) != 1:
+        raise ModelFormatError(f"{len(dt)} token(s)", path=source, line=disc.line, element="Discount",
+                               expected="one number")
+    gamma = _number(dt[0][0], dt[0][1], source, "Discount", "a number in (0, 1]")
+    variable = root.find("Variable")
+    if variable is None:
+        raise ModelFormatError("missing <Variable>", path=source, line=root.line, element="pomdpx",
+                               expected="a <Variable> section")
+    svs, ovs, avs = variable.findall("StateVar"), variable.findall("ObsVar"), variable.findall("ActionVar")
+    for lst, tag, most in ((svs, "StateVar", 1), (ovs, "ObsVar", 1), (avs, "ActionVar", 1)):
+        if len(lst) > most:
+            raise ModelFormatError(f"{len(lst)} <{tag}> elements (factored models are not supported)",
+                                   path=source, line=lst[1].line, element=tag, expected=f"at most {most}")
+        if tag != "ObsVar" and not lst:
+            raise ModelFormatError(f"missing <{tag}>", path=source, line=variable.line, element="Variable",
+                                   expected=f"one <{tag}>")
+    sv, av = svs[0], avs[0]
+    prev, curr = sv.attrs.get("vnamePrev"), sv.attrs.get("vnameCurr")
+    if not prev or not curr:
+        raise ModelFormatError("StateVar without vnamePrev/vnameCurr", path=source, line=sv.line,
+                               element="StateVar", expected='vnamePrev="..." and vnameCurr="..."')
+    fully = sv.attrs.get("fullyObs", "false").strip().lower() == "true"
+    states, actions = _values(sv, "state", source), _values(av, "action", source)
+    aname = av.attrs.get("vname", "action_agent")
+    varmap = {prev: ("s", states), curr: ("s'", states), aname: ("a", actions)}
+    obs = None
+    if ovs:
+        obs = _values(ovs[0], "obs", source)
+        varmap[ovs[0].attrs.get("vname", "obs_sensor")] = ("z", obs)
+    elif not fully:
+        raise ModelFormatError("no <ObsVar> and the state is not fullyObs", path=source, line=variable.line,
+                               element="Variable", expected='an <ObsVar>, or fullyObs="true" for an MDP')
+    rnames = [r.attrs.get("vname", "") for r in variable.findall("RewardVar")]
+    for rn in rnames:
+        varmap[rn] = ("r", None)
+    S, A = states.size, actions.size
+    sizes = {"a": A, "s": S, "s'": S, "z": obs.size if obs else 0}
+
+    def section(tag, required=True):
+        node = root.find(tag)
+        if node is None and required:
+            raise ModelFormatError(f"missing <{tag}>", path=source, line=root.line, element="pomdpx",
+                                   expected=f"a <{tag}> section")
+        return node
+
+    b0 = np.zeros(S)
+    ib = section("InitialStateBelief", required=False)
+    if ib is not None:
+        for arr, dims in _condprob(ib, "CondProb", (prev,), set(), varmap, source):
+            b0 = _to_canonical(arr, dims, ["s"], sizes)
+    else:
+        b0 = np.full(S, 1.0 / S)
+    T = np.zeros((A, S, S))
+    for arr, dims in _condprob(section("StateTransitionFunction"), "CondProb", (curr,), {"a", "s"}, varmap, source):
+        T = _to_canonical(arr, dims, ["a", "s", "s'"], sizes)
+    O = None
+    if obs is not None:
+        oname = ovs[0].attrs.get("vname", "obs_sensor")
+        for arr, dims in _condprob(section("ObsFunction"), "CondProb", (oname,), {"a", "s'"}, varmap, source):
+            O = _to_canonical(arr, dims, ["a", "s'", "z"], sizes)
+    R = np.zeros((A, S, S))
+    rf = section("RewardFunction", required=False)
+    if rf is not None:
+        if not rnames:
+            raise ModelFormatError("<RewardFunction> but no <RewardVar>", path=source, line=rf.line,
+                                   element="Variable", expected="a <RewardVar vname=...>")
+        for arr, dims in _condprob(rf, "Func", tuple(rnames), {"a", "s", "s'"}, varmap, source, prob=False):
+            R = R + _to_canonical(arr, dims, ["a", "s", "s'"], sizes)
+    name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
+    g = np.float64(gamma)
+    if obs is None:
+        return MDP(T=T, R=R, gamma=g, b0=b0, states=tuple(states.names), actions=tuple(actions.names), name=name)
+    return POMDP(T=T, O=O, R=R, gamma=g, b0=b0, states=tuple(states.names), actions=tuple(actions.names),
+                 observations=tuple(obs.names), name=name)
+
+
+def read_pomdpx(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:
+    """Read and validate a POMDPX file (see ``io.load_model`` for normalise/atol)."""
+    data = Path(path).read_bytes()
+    return finish(parse_pomdpx(data, str(path)), str(path), normalise=normalise, atol=atol)
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _check_names(names, kind):
+    for n in names:
+        if not n or re.search(r"\s", n) or n in ("*", "-", "null", "identity", "uniform") or any(c in n for c in "<>&"):
+            raise ValueError(f"POMDPX export: {kind} name {n!r} cannot be written (no whitespace, '*', '-', '<', '>', '&')")
+
+
+def _value_xml(names, kind, indent="") -> str:
+    default = [f"{_PREFIX[kind]}{i}" for i in range(len(names))]
+    if list(names) == default:
+        return f"<NumValues>{len(names)}</NumValues>"
+    return "<ValueEnum>" + " ".join(names) + "</ValueEnum>"
+
+
+def _row(xs) -> str:
+    return " ".join(_num(x) for x in xs)
+
+
+def write_pomdpx(model: POMDP | MDP, path=None) -> str:
+    """POMDPX text of an unbatched model (exact round-trip); written to ``path`` if given."""
+    m = model.as_numpy()
+    if m.batch_shape:
+        raise ValueError(f"POMDPX export: model has batch shape {m.batch_shape}; export one model at a time")
+    is_pomdp = isinstance(m, POMDP)
+    S, A = m.n_states, m.n_actions
+    states = tuple(m.states) if len(m.states) == S else tuple(f"s{i}" for i in range(S))
+    actions = tuple(m.actions) if len(m.actions) == A else tuple(f"a{i}" for i in range(A))
+    _check_names(states, "state")
+    _check_names(actions, "action")
+    out = ["<?xml version='1.0' encoding='UTF-8'?>",
+           "<pomdpx version='0.1' id='fabric_jax' xmlns:xsi='http://www.w3.org/2001/XMLSchema-instance'"
+           " xsi:noNamespaceSchemaLocation='pomdpx.xsd'>",
+           f"<Description>{(m.name or 'model').replace('&', 'and').replace('<', '').replace('>', '')}"
+           " (written by fabric_jax)</Description>",
+           f"<Discount>{_num(m.gamma)}</Discount>",
+           "<Variable>",
+           f'<StateVar vnamePrev="state_0" vnameCurr="state_1" fullyObs="{"false" if is_pomdp else "true"}">',
+           _value_xml(states, "state"),
+           "</StateVar>"]
+    if is_pomdp:
+        Z = m.n_obs
+        obs = tuple(m.observations) if len(m.observations) == Z else tuple(f"o{i}" for i in range(Z))
+        _check_names(obs, "observation")
+        out += ['<ObsVar vname="obs_sensor">', _value_xml(obs, "obs"), "</ObsVar>"]
+    out += ['<ActionVar vname="action_agent">', _value_xml(actions, "action"), "</ActionVar>",
+            '<RewardVar vname="reward_agent"/>', "</Variable>",
+            "<InitialStateBelief>", "<CondProb>", "<Var>state_0</Var>", "<Parent>null</Parent>",
+            '<Parameter type="TBL">', "<Entry>", "<Instance>-</Instance>",
+            f"<ProbTable>{_row(m.b0)}</ProbTable>", "</Entry>", "</Parameter>", "</CondProb>",
+            "</InitialStateBelief>"]
+
+    def cond(var, parents, table):
+        lines = ["<CondProb>", f"<Var>{var}</Var>", f"<Parent>{parents}</Parent>", '<Parameter type="TBL">']
+        for a in range(A):
+            body = "\n".join(_row(r) for r in table[a])
+            lines += ["<Entry>", f"<Instance>{actions[a]} - -</Instance>", f"<ProbTable>\n{body}\n</ProbTable>",
+                      "</Entry>"]
+        return lines + ["</Parameter>", "</CondProb>"]
+
+    out += ["<StateTransitionFunction>"] + cond("state_1", "action_agent state_0", m.T) + ["</StateTransitionFunction>"]
+    if is_pomdp:
+        out += ["<ObsFunction>"] + cond("obs_sensor", "action_agent state_1", m.O) + ["</ObsFunction>"]
+    R = m.R
+    out += ["<RewardFunction>", "<Func>", "<Var>reward_agent</Var>"]
+    if np.array_equal(R, np.broadcast_to(R[:, :1, :], R.shape)):
+        out += ["<Parent>action_agent state_1</Parent>", '<Parameter type="TBL">']
+        entries = [(f"{actions[a]} -", _row(R[a, 0])) for a in range(A)]
+    elif np.array_equal(R, np.broadcast_to(R[:, :, :1], R.shape)):
+        out += ["<Parent>action_agent state_0</Parent>", '<Parameter type="TBL">']
+        entries = [(f"{actions[a]} -", _row(R[a, :, 0])) for a in range(A)]
+    else:
+        out += ["<Parent>action_agent state_0 state_1</Parent>", '<Parameter type="TBL">']
+        entries = [(f"{actions[a]} - -", "\n" + "\n".join(_row(r) for r in R[a]) + "\n") for a in range(A)]
+    for inst, vals in entries:
+        out += ["<Entry>", f"<Instance>{inst}</Instance>", f"<ValueTable>{vals}</ValueTable>", "</Entry>"]
+    out += ["</Parameter>", "</Func>", "</RewardFunction>", "</pomdpx>", ""]
+    text = "\n".join(out)
+    if path is not None:
+        _write_text(text, path)
+    return text

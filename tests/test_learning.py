@@ -104,3 +104,57 @@ def test_em_fit_monotone_likelihood(truth, prior_model):
 def test_bad_sequences_refused(actions, obs, states, message):
     with pytest.raises(ValueError, match=message):
         make_sequences(actions, obs, states, n_actions=2, n_obs=3, n_states=4)
+
+
+# ----------------------------------------------------------------------------- step tables
+
+import pandas as pd  # noqa: E402
+
+from fabric_jax.learning.data import load_sequences, sequences_from_table  # noqa: E402
+
+
+def _named(truth):
+    return truth.replace(states=tuple(f"s{i}" for i in range(4)), actions=("idle", "grasp"),
+                         observations=("o0", "o1", "o2"))
+
+
+def test_step_table_roundtrip_parquet_and_csv(tmp_path, truth):
+    model = _named(truth)
+    seqs = sample_sequences(jax.random.key(7), model, 5, 6)
+    rows = []
+    for i in range(5):
+        for t in range(6):
+            rows.append(dict(sequence=f"ep{i}", step=t, action=model.actions[seqs.actions[i, t]],
+                             observation=int(seqs.obs[i, t]), state=f"s{seqs.states[i, t + 1]}",
+                             state_before=f"s{seqs.states[i, 0]}" if t == 0 else None))
+    df = pd.DataFrame(rows).sample(frac=1.0, random_state=0)  # order must not matter
+    for suffix in (".parquet", ".csv"):
+        path = tmp_path / f"steps{suffix}"
+        df.to_parquet(path) if suffix == ".parquet" else df.to_csv(path, index=False)
+        back = load_sequences(path, model, need_states=True)
+        order = np.argsort([f"ep{i}" for i in range(5)])
+        np.testing.assert_array_equal(back.actions, seqs.actions[order])
+        np.testing.assert_array_equal(back.obs, seqs.obs[order])
+        np.testing.assert_array_equal(back.states, seqs.states[order])
+
+
+@pytest.mark.parametrize(
+    "rows, message",
+    [
+        ([dict(sequence=0, step=0, action="fly", observation=0)], "row 0: unknown action 'fly'"),
+        ([dict(sequence=0, step=0, action=0, observation=5)], "row 0: observation 5 out of range"),
+        ([dict(sequence=0, step=0, action=0)], "missing column.*observation"),
+        ([dict(sequence=0, step=0, action=0, observation=0), dict(sequence=0, step=0, action=1, observation=1)],
+         "repeats a step number"),
+    ],
+)
+def test_bad_step_tables_refused(rows, message, truth):
+    with pytest.raises(ValueError, match=message):
+        sequences_from_table(pd.DataFrame(rows), _named(truth), source="lab.csv")
+
+
+def test_empty_file_refused(tmp_path, truth):
+    p = tmp_path / "empty.csv"
+    p.write_text("")
+    with pytest.raises(ValueError, match="empty.csv: empty file"):
+        load_sequences(p, _named(truth))

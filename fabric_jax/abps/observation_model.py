@@ -153,15 +153,15 @@ def check_models(perf_model: PerformanceModel, obs_model: ObservationModel | Non
         raise ValueError(f"perf_model.sigma shape {sg.shape} != perf_model.mu shape {mu.shape}")
     n_t, n_p = mu.shape
 
-    def first_bad(arr, cond, field, names):
+    def first_bad(arr, cond, field, names, why):
         bad = np.argwhere(cond)
         if bad.size:
             idx = tuple(int(i) for i in bad[0])
             loc = ", ".join(f"{n}={i}" for n, i in zip(names, idx))
-            problems.append(f"{field}[{loc}] = {arr[idx]!r} ({len(bad)} such entries)")
+            problems.append(f"{field}[{loc}] = {arr[idx].item()}: {why} ({len(bad)} such entries)")
 
-    first_bad(mu, ~np.isfinite(mu), "perf_model.mu (not finite)", ("type", "policy"))
-    first_bad(sg, ~np.isfinite(sg) | ~(sg > 0), "perf_model.sigma (must be finite and > 0)", ("type", "policy"))
+    first_bad(mu, ~np.isfinite(mu), "perf_model.mu", ("type", "policy"), "not finite")
+    first_bad(sg, ~np.isfinite(sg) | ~(sg > 0), "perf_model.sigma", ("type", "policy"), "must be finite and > 0")
     if perf_model.kind == "ecdf":
         if perf_model.samples is None or perf_model.counts is None:
             problems.append("perf_model: kind='ecdf' needs samples and counts")
@@ -169,9 +169,9 @@ def check_models(perf_model: PerformanceModel, obs_model: ObservationModel | Non
             s = np.asarray(perf_model.samples)
             if s.shape[:2] != (n_t, n_p):
                 problems.append(f"perf_model.samples shape {s.shape} does not start with {(n_t, n_p)}")
-            first_bad(s, np.isnan(s), "perf_model.samples (NaN)", ("type", "policy", "k"))
+            first_bad(s, np.isnan(s), "perf_model.samples", ("type", "policy", "k"), "NaN")
             cnt = np.asarray(perf_model.counts)
-            first_bad(cnt, cnt < 1, "perf_model.counts (no sample)", ("type", "policy"))
+            first_bad(cnt, cnt < 1, "perf_model.counts", ("type", "policy"), "no sample")
     elif perf_model.kind != "gaussian":
         problems.append(f"perf_model.kind must be 'gaussian' or 'ecdf', got {perf_model.kind!r}")
 
@@ -186,8 +186,8 @@ def check_models(perf_model: PerformanceModel, obs_model: ObservationModel | Non
                 f"mismatched models: obs_model has {lp.shape[0]} policies x {lp.shape[1]} types, "
                 f"perf_model has {n_p} policies x {n_t} types"
             )
-        first_bad(lp, np.isnan(lp), "obs_model.log_probs (NaN)", ("policy", "type", "code"))
-        first_bad(lp, lp == np.inf, "obs_model.log_probs (+inf)", ("policy", "type", "code"))
+        first_bad(lp, np.isnan(lp), "obs_model.log_probs", ("policy", "type", "code"), "NaN")
+        first_bad(lp, lp == np.inf, "obs_model.log_probs", ("policy", "type", "code"), "+inf")
         with np.errstate(all="ignore"):
             mx = lp.max(-1, keepdims=True)
             lse = (np.log(np.exp(lp - mx).sum(-1)) + mx[..., 0])
@@ -206,7 +206,7 @@ def check_models(perf_model: PerformanceModel, obs_model: ObservationModel | Non
                 problems.append(
                     f"library.{field} has shape {v.shape}, expected a leading policy axis of {n_p}"
                 )
-            first_bad(v, np.isnan(v), f"library.{field} (NaN bound)", ("policy", "i", "j"))
+            first_bad(v, np.isnan(v), f"library.{field}", ("policy", "i", "j"), "NaN bound")
     if problems:
         raise ValueError("invalid ABPS models:\n  - " + "\n  - ".join(problems))
 

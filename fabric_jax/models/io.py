@@ -50,8 +50,9 @@ class ModelFormatError(ValueError):
         self.what = what
         where = self.path + (f":{line}" if line is not None else "")
         msg = f"{where}: {what}"
-        if element:
-            msg += f" in <{element}>" if not element.endswith(":") else f" in '{element}'"
+        if element:  # POMDPX elements as <Tag>; Cassandra keywords and JSON fields quoted
+            xml_tag = element == "pomdpx" or (element[:1].isupper() and element.isalnum())
+            msg += f" in <{element}>" if xml_tag else f" in '{element}'"
         if expected:
             msg += f" (expected {expected})"
         super().__init__(msg)

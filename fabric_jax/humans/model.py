@@ -1,0 +1,460 @@
+"""Trait-parameterised human types, their solved MDPs, and the pure step function.
+
+A human *type* is a trait vector (``HumanType``) or an explicit MDP loaded from a
+reference POMDPX file (``TableType``). ``make_params`` turns either into
+``HumanParams``: robot-conditioned transition tables, the solved Q values and the
+noisy action distribution. ``human_step`` draws the human's action and next state
+given the robot's action; it is pure and vmappable over types, humans and seeds.
+
+Robot-action rules (the original simulator's, made explicit; each can be switched off
+in ``Rules``). "Task states" are all states but GlobalSuccess, GlobalFail, Recovery and
+TaskRobot.
+
+1. ``robot_effects``: before the human acts, a robot *grasp* puts a human in a task state
+   into RobotInterfered, a robot *point* puts it into Evaluating (``pre[r, s]``).
+2. ``warn_received``: a warnRobot while the robot idles or cancels lands in RobotIsWarned.
+3. ``walkaway_recovery``: walkAway from a task state lands in Recovery, and Recovery is
+   absorbing for every action.
+4. ``success_needs_grasp``: GlobalSuccess is reachable only by a human graspAttempt, or
+   from RobotInterfered/TaskRobot (the robot grasped); other mass on it is removed and the
+   row renormalised.
+5. ``restart_on_terminal``: a step that starts in GlobalSuccess/GlobalFail starts the next
+   subtask from TaskHuman instead (so one stream of decisions spans a whole task).
+6. ``drop_impossible``: the reference's 0.01 "practically impossible" entries are kept by
+   default (the reference README: the rows are valid distributions as published); with
+   this flag entries <= ``impossible_eps`` are set to 0 and the rows renormalised
+   (before rules 1-5, and before solving).
+
+Responsive dynamics (per type, across the tasks of a scenario; ``HumanConfig``): after
+``k_t`` tasks the stamina trait is scaled by ``1 - min(1, k_t / fatigue_tasks)``; with
+``n_r`` tasks in which the robot interfered (grasped), collaborativeness is scaled by
+``1 - min(1, n_r / k_t)``. Both shift the blend, hence T, R and the solved Q: call
+``make_params`` again (``next_task`` then ``make_params``) at each task boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fabric_jax.humans import spec
+from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES, TRAITS, TRAIT_WORDS, A, R_A, S
+from fabric_jax.humans.tables import TraitBasis, blend, trait_basis
+from fabric_jax.models.pomdp import MDP
+
+__all__ = [
+    "Rules", "HumanConfig", "HumanType", "TableType", "HumanParams", "HumanState",
+    "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
+    "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
+    "action_probs", "robot_tables", "TASK_STATES",
+]
+
+_s = spec.state
+_a = spec.action
+_r = spec.robot_action
+TASK_STATES = tuple(s for s in HUMAN_STATES if s not in ("GlobalSuccess", "GlobalFail", "Recovery", "TaskRobot"))
+_TASK_MASK = np.array([s in TASK_STATES for s in HUMAN_STATES])
+_TERMINAL = (_s("GlobalSuccess"), _s("GlobalFail"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Rules:
+    """Which robot-action rules apply (static; see the module docstring)."""
+
+    robot_effects: bool = True
+    warn_received: bool = True
+    walkaway_recovery: bool = True
+    success_needs_grasp: bool = True
+    restart_on_terminal: bool = True
+    drop_impossible: bool = False
+    impossible_eps: float = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class HumanConfig:
+    """How a type becomes a human (static, hashable).
+
+    temperature: softmax temperature on Q, in reward units (0 = greedy);
+    epsilon: probability of a uniformly random action on top;
+    fatigue / annoyance: responsive dynamics on/off; fatigue_tasks: tasks to full tiredness;
+    episodic: solve with GlobalSuccess/GlobalFail as terminal (no reward once there). Off by
+    default: the files make them absorbing with a per-step reward (+5 forever in
+    GlobalSuccess) and their rewards are tuned for that; episodic solving makes every type
+    prefer the per-step rewards of idling (Evaluating +2, Recovery +4) to finishing;
+    vi_tol, vi_max_iter: value-iteration settings.
+    """
+
+    rules: Rules = Rules()
+    temperature: float = 1.0
+    epsilon: float = 0.05
+    fatigue: bool = True
+    annoyance: bool = True
+    fatigue_tasks: float = 40.0
+    episodic: bool = False
+    vi_tol: float = 1e-5
+    vi_max_iter: int = 5000
+
+
+def _reg(cls, data, meta=()):
+    jax.tree_util.register_dataclass(cls, data_fields=list(data), meta_fields=list(meta))
+    return cls
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HumanType:
+    """A type as a trait vector. traits: (..., 4) in [0, 1], ``spec.TRAITS`` order; names: static labels."""
+
+    traits: Any
+    names: tuple[str, ...] = ()
+
+
+_reg(HumanType, ["traits"], ["names"])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TableType:
+    """A type given by explicit tables (e.g. a reference POMDPX file).
+
+    T: (..., A, S, S) human-action transitions; R: (..., A, S, S); gamma: (...,); b0: (..., S).
+    Responsive dynamics do not apply (there are no traits to shift).
+    """
+
+    T: Any
+    R: Any
+    gamma: Any
+    b0: Any
+    name: str = ""
+
+
+_reg(TableType, ["T", "R", "gamma", "b0"], ["name"])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HumanParams:
+    """Everything ``human_step`` needs for one type (leading batch axes allowed).
+
+    traits: (4,) nominal traits (-1 for a TableType); eff_traits: (4,) after history;
+    T: (A, S, S) the type's MDP (blended tables); R: (A, S, S); gamma: ();
+    T_r: (R_A, A, S, S) transitions after the robot rules, indexed by the state the human
+    acts in; pre: (R_A, S) int32 state the human acts in after the robot's action;
+    Q: (A, S) solved action values; pi: (S, A) action distribution; vi_converged: ();
+    temperature, epsilon: () noise; rules: static.
+    """
+
+    traits: Any
+    eff_traits: Any
+    T: Any
+    R: Any
+    gamma: Any
+    T_r: Any
+    pre: Any
+    Q: Any
+    pi: Any
+    vi_converged: Any
+    temperature: Any
+    epsilon: Any
+    rules: Rules = Rules()
+
+
+_reg(HumanParams, ["traits", "eff_traits", "T", "R", "gamma", "T_r", "pre", "Q", "pi", "vi_converged",
+                   "temperature", "epsilon"], ["rules"])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class HumanState:
+    """The human's state and history (int32 scalars, or arrays for a batch).
+
+    s: human state index; k_t: tasks handled; n_r: tasks in which the robot interfered;
+    interfered: the robot grasped in the current task; n_fail: failed grasps in the current
+    subtask; t: decision steps in the current task.
+    """
+
+    s: Any
+    k_t: Any
+    n_r: Any
+    interfered: Any
+    n_fail: Any
+    t: Any
+
+    def replace(self, **kw) -> "HumanState":
+        return dataclasses.replace(self, **kw)
+
+
+_reg(HumanState, ["s", "k_t", "n_r", "interfered", "n_fail", "t"])
+
+
+# --------------------------------------------------------------------------- types
+
+
+def known_types() -> HumanType:
+    """The 16 corners of the trait cube, index ``i`` = bits (expertise, stamina, attention, collab), MSB first.
+
+    Names like ``"expert/stamina-high/attentive/collaborative"``; traits (16, 4) float32.
+    """
+    corners = list(itertools.product((0, 1), repeat=4))
+    names = tuple("/".join(TRAIT_WORDS[t][b] for t, b in zip(TRAITS, c)) for c in corners)
+    return HumanType(traits=jnp.asarray(np.array(corners, np.float32)), names=names)
+
+
+def sample_types(key, n: int, distribution: str = "beta", a: float = 2.0, b: float = 2.0,
+                 low: float = 0.0, high: float = 1.0) -> HumanType:
+    """``n`` unknown humans from the interior of the trait cube: traits (n, 4).
+
+    distribution: ``"beta"`` (Beta(a, b) per trait, rescaled to [low, high]) or ``"uniform"`` on [low, high].
+    """
+    if not 0.0 <= low < high <= 1.0:
+        raise ValueError(f"sample_types: need 0 <= low < high <= 1, got low={low}, high={high}")
+    if distribution == "beta":
+        if a <= 0 or b <= 0:
+            raise ValueError(f"sample_types: beta parameters must be > 0, got a={a}, b={b}")
+        u = jax.random.beta(key, a, b, (n, len(TRAITS)))
+    elif distribution == "uniform":
+        u = jax.random.uniform(key, (n, len(TRAITS)))
+    else:
+        raise ValueError(f"sample_types: distribution {distribution!r} (expected 'beta' or 'uniform')")
+    return HumanType(traits=low + (high - low) * u, names=tuple(f"sampled/{i}" for i in range(n)))
+
+
+def load_reference_type(path) -> TableType:
+    """A human type straight from a POMDPX human MDP (fullyObs), via ``fabric_jax.models.io.load_model``."""
+    from fabric_jax.models.io import load_model
+
+    m = load_model(path)
+    if not isinstance(m, MDP):
+        raise ValueError(f"{path}: a human type must be a fully observable MDP, got {type(m).__name__}")
+    if tuple(m.states) != HUMAN_STATES:
+        raise ValueError(f"{path}: states {list(m.states)} (expected {list(HUMAN_STATES)})")
+    if tuple(m.actions) != HUMAN_ACTIONS:
+        raise ValueError(f"{path}: actions {list(m.actions)} (expected {list(HUMAN_ACTIONS)})")
+    name = m.name or str(path)
+    return TableType(T=jnp.asarray(m.T, jnp.float32), R=jnp.asarray(m.R, jnp.float32),
+                     gamma=jnp.asarray(m.gamma, jnp.float32), b0=jnp.asarray(m.b0, jnp.float32), name=name)
+
+
+def initial_state(k_t=0, n_r=0) -> HumanState:
+    """A human in TaskHuman with ``k_t`` tasks handled, ``n_r`` of them interfered with."""
+    z = jnp.int32(0)
+    return HumanState(s=jnp.int32(_s("TaskHuman")), k_t=jnp.int32(k_t), n_r=jnp.int32(n_r),
+                      interfered=jnp.bool_(False), n_fail=z, t=z)
+
+
+# --------------------------------------------------------------------------- params
+
+
+def effective_traits(traits, k_t, n_r, config: HumanConfig = HumanConfig()):
+    """Traits (4,) after fatigue (stamina) and annoyance (collaborativeness) from the history."""
+    traits = jnp.asarray(traits, jnp.float32)
+    k = jnp.asarray(k_t, jnp.float32)
+    tired = jnp.minimum(1.0, k / config.fatigue_tasks) if config.fatigue else 0.0
+    annoy = jnp.minimum(1.0, jnp.asarray(n_r, jnp.float32) / jnp.maximum(k, 1.0)) if config.annoyance else 0.0
+    scale = jnp.stack([jnp.float32(1.0), 1.0 - tired, jnp.float32(1.0), 1.0 - annoy]).astype(jnp.float32)
+    return traits * scale
+
+
+def _drop(T, eps):
+    small = T <= eps + 1e-7
+    keep = jnp.where(small, 0.0, T)
+    s = keep.sum(-1, keepdims=True)
+    return jnp.where(s > 0, keep / jnp.where(s > 0, s, 1.0), T)
+
+
+def robot_tables(T, rules: Rules = Rules()):
+    """Apply the robot-action rules to the human-action tables T (A, S, S).
+
+    Returns ``(T_r (R_A, A, S, S), pre (R_A, S) int32)``: the human in state s facing robot
+    action r acts in ``pre[r, s]`` and then moves by ``T_r[r, a, pre[r, s]]``.
+    """
+    T = jnp.asarray(T)
+    task = jnp.asarray(_TASK_MASK)
+    pre = np.tile(np.arange(S, dtype=np.int32), (R_A, 1))
+    if rules.robot_effects:
+        pre[_r("grasp"), _TASK_MASK] = _s("RobotInterfered")
+        pre[_r("point"), _TASK_MASK] = _s("Evaluating")
+    Tr = jnp.broadcast_to(T, (R_A,) + T.shape)
+    eye = jnp.eye(S, dtype=T.dtype)
+    ra = jnp.arange(R_A)[:, None, None, None]
+    aa = jnp.arange(A)[None, :, None, None]
+    ss = jnp.arange(S)[None, None, :, None]
+    if rules.walkaway_recovery:
+        rec = eye[_s("Recovery")]
+        Tr = jnp.where((aa == _a("walkAway")) & task[None, None, :, None], rec, Tr)
+        Tr = jnp.where(ss == _s("Recovery"), rec, Tr)
+    if rules.warn_received:
+        quiet = (ra == _r("idle")) | (ra == _r("cancel"))
+        Tr = jnp.where(quiet & (aa == _a("warnRobot")) & task[None, None, :, None], eye[_s("RobotIsWarned")], Tr)
+    if rules.success_needs_grasp:
+        gs = _s("GlobalSuccess")
+        allowed = ((aa == _a("graspAttempt")) | (ra == _r("grasp"))
+                   | (ss == _s("RobotInterfered")) | (ss == _s("TaskRobot")) | (ss == gs))
+        cut = Tr.at[..., gs].set(0.0)
+        tot = cut.sum(-1, keepdims=True)
+        cut = jnp.where(tot > 0, cut / jnp.where(tot > 0, tot, 1.0), Tr)
+        Tr = jnp.where(allowed, Tr, cut)
+    return Tr, jnp.asarray(pre)
+
+
+def action_probs(Q, temperature, epsilon):
+    """pi (S, A) from Q (A, S): (1 - epsilon) softmax(Q / temperature) + epsilon / A; temperature 0 = greedy."""
+    Q = jnp.asarray(Q).T
+    tau = jnp.asarray(temperature, Q.dtype)
+    greedy = (Q >= Q.max(-1, keepdims=True)).astype(Q.dtype)
+    greedy = greedy / greedy.sum(-1, keepdims=True)
+    soft = jax.nn.softmax((Q - Q.max(-1, keepdims=True)) / jnp.where(tau > 0, tau, 1.0), axis=-1)
+    p = jnp.where(tau > 0, soft, greedy)
+    return (1 - epsilon) * p + epsilon / Q.shape[-1]
+
+
+def _solve(T, R, gamma, config):
+    from fabric_jax.solvers.value_iteration import value_iteration
+
+    if config.episodic:
+        R = R.at[:, jnp.asarray(_TERMINAL), :].set(0.0)
+
+    mdp = MDP(T=T, R=R, gamma=gamma, b0=jnp.zeros(T.shape[-1], T.dtype).at[0].set(1.0))
+    return value_iteration(mdp, tol=config.vi_tol, max_iter=config.vi_max_iter, validate=False)
+
+
+def _params(traits, eff, T, R, gamma, config):
+    if config.rules.drop_impossible:
+        T = _drop(T, config.rules.impossible_eps)
+    sol = _solve(T, R, gamma, config)
+    T_r, pre = robot_tables(T, config.rules)
+    temp = jnp.float32(config.temperature)
+    eps = jnp.float32(config.epsilon)
+    return HumanParams(traits=traits, eff_traits=eff, T=T, R=R, gamma=jnp.asarray(gamma, jnp.float32), T_r=T_r,
+                       pre=pre, Q=sol.Q, pi=action_probs(sol.Q, temp, eps), vi_converged=sol.converged,
+                       temperature=temp, epsilon=eps, rules=config.rules)
+
+
+def make_params(human, history: HumanState | None = None, config: HumanConfig = HumanConfig(),
+                basis: TraitBasis | None = None) -> HumanParams:
+    """Params of ONE type (``HumanType`` with traits (4,), a (4,) array, or a ``TableType``).
+
+    history: the human's counters (k_t, n_r) for the responsive blend (None: a fresh human).
+    Pure jax: jit/vmap it (or use ``make_params_batch``). Q is solved by value iteration.
+    """
+    if isinstance(human, TableType):
+        T = jnp.asarray(human.T, jnp.float32)
+        none = jnp.full((len(TRAITS),), -1.0, jnp.float32)
+        return _params(none, none, T, jnp.asarray(human.R, jnp.float32), human.gamma, config)
+    traits = jnp.asarray(human.traits if isinstance(human, HumanType) else human, jnp.float32)
+    if traits.shape != (len(TRAITS),):
+        raise ValueError(f"make_params: traits of shape {traits.shape} (expected ({len(TRAITS)},); vmap for batches)")
+    basis = trait_basis() if basis is None else basis
+    k_t, n_r = (0, 0) if history is None else (history.k_t, history.n_r)
+    eff = effective_traits(jnp.clip(traits, 0.0, 1.0), k_t, n_r, config)
+    T, R_next = blend(basis, eff)
+    R = jnp.broadcast_to(R_next[:, None, :], T.shape)
+    return _params(traits, eff, T, R, basis.gamma, config)
+
+
+def _check_traits(traits):
+    t = np.asarray(traits)
+    if t.ndim != 2 or t.shape[1] != len(TRAITS):
+        raise ValueError(f"traits of shape {t.shape} (expected (n, {len(TRAITS)}))")
+    bad = np.argwhere(~np.isfinite(t) | (t < 0) | (t > 1))
+    if len(bad):
+        i, j = bad[0]
+        raise ValueError(f"trait {TRAITS[j]} of type {i} is {t[i, j]} (expected in [0, 1])")
+
+
+def make_params_batch(humans, history: HumanState | None = None, config: HumanConfig = HumanConfig()) -> HumanParams:
+    """Params of a batch of types in one jitted, vmapped call (one batched value iteration).
+
+    humans: ``HumanType`` with traits (n, 4), an (n, 4) array, or a ``TableType`` with a leading axis.
+    history: a ``HumanState`` with (n,) counters, or None.
+    """
+    if isinstance(humans, TableType):
+        return _batch_tables(humans, config)
+    traits = humans.traits if isinstance(humans, HumanType) else humans
+    if not isinstance(traits, jax.core.Tracer):
+        _check_traits(traits)
+    traits = jnp.asarray(traits, jnp.float32)
+    n = traits.shape[0]
+    if history is None:
+        k_t = n_r = jnp.zeros((n,), jnp.int32)
+    else:
+        k_t = jnp.broadcast_to(history.k_t, (n,))
+        n_r = jnp.broadcast_to(history.n_r, (n,))
+    return _batch_traits(traits, k_t, n_r, trait_basis(), config)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _batch_traits(traits, k_t, n_r, basis, config):
+    def one(x, k, r):
+        h = HumanState(s=jnp.int32(0), k_t=k, n_r=r, interfered=jnp.bool_(False), n_fail=jnp.int32(0), t=jnp.int32(0))
+        return make_params(x, h, config, basis)
+
+    return jax.vmap(one)(traits, k_t, n_r)
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _batch_tables(types, config):
+    return jax.vmap(lambda t: make_params(t, None, config))(types)
+
+
+# --------------------------------------------------------------------------- dynamics
+
+
+def human_step(key, params: HumanParams, state: HumanState, robot_action):
+    """One decision step: ``(state', human_action)``. Pure; vmap over keys/params/states/actions.
+
+    The robot's action acts first (rule 1), the human then picks an action from ``pi`` in the
+    resulting state and moves by the robot-conditioned table.
+    """
+    k_a, k_s = jax.random.split(key)
+    r = jnp.asarray(robot_action, jnp.int32)
+    s = jnp.asarray(state.s, jnp.int32)
+    n_fail = state.n_fail
+    if params.rules.restart_on_terminal:
+        term = (s == _TERMINAL[0]) | (s == _TERMINAL[1])
+        s = jnp.where(term, _s("TaskHuman"), s)
+        n_fail = jnp.where(term, 0, n_fail)
+    s_eff = params.pre[r, s]
+    a = jax.random.categorical(k_a, jnp.log(params.pi[s_eff])).astype(jnp.int32)
+    s_next = jax.random.categorical(k_s, jnp.log(params.T_r[r, a, s_eff])).astype(jnp.int32)
+    failed = (a == _a("graspAttempt")) & (s_next == _s("FailedToGrasp"))
+    new = state.replace(s=s_next, interfered=state.interfered | (r == _r("grasp")),
+                        n_fail=jnp.where(failed, n_fail + 1, n_fail).astype(jnp.int32), t=state.t + 1)
+    return new, a
+
+
+def next_task(state: HumanState) -> HumanState:
+    """Close the current task: k_t += 1, n_r += interfered; the human starts the next in TaskHuman."""
+    return HumanState(s=jnp.full_like(state.s, _s("TaskHuman")), k_t=state.k_t + 1,
+                      n_r=state.n_r + jnp.asarray(state.interfered, jnp.int32),
+                      interfered=jnp.zeros_like(state.interfered), n_fail=jnp.zeros_like(state.n_fail),
+                      t=jnp.zeros_like(state.t))
+
+
+def ground_truth(state: HumanState, apomdp_states: tuple[str, ...] = spec.APOMDP_STATES, repeat_fail: int = 2):
+    """Index in ``apomdp_states`` of the A-POMDP state the robot should believe (``spec.GROUND_TRUTH``).
+
+    FailedToGrasp counts as MayNotBeCapable only after ``repeat_fail`` failed grasps in the
+    subtask (else TaskHuman); Evaluating maps to HumanDoingOk where the model has it. A target
+    state missing from ``apomdp_states`` falls back to TaskHuman (e.g. NotWantHelp models).
+    """
+    names = list(apomdp_states)
+    if "TaskHuman" not in names:
+        raise KeyError(f"ground_truth: the A-POMDP states {names} lack TaskHuman")
+
+    def idx(target):
+        return names.index(target) if target in names else names.index("TaskHuman")
+
+    table = []
+    for h in HUMAN_STATES:
+        target = spec.GROUND_TRUTH[h]
+        if h == "Evaluating" and "HumanDoingOk" in names:
+            target = "HumanDoingOk"
+        table.append(idx(target))
+    table = jnp.asarray(table, jnp.int32)
+    s = jnp.asarray(state.s, jnp.int32)
+    g = table[s]
+    once = jnp.int32(idx("TaskHuman"))
+    return jnp.where((s == _s("FailedToGrasp")) & (state.n_fail < repeat_fail), once, g)

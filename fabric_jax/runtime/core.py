@@ -1,0 +1,377 @@
+"""FABRIC's Algorithm 1 on the host, in numpy: ABPS policy selection per task, state-belief
+update and action choice per decision, type-belief update per task, persisted type belief.
+
+Everything here is numpy (microseconds for the user-study sizes: 12 states, 5 actions,
+14 observation classes, 16 types, 20 policies), so the first decision needs no JIT compile.
+The formulas are those of ``fabric_jax.solvers.belief`` / ``fabric_jax.abps`` (tests
+compare them):
+
+- state belief: b'(s') ∝ O[a, s', z] Σ_s T[a, s, s'] b(s). An observation impossible
+  under b (P(z | b, a) = 0) keeps the prediction Σ_s T[a, s, s'] b(s) and is reported as
+  ``recovered``.
+- action: the action of argmax_k α_k · b over the valid vectors (policy lookup), or a
+  depth-limited expectimax lookahead whose leaves are valued by the policy (``Lookahead``).
+- type belief (log space): prior ← log((1-h) β + h/n); post = prior + Σ_l log P(code_l | τ, π);
+  steps impossible under every type are skipped; if the posterior vanishes it restarts from
+  the uniform prior with the same evidence, else resets to uniform.
+- selection: the ``fabric_jax.abps.selection`` heuristics "ei", "pi", "greedy", "ucb",
+  "thompson" on a Gaussian performance model (mu, sigma).
+
+The first decision of a task takes b0 as the belief before it and "idle" (or action 0) as the
+action before it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fabric_jax.artifacts.export import ArtifactError, Artifacts, atomic_write_bytes, load_artifacts, pack_bits
+
+__all__ = [
+    "belief_update",
+    "policy_lookup",
+    "Lookahead",
+    "selection_scores",
+    "select_policy",
+    "type_belief_update",
+    "apply_hazard",
+    "Decision",
+    "FabricAgent",
+    "STATE_SCHEMA_VERSION",
+    "SELECTION_METHODS",
+]
+
+SELECTION_METHODS = ("ei", "pi", "greedy", "ucb", "thompson")
+STATE_SCHEMA_VERSION = 1
+_NEG = -1e30
+
+
+# --------------------------------------------------------------------------- state belief and action
+
+
+def belief_update(T, O, belief, action: int, obs: int):
+    """(b', P(z | b, a), recovered). T (A,S,S), O (A,S,Z), belief (S,)."""
+    pred = belief @ T[action]
+    joint = pred * O[action, :, obs]
+    p = float(joint.sum())
+    if p > 0.0 and math.isfinite(p):
+        return joint / p, p, False
+    return pred / pred.sum(), 0.0, True
+
+
+def policy_lookup(alphas, actions, valid, belief):
+    """(action, value, vector index) of the best valid alpha vector at ``belief``."""
+    v = np.where(valid, alphas @ belief, _NEG)
+    k = int(np.argmax(v))
+    return int(actions[k]), float(v[k]), k
+
+
+class Lookahead:
+    """Depth-limited expectimax over (action, observation) with policy-valued leaves, within a budget.
+
+    Q_d(b, a) = b·r_a + γ Σ_z P(z | b, a) V_{d-1}(b'_{a,z}), V_0(b) = max_k α_k · b. Iterative
+    deepening from depth 1 to ``max_depth``; a deeper pass starts only if its predicted cost
+    (the last pass × A·Z) fits the remaining ``budget_s``. Vectorised over the whole frontier.
+    """
+
+    def __init__(self, model, policy, budget_s: float = 0.03, max_depth: int = 3):
+        self.T = np.asarray(model.T, np.float64)
+        self.O = np.asarray(model.O, np.float64)
+        self.r = np.sum(self.T * np.asarray(model.R, np.float64), axis=-1)  # (A, S)
+        self.gamma = float(model.gamma)
+        self.alphas = np.asarray(policy.alphas, np.float64)[np.asarray(policy.valid, bool)]
+        self.budget_s = float(budget_s)
+        self.max_depth = int(max_depth)
+        self.A, self.S, self.Z = self.O.shape
+
+    def _value(self, B, depth):
+        if depth == 0:
+            return (B @ self.alphas.T).max(-1), None
+        pred = np.einsum("ns,ast->nat", B, self.T)  # (N, A, S')
+        joint = pred[..., None] * self.O[None]  # (N, A, S', Z)
+        pz = joint.sum(2)  # (N, A, Z)
+        nb = np.moveaxis(joint, 2, 3) / np.where(pz > 0, pz, 1.0)[..., None]  # (N, A, Z, S')
+        v, _ = self._value(nb.reshape(-1, self.S), depth - 1)
+        q = B @ self.r.T + self.gamma * (pz * v.reshape(pz.shape)).sum(-1)  # (N, A)
+        return q.max(-1), q
+
+    def decide(self, belief):
+        """(action, value, stats{depth, elapsed_s}) for one belief (S,)."""
+        t0 = time.perf_counter()
+        B = np.asarray(belief, np.float64)[None]
+        best, depth, last = None, 0, 0.0
+        for d in range(1, self.max_depth + 1):
+            elapsed = time.perf_counter() - t0
+            if best is not None and elapsed + last * self.A * self.Z > self.budget_s:
+                break
+            s = time.perf_counter()
+            _, q = self._value(B, d)
+            last = time.perf_counter() - s
+            best, depth = q[0], d
+        a = int(np.argmax(best))
+        return a, float(best[a]), {"depth": depth, "elapsed_s": time.perf_counter() - t0}
+
+
+# --------------------------------------------------------------------------- ABPS
+
+
+def _ndtr(x):
+    return 0.5 * (1.0 + np.vectorize(math.erf, otypes=[float])(np.asarray(x, float) / math.sqrt(2.0)))
+
+
+def selection_scores(method, belief, mu, sigma, rng=None, ucb_c=1.0, pi_margin=0.25):
+    """Scores [n_policies] of a heuristic (see ``fabric_jax.abps.selection``); pick the argmax."""
+    b = np.asarray(belief, float)
+    eu = b @ mu
+    if method in ("ei", "pi"):
+        ub = eu.max()
+        if method == "pi":
+            ub = ub + pi_margin * max((mu + sigma).max() - ub, 0.0)
+        return b @ (1.0 - _ndtr((ub - mu) / sigma))
+    if method == "greedy":
+        return eu
+    if method == "ucb":
+        m2 = b @ (sigma**2 + mu**2)
+        return eu + ucb_c * np.sqrt(np.maximum(m2 - eu**2, 0.0))
+    if method == "thompson":
+        rng = rng if rng is not None else np.random.default_rng()
+        return mu[int(rng.choice(len(b), p=b / b.sum()))]
+    raise ValueError(f"unknown selection method {method!r}; choose one of {SELECTION_METHODS}")
+
+
+def select_policy(method, belief, mu, sigma, rng=None, **kw) -> int:
+    """Index of the policy the heuristic picks (ties to the lowest index)."""
+    return int(np.argmax(selection_scores(method, belief, mu, sigma, rng, **kw)))
+
+
+def _lse(x):
+    m = np.max(x)
+    if not np.isfinite(m):
+        return m
+    return m + math.log(np.sum(np.exp(x - m)))
+
+
+def apply_hazard(log_belief, hazard):
+    lb = np.asarray(log_belief, float)
+    if hazard <= 0:
+        return lb
+    with np.errstate(divide="ignore"):
+        return np.logaddexp(math.log1p(-hazard) + lb, math.log(hazard) - math.log(lb.size))
+
+
+def type_belief_update(log_probs, log_belief, policy: int, codes, hazard=0.0):
+    """(log posterior [n_types], recovery 0/1/2). log_probs (n_policies, n_types, n_codes)."""
+    n_t = log_probs.shape[1]
+    lp = log_probs[policy][:, np.asarray(codes, int)].T if len(codes) else np.zeros((0, n_t))  # (L, n_types)
+    step_max = lp.max(-1) if len(lp) else np.zeros(0)
+    use = np.isfinite(step_max)
+    with np.errstate(invalid="ignore"):
+        ll = (lp[use] - step_max[use, None]).sum(0) if use.any() else np.zeros(n_t)
+    prior = apply_hazard(log_belief, hazard)
+    prior = prior - _lse(prior)
+    post = prior + ll
+    z = _lse(post)
+    if np.isfinite(z) and not np.any(np.isnan(post)):
+        return post - z, 0
+    uni = np.full(n_t, -math.log(n_t))
+    post1 = uni + ll
+    z1 = _lse(post1)
+    if np.isfinite(z1):
+        return post1 - z1, 1
+    return uni, 2
+
+
+# --------------------------------------------------------------------------- the agent
+
+
+@dataclasses.dataclass(frozen=True)
+class Decision:
+    """One decision: what was chosen, from what, why, how fast."""
+
+    t: float
+    action: str
+    action_index: int
+    reason: str
+    obs: tuple[bool, ...]
+    obs_class: int
+    abps_code: int
+    belief: tuple[float, ...]
+    policy: str
+    policy_index: int
+    task: int
+    step: int
+    method: str  # "lookup" | "lookahead" | "cancel"
+    value: float | None  # None for a forced cancel
+    recovered: bool
+    latency_ms: float
+    depth: int = 0
+
+    def record(self, type_belief=None) -> dict:
+        d = dataclasses.asdict(self)
+        d["obs"] = list(self.obs)
+        d["belief"] = list(self.belief)
+        if type_belief is not None:
+            d["type_belief"] = list(type_belief)
+        return d
+
+    def line(self) -> dict:
+        return {"t": self.t, "action": self.action, "reason": self.reason, "latency_ms": round(self.latency_ms, 4),
+                "policy": self.policy, "task": self.task, "step": self.step}
+
+
+class FabricAgent:
+    """The FABRIC loop's state: type belief, current policy and state belief, this task's codes.
+
+    Not thread-safe on its own; the runtime serialises calls.
+    """
+
+    def __init__(self, artifacts: Artifacts, *, method: str = "ei", lookahead: bool = False,
+                 lookahead_budget_s: float = 0.03, lookahead_depth: int = 3, state_file=None, seed: int = 0):
+        if artifacts.coding is None:
+            raise ArtifactError("coding.json", "<file>", "the runtime needs the observation coding tables; export with coding=")
+        if method not in SELECTION_METHODS:
+            raise ValueError(f"unknown selection method {method!r}; choose one of {SELECTION_METHODS}")
+        self.art = artifacts
+        self.method = method
+        self.rng = np.random.default_rng(seed)
+        self.mu = artifacts.abps["mu"]
+        self.sigma = artifacts.abps["sigma"]
+        self.log_probs = artifacts.abps["obs_log_probs"]
+        self.hazard = float(artifacts.abps.get("hazard", 0.0))
+        self.n_obs = len(artifacts.coding.observables)
+        self.lookaheads = ([Lookahead(m, p, lookahead_budget_s, lookahead_depth) for m, p in zip(artifacts.models, artifacts.policies)]
+                           if lookahead else None)
+        self.state_file = Path(state_file) if state_file is not None else None
+        self.log_type_belief = np.full(len(artifacts.type_names), -math.log(len(artifacts.type_names)))
+        self.tasks_completed = 0
+        if self.state_file is not None and self.state_file.exists():
+            self._load_state()
+        self.task = -1  # index of the open task, -1 when none
+        self.policy_index = -1
+        self.belief = None
+        self.last_action = None
+        self.codes: list[int] = []
+        self.step = 0
+
+    # ---------------------------------------------------------------- persistence
+
+    def _export_id(self) -> str:
+        return self.art.manifest["files"]["abps.npz"]["sha256"]
+
+    def _load_state(self):
+        f = self.state_file
+        name = str(f)
+        try:
+            d = json.loads(f.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ArtifactError(name, "<json>", f"unreadable state file ({e})") from None
+        if not isinstance(d, dict) or d.get("schema_version") != STATE_SCHEMA_VERSION:
+            raise ArtifactError(name, "schema_version", f"is {d.get('schema_version') if isinstance(d, dict) else d!r}, expected {STATE_SCHEMA_VERSION}")
+        if d.get("type_names") != list(self.art.type_names):
+            raise ArtifactError(name, "type_names", "the state file's types differ from the export's (another library?)")
+        lb = d.get("log_belief")
+        if not isinstance(lb, list) or len(lb) != len(self.art.type_names) or not all(
+                x is None or (isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x <= 1e-9) for x in lb):
+            raise ArtifactError(name, "log_belief", f"expected {len(self.art.type_names)} log-probabilities (null for -inf)")
+        arr = np.array([-np.inf if x is None else float(x) for x in lb])
+        if not np.isfinite(_lse(arr)) or abs(_lse(arr)) > 1e-6:
+            raise ArtifactError(name, "log_belief", "does not sum to one")
+        tc = d.get("tasks_completed")
+        if not isinstance(tc, int) or isinstance(tc, bool) or tc < 0:
+            raise ArtifactError(name, "tasks_completed", f"is {tc!r}, expected a non-negative integer")
+        self.log_type_belief, self.tasks_completed = arr, tc
+
+    def save_state(self):
+        if self.state_file is None:
+            return
+        d = {
+            "schema_version": STATE_SCHEMA_VERSION,
+            "kind": "fabric_runtime_state",
+            "export": self._export_id(),
+            "type_names": list(self.art.type_names),
+            "log_belief": [None if not np.isfinite(x) else float(x) for x in self.log_type_belief],
+            "tasks_completed": self.tasks_completed,
+            "updated": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        atomic_write_bytes(self.state_file, (json.dumps(d, indent=1) + "\n").encode())
+
+    # ---------------------------------------------------------------- Algorithm 1
+
+    @property
+    def type_belief(self) -> np.ndarray:
+        return np.exp(self.log_type_belief)
+
+    @property
+    def in_task(self) -> bool:
+        return self.task >= 0
+
+    def start_task(self) -> dict:
+        """Select the task's policy (ABPS) and reset the state belief. Ends an open task first."""
+        if self.in_task:
+            self.end_task()
+        self.policy_index = select_policy(self.method, self.type_belief, self.mu, self.sigma, self.rng)
+        m = self.art.models[self.policy_index]
+        self.belief = m.b0.copy()
+        a0 = m.actions.index("idle") if "idle" in m.actions else 0
+        self.last_action = a0
+        self.codes = []
+        self.step = 0
+        self.task = self.tasks_completed
+        return {"event": "task_start", "task": self.task, "policy": self.art.names[self.policy_index],
+                "policy_index": self.policy_index, "type_belief": self.type_belief.tolist()}
+
+    def end_task(self) -> dict:
+        """Update the type belief from this task's codes, persist it, close the task."""
+        if not self.in_task:
+            raise RuntimeError("no task is open")
+        self.log_type_belief, recovery = type_belief_update(
+            self.log_probs, self.log_type_belief, self.policy_index, self.codes, self.hazard)
+        self.tasks_completed += 1
+        out = {"event": "task_end", "task": self.task, "policy": self.art.names[self.policy_index],
+               "steps": len(self.codes), "recovery": recovery, "type_belief": self.type_belief.tolist(),
+               "most_likely_type": self.art.type_names[int(np.argmax(self.log_type_belief))]}
+        self.task = -1
+        self.save_state()
+        return out
+
+    def decide(self, obs, t: float, reason: str, force_cancel: bool = False) -> Decision:
+        """One decision step: update the state belief with ``obs`` (n booleans), choose an action."""
+        t0 = time.perf_counter()
+        if not self.in_task:
+            self.start_task()
+        code = pack_bits(obs)
+        z = int(self.art.coding.class_of_code[code])
+        c = int(self.art.coding.abps_code_of_code[code])
+        i = self.policy_index
+        m, p = self.art.models[i], self.art.policies[i]
+        self.belief, _, recovered = belief_update(m.T, m.O, self.belief, self.last_action, z)
+        depth = 0
+        if force_cancel and "cancel" in m.actions:
+            a, value, how = m.actions.index("cancel"), None, "cancel"
+        elif self.lookaheads is not None:
+            a, value, st = self.lookaheads[i].decide(self.belief)
+            how, depth = "lookahead", st["depth"]
+        else:
+            a, value, _ = policy_lookup(p.alphas, p.actions, p.valid, self.belief)
+            how = "lookup"
+        self.last_action = a
+        self.codes.append(c)
+        self.step += 1
+        name = m.actions[a] if m.actions else str(a)
+        return Decision(
+            t=float(t), action=name, action_index=a, reason=reason, obs=tuple(bool(x) for x in obs), obs_class=z,
+            abps_code=c, belief=tuple(float(x) for x in self.belief), policy=self.art.names[i], policy_index=i,
+            task=self.task, step=self.step, method=how, value=value, recovered=recovered,
+            latency_ms=(time.perf_counter() - t0) * 1e3, depth=depth,
+        )
+
+    @classmethod
+    def open(cls, export_dir, **kw) -> "FabricAgent":
+        return cls(load_artifacts(export_dir), **kw)

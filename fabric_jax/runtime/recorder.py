@@ -1,0 +1,111 @@
+"""MCAP recording of everything the runtime sees and decides, and reading recordings back.
+
+Channels (JSON messages, JSON-schema described; log_time = the message's ``t`` in ns):
+
+- ``/fabric/observations``: the accepted input messages ({"t", "obs"?, "event"?, "moving"?}),
+  the channel ``replay`` reads;
+- ``/fabric/decisions``: one per decision: t, reason, obs, obs_class, abps_code, belief,
+  action, action_index, policy, policy_index, task, step, method, value, recovered,
+  latency_ms, queue_ms, depth, type_belief;
+- ``/fabric/events``: task_start (policy chosen) / task_end (type belief after the update);
+- ``/fabric/errors``: refused input lines and the reason.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+__all__ = ["McapRecorder", "read_messages", "TOPICS"]
+
+TOPICS = {
+    "observations": "/fabric/observations",
+    "decisions": "/fabric/decisions",
+    "events": "/fabric/events",
+    "errors": "/fabric/errors",
+}
+
+_NUM_LIST = {"type": "array", "items": {"type": "number"}}
+_SCHEMAS = {
+    "observations": {
+        "title": "fabric.Observation", "type": "object",
+        "properties": {"t": {"type": "number"}, "obs": {"type": "array", "items": {"type": "boolean"}},
+                       "event": {"type": "string"}, "moving": {"type": "boolean"}},
+        "required": ["t"],
+    },
+    "decisions": {
+        "title": "fabric.Decision", "type": "object",
+        "properties": {
+            "t": {"type": "number"}, "reason": {"type": "string"}, "action": {"type": "string"},
+            "action_index": {"type": "integer"}, "obs": {"type": "array", "items": {"type": "boolean"}},
+            "obs_class": {"type": "integer"}, "abps_code": {"type": "integer"}, "belief": _NUM_LIST,
+            "type_belief": _NUM_LIST, "policy": {"type": "string"}, "policy_index": {"type": "integer"},
+            "task": {"type": "integer"}, "step": {"type": "integer"}, "method": {"type": "string"},
+            "value": {"type": ["number", "null"]}, "recovered": {"type": "boolean"},
+            "latency_ms": {"type": "number"}, "queue_ms": {"type": "number"}, "depth": {"type": "integer"},
+        },
+        "required": ["t", "reason", "action", "belief", "latency_ms"],
+    },
+    "events": {"title": "fabric.Event", "type": "object",
+               "properties": {"t": {"type": "number"}, "event": {"type": "string"}}, "required": ["event"]},
+    "errors": {"title": "fabric.Error", "type": "object",
+               "properties": {"t": {"type": ["number", "null"]}, "error": {"type": "string"},
+                              "line": {"type": "string"}}, "required": ["error"]},
+}
+
+
+class McapRecorder:
+    """Append JSON records to an MCAP file; thread-safe; ``close()`` (or ``with``) finishes it."""
+
+    def __init__(self, path: str | Path, metadata: dict | None = None):
+        from mcap.writer import Writer
+
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f)
+        self._w.start(profile="", library="fabric_jax.runtime")
+        if metadata:
+            self._w.add_metadata("fabric", {str(k): str(v) for k, v in metadata.items()})
+        self._ch = {}
+        for key, topic in TOPICS.items():
+            sid = self._w.register_schema(name=_SCHEMAS[key]["title"], encoding="jsonschema",
+                                          data=json.dumps(_SCHEMAS[key]).encode())
+            self._ch[key] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._seq = 0
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def write(self, kind: str, record: dict, t: float | None = None) -> None:
+        ns = max(0, int(round((t if t is not None else 0.0) * 1e9)))
+        data = json.dumps(record, allow_nan=False).encode()
+        with self._lock:
+            if self._closed:
+                return
+            self._seq += 1
+            self._w.add_message(self._ch[kind], log_time=ns, data=data, publish_time=ns, sequence=self._seq)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._w.finish()
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_messages(path: str | Path, topic: str = TOPICS["observations"]):
+    """Yield the decoded JSON messages of ``topic`` in log-time order (bytes kept as text lines)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, _channel, message in reader.iter_messages(topics=[topic], log_time_order=True):
+            yield message.data.decode("utf-8", errors="replace")

@@ -1,0 +1,299 @@
+"""The conveyor-belt collaboration scene: MJCF built from a config, loaded into MJX.
+
+World frame (metres): x along the belt (cubes travel +x), y from the human
+(-y side) to the robot (+y side), z up; the table top is z = 0.
+
+Scene and MJX choices (for speed; see ``benchmarks/bench_physics.py``):
+
+- **One contact pair.** The table is a plane; the belt, the trays and the
+  uninspected bin are regions of it, flush with the table (a recessed belt,
+  trays and bin as marked areas with visual-only rims). The cube's collider is
+  a sphere of the cube's half size paired with the plane: ``npair = 1``, at
+  most one contact (plane-sphere is MJX's cheapest collider). Every other geom
+  has ``contype = conaffinity = 0`` (visual only).
+- **Cube on three slide joints** (x, y, z; no rotation): 3 dofs, no free-joint
+  quaternion. A cube sphere-collider on slide joints behaves like an upright
+  box on the plane. Gravity and the contact decide how the cube lands when it
+  is released above a tray and how it comes to rest.
+- **Belt** drives the cube by setting its x velocity while it lies free on the
+  belt region and the belt runs (``physics.py``); the stop sensor at the pick
+  zone stops the belt for the wait time; afterwards the belt runs the cube
+  past its end into the bin.
+- **Hand, head and robot end-effector are mocap bodies** moved kinematically
+  toward action targets at per-actor speeds (durations follow from distances
+  and speeds). The head's yaw is its mocap quaternion.
+- **Suction / grip is a kinematic attachment:** while held, the cube's qpos
+  follows the holder and its qvel equals the holder's velocity (no weld
+  equality: nothing for the constraint solver to do).
+
+``SceneConfig`` is static, validated Python config; ``build_mjcf(cfg)`` writes
+the MJCF; ``load_scene(cfg, task_cfg)`` returns ``SceneParams``, the pytree the
+jitted environment takes (the MJX model, the task rule arrays, and the static
+configs as metadata).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fabric_jax.sim.tasks import TaskConfig, TaskConfigError, default_task_config
+
+__all__ = [
+    "SceneConfig",
+    "SceneConfigError",
+    "SceneParams",
+    "build_mjcf",
+    "load_scene",
+    "HUMAN_ACTIONS",
+    "ROBOT_ACTIONS",
+]
+
+# Action names and their integer codes (human MDP order; A-POMDP order).
+HUMAN_ACTIONS = ("graspAttempt", "lookAround", "idle", "walkAway", "warnRobot")
+ROBOT_ACTIONS = ("idle", "grasp", "cancel", "point", "graspPlanning")
+
+
+class SceneConfigError(ValueError):
+    """A scene configuration is invalid; the message names the field."""
+
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneConfig:
+    """Geometry, belt timing and physics settings (SI units: m, s, rad).
+
+    Trays lie in a row at ``tray_y`` with centres ``tray_x``; the bin spans
+    ``[belt_end, belt_end + bin_length]`` along x. ``control_dt`` is one
+    environment tick, ``n_substeps`` physics steps of ``timestep`` each.
+    """
+
+    # physics
+    timestep: float = 0.01
+    n_substeps: int = 10
+    solver_iterations: int = 2
+    # belt
+    belt_start: float = -0.8
+    belt_end: float = 0.6
+    belt_half_width: float = 0.1
+    belt_speed: float = 0.2
+    stop_x: float = 0.0  # stop sensor = centre of the pick zone
+    pick_half_length: float = 0.15
+    wait_time: float = 10.0  # belt stop at the sensor before the cube runs on
+    bin_length: float = 0.3
+    # cube
+    cube_half: float = 0.025
+    cube_mass: float = 0.1
+    carry_height: float = 0.12  # cube bottom above the table while carried
+    # trays
+    tray_x: tuple[float, ...] = (-0.3, 0.0, 0.3)
+    tray_y: float = 0.3
+    tray_half: float = 0.08
+    # human
+    hand_rest: Vec3 = (0.0, -0.40, 0.10)
+    hand_warn: Vec3 = (0.0, -0.35, 0.50)
+    head_pos: Vec3 = (0.0, -0.60, 0.45)
+    away_offset_y: float = -1.2  # walkAway moves hand and head by this in y
+    look_yaw: float = 1.0  # head yaw (rad) reached by lookAround
+    # robot
+    ee_home: Vec3 = (0.0, 0.55, 0.30)
+    hover_height: float = 0.15  # graspPlanning / point: effector above the cube
+    # sensing geometry
+    workspace_x: tuple[float, float] = (-0.9, 0.9)
+    workspace_y: tuple[float, float] = (-0.8, 0.8)
+    reach_tol: float = 0.01  # a controller target counts as reached within this
+
+    def __post_init__(self):
+        self.validate()
+
+    @property
+    def control_dt(self) -> float:
+        return self.timestep * self.n_substeps
+
+    @property
+    def n_trays(self) -> int:
+        return len(self.tray_x)
+
+    @property
+    def cube_start(self) -> Vec3:
+        return (self.belt_start + self.cube_half, 0.0, self.cube_half)
+
+    @property
+    def head_away(self) -> Vec3:
+        return (self.head_pos[0], self.head_pos[1] + self.away_offset_y, self.head_pos[2])
+
+    @property
+    def hand_away(self) -> Vec3:
+        return (self.hand_rest[0], self.hand_rest[1] + self.away_offset_y, self.hand_rest[2])
+
+    def validate(self) -> None:
+        def bad(field, msg):
+            raise SceneConfigError(f"SceneConfig: field '{field}': {msg}")
+
+        def finite(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        for f in ("timestep", "belt_speed", "wait_time", "cube_half", "cube_mass", "carry_height",
+                  "tray_half", "pick_half_length", "bin_length", "hover_height", "reach_tol",
+                  "belt_half_width"):
+            v = getattr(self, f)
+            if not finite(v) or v <= 0:
+                bad(f, f"must be a finite value > 0, got {v!r}")
+        for f in ("belt_start", "belt_end", "stop_x", "tray_y", "away_offset_y", "look_yaw"):
+            if not finite(getattr(self, f)):
+                bad(f, f"must be finite, got {getattr(self, f)!r}")
+        for f in ("n_substeps", "solver_iterations"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(f, f"must be a positive integer, got {v!r}")
+        for f in ("hand_rest", "hand_warn", "head_pos", "ee_home", "workspace_x", "workspace_y"):
+            v = getattr(self, f)
+            if not all(finite(x) for x in v):
+                bad(f, f"must hold finite numbers, got {v!r}")
+        if not self.belt_start < self.stop_x < self.belt_end:
+            bad("stop_x", f"{self.stop_x} must lie on the belt ({self.belt_start}, {self.belt_end})")
+        if len(self.tray_x) < 1 or not all(finite(x) for x in self.tray_x):
+            bad("tray_x", f"needs at least one finite tray position, got {self.tray_x!r}")
+        if self.tray_half <= self.cube_half:
+            bad("tray_half", f"{self.tray_half} must exceed cube_half={self.cube_half}")
+        if abs(self.tray_y) - self.tray_half <= self.belt_half_width:
+            bad("tray_y", f"trays at y={self.tray_y} overlap the belt (half width {self.belt_half_width})")
+        xs = sorted(self.tray_x)
+        if any(b - a < 2 * self.tray_half for a, b in zip(xs, xs[1:])):
+            bad("tray_x", f"trays overlap (half size {self.tray_half}): {self.tray_x}")
+        if self.timestep > 0.02:
+            bad("timestep", f"{self.timestep} s is too coarse for the contact (max 0.02 s)")
+        if self.carry_height <= self.cube_half:
+            bad("carry_height", f"{self.carry_height} must exceed cube_half={self.cube_half}")
+
+    def replace(self, **changes: Any) -> "SceneConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def _f(*v) -> str:
+    return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def build_mjcf(cfg: SceneConfig) -> str:
+    """The scene as an MJCF string (one contact pair; see the module doc)."""
+    belt_len = cfg.belt_end - cfg.belt_start
+    belt_cx = 0.5 * (cfg.belt_start + cfg.belt_end)
+    bin_cx = cfg.belt_end + 0.5 * cfg.bin_length
+    trays = "\n".join(
+        f'    <geom name="tray_{k}" type="box" pos="{_f(x, cfg.tray_y, 0.001)}" '
+        f'size="{_f(cfg.tray_half, cfg.tray_half, 0.001)}" rgba="0.3 0.3 0.8 1"/>'
+        for k, x in enumerate(cfg.tray_x)
+    )
+    h = cfg.cube_half
+    return f"""<mujoco model="fabric_conveyor">
+  <compiler angle="radian"/>
+  <option timestep="{_f(cfg.timestep)}" integrator="Euler" cone="pyramidal"
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_iterations}">
+    <flag eulerdamp="disable"/>
+  </option>
+  <default>
+    <geom contype="0" conaffinity="0"/>
+  </default>
+  <worldbody>
+    <geom name="table" type="plane" size="2 2 0.05" rgba="0.8 0.8 0.8 1"/>
+    <geom name="belt" type="box" pos="{_f(belt_cx, 0, 0.0005)}" size="{_f(belt_len / 2, cfg.belt_half_width, 0.0005)}" rgba="0.2 0.2 0.2 1"/>
+    <geom name="bin" type="box" pos="{_f(bin_cx, 0, 0.0005)}" size="{_f(cfg.bin_length / 2, cfg.belt_half_width, 0.0005)}" rgba="0.6 0.2 0.2 1"/>
+{trays}
+    <site name="stop_sensor" pos="{_f(cfg.stop_x, 0, 0.01)}" size="0.01"/>
+    <site name="pick_zone" type="box" pos="{_f(cfg.stop_x, 0, 0.001)}" size="{_f(cfg.pick_half_length, cfg.belt_half_width, 0.001)}" rgba="0 1 0 0.2"/>
+    <body name="cube">
+      <joint name="cube_x" type="slide" axis="1 0 0" damping="0.01"/>
+      <joint name="cube_y" type="slide" axis="0 1 0" damping="0.01"/>
+      <joint name="cube_z" type="slide" axis="0 0 1" damping="0.01"/>
+      <geom name="cube_collider" type="sphere" size="{_f(h)}" mass="{_f(cfg.cube_mass)}" rgba="0 0 0 0"/>
+      <geom name="cube" type="box" size="{_f(h, h, h)}" mass="0" rgba="0.9 0.1 0.1 1"/>
+    </body>
+    <body name="hand" mocap="true" pos="{_f(*cfg.hand_rest)}">
+      <geom name="hand" type="sphere" size="0.04" rgba="0.9 0.7 0.5 1"/>
+    </body>
+    <body name="head" mocap="true" pos="{_f(*cfg.head_pos)}">
+      <geom name="head" type="sphere" size="0.1" rgba="0.9 0.7 0.5 1"/>
+      <geom name="nose" type="box" pos="0 0.1 0" size="0.02 0.03 0.02" rgba="0.9 0.5 0.4 1"/>
+    </body>
+    <body name="effector" mocap="true" pos="{_f(*cfg.ee_home)}">
+      <geom name="suction" type="cylinder" size="0.02 0.03" rgba="0.5 0.5 0.5 1"/>
+    </body>
+  </worldbody>
+  <contact>
+    <pair name="cube_table" geom1="table" geom2="cube_collider" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+  </contact>
+</mujoco>
+"""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SceneParams:
+    """What the jitted environment needs (a pytree).
+
+    Leaves: ``model`` (mjx.Model), ``rules`` int32 ``(n_tasks, n_subtasks,
+    n_colours)``, ``colour_order`` int32 ``(n_subtasks,)``. Metadata (static):
+    ``cfg`` (SceneConfig), ``task`` (TaskConfig), ``npair``.
+    """
+
+    model: Any
+    rules: jax.Array
+    colour_order: jax.Array
+    cfg: SceneConfig
+    task: TaskConfig
+    npair: int
+
+    @property
+    def n_subtasks(self) -> int:
+        return self.task.n_subtasks
+
+
+jax.tree_util.register_dataclass(
+    SceneParams, data_fields=["model", "rules", "colour_order"], meta_fields=["cfg", "task", "npair"]
+)
+
+
+def load_scene(cfg: SceneConfig | None = None, task: TaskConfig | None = None):
+    """Build the MJCF, compile it with MuJoCo and put it on the device with MJX.
+
+    Returns ``SceneParams``. Raises ``SceneConfigError``/``TaskConfigError`` on
+    bad config (naming the field) before anything is compiled.
+    """
+    import mujoco
+    from mujoco import mjx
+
+    cfg = SceneConfig() if cfg is None else cfg
+    task = default_task_config() if task is None else task
+    if not isinstance(cfg, SceneConfig):
+        raise SceneConfigError(f"load_scene: 'cfg' must be a SceneConfig, got {type(cfg).__name__}")
+    if not isinstance(task, TaskConfig):
+        raise TaskConfigError(f"load_scene: 'task' must be a TaskConfig, got {type(task).__name__}")
+    cfg.validate()
+    task.validate()
+    if task.n_trays != cfg.n_trays:
+        raise SceneConfigError(
+            f"SceneConfig: field 'tray_x': {cfg.n_trays} trays in the scene, "
+            f"the task config names {task.n_trays} ({task.trays})")
+    mj = mujoco.MjModel.from_xml_string(build_mjcf(cfg))
+    m = mjx.put_model(mj, impl="jax")
+    return SceneParams(
+        model=m,
+        rules=jnp.asarray(task.rules_array()),
+        colour_order=jnp.asarray(np.asarray(task.colour_order, np.int32)),
+        cfg=cfg,
+        task=task,
+        npair=int(mj.npair),
+    )
+
+
+def mj_model(cfg: SceneConfig | None = None):
+    """The compiled ``mujoco.MjModel`` (for viewers and checks)."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(build_mjcf(SceneConfig() if cfg is None else cfg))

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fabric_jax.models.cassandra import parse_pomdp, write_pomdp
 from fabric_jax.models.io import ModelFormatError, load_model, save_model
@@ -342,3 +344,47 @@ def test_cassandra_unknown_state_and_bad_number():
 
 def test_cassandra_missing_discount():
     assert "missing 'discount:'" in str(_cerr(CASS.replace("discount: 0.9\n", "")))
+
+
+def test_pomdpx_parent_order_and_reward_on_state_and_next_state():
+    m = parse_pomdpx(SMALL, "a.pomdpx")
+    swapped = (SMALL.replace("<Parent>action_agent state_0</Parent>", "<Parent>state_0 action_agent</Parent>")
+               .replace("<Instance>stay - -</Instance>", "<Instance>- stay -</Instance>")
+               .replace("<Instance>go - -</Instance>", "<Instance>- go -</Instance>"))
+    np.testing.assert_array_equal(parse_pomdpx(swapped, "b.pomdpx").T, m.T)
+    three = (SMALL.replace("<Parent>action_agent state_1</Parent>\n<Parameter type=\"TBL\">\n<Entry><Instance>* right",
+                           "<Parent>action_agent state_0 state_1</Parent>\n<Parameter type=\"TBL\">\n"
+                           "<Entry><Instance>* left right")
+             .replace("<Instance>go *</Instance>", "<Instance>go * *</Instance>"))
+    m3 = parse_pomdpx(three, "c.pomdpx")
+    np.testing.assert_array_equal(m3.R[0], [[0, 1.5], [0, 0]])
+    np.testing.assert_array_equal(m3.R[1], np.full((2, 2), -0.25))
+    assert_same(m3, parse_pomdpx(write_pomdpx(m3), "c2.pomdpx"))
+    assert_same(m3, parse_pomdp(write_pomdp(m3), "c3.pomdp"))
+
+
+@st.composite
+def _models(draw):
+    S, A, Z = draw(st.integers(1, 4)), draw(st.integers(1, 3)), draw(st.integers(1, 3))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+
+    def stoch(*shape):
+        x = rng.random(shape) ** 3  # awkward floats, some tiny
+        return x / x.sum(-1, keepdims=True)
+
+    R = rng.normal(size=(A, S, S)) * 10.0 ** rng.integers(-8, 8)
+    if draw(st.booleans()):
+        R = np.broadcast_to(R[:, :1, :], R.shape).copy()
+    R[rng.random(R.shape) < 0.3] = 0.0
+    named = draw(st.booleans())
+    return POMDP(T=stoch(A, S, S), O=stoch(A, S, Z), R=R, gamma=np.float64(draw(st.floats(0.01, 1.0))),
+                 b0=stoch(S), states=tuple(f"st_{i}" if named else f"s{i}" for i in range(S)),
+                 actions=tuple(f"act-{i}" if named else f"a{i}" for i in range(A)),
+                 observations=tuple(f"ob.{i}" if named else f"o{i}" for i in range(Z)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(_models())
+def test_round_trip_exact_on_random_models(m):
+    assert_same(m, parse_pomdpx(write_pomdpx(m), "r.pomdpx"))
+    assert_same(m, parse_pomdp(write_pomdp(m), "r.pomdp"))

@@ -202,7 +202,7 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
         if mode == "vector":
             if len(lst) == 1 and lst[0][0] == "uniform":
                 b0 = np.full(S, 1.0 / S)
-            elif len(lst) == 1 and not re.fullmatch(r"[0-9.eE+-]+", lst[0][0]) or (len(lst) == 1 and S > 1):
+            elif len(lst) == 1 and (S > 1 or lst[0][0] in sn):  # a single state, by name or index
                 b0 = np.zeros(S)
                 b0[_index(lst[0][0], lst[0][1], sn, "state", ts, "start:")] = 1.0
             else:

@@ -273,11 +273,10 @@ def _condprob(section: _Node, tag, var_name, allowed, varmap, source, *, prob=Tr
         if len(vtoks) != 1 or vname not in var_name:
             raise ModelFormatError(f"variable {vname!r}", path=source, line=var.text_line or var.line, element="Var",
                                    token=vname, expected=" or ".join(var_name))
-        parents = [t for t, _ in par.tokens()]
-        if parents == ["null"]:
-            parents = []
+        ptoks = [(t, ln) for t, ln in par.tokens() if t != "null"]
+        parents = [t for t, _ in ptoks]
         dims = []
-        for p, line in [(t, ln) for t, ln in par.tokens() if t != "null"]:
+        for p, line in ptoks:
             if p not in varmap or varmap[p][0] not in allowed:
                 raise ModelFormatError(f"parent {p!r}", path=source, line=line, element="Parent", token=p,
                                        expected="one of: " + " ".join(k for k, v in varmap.items() if v[0] in allowed))
@@ -331,7 +330,7 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
         raise ModelFormatError("no <ObsVar> and the state is not fullyObs", path=source, line=variable.line,
                                element="Variable", expected='an <ObsVar>, or fullyObs="true" for an MDP')
     rnames = [r.attrs.get("vname", "") for r in variable.findall("RewardVar")]
-    for rn in rnames:
+    for rn in rnames:  # reward variables: the <Var> of a <Func>, never a parent
         varmap[rn] = ("r", None)
     S, A = states.size, actions.size
     sizes = {"a": A, "s": S, "s'": S, "z": obs.size if obs else 0}

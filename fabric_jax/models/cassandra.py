@@ -221,7 +221,8 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
     # ---- T, O, R
     T = np.zeros((A, S, S))
     O = np.zeros((A, S, Z))
-    R4 = np.zeros((A, S, S, Z))
+    R3 = np.zeros((A, S, S))  # rewards while no entry depends on the observation
+    R4 = None  # (A, S, S, Z), allocated at the first observation-dependent reward entry
     while True:
         tok, line = ts.peek()
         if tok is None:
@@ -239,7 +240,7 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
             arr, expected = O, "a probability"
         else:
             dims = [(an, "action"), (sn, "state"), (sn, "state"), (zn, "observation")]
-            arr, expected = R4, "a number"
+            arr, expected = None, "a number"  # chosen once the indices are known
         idx = []
         while True:
             t, ln = ts.next()
@@ -253,8 +254,14 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
             break
         rest = dims[len(idx):]
         sizes = [len(nm) for nm, _ in rest]
-        target = arr[tuple(idx)]
-        # broadcasted view shape of the indexed block: '*' dims, then the rest
+        if tok == "R":
+            if R4 is None and len(idx) == 4 and idx[3] == slice(None):
+                arr, idx, rest, sizes = R3, idx[:3], [], []  # 'R: a : s : s\' : * v' needs no o axis
+            else:
+                if R4 is None:
+                    R4 = np.repeat(R3[..., None], Z, axis=-1)
+                arr = R4
+        target = arr[tuple(idx)]  # shape: the '*' dims, then the ``rest`` dims
         word = ts.peek()[0]
         if word in ("identity", "uniform") and tok != "R":
             ts.next()
@@ -273,7 +280,9 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
             block = vals.reshape(sizes) if rest else vals[0]
             arr[tuple(idx)] = np.broadcast_to(block, target.shape) if np.ndim(target) else block
         _end_of_entry(ts, el)
-    if np.array_equal(R4, np.broadcast_to(R4[..., :1], R4.shape)):
+    if R4 is None:
+        R = R3
+    elif np.array_equal(R4, np.broadcast_to(R4[..., :1], R4.shape)):
         R = R4[..., 0].copy()
     else:
         R = np.einsum("astz,atz->ast", R4, O)

@@ -125,8 +125,12 @@ def fit_observation_model(codes, mask=None, n_codes: int = 64, smoothing: float 
 
 
 def _fit_obs(c, m, n_codes, smoothing):
-    onehot = jax.nn.one_hot(c, n_codes, dtype=jnp.float32) * m[..., None]
-    counts = onehot.sum(-2) + smoothing
+    # scatter-add into [n_policies * n_types * n_codes]: memory O(steps), not O(steps * n_codes)
+    n_p, n_t, _ = c.shape
+    pair = (jnp.arange(n_p)[:, None, None] * n_t + jnp.arange(n_t)[None, :, None]) * n_codes
+    idx = (pair + jnp.clip(c, 0, n_codes - 1)).ravel()
+    counts = jnp.zeros(n_p * n_t * n_codes, jnp.float32).at[idx].add(m.ravel().astype(jnp.float32))
+    counts = counts.reshape(n_p, n_t, n_codes) + smoothing
     logp = jnp.log(counts) - jnp.log(counts.sum(-1, keepdims=True))
     return ObservationModel(log_probs=logp)
 

@@ -1,0 +1,211 @@
+"""The event backend: action durations and outcome rates from distributions instead of physics.
+
+Each decision step lasts until the next decision trigger. In the event backend the
+human's action takes a log-normally distributed time whose median follows from the
+scene's distances and the type's hand speed (or from a calibration fitted to MJX
+runs, ``calibrate``); the step ends when the action is done or after the
+same-action timeout, plus the decision latency. A placement lands in the right tray
+with a probability that follows expertise and fatigue (human) or ``robot_accuracy``.
+
+``EventParams`` is a pytree (vmappable); ``calibrate(step_table)`` fits its duration
+and outcome parameters from a step table of MJX rollouts, and ``save_calibration`` /
+``load_calibration`` write and read them as JSON (the ``sim.calibration`` config key).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fabric_jax.humans.spec import HUMAN_ACTIONS
+
+__all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
+           "save_calibration", "load_calibration", "CalibrationError"]
+
+N_H = len(HUMAN_ACTIONS)
+
+
+class CalibrationError(ValueError):
+    """A calibration file or table is unusable; the message names the file and field."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EventParams:
+    """Duration and outcome model (SI units).
+
+    log_median: (N_H,) log of the median duration of each human action at hand speed
+    ``ref_speed``; log_sigma: (N_H,) log-normal spread; speed_exponent: () how much an action's
+    duration scales with 1/speed (1 for reaching, 0 for gestures is per action: (N_H,));
+    robot_grasp_median/sigma: robot take-over duration (s); hand_speed_lo/hi: hand speed of a
+    type at expertise 0 / 1 (m/s); ref_speed: () m/s; acc_lo/acc_hi: the human's right-tray
+    rate at expertise 0 / 1; fatigue_penalty: accuracy lost at full fatigue; robot_accuracy: ();
+    wait_time: () s the cube waits in the pick zone before it runs off.
+    """
+
+    log_median: Any
+    log_sigma: Any
+    speed_exponent: Any
+    robot_grasp_median: Any
+    robot_grasp_sigma: Any
+    hand_speed_lo: Any
+    hand_speed_hi: Any
+    ref_speed: Any
+    acc_lo: Any
+    acc_hi: Any
+    fatigue_penalty: Any
+    robot_accuracy: Any
+    wait_time: Any
+
+    def replace(self, **kw) -> "EventParams":
+        return dataclasses.replace(self, **kw)
+
+
+jax.tree_util.register_dataclass(EventParams, data_fields=[f.name for f in dataclasses.fields(EventParams)],
+                                 meta_fields=[])
+
+
+def default_event_params(scene=None, timeout: float = 3.0) -> EventParams:
+    """Durations derived from the scene geometry (``fabric_jax.sim.scene.SceneConfig``) and speeds.
+
+    graspAttempt: hand from rest to the pick zone, to a tray and back, at the reference speed,
+    plus a grasp; lookAround: head turn there and back; warnRobot: hand up to the warning pose;
+    walkAway: the head's walk-away distance at walking speed; idle lasts until the timeout.
+    """
+    if scene is None:
+        from fabric_jax.sim.scene import SceneConfig  # geometry only; no MJX import
+
+        scene = SceneConfig()
+    ref_speed = 0.5
+    hand = np.asarray(scene.hand_rest)
+    pick = np.array([scene.stop_x, 0.0, scene.cube_half])
+    tray = np.array([scene.tray_x[len(scene.tray_x) // 2], scene.tray_y, scene.cube_half])
+    reach = np.linalg.norm(pick - hand) + np.linalg.norm(tray - pick) + np.linalg.norm(hand - tray)
+    warn = np.linalg.norm(np.asarray(scene.hand_warn) - hand)
+    away = abs(scene.away_offset_y)
+    ee = np.asarray(scene.ee_home)
+    robot = np.linalg.norm(pick - ee) + np.linalg.norm(tray - pick) + np.linalg.norm(ee - tray)
+    med = {
+        "graspAttempt": reach / ref_speed + 0.3,
+        "lookAround": 2 * scene.look_yaw / 1.5,  # head turns at 1.5 rad/s, there and back
+        "idle": timeout,
+        "walkAway": away / 1.2,  # walking speed 1.2 m/s
+        "warnRobot": 2 * warn / ref_speed,
+    }
+    exp = {"graspAttempt": 1.0, "lookAround": 0.0, "idle": 0.0, "walkAway": 0.0, "warnRobot": 1.0}
+    return EventParams(
+        log_median=jnp.asarray([math.log(med[a]) for a in HUMAN_ACTIONS], jnp.float32),
+        log_sigma=jnp.full((N_H,), 0.2, jnp.float32),
+        speed_exponent=jnp.asarray([exp[a] for a in HUMAN_ACTIONS], jnp.float32),
+        robot_grasp_median=jnp.float32(robot / 0.4 + 0.5),
+        robot_grasp_sigma=jnp.float32(0.1),
+        hand_speed_lo=jnp.float32(0.35), hand_speed_hi=jnp.float32(0.7), ref_speed=jnp.float32(ref_speed),
+        acc_lo=jnp.float32(0.75), acc_hi=jnp.float32(0.98), fatigue_penalty=jnp.float32(0.15),
+        robot_accuracy=jnp.float32(0.97), wait_time=jnp.float32(scene.wait_time),
+    )
+
+
+def hand_speed(params: EventParams, expertise):
+    return params.hand_speed_lo + (params.hand_speed_hi - params.hand_speed_lo) * expertise
+
+
+def sample_duration(key, params: EventParams, human_action, expertise):
+    """Duration (s) of one human action for a type of the given (effective) expertise."""
+    speed = hand_speed(params, expertise)
+    log_med = params.log_median[human_action] + params.speed_exponent[human_action] * jnp.log(params.ref_speed / speed)
+    return jnp.exp(log_med + params.log_sigma[human_action] * jax.random.normal(key))
+
+
+def sample_robot_duration(key, params: EventParams):
+    return params.robot_grasp_median * jnp.exp(params.robot_grasp_sigma * jax.random.normal(key))
+
+
+def human_accuracy(params: EventParams, expertise, fatigue):
+    """Probability that a human placement lands in the right tray."""
+    acc = params.acc_lo + (params.acc_hi - params.acc_lo) * expertise - params.fatigue_penalty * fatigue
+    return jnp.clip(acc, 0.0, 1.0)
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+def calibrate(steps, base: EventParams | None = None) -> EventParams:
+    """Fit durations and outcome rates from a step table of (MJX) rollouts.
+
+    Needs the columns ``human_action`` (index), ``action_duration`` (s, the completed action's
+    duration, NaN where it was cut by a trigger), ``expertise``, and for outcome rates
+    ``human_placed``, ``human_correct``, ``robot_placed``, ``robot_correct``, ``fatigue``.
+    Log-durations are regressed on log(ref_speed / hand speed) per action (median and spread);
+    accuracies by least squares on expertise and fatigue. Missing actions keep ``base``'s values.
+    """
+    import pandas as pd
+
+    base = default_event_params() if base is None else base
+    df = pd.DataFrame(steps)
+    need = {"human_action", "action_duration", "expertise"}
+    missing = need - set(df.columns)
+    if missing:
+        raise CalibrationError(f"calibrate: step table lacks column(s) {sorted(missing)}")
+    log_med = np.asarray(base.log_median, np.float64).copy()
+    log_sig = np.asarray(base.log_sigma, np.float64).copy()
+    exps = np.asarray(base.speed_exponent, np.float64)
+    ref = float(base.ref_speed)
+    d = df[np.isfinite(df["action_duration"]) & (df["action_duration"] > 0)]
+    for a in range(N_H):
+        g = d[d["human_action"] == a]
+        if len(g) < 5:
+            continue
+        speed = float(base.hand_speed_lo) + (float(base.hand_speed_hi) - float(base.hand_speed_lo)) * g["expertise"].to_numpy()
+        y = np.log(g["action_duration"].to_numpy()) - exps[a] * np.log(ref / speed)
+        log_med[a] = float(np.median(y))
+        log_sig[a] = float(max(np.std(y), 1e-3))
+    kw = dict(log_median=jnp.asarray(log_med, jnp.float32), log_sigma=jnp.asarray(log_sig, jnp.float32))
+    if {"human_placed", "human_correct", "fatigue"} <= set(df.columns):
+        h = df[df["human_placed"].astype(bool)]
+        if len(h) >= 10:
+            X = np.stack([np.ones(len(h)), h["expertise"].to_numpy(), h["fatigue"].to_numpy()], 1)
+            coef, *_ = np.linalg.lstsq(X, h["human_correct"].astype(float).to_numpy(), rcond=None)
+            kw.update(acc_lo=jnp.float32(coef[0]), acc_hi=jnp.float32(coef[0] + coef[1]),
+                      fatigue_penalty=jnp.float32(-coef[2]))
+    if {"robot_placed", "robot_correct"} <= set(df.columns):
+        r = df[df["robot_placed"].astype(bool)]
+        if len(r) >= 10:
+            kw.update(robot_accuracy=jnp.float32(r["robot_correct"].astype(float).mean()))
+    return base.replace(**kw)
+
+
+def save_calibration(params: EventParams, path) -> Path:
+    path = Path(path)
+    blob = {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(EventParams)}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps({"schema": "fabric_jax.sim.event_calibration/1", "params": blob}, indent=2))
+    tmp.replace(path)
+    return path
+
+
+def load_calibration(path) -> EventParams:
+    path = Path(path)
+    try:
+        blob = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CalibrationError(f"{path}: cannot read calibration: {e}") from e
+    if blob.get("schema") != "fabric_jax.sim.event_calibration/1":
+        raise CalibrationError(f"{path}: field 'schema': {blob.get('schema')!r} (expected fabric_jax.sim.event_calibration/1)")
+    p = blob.get("params", {})
+    base = default_event_params()
+    kw = {}
+    for f in dataclasses.fields(EventParams):
+        if f.name not in p:
+            raise CalibrationError(f"{path}: field 'params.{f.name}' missing")
+        ref = np.asarray(getattr(base, f.name))
+        arr = np.asarray(p[f.name], np.float32)
+        if arr.shape != ref.shape or not np.all(np.isfinite(arr)):
+            raise CalibrationError(f"{path}: field 'params.{f.name}': expected finite values of shape {ref.shape}")
+        kw[f.name] = jnp.asarray(arr)
+    return EventParams(**kw)

@@ -1,0 +1,355 @@
+"""Batched rollouts of (robot policy × human type × seed) pairs over sequential tasks.
+
+``rollout(key, robot_policies, human_types, scenario)`` runs every pair through
+``scenario.n_tasks`` tasks as one jitted program: ``vmap`` over pairs, ``lax.scan``
+over tasks (the human's history k_t, n_r carried across them, the human's MDP
+re-blended and re-solved at each task boundary) and over decision steps inside a task.
+
+One decision step:
+
+1. the robot acts from its controller (``sim.controllers``): A-POMDP belief + alpha
+   vectors, reactive triggers, or no robot;
+2. the human acts and moves (``humans.human_step``: the robot's action rules first,
+   then the type's noisy policy);
+3. the environment resolves the step (``backend``): a warning cancels the robot's
+   motion; a robot grasp takes the cube over (right tray with ``robot_accuracy``);
+   a human grasp that reaches GlobalSuccess places it (right tray with a probability
+   following expertise and fatigue); GlobalFail or the cube waiting past the belt's
+   wait time fails the subtask. The step lasts until the next decision trigger:
+   the action's end, a tray update or warning (interrupts), or the same-action
+   timeout, plus the decision latency;
+4. sensing: the 9 observables from what happened, with the recognised human action
+   passed through the gesture-recognition confusion (``recognition_accuracy``), then
+   the 9-bit code, the A-POMDP observation class and the 6-bit ABPS code;
+5. the team reward (+6 subtask success, -6 failure, -3 per warning), discounted per
+   decision step inside the task: U = sum_t gamma^t r_t;
+6. the robot updates its belief (reset to b0 when a new cube arrives).
+
+A task ends at ``global_success`` successes, ``global_fail`` failures, after
+``n_subtasks`` subtasks, or after ``max_steps`` decision steps (then it counts as
+failed and ``truncated`` is set).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fabric_jax.humans import spec as hspec
+from fabric_jax.humans.model import HumanConfig, HumanState, ground_truth, human_step, initial_state, make_params, next_task
+from fabric_jax.models import observations as obsmod
+from fabric_jax.sim import controllers as ctl
+from fabric_jax.sim.event import EventParams, default_event_params, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.tasks import TaskConfig, default_task_config
+
+__all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs", "make_scenario",
+           "pair_grid", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
+
+TEAM_SUCCESS, TEAM_FAIL, TEAM_WARNING = 6.0, -6.0, -3.0
+
+_GA, _LOOK, _IDLE, _WALK, _WARN = (hspec.action(a) for a in hspec.HUMAN_ACTIONS)
+_SUCCESS = hspec.state("GlobalSuccess")
+_FAIL = hspec.state("GlobalFail")
+_RECOVERY = hspec.state("Recovery")
+_TASKHUMAN = hspec.state("TaskHuman")
+_TIRED = hspec.state("Tired")
+
+
+class ScenarioError(ValueError):
+    """A scenario is invalid; the message names the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """Static description of a rollout (hashable: one compile per scenario).
+
+    n_tasks: tasks per pair; max_steps: decision steps per task (static array size);
+    task_ids: which task rules (index into ``task_config``) each task uses, cycled;
+    obs_model: "user_study" | "simulation" (the A-POMDP's observation alphabet);
+    backend: "event" | "mjx"; log_steps: keep the per-step log (else only codes and masks).
+    """
+
+    n_tasks: int = 10
+    max_steps: int = 64
+    gamma: float = 0.98
+    recognition_accuracy: float = 0.9
+    task_config: TaskConfig = dataclasses.field(default_factory=default_task_config)
+    task_ids: tuple[int, ...] = (0,)
+    obs_model: str = "user_study"
+    backend: str = "event"
+    human_config: HumanConfig = HumanConfig()
+    log_steps: bool = True
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self):
+        def bad(field, msg):
+            raise ScenarioError(f"Scenario: field '{field}': {msg}")
+
+        for f in ("n_tasks", "max_steps"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                bad(f, f"must be a positive integer, got {v!r}")
+        if not (0.0 < self.gamma <= 1.0):
+            bad("gamma", f"must be in (0, 1], got {self.gamma!r}")
+        if not (0.0 <= self.recognition_accuracy <= 1.0):
+            bad("recognition_accuracy", f"must be in [0, 1], got {self.recognition_accuracy!r}")
+        if not self.task_ids:
+            bad("task_ids", "needs at least one task")
+        for i, t in enumerate(self.task_ids):
+            if not (0 <= t < self.task_config.n_tasks):
+                bad(f"task_ids[{i}]", f"unknown task index {t} (the task config has {self.task_config.n_tasks})")
+        if self.obs_model not in obsmod.MODELS:
+            bad("obs_model", f"unknown {self.obs_model!r} (expected one of {obsmod.MODELS})")
+        if self.backend not in ("event", "mjx"):
+            bad("backend", f"unknown {self.backend!r} (expected 'event' or 'mjx')")
+
+
+def make_scenario(**kw) -> Scenario:
+    return Scenario(**kw)
+
+
+class StepLog(NamedTuple):
+    """Per decision step, shapes (..., n_tasks, max_steps[, ...])."""
+
+    valid: Any  # bool: a real step (not padding after the task ended)
+    obs: Any  # (9,) bool observables after recognition noise
+    code9: Any  # int32
+    code6: Any  # int32
+    obs_class: Any  # int32
+    robot_action: Any
+    human_action: Any
+    human_state: Any  # true human state after the step
+    true_state: Any  # ground-truth A-POMDP state after the step
+    belief: Any  # (S,) robot belief after the update
+    reward: Any  # team reward of the step (undiscounted)
+    duration: Any  # seconds
+    subtask: Any  # index of the subtask the step belongs to
+
+
+class TaskLog(NamedTuple):
+    """Per task, shapes (..., n_tasks)."""
+
+    utility: Any  # discounted team reward U
+    task_success: Any  # bool: global success reached
+    success_rate: Any  # successful subtasks / subtasks done
+    human_success_rate: Any  # human's right-tray placements / human's placement attempts
+    human_contribution: Any  # human's successes / all successes
+    efficiency: Any  # success_rate × human_contribution
+    warnings: Any
+    duration: Any  # seconds
+    n_steps: Any
+    n_subtasks: Any
+    estimation_accuracy: Any  # fraction of steps where argmax belief == ground truth
+    truncated: Any  # hit max_steps
+    recovered: Any  # zero-probability observations recovered by the belief update
+    policy_id: Any
+    type_id: Any
+
+
+class _Step(NamedTuple):
+    hs: HumanState
+    rs: ctl.RobotState
+    subtask: Any
+    n_succ: Any
+    n_fail: Any
+    h_attempts: Any
+    h_succ: Any
+    warnings: Any
+    elapsed_sub: Any  # time the current cube has waited
+    t_total: Any
+    utility: Any
+    disc: Any
+    done: Any
+    last_warn: Any
+    last_detected: Any
+    est_hits: Any
+    n_steps: Any
+
+
+def _confuse(key, action, accuracy):
+    """Recognised human action: the true one with prob. ``accuracy``, else another at random."""
+    k1, k2 = jax.random.split(key)
+    other = (action + 1 + jax.random.randint(k2, (), 0, len(hspec.HUMAN_ACTIONS) - 1)) % len(hspec.HUMAN_ACTIONS)
+    return jnp.where(jax.random.uniform(k1) < accuracy, action, other).astype(jnp.int32)
+
+
+def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, scenario: Scenario, task_index):
+    """One task for one pair. Returns (human history after the task, step log, task log)."""
+    cfg = scenario.task_config
+    hp = make_params(traits, hs0, scenario.human_config)
+    has_traits = hp.traits[0] >= 0  # a TableType (reference MDP) has no traits: average expertise
+    expertise = jnp.where(has_traits, hp.eff_traits[0], 0.5)
+    fatigue = jnp.where(has_traits, jnp.clip(1.0 - hp.eff_traits[1], 0.0, 1.0), 0.0)
+    p_correct = human_accuracy(ev, jnp.clip(expertise, 0.0, 1.0), fatigue)
+    timeout = cfg.same_action_timeout
+    latency = cfg.decision_latency
+    apomdp_states = rp.model.states if rp.model.states else hspec.APOMDP_STATES
+
+    rs0 = ctl.robot_reset(rp)
+    init = _Step(hs=hs0.replace(s=jnp.int32(_TASKHUMAN)), rs=rs0, subtask=jnp.int32(0), n_succ=jnp.int32(0),
+                 n_fail=jnp.int32(0), h_attempts=jnp.int32(0), h_succ=jnp.int32(0), warnings=jnp.int32(0),
+                 elapsed_sub=jnp.float32(0), t_total=jnp.float32(0), utility=jnp.float32(0), disc=jnp.float32(1),
+                 done=jnp.bool_(False), last_warn=jnp.bool_(False), last_detected=jnp.bool_(True),
+                 est_hits=jnp.int32(0), n_steps=jnp.int32(0))
+
+    def step(c: _Step, k):
+        k_h, k_d, k_r, k_place, k_conf = jax.random.split(k, 5)
+        live = ~c.done
+        r = ctl.robot_act(rp, c.rs, c.last_warn, c.last_detected)
+        hs, h = human_step(k_h, hp, c.hs, r)
+        warned = h == _WARN
+        # durations: the step ends at the action's end or the timeout (interrupts end it early)
+        d_h = jnp.minimum(sample_duration(k_d, ev, h, jnp.clip(expertise, 0.0, 1.0)), timeout)
+        robot_takes = (r == ctl.GRASP) & ~warned
+        d_r = sample_robot_duration(k_r, ev)
+        human_places = (h == _GA) & (hs.s == _SUCCESS) & ~robot_takes
+        dur = jnp.where(robot_takes, jnp.maximum(d_h, d_r), d_h) + latency
+        ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, p_correct)
+        placed = robot_takes | human_places
+        elapsed = c.elapsed_sub + dur
+        lost = ~placed & (elapsed > ev.wait_time)
+        human_fail = (hs.s == _FAIL) & ~placed
+        sub_success = placed & ok
+        sub_fail = (placed & ~ok) | lost | human_fail
+        sub_end = sub_success | sub_fail
+        n_succ = c.n_succ + sub_success
+        n_fail = c.n_fail + sub_fail
+        subtask = c.subtask + sub_end
+        task_success = sub_end & (n_succ >= cfg.global_success)
+        task_fail = sub_end & ~task_success & ((n_fail >= cfg.global_fail) | (subtask >= cfg.n_subtasks))
+        # sensing: recognised action through the confusion model
+        rec = _confuse(k_conf, h, scenario.recognition_accuracy)
+        detected = (hs.s != _RECOVERY) & (rec != _WALK)
+        obs = jnp.stack([detected, detected & (rec == _LOOK), detected & (rec == _GA), rec == _WARN,
+                         rec == _IDLE, task_success, task_fail, sub_success, sub_fail])
+        code9 = obsmod.encode(obs)
+        cls = obsmod.code_to_class(code9, scenario.obs_model)
+        code6 = obsmod.abps_code6(obs)
+        reward = TEAM_SUCCESS * sub_success + TEAM_FAIL * sub_fail + TEAM_WARNING * warned
+        # robot belief; a new cube resets it to b0
+        rs = ctl.robot_observe(rp, c.rs, r, cls, dur, placed, sub_fail)
+        fresh = ctl.RobotState(belief=rs0.belief, since_place=jnp.float32(0.0), last_failed=sub_fail,
+                               recovered=rs.recovered)
+        rs = jax.tree_util.tree_map(lambda a, b: jnp.where(sub_end, a, b), fresh, rs)
+        truth = ground_truth(hs, apomdp_states)
+        hit = jnp.argmax(rs.belief) == truth
+        # the human starts the next cube fresh
+        hs_next = hs.replace(s=jnp.where(sub_end, jnp.int32(_TASKHUMAN), hs.s),
+                             n_fail=jnp.where(sub_end, 0, hs.n_fail))
+        new = _Step(hs=hs_next, rs=rs, subtask=subtask, n_succ=n_succ, n_fail=n_fail,
+                    h_attempts=c.h_attempts + human_places + (h == _GA) * (hs.s == _FAIL),
+                    h_succ=c.h_succ + (human_places & ok), warnings=c.warnings + warned,
+                    elapsed_sub=jnp.where(sub_end, 0.0, elapsed), t_total=c.t_total + dur,
+                    utility=c.utility + c.disc * reward, disc=c.disc * scenario.gamma,
+                    done=task_success | task_fail, last_warn=obs[3], last_detected=obs[0],
+                    est_hits=c.est_hits + hit, n_steps=c.n_steps + 1)
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new, c)
+        log = StepLog(valid=live, obs=obs, code9=code9, code6=code6, obs_class=cls, robot_action=r,
+                      human_action=h, human_state=hs.s, true_state=truth, belief=rs.belief,
+                      reward=jnp.where(live, reward, 0.0), duration=dur, subtask=c.subtask)
+        return new, log
+
+    final, steps = jax.lax.scan(step, init, jax.random.split(key, scenario.max_steps))
+    n_sub = jnp.maximum(final.subtask, 1)
+    succ_rate = final.n_succ / n_sub
+    contrib = final.h_succ / jnp.maximum(final.n_succ, 1)
+    tl = TaskLog(
+        utility=final.utility, task_success=final.n_succ >= cfg.global_success, success_rate=succ_rate,
+        human_success_rate=final.h_succ / jnp.maximum(final.h_attempts, 1), human_contribution=contrib,
+        efficiency=succ_rate * contrib, warnings=final.warnings, duration=final.t_total, n_steps=final.n_steps,
+        n_subtasks=final.subtask, estimation_accuracy=final.est_hits / jnp.maximum(final.n_steps, 1),
+        truncated=~final.done, recovered=final.rs.recovered, policy_id=jnp.int32(-1), type_id=jnp.int32(-1))
+    hist = next_task(final.hs.replace(interfered=final.hs.interfered))
+    return hist, steps, tl
+
+
+def _pair(key, rp, traits, ev, scenario: Scenario):
+    """All tasks of one pair: scan over tasks carrying the human's history."""
+    hs = initial_state()
+    task_ids = jnp.asarray(scenario.task_ids, jnp.int32)
+
+    def body(hs, x):
+        k, i = x
+        hs, steps, tl = _task(k, rp, traits, hs, ev, scenario, task_ids[i % task_ids.shape[0]])
+        if not scenario.log_steps:
+            steps = StepLog(valid=steps.valid, obs=None, code9=steps.code9, code6=steps.code6,
+                            obs_class=steps.obs_class, robot_action=None, human_action=None, human_state=None,
+                            true_state=None, belief=None, reward=None, duration=None, subtask=None)
+        return hs, (steps, tl)
+
+    keys = jax.random.split(key, scenario.n_tasks)
+    _, (steps, tasks) = jax.lax.scan(body, hs, (keys, jnp.arange(scenario.n_tasks)))
+    return steps, tasks
+
+
+def pair_grid(n_policies: int, n_types: int, n_seeds: int = 1):
+    """(policy_id, type_id, seed) index arrays of the full grid, each (n_policies*n_types*n_seeds,)."""
+    p, t, s = np.meshgrid(np.arange(n_policies), np.arange(n_types), np.arange(n_seeds), indexing="ij")
+    return p.ravel().astype(np.int32), t.ravel().astype(np.int32), s.ravel().astype(np.int32)
+
+
+def _check_batch(robot_policies, traits, policy_ids, type_ids):
+    n_pol = int(np.shape(robot_policies.kind)[0])
+    n_typ = int(np.shape(traits)[0])
+    if np.shape(traits)[-1] != len(hspec.TRAITS):
+        raise ScenarioError(f"rollout: human traits of shape {np.shape(traits)} (expected (n_types, 4))")
+    if np.shape(policy_ids) != np.shape(type_ids):
+        raise ScenarioError(f"rollout: policy_ids {np.shape(policy_ids)} and type_ids {np.shape(type_ids)} differ in shape")
+    pid, tid = np.asarray(policy_ids), np.asarray(type_ids)
+    if pid.size and (pid.min() < 0 or pid.max() >= n_pol):
+        raise ScenarioError(f"rollout: policy_ids out of range 0..{n_pol - 1} (got {pid.min()}..{pid.max()})")
+    if tid.size and (tid.min() < 0 or tid.max() >= n_typ):
+        raise ScenarioError(f"rollout: type_ids out of range 0..{n_typ - 1} (got {tid.min()}..{tid.max()})")
+
+
+def rollout_pairs(key, robot_policies: ctl.RobotPolicy, traits, policy_ids, type_ids, scenario: Scenario,
+                  event_params: EventParams | None = None):
+    """Roll out the pairs (robot_policies[policy_ids[i]], traits[type_ids[i]]), one key each.
+
+    robot_policies: a stacked ``RobotPolicy`` (leading axis n_policies); traits: (n_types, 4).
+    Returns (StepLog, TaskLog) with leading axes (n_pairs, n_tasks[, max_steps]).
+    """
+    _check_batch(robot_policies, traits, policy_ids, type_ids)
+    ev = default_event_params(timeout=scenario.task_config.same_action_timeout) if event_params is None else event_params
+    keys = jax.random.split(key, int(np.shape(policy_ids)[0]))
+    return _rollout_jit(keys, robot_policies, jnp.asarray(traits, jnp.float32), jnp.asarray(policy_ids),
+                        jnp.asarray(type_ids), ev, scenario)
+
+
+@jax.jit
+def _gather(tree, idx):
+    return jax.tree_util.tree_map(lambda x: x[idx], tree)
+
+
+def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenario):
+    if scenario.backend != "event":
+        from fabric_jax.sim import mjx_backend  # noqa: F401  (raises a clear error until it exists)
+
+        raise ScenarioError("Scenario: field 'backend': the mjx backend is run through fabric_jax.sim.mjx_backend")
+
+    def one(k, p, t):
+        rp = jax.tree_util.tree_map(lambda x: x[p], robot_policies)
+        steps, tasks = _pair(k, rp, traits[t], ev, scenario)
+        n = scenario.n_tasks
+        tasks = tasks._replace(policy_id=jnp.full((n,), p, jnp.int32), type_id=jnp.full((n,), t, jnp.int32))
+        return steps, tasks
+
+    return jax.vmap(one)(keys, policy_ids, type_ids)
+
+
+_rollout_jit = jax.jit(_rollout_impl, static_argnames=("scenario",))
+
+
+def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenario, n_seeds: int = 1,
+            event_params: EventParams | None = None):
+    """Every (policy, type, seed) of the grid. Returns (StepLog, TaskLog, (policy_ids, type_ids, seeds))."""
+    n_pol = int(np.shape(robot_policies.kind)[0])
+    pid, tid, seed = pair_grid(n_pol, int(np.shape(human_traits)[0]), n_seeds)
+    steps, tasks = rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params)
+    return steps, tasks, (pid, tid, seed)

@@ -8,6 +8,10 @@ decisions run on the worker, requests that arrive meanwhile wait in a ``Decision
 wins, interrupts first), and timeouts fire from the wall clock when no input arrives.
 
 A refused line leaves every state unchanged and is answered with {"error": ...}.
+
+The robot is taken to be moving after a decision for a motion (any action but idle/cancel)
+until a decision for idle/cancel, unless the input reports "moving": from the first such
+report on, the reports rule (a forced cancel still marks the robot as stopping).
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ class Runtime:
         self.trigger = TriggerState()
         self.recorder = recorder
         self.last_t: float | None = None
+        self.moving_reported = False  # once the robot reports "moving", its reports rule
 
     @classmethod
     def open(cls, export_dir, *, state_file=None, lookahead=False, lookahead_budget_s=0.03, method="ei",
@@ -81,6 +86,7 @@ class Runtime:
         """Commit a valid message's time and moving flag, and record it."""
         self.last_t = msg.t
         if msg.moving is not None:
+            self.moving_reported = True
             self.trigger = set_moving(self.trigger, msg.moving)
         if self.recorder is not None:
             rec = {"t": msg.t}
@@ -92,10 +98,16 @@ class Runtime:
                 rec["moving"] = msg.moving
             self.recorder.write("observations", rec, msg.t)
 
-    def event(self, name: str, t: float) -> dict:
+    def reset_trigger(self) -> None:
+        """At a task boundary: the next observation decides, no timeout before it."""
+        self.trigger = TriggerState(moving=self.trigger.moving)
+
+    def event(self, name: str, t: float, reset_trigger: bool = True) -> dict:
+        """Run a task event on the agent (and, unless the caller did at arrival, reset the trigger)."""
+        if reset_trigger:
+            self.reset_trigger()
         if name == "task_start":
             out = self.agent.start_task()
-            self.trigger = TriggerState(moving=self.trigger.moving)  # the task's first observation decides
         else:
             if not self.agent.in_task:
                 return {"t": t, "event": "task_end", "warning": "no task was open; nothing to update"}
@@ -123,8 +135,9 @@ class Runtime:
         return d, max(0.0, (start - req.queued_at) * 1e3) if req.queued_at else 0.0
 
     def finish(self, d, queue_ms: float = 0.0) -> dict:
-        """Update the moving flag from a decision, record it; the output line."""
-        self.trigger = set_moving(self.trigger, d.action not in _STILL)
+        """Update the moving flag from a decision (unless the robot reports it), record it; the output line."""
+        if not self.moving_reported or d.method == "cancel":
+            self.trigger = set_moving(self.trigger, d.action not in _STILL)
         if self.recorder is not None:
             rec = d.record(self.agent.type_belief.tolist())
             rec["queue_ms"] = queue_ms
@@ -225,6 +238,7 @@ class RealtimeLoop:
             self.rt.accept(msg)
             self._mono_at_last = time.monotonic()
             if msg.event == "task_start":
+                self.rt.reset_trigger()
                 self.queue.push(Request((), msg.t, "task_start", time.perf_counter()))
             if msg.obs is not None:
                 req = self.rt.trigger_for(msg)
@@ -233,6 +247,7 @@ class RealtimeLoop:
                 else:
                     self.queue.refresh(msg.obs, msg.t)
             if msg.event == "task_end":
+                self.rt.reset_trigger()
                 self.queue.push(Request((), msg.t, "task_end", time.perf_counter()))
             self.cv.notify()
 
@@ -253,7 +268,7 @@ class RealtimeLoop:
                     wait = None if (now is None or dl is None) else max(dl - now, 0.0) + 1e-4
                     self.cv.wait(timeout=wait if not self.stopping else 0.05)
                 if req.reason in ("task_start", "task_end"):
-                    out = self.rt.event(req.reason, req.t)
+                    out = self.rt.event(req.reason, req.t, reset_trigger=False)
                 else:
                     out = None
             # decisions run outside the lock so input keeps being validated and queued meanwhile

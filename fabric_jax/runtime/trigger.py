@@ -16,7 +16,8 @@ Rules, checked in this order on each observation (the raw vector of observables)
 ``DecisionQueue``: requests that arrive while a decision runs wait; the latest ordinary
 request wins (an observation that triggers nothing still refreshes the waiting request's
 observation), interrupts wait in arrival order and jump ahead of it; an interrupt drops the
-older ordinary request that waits (the interrupt decides on a newer observation).
+older ordinary request that waits (the interrupt decides on a newer observation). Task
+events (``"task_start"``, ``"task_end"``) queue with the interrupts, in arrival order.
 """
 
 from __future__ import annotations
@@ -29,6 +30,8 @@ __all__ = ["TriggerConfig", "TriggerState", "on_observation", "on_timer", "set_m
            "INTERRUPTS", "Request", "DecisionQueue"]
 
 INTERRUPTS = frozenset({"warning", "warning_cancel", "tray_update"})
+EVENTS = frozenset({"task_start", "task_end"})  # queued like interrupts: never dropped, in order
+_EPS = 1e-9  # seconds: a deadline computed as last + timeout is due at exactly that time
 _TRAY = ("task_success", "task_fail", "subtask_success", "subtask_fail")
 
 
@@ -79,7 +82,7 @@ def on_observation(state: TriggerState, cfg: TriggerConfig, obs: Sequence[bool],
         reason = "first_observation"
     elif any(obs[i] != prev[i] for i in cfg.action):
         reason = "action_change"
-    elif state.last_decision_t is None or t - state.last_decision_t >= cfg.timeout:
+    elif state.last_decision_t is None or t - state.last_decision_t >= cfg.timeout - _EPS:
         reason = "timeout"
     new = dataclasses.replace(state, last_obs=obs, last_decision_t=t if reason else state.last_decision_t)
     return new, reason is not None, reason
@@ -87,7 +90,7 @@ def on_observation(state: TriggerState, cfg: TriggerConfig, obs: Sequence[bool],
 
 def on_timer(state: TriggerState, cfg: TriggerConfig, t: float):
     """(new state, decide?, reason): a timeout decision if ``timeout`` s passed since the last decision."""
-    if state.last_obs is not None and state.last_decision_t is not None and t - state.last_decision_t >= cfg.timeout:
+    if state.last_obs is not None and state.last_decision_t is not None and t - state.last_decision_t >= cfg.timeout - _EPS:
         return dataclasses.replace(state, last_decision_t=t), True, "timeout"
     return state, False, None
 
@@ -114,7 +117,7 @@ class Request:
 
     @property
     def interrupt(self) -> bool:
-        return self.reason in INTERRUPTS
+        return self.reason in INTERRUPTS or self.reason in EVENTS
 
 
 class DecisionQueue:

@@ -259,3 +259,22 @@ def test_numpy_model_and_bad_inputs():
         belief_update(stack([m, m]), random_belief(13), 0, 0)
     with pytest.raises(TypeError, match="integer"):
         belief_update(m, random_belief(13), 0.5, 0)
+
+
+def test_filter_on_the_shipped_user_study_model_with_observation_classes():
+    """A short episode: sensed observables -> class -> belief; warnings make WarningReceived most likely."""
+    from fabric_jax.models import observations as ob
+    from fabric_jax.models.library import user_study_apomdp
+
+    m = user_study_apomdp().as_jax()
+    assert m.n_obs == len(ob.class_names(ob.model_for_n_obs(m.n_obs)))
+    names = ob.OBSERVABLES
+    warn = np.array([n in ("human_detected", "warning") for n in names])
+    z = int(ob.obs_to_class(warn, m.n_obs))
+    b = m.b0
+    idle = m.action_index("idle")
+    for _ in range(2):
+        out = belief_update(m, b, idle, z)
+        b = out.belief
+        assert not bool(out.recovered) and abs(float(b.sum()) - 1) < 1e-5
+    assert m.states[int(jnp.argmax(b))] == "WarningReceived"

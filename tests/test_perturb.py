@@ -144,3 +144,16 @@ def test_bad_arguments_raise(base):
         perturb_batch(jax.random.key(0), base, 0)
     with pytest.raises(TypeError, match="POMDP"):
         perturb(jax.random.key(0), object())
+
+
+@pytest.mark.parametrize("loader", ["user_study_apomdp", "simulation_apomdp"])
+def test_shipped_base_models_keep_their_zero_structure(loader):
+    from fabric_jax.models import library
+
+    base = getattr(library, loader)()
+    b = perturb_batch(jax.random.key(5), base, 8, concentration=50.0)
+    for field in ("T", "O"):
+        p = np.asarray(getattr(base, field)) > 0
+        q = np.asarray(getattr(b, field))
+        np.testing.assert_array_equal(q > 0, np.broadcast_to(p, q.shape), err_msg=f"{loader}.{field}")
+        np.testing.assert_allclose(q.astype(np.float64).sum(-1), 1.0, atol=1e-5)

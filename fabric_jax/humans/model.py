@@ -13,8 +13,11 @@ TaskRobot.
 1. ``robot_effects``: before the human acts, a robot *grasp* puts a human in a task state
    into RobotInterfered, a robot *point* puts it into Evaluating (``pre[r, s]``).
 2. ``warn_received``: a warnRobot while the robot idles or cancels lands in RobotIsWarned.
-3. ``walkaway_recovery``: walkAway from a task state lands in Recovery, and Recovery is
-   absorbing for every action.
+3. ``recovery_absorbing``: Recovery (reached by walkAway, mostly from Tired) is absorbing
+   for every action: a human who walked away does not come back within the task.
+   ``walkaway_recovery`` (off by default) is the strong reading: *every* walkAway from a
+   task state lands in Recovery. It makes the walk-away-prone beginners end every sequence
+   in one uninformative state (their types become hard to tell apart by likelihood).
 4. ``success_needs_grasp``: GlobalSuccess is reachable only by a human graspAttempt, or
    from RobotInterfered/TaskRobot (the robot grasped); other mass on it is removed and the
    row renormalised.
@@ -69,7 +72,8 @@ class Rules:
 
     robot_effects: bool = True
     warn_received: bool = True
-    walkaway_recovery: bool = True
+    recovery_absorbing: bool = True
+    walkaway_recovery: bool = False
     success_needs_grasp: bool = True
     restart_on_terminal: bool = True
     drop_impossible: bool = False
@@ -281,9 +285,10 @@ def robot_tables(T, rules: Rules = Rules()):
     ra = jnp.arange(R_A)[:, None, None, None]
     aa = jnp.arange(A)[None, :, None, None]
     ss = jnp.arange(S)[None, None, :, None]
+    rec = eye[_s("Recovery")]
     if rules.walkaway_recovery:
-        rec = eye[_s("Recovery")]
         Tr = jnp.where((aa == _a("walkAway")) & task[None, None, :, None], rec, Tr)
+    if rules.recovery_absorbing or rules.walkaway_recovery:
         Tr = jnp.where(ss == _s("Recovery"), rec, Tr)
     if rules.warn_received:
         quiet = (ra == _r("idle")) | (ra == _r("cancel"))

@@ -169,3 +169,35 @@ def test_regret_is_oracle_minus_obtained():
     assert float(regret_from_rollouts(u, 1, 1, 2)) == 0.0
     with pytest.raises(ValueError, match=r"\[n_types, n_policies\]"):
         regret(np.zeros(3), 0, 0)
+
+
+def test_closed_loop_on_the_original_models_identifies_the_type_and_ei_regret_falls(reference_dir):
+    """Tasks drawn from the original's own observation model (a model-consistent loop, no simulator):
+    scanned over tasks, vmapped over seeds and true types, the belief finds the true type."""
+    import warnings
+
+    from fabric_jax.abps.observation_model import load_original_models
+    from fabric_jax.abps.type_belief import type_belief_update
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = load_original_models(reference_dir / "abps" / "sim_exp4_7000t.mat")
+    n_tasks, n_steps = 8, 40
+
+    def run(key, true_type):
+        def task(lb, k):
+            k1, k2 = jax.random.split(k)
+            pol = select_policy("ei", k1, jnp.exp(lb), m.perf)
+            codes = jax.random.categorical(k2, m.obs.log_probs[pol, true_type], shape=(n_steps,))
+            lb, _ = type_belief_update(m.obs, lb, pol, codes, hazard=0.0)
+            return lb, (regret(m.perf, true_type, pol), jnp.argmax(lb))
+        _, (r, guess) = jax.lax.scan(task, uniform_log_belief(10), jax.random.split(key, n_tasks))
+        return r, guess
+
+    types = jnp.tile(jnp.arange(10), 4)
+    keys = jax.random.split(jax.random.key(11), types.shape[0])
+    r, guess = jax.jit(jax.vmap(run))(keys, types)
+    r, guess = np.asarray(r), np.asarray(guess)
+    assert (guess[:, -1] == np.asarray(types)).mean() >= 0.9
+    assert np.all(r >= -1e-6)
+    assert r[:, -3:].mean() < r[:, 0].mean()

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fabric_jax.abps.performance import PerformanceModel, gaussian_model
+from fabric_jax.abps.performance import PerformanceModel, gaussian_model, is_traced
 
 __all__ = [
     "ObservationModel",
@@ -72,7 +72,7 @@ def encode_observables(bits):
 
 
 def _is_traced(*xs) -> bool:
-    return any(isinstance(x, jax.core.Tracer) for x in xs)
+    return is_traced(*xs)
 
 
 def validate_codes(codes, n_codes: int, mask=None, what: str = "codes") -> None:

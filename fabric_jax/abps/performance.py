@@ -38,6 +38,16 @@ __all__ = [
 DEFAULT_SIGMA_FLOOR = 1e-3
 KINDS = ("gaussian", "ecdf")
 
+try:  # public in jax 0.4.30 .. 0.10; fall back in case a later release moves it
+    _Tracer = jax.core.Tracer
+except AttributeError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer
+
+
+def is_traced(*xs) -> bool:
+    """True if any argument is a JAX tracer (inside jit/vmap/scan), where host checks cannot run."""
+    return any(isinstance(x, _Tracer) for x in xs)
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PerformanceModel:
@@ -103,7 +113,7 @@ def fit_performance(
     m = jnp.ones(u.shape, bool) if mask is None else jnp.asarray(mask, bool)
     if m.shape != u.shape:
         raise ValueError(f"fit_performance: mask shape {m.shape} != utilities shape {u.shape}")
-    if not isinstance(u, jax.core.Tracer) and not isinstance(m, jax.core.Tracer):
+    if not is_traced(u, m):
         un, mn = np.asarray(u), np.asarray(m)
         bad = np.argwhere(~np.isfinite(un) & mn)
         if bad.size:

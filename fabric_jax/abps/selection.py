@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from fabric_jax.abps.observation_model import ObservationModel
-from fabric_jax.abps.performance import PerformanceModel, cdf_table, expected_utility, mixture_std
+from fabric_jax.abps.performance import PerformanceModel, cdf_table, expected_utility, is_traced, mixture_std
 from fabric_jax.abps.type_belief import type_belief_update
 
 __all__ = [
@@ -74,7 +74,7 @@ def _check_inputs(method, belief, pm: PerformanceModel, config: SelectionConfig)
             f"select_policy: belief has shape {jnp.shape(belief)}, the performance model has "
             f"{pm.n_types} types"
         )
-    concrete = lambda x: not isinstance(x, jax.core.Tracer)  # noqa: E731
+    concrete = lambda x: not is_traced(x)  # noqa: E731
     if method == "oracle" and concrete(config.true_type):
         tt = int(config.true_type)
         if not 0 <= tt < pm.n_types:

@@ -35,6 +35,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from fabric_jax.abps.observation_model import ObservationModel, validate_codes
+from fabric_jax.abps.performance import is_traced
 
 __all__ = [
     "BeliefInfo",
@@ -72,7 +73,7 @@ def apply_hazard(log_belief, hazard):
 
 
 def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+    return not is_traced(*xs)
 
 
 def _check_host(obs_model, log_belief, policy, codes, mask, hazard):

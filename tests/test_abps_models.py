@@ -34,12 +34,14 @@ def rollouts():
 def test_gaussian_fit_matches_masked_numpy_and_transposes_axes(rollouts):
     u, mask = rollouts
     pm = fit_performance(u, "gaussian", mask)
+    pop = fit_performance(u, "gaussian", mask, ddof=0)
+    assert float(pop.sigma[0, 0]) == pytest.approx(u[0, 0][mask[0, 0]].astype(np.float64).std(), abs=1e-4)
     assert pm.mu.shape == (4, 3) and pm.kind == "gaussian"
     for p in range(3):
         for t in range(4):
             x = u[p, t][mask[p, t]].astype(np.float64)
             assert abs(float(pm.mu[t, p]) - x.mean()) < 1e-4
-            assert abs(float(pm.sigma[t, p]) - x.std()) < 1e-4
+            assert abs(float(pm.sigma[t, p]) - x.std(ddof=1)) < 1e-4
 
 
 def test_sigma_is_floored_for_deterministic_pairs():

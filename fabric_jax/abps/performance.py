@@ -93,12 +93,15 @@ def fit_performance(
     kind: str = "gaussian",
     mask=None,
     sigma_floor: float = DEFAULT_SIGMA_FLOOR,
+    ddof: int = 1,
 ) -> PerformanceModel:
     """Fit P(U | tau, pi) from rollouts.
 
     utilities: [n_policies, n_types, n_tasks] discounted task utilities;
     mask: same shape, bool (True = a real task), default all True.
-    kind: "gaussian" (mean, floored population std) or "ecdf" (sorted samples).
+    kind: "gaussian" (mean, floored std) or "ecdf" (sorted samples, plus mean / std).
+    ddof: 1 (default) is MATLAB's ``std`` as the original used, N - 1 in the
+    denominator (a pair with one task gets the floor); 0 for the population std.
     Refuses NaN/inf utilities among the masked-in tasks and (policy, type) pairs
     with no task. Jittable given a static ``kind`` when inputs are traced
     (the checks then run only on concrete inputs).
@@ -134,7 +137,7 @@ def fit_performance(
     n = jnp.maximum(m.sum(-1), 1)
     uz = jnp.where(m, u, 0.0)
     mu = uz.sum(-1) / n
-    var = jnp.where(m, (u - mu[..., None]) ** 2, 0.0).sum(-1) / n
+    var = jnp.where(m, (u - mu[..., None]) ** 2, 0.0).sum(-1) / jnp.maximum(n - ddof, 1)
     sigma = jnp.maximum(jnp.sqrt(var), sigma_floor)
     if kind == "gaussian":
         return PerformanceModel(mu=mu, sigma=sigma, kind="gaussian")

@@ -66,8 +66,10 @@ def policy_value(policy: Policy, beliefs):
 
 def policy_action(policy: Policy, beliefs):
     """Action index of the maximising alpha vector, (...,) int32."""
-    k = jnp.argmax(policy_values(policy, beliefs), axis=-1)
-    return jnp.take_along_axis(policy.actions, k[..., None], axis=-1)[..., 0].astype(jnp.int32)
+    vals = policy_values(policy, beliefs)
+    k = jnp.argmax(vals, axis=-1)
+    acts = jnp.broadcast_to(policy.actions, vals.shape)  # an unbatched policy serves a batch of beliefs
+    return jnp.take_along_axis(acts, k[..., None], axis=-1)[..., 0].astype(jnp.int32)
 
 
 def as_numpy(policy: Policy) -> Policy:

@@ -1,0 +1,100 @@
+"""fabric-solve: one JSON line, a SARSOP .policy file that reads back, exit code 2 naming the bad file."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fabric_jax.models.io import load_model
+from fabric_jax.solvers.cli import main
+from fabric_jax.solvers.policy_io import read_policy
+
+TIGER_SARSOP_LOWER = 19.3711  # benchmarks/README.md: SARSOP at b0 (upper 19.3721)
+
+KEYS = {"model", "lower", "upper", "gap", "n_alpha", "iterations", "converged", "seconds", "out", "policy_verified"}
+
+
+@pytest.fixture(scope="module")
+def tiger_run(bench_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("solve") / "tiger.policy"
+    import io
+    from contextlib import redirect_stdout
+
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        rc = main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "32", "--out", str(out)])
+    return rc, buf.getvalue(), out
+
+
+def test_solves_tiger_and_prints_one_json_line(tiger_run, bench_dir):
+    rc, stdout, out = tiger_run
+    assert rc == 0
+    lines = stdout.splitlines()
+    assert len(lines) == 1
+    rec = json.loads(lines[0])
+    assert set(rec) == KEYS
+    assert rec["converged"] and rec["policy_verified"] and rec["out"] == str(out)
+    assert rec["lower"] <= rec["upper"] and rec["gap"] == pytest.approx(rec["upper"] - rec["lower"])
+    # the bounds bracket SARSOP's value (within float32 rounding)
+    assert rec["lower"] - 1e-3 <= TIGER_SARSOP_LOWER <= rec["upper"] + 1e-3
+    assert rec["gap"] <= 1e-3 * abs(rec["upper"]) + 1e-4
+    assert rec["iterations"] > 0 and rec["n_alpha"] >= 3
+
+
+def test_written_policy_reads_back_with_the_reported_lower_bound(tiger_run, bench_dir):
+    rc, stdout, out = tiger_run
+    rec = json.loads(stdout)
+    model = load_model(bench_dir / "Tiger.pomdp")
+    pol = read_policy(out, model=model)
+    assert pol.alphas.shape == (rec["n_alpha"], 2)
+    assert float(pol.lower) == pytest.approx(rec["lower"], rel=1e-6)
+    # listening is the best first action in Tiger
+    k = int(np.argmax(pol.alphas @ np.asarray(model.b0)))
+    assert model.actions[int(pol.actions[k])] == "listen"
+
+
+def test_bad_model_file_exits_2_naming_file_and_line(reference_dir, tmp_path, capsys):
+    bad = reference_dir / "malformed" / "beginner_tired_collaborative_typo.POMDPx"
+    assert main([str(bad), "--out", str(tmp_path / "x.policy")]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    assert "beginner_tired_collaborative_typo.POMDPx:127" in cap.err and "'0s'" in cap.err
+    assert not (tmp_path / "x.policy").exists()
+
+
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["{tmp}/missing.pomdp"], "missing.pomdp: no such model file"),
+        (["{tmp}/model.txt"], r"model.txt.*unknown model file suffix"),
+        (["{bench}/Tiger.pomdp", "--time-limit", "-1"], r"--time-limit -1"),
+        (["{bench}/Tiger.pomdp", "--belief-points", "zero"], r"invalid int value"),
+    ],
+)
+def test_bad_arguments_exit_2_with_a_message(argv, pattern, tmp_path, bench_dir, capsys):
+    (tmp_path / "model.txt").write_text("discount: 0.9\n")
+    argv = [a.format(tmp=tmp_path, bench=bench_dir) for a in argv]
+    assert main(argv) == 2
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    import re
+
+    assert re.search(pattern, cap.err), cap.err
+
+
+def test_module_entry_point_with_time_limit(bench_dir, tmp_path):
+    out = tmp_path / "tiger_x.policy"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fabric_jax.solvers.cli", str(bench_dir / "Tiger.pomdpx"),
+         "--time-limit", "0.001", "--belief-points", "16", "--out", str(out)],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert len(lines) == 1
+    rec = json.loads(lines[0])
+    # a 1 ms limit allows no more than the first chunk of iterations: not converged, but a valid policy
+    assert not rec["converged"] and rec["iterations"] <= 10 and rec["policy_verified"]
+    assert read_policy(out).alphas.shape[0] == rec["n_alpha"]

@@ -479,6 +479,8 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
     att_off = jnp.asarray([0.0, 0.0, -h], jnp.float32)
     qpos = jnp.where(holder == HOLDER_HUMAN, new_hand + att_off, jnp.where(holder == HOLDER_ROBOT, new_ee + att_off, qpos))
     qvel = jnp.where(holder == HOLDER_HUMAN, hand_v, jnp.where(holder == HOLDER_ROBOT, ee_v, qvel))
+    # a release happens with the holder at rest at the drop point: the cube falls from rest
+    qvel = jnp.where(released, jnp.zeros(3, jnp.float32), qvel)
     # belt: stop sensor, wait, drive
     free_now = holder == HOLDER_NONE
     on_belt_now = free_now & at_table & (qpos[0] >= cfg.belt_start - h) & (qpos[0] <= cfg.belt_end + 2 * h) & (

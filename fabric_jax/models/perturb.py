@@ -85,14 +85,20 @@ def perturb(key, model: POMDP, concentration=50.0, perturb_T: bool = True, pertu
             f"O {np.shape(model.O)}; use jax.vmap over a batch"
         )
     _check_args(concentration, min_prob)
+    T, O = _perturb_tables(key, jnp.asarray(model.T), jnp.asarray(model.O), concentration,
+                           bool(perturb_T), bool(perturb_O), float(min_prob))
+    return model.replace(T=T, O=O, R=jnp.asarray(model.R), gamma=jnp.asarray(model.gamma), b0=jnp.asarray(model.b0))
+
+
+@functools.partial(jax.jit, static_argnames=("perturb_T", "perturb_O", "min_prob"))
+def _perturb_tables(key, T, O, concentration, perturb_T, perturb_O, min_prob):
+    """Compiled once per shape (eager gamma sampling is slow); nests inside user jit/vmap."""
     k_t, k_o = jax.random.split(key)
-    T = jnp.asarray(model.T)
-    O = jnp.asarray(model.O)
     if perturb_T:
         T = perturb_rows(k_t, T, concentration, min_prob)
     if perturb_O:
         O = perturb_rows(k_o, O, concentration, min_prob)
-    return model.replace(T=T, O=O, R=jnp.asarray(model.R), gamma=jnp.asarray(model.gamma), b0=jnp.asarray(model.b0))
+    return T, O
 
 
 @functools.partial(jax.jit, static_argnames=("n", "perturb_T", "perturb_O", "min_prob"))

@@ -73,12 +73,22 @@ def policy_lookup(alphas, actions, valid, belief):
     return int(actions[k]), float(v[k]), k
 
 
+def _rows_matmul(X, W, chunk: int = 256):
+    """X @ W in row blocks: small products stay single-threaded in BLAS, which on a loaded CPU
+    is several times faster than the threaded large product (and never waits on other cores)."""
+    if X.shape[0] <= chunk:
+        return X @ W
+    return np.concatenate([X[i:i + chunk] @ W for i in range(0, X.shape[0], chunk)])
+
+
 class Lookahead:
     """Depth-limited expectimax over (action, observation) with policy-valued leaves, within a budget.
 
     Q_d(b, a) = b·r_a + γ Σ_z P(z | b, a) V_{d-1}(b'_{a,z}), V_0(b) = max_k α_k · b. Iterative
     deepening from depth 1 to ``max_depth``; a deeper pass starts only if its predicted cost
-    (the last pass × A·Z) fits the remaining ``budget_s``. Vectorised over the whole frontier.
+    (1.5 × the last pass × A·Z) fits the remaining ``budget_s``, and is dropped if the budget
+    runs out before all its root actions are done. Vectorised over the frontier below each
+    root action; branches of probability < 1e-12 are not expanded.
     """
 
     def __init__(self, model, policy, budget_s: float = 0.03, max_depth: int = 3):
@@ -90,33 +100,62 @@ class Lookahead:
         self.budget_s = float(budget_s)
         self.max_depth = int(max_depth)
         self.A, self.S, self.Z = self.O.shape
+        self.T_flat = np.ascontiguousarray(self.T.transpose(1, 0, 2).reshape(self.S, self.A * self.S))  # [s, a*s']
+        self.O_azs = np.ascontiguousarray(self.O.transpose(0, 2, 1))  # (A, Z, S')
+        self.alphas_T = np.ascontiguousarray(self.alphas.T)
 
     def _value(self, B, depth):
         if depth == 0:
-            return (B @ self.alphas.T).max(-1), None
-        pred = np.einsum("ns,ast->nat", B, self.T)  # (N, A, S')
-        joint = pred[..., None] * self.O[None]  # (N, A, S', Z)
-        pz = joint.sum(2)  # (N, A, Z)
-        nb = np.moveaxis(joint, 2, 3) / np.where(pz > 0, pz, 1.0)[..., None]  # (N, A, Z, S')
-        v, _ = self._value(nb.reshape(-1, self.S), depth - 1)
-        q = B @ self.r.T + self.gamma * (pz * v.reshape(pz.shape)).sum(-1)  # (N, A)
+            return _rows_matmul(B, self.alphas_T).max(-1), None
+        N = B.shape[0]
+        pred = _rows_matmul(B, self.T_flat).reshape(N, self.A, 1, self.S)  # (N, A, 1, S')
+        joint = pred * self.O_azs[None]  # (N, A, Z, S')
+        pz = joint.sum(-1)  # (N, A, Z)
+        flat, pf = joint.reshape(-1, self.S), pz.reshape(-1)
+        live = pf > 1e-12  # impossible observations contribute nothing: not expanded
+        v = np.zeros(pf.shape)
+        if live.any():
+            v[live], _ = self._value(flat[live] / pf[live, None], depth - 1)
+        q = _rows_matmul(B, self.r.T) + self.gamma * (pz * v.reshape(pz.shape)).sum(-1)  # (N, A)
         return q.max(-1), q
 
+    def _q_root(self, b, a, depth):
+        """Q_depth(b, a) for one root action (b: (S,))."""
+        pred = b @ self.T[a]  # (S',)
+        joint = pred[None, :] * self.O_azs[a]  # (Z, S')
+        pz = joint.sum(-1)
+        live = pz > 1e-12
+        v = np.zeros(self.Z)
+        if live.any():
+            v[live], _ = self._value(joint[live] / pz[live, None], depth - 1)
+        return float(b @ self.r[a] + self.gamma * (pz * v).sum())
+
     def decide(self, belief):
-        """(action, value, stats{depth, elapsed_s}) for one belief (S,)."""
+        """(action, value, stats{depth, elapsed_s, aborted}) for one belief (S,).
+
+        Depth 1 always completes; a deeper pass is computed one root action at a time and
+        dropped (the previous depth answers) if the budget runs out before it completes.
+        """
         t0 = time.perf_counter()
-        B = np.asarray(belief, np.float64)[None]
-        best, depth, last = None, 0, 0.0
+        b = np.asarray(belief, np.float64)
+        best, depth, last, aborted = None, 0, 0.0, False
         for d in range(1, self.max_depth + 1):
             elapsed = time.perf_counter() - t0
-            if best is not None and elapsed + last * self.A * self.Z > self.budget_s:
+            if best is not None and elapsed + 1.5 * last * self.A * self.Z > self.budget_s:
                 break
             s = time.perf_counter()
-            _, q = self._value(B, d)
+            q = np.empty(self.A)
+            for a in range(self.A):
+                q[a] = self._q_root(b, a, d)
+                if d > 1 and time.perf_counter() - t0 > self.budget_s and a < self.A - 1:
+                    aborted = True
+                    break
+            if aborted:
+                break
             last = time.perf_counter() - s
-            best, depth = q[0], d
+            best, depth = q, d
         a = int(np.argmax(best))
-        return a, float(best[a]), {"depth": depth, "elapsed_s": time.perf_counter() - t0}
+        return a, float(best[a]), {"depth": depth, "elapsed_s": time.perf_counter() - t0, "aborted": aborted}
 
 
 # --------------------------------------------------------------------------- ABPS

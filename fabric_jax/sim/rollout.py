@@ -40,14 +40,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from fabric_jax.humans import spec as hspec
-from fabric_jax.humans.model import HumanConfig, HumanState, ground_truth, human_step, initial_state, make_params, next_task
+from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_truth, human_step, initial_state,
+                                     make_params, next_task)
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params, human_accuracy, sample_duration, sample_robot_duration
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
 __all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs", "make_scenario",
-           "pair_grid", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
+           "pair_grid", "run_task", "n_humans", "index_humans", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
 
 TEAM_SUCCESS, TEAM_FAIL, TEAM_WARNING = 6.0, -6.0, -3.0
 
@@ -269,6 +270,30 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, sc
     return hist, steps, tl
 
 
+def run_task(key, rp: ctl.RobotPolicy, human, human_history: HumanState, event_params: EventParams,
+             scenario: Scenario, task_index):
+    """One task of one (robot policy, human) pair: the public form of the per-task step scan.
+
+    rp: one (unstacked) ``RobotPolicy``; human: traits (4,) or one ``TableType``;
+    human_history: the human's ``HumanState`` at the task start (``initial_state()`` for a new
+    person); task_index: index into ``scenario.task_config`` (may be traced).
+    Returns (history after the task, StepLog (max_steps, ...), TaskLog of scalars). Jittable.
+    """
+    return _task(key, rp, human, human_history, event_params, scenario, task_index)
+
+
+def n_humans(humans) -> int:
+    """Number of humans in a batch: traits (n, 4) or a ``TableType`` with a leading axis."""
+    return int(np.shape(humans.T)[0]) if isinstance(humans, TableType) else int(np.shape(humans)[0])
+
+
+def index_humans(humans, i):
+    """Human ``i`` of a batch (traits row or ``TableType`` slice); ``i`` may be traced."""
+    if isinstance(humans, TableType):
+        return jax.tree_util.tree_map(lambda x: x[i], humans)
+    return humans[i]
+
+
 def _pair(key, rp, traits, ev, scenario: Scenario):
     """All tasks of one pair: scan over tasks carrying the human's history."""
     hs = initial_state()
@@ -296,8 +321,8 @@ def pair_grid(n_policies: int, n_types: int, n_seeds: int = 1):
 
 def _check_batch(robot_policies, traits, policy_ids, type_ids):
     n_pol = int(np.shape(robot_policies.kind)[0])
-    n_typ = int(np.shape(traits)[0])
-    if np.shape(traits)[-1] != len(hspec.TRAITS):
+    n_typ = n_humans(traits)
+    if not isinstance(traits, TableType) and np.shape(traits)[-1] != len(hspec.TRAITS):
         raise ScenarioError(f"rollout: human traits of shape {np.shape(traits)} (expected (n_types, 4))")
     if np.shape(policy_ids) != np.shape(type_ids):
         raise ScenarioError(f"rollout: policy_ids {np.shape(policy_ids)} and type_ids {np.shape(type_ids)} differ in shape")
@@ -312,13 +337,15 @@ def rollout_pairs(key, robot_policies: ctl.RobotPolicy, traits, policy_ids, type
                   event_params: EventParams | None = None):
     """Roll out the pairs (robot_policies[policy_ids[i]], traits[type_ids[i]]), one key each.
 
-    robot_policies: a stacked ``RobotPolicy`` (leading axis n_policies); traits: (n_types, 4).
+    robot_policies: a stacked ``RobotPolicy`` (leading axis n_policies); traits: (n_types, 4), or a
+    ``TableType`` with a leading axis n_types (reference human MDPs as types).
     Returns (StepLog, TaskLog) with leading axes (n_pairs, n_tasks[, max_steps]).
     """
     _check_batch(robot_policies, traits, policy_ids, type_ids)
     ev = default_event_params(timeout=scenario.task_config.same_action_timeout) if event_params is None else event_params
     keys = jax.random.split(key, int(np.shape(policy_ids)[0]))
-    return _rollout_jit(keys, robot_policies, jnp.asarray(traits, jnp.float32), jnp.asarray(policy_ids),
+    humans = traits if isinstance(traits, TableType) else jnp.asarray(traits, jnp.float32)
+    return _rollout_jit(keys, robot_policies, humans, jnp.asarray(policy_ids),
                         jnp.asarray(type_ids), ev, scenario)
 
 
@@ -335,7 +362,7 @@ def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenar
 
     def one(k, p, t):
         rp = jax.tree_util.tree_map(lambda x: x[p], robot_policies)
-        steps, tasks = _pair(k, rp, traits[t], ev, scenario)
+        steps, tasks = _pair(k, rp, index_humans(traits, t), ev, scenario)
         n = scenario.n_tasks
         tasks = tasks._replace(policy_id=jnp.full((n,), p, jnp.int32), type_id=jnp.full((n,), t, jnp.int32))
         return steps, tasks
@@ -350,6 +377,6 @@ def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenar
             event_params: EventParams | None = None):
     """Every (policy, type, seed) of the grid. Returns (StepLog, TaskLog, (policy_ids, type_ids, seeds))."""
     n_pol = int(np.shape(robot_policies.kind)[0])
-    pid, tid, seed = pair_grid(n_pol, int(np.shape(human_traits)[0]), n_seeds)
+    pid, tid, seed = pair_grid(n_pol, n_humans(human_traits), n_seeds)
     steps, tasks = rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params)
     return steps, tasks, (pid, tid, seed)

@@ -1,0 +1,77 @@
+"""Training the ABPS models from rollouts of every (library policy, human type) pair.
+
+``train_abps`` rolls out the full grid (paper scale: 20 policies x 16 types x 90
+sequential tasks, one jitted program), then fits
+
+- the performance model P(U | tau, pi) from the per-task discounted utilities
+  (``fit_performance``: "gaussian" or "ecdf"),
+- the observation model P(code | tau, pi) from every valid step's code
+  (``fit_observation_model``: ``obs_code="code6"`` (64 codes, the original) or
+  ``"code9"`` (512)), additively smoothed.
+
+Types: traits (n, 4) (e.g. ``known_types().traits``), a ``HumanType``, or a stacked
+``TableType`` (reference POMDPX human MDPs, ``library.types_from_files``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pandas as pd
+
+from fabric_jax.abps.library import Library, check_library
+from fabric_jax.abps.observation_model import ObservationModel, check_models, fit_observation_model
+from fabric_jax.abps.performance import PerformanceModel, fit_performance
+from fabric_jax.abps.tables import task_table
+from fabric_jax.humans.model import HumanType, TableType
+from fabric_jax.sim.rollout import Scenario, n_humans, rollout
+
+__all__ = ["train_abps", "types_array", "OBS_CODES"]
+
+OBS_CODES = {"code6": 64, "code9": 512}
+
+
+def types_array(types):
+    """traits (n, 4) float array, or the TableType itself."""
+    if isinstance(types, TableType):
+        return types
+    if isinstance(types, HumanType):
+        return types.traits
+    return np.asarray(types, np.float32)
+
+
+def train_abps(key, library: Library, types, scenario: Scenario | None = None, n_tasks: int = 90,
+               perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
+               sigma_floor: float = 1e-3, return_logs: bool = False):
+    """Roll out every (policy, type) pair for ``n_tasks`` tasks and fit both ABPS models.
+
+    Returns (PerformanceModel [n_types, n_policies], ObservationModel [n_policies, n_types,
+    n_codes], task_table DataFrame with policy_id/type_id/policy/type columns); with
+    ``return_logs`` also the raw (StepLog, TaskLog).
+    """
+    if obs_code not in OBS_CODES:
+        raise ValueError(f"train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
+    check_library(library)
+    humans = types_array(types)
+    n_t = n_humans(humans)
+    n_p = library.n_policies
+    sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(n_tasks),
+                             obs_model=library.obs_model, log_steps=return_logs)
+    steps, tasks, (pid, tid, _) = rollout(key, library.robot_policies, humans, sc)
+    # grid order is policy-major: reshape to [n_policies, n_types, ...]
+    u = np.asarray(tasks.utility).reshape(n_p, n_t, sc.n_tasks)
+    perf = fit_performance(u, kind=perf_kind, sigma_floor=sigma_floor)
+    codes = np.asarray(getattr(steps, obs_code)).reshape(n_p, n_t, -1)
+    mask = np.asarray(steps.valid).reshape(n_p, n_t, -1)
+    obs = fit_observation_model(codes, mask, n_codes=OBS_CODES[obs_code], smoothing=smoothing)
+    check_models(perf, obs)
+    names = getattr(types, "names", ()) or ()
+    tt = task_table(tasks)
+    tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
+    if len(names) == n_t:
+        tt["type"] = np.asarray(names, object)[tt.type_id.to_numpy()]
+    if return_logs:
+        return perf, obs, tt, (steps, tasks)
+    return perf, obs, tt

@@ -1,0 +1,75 @@
+"""Building the library's objects from a resolved config (shared by the stages)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+log = logging.getLogger("fabric_jax.pipeline")
+
+
+def stage_key(cfg: DictConfig, stage: str):
+    """A PRNG key per (seed, stage): stages are reproducible and independent of each other."""
+    import jax
+    import zlib
+
+    return jax.random.fold_in(jax.random.key(int(cfg.seed)), zlib.crc32(stage.encode()) & 0x7FFFFFFF)
+
+
+def base_model(cfg: DictConfig):
+    """The base A-POMDP: a fitted model, a model file, or a built-in."""
+    from fabric_jax.models.io import load_model
+    from fabric_jax.models.library import base_apomdp
+
+    src = cfg.model.get("fitted") or cfg.model.get("path")
+    if src:
+        return load_model(Path(src))
+    return base_apomdp(cfg.model.name)
+
+
+def pbvi_config(cfg: DictConfig):
+    from fabric_jax.solvers.pbvi import PBVIConfig
+
+    s = cfg.solver
+    return PBVIConfig(n_beliefs=int(s.n_beliefs), n_alphas=int(s.n_alphas), max_iter=int(s.max_iter), tol=float(s.tol))
+
+
+def human_config(cfg: DictConfig):
+    from fabric_jax.humans.model import HumanConfig
+
+    h = cfg.humans
+    return HumanConfig(temperature=float(h.temperature), epsilon=float(h.epsilon), fatigue=bool(h.responsive),
+                       annoyance=bool(h.responsive))
+
+
+def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):
+    from fabric_jax.sim.rollout import Scenario
+    from fabric_jax.sim.tasks import default_task_config
+
+    tc = default_task_config().replace(same_action_timeout=float(cfg.sim.same_action_timeout),
+                                      decision_latency=float(cfg.sim.decision_latency))
+    obs_model = "simulation" if cfg.model.name == "simulation" else "user_study"
+    return Scenario(n_tasks=int(n_tasks), max_steps=int(cfg.sim.max_steps_per_task),
+                    recognition_accuracy=float(cfg.sim.recognition_accuracy), task_config=tc,
+                    obs_model=obs_model, backend=str(cfg.sim.backend), human_config=human_config(cfg),
+                    log_steps=log_steps)
+
+
+def event_params(cfg: DictConfig):
+    from fabric_jax.sim.event import default_event_params, load_calibration
+
+    if cfg.sim.get("calibration"):
+        return load_calibration(cfg.sim.calibration)
+    return default_event_params(timeout=float(cfg.sim.same_action_timeout))
+
+
+def save_npz(path: Path, **arrays) -> None:
+    np.savez(path, **{k: np.asarray(v) for k, v in arrays.items()})
+
+
+def load_npz(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}

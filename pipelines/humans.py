@@ -1,0 +1,96 @@
+"""Stage ``humans``: the simulated human types, solved, with their behaviour statistics.
+
+Writes ``types.parquet`` (name, kind, traits, VI convergence), ``humans.npz`` (traits, names)
+and ``behaviour.parquet`` (per type, working alone: success, warnings, durations, action mix).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+
+from pipelines import common, engine
+from pipelines.app import entry
+
+log = logging.getLogger("fabric_jax.pipeline")
+
+
+def build_types(cfg):
+    """(traits (n, 4) float32, names, kinds) from the humans config."""
+    from fabric_jax.humans.model import known_types, sample_types
+
+    traits, names, kinds = [], [], []
+    if cfg.humans.known:
+        k = known_types()
+        traits.append(np.asarray(k.traits))
+        names += list(k.names)
+        kinds += ["known"] * len(k.names)
+    n_unknown = int(cfg.humans.n_unknown)
+    if n_unknown:
+        u = sample_types(common.stage_key(cfg, "humans"), n_unknown, distribution=str(cfg.humans.distribution),
+                         a=float(cfg.humans.beta_a), b=float(cfg.humans.beta_b))
+        traits.append(np.asarray(u.traits))
+        names += [f"unknown-{i:03d}" for i in range(n_unknown)]
+        kinds += ["unknown"] * n_unknown
+    if cfg.humans.reference_types:
+        raise ValueError("humans.reference_types: POMDPX human types are used through library.policy_files "
+                         "training (abps), not in the trait-space humans stage")
+    if not traits:
+        raise ValueError("humans: no types (known: false and n_unknown: 0)")
+    return np.concatenate(traits).astype(np.float32), names, kinds
+
+
+@engine.register("humans", sections=("humans", "sim", "seed"))
+def compute(ctx: engine.StageContext) -> dict:
+    import jax
+
+    from fabric_jax.humans.model import make_params_batch
+    from fabric_jax.models.library import base_apomdp
+    from fabric_jax.models.pomdp import stack
+    from fabric_jax.sim import controllers as ctl
+    from fabric_jax.sim.rollout import rollout
+    from fabric_jax.abps.tables import task_table
+
+    cfg = ctx.cfg
+    traits, names, kinds = build_types(cfg)
+    params = make_params_batch(traits, config=common.human_config(cfg))
+    conv = np.asarray(params.vi_converged)
+    types = pd.DataFrame({"type_id": np.arange(len(names)), "name": names, "kind": kinds,
+                          "expertise": traits[:, 0], "stamina": traits[:, 1], "attention": traits[:, 2],
+                          "collaborativeness": traits[:, 3], "vi_converged": conv})
+    types.to_parquet(ctx.out / "types.parquet")
+    common.save_npz(ctx.out / "humans.npz", traits=traits, names=np.array(names), kinds=np.array(kinds))
+    # behaviour of each type working alone (no robot)
+    base = base_apomdp("user_study")
+    from fabric_jax.solvers.policy import Policy
+    import jax.numpy as jnp
+
+    dummy = Policy(alphas=jnp.zeros((1, base.n_states)), actions=jnp.zeros((1,), jnp.int32), valid=jnp.ones((1,), bool),
+                   lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(True))
+    alone = stack([ctl.make_robot_policy(ctl.NONE, base, dummy)])
+    sc = common.scenario(cfg, n_tasks=2)
+    steps, tasks, ids = rollout(common.stage_key(cfg, "humans/behaviour"), alone, traits, sc, n_seeds=4,
+                                event_params=common.event_params(cfg))
+    tt = task_table(tasks, ids)
+    ha = np.asarray(steps.human_action)
+    valid = np.asarray(steps.valid)
+    beh = tt.groupby("type_id")[["success_rate", "human_success_rate", "warnings", "duration", "n_steps"]].mean()
+    from fabric_jax.humans.spec import HUMAN_ACTIONS
+
+    tid = np.asarray(ids[1])
+    for a, nm in enumerate(HUMAN_ACTIONS):
+        frac = ((ha == a) & valid).reshape(len(tid), -1).sum(1) / np.maximum(valid.reshape(len(tid), -1).sum(1), 1)
+        beh[f"frac_{nm}"] = pd.Series(frac).groupby(tid).mean()
+    beh = beh.reset_index().merge(types[["type_id", "name", "kind"]], on="type_id")
+    beh.to_parquet(ctx.out / "behaviour.parquet")
+    log.info("humans: %d types (%d known), VI converged for %d", len(names), kinds.count("known"), int(conv.sum()))
+    return {"types": len(names), "known": kinds.count("known"), "unknown": kinds.count("unknown"),
+            "vi_converged": int(conv.sum())}
+
+
+main = entry(("humans",))
+
+if __name__ == "__main__":
+    main()

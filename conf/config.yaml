@@ -8,6 +8,7 @@ defaults:
   - sim: event
   - abps: default
   - scenario: switching
+  - fit: default
   - _self_
   - optional experiment: null
 

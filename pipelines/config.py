@@ -108,6 +108,20 @@ class ScenarioConf:
 
 
 @dataclass
+class FitConf:
+    """Learning the base A-POMDP (and human types) from logged interactions (``pipelines.fit``)."""
+
+    inputs: list[str] = field(default_factory=list)  # step tables (.parquet/.csv) or .mcap; empty: this run's rollouts
+    method: str = "supervised"  # supervised (states labelled) | gradient (optax) | em
+    prior_strength: float = 10.0  # Dirichlet strength of the prior centred on the current model
+    steps: int = 300  # gradient steps
+    learning_rate: float = 0.05
+    em_iterations: int = 50
+    fit_types: bool = True  # also fit one trait vector per logged human
+    max_sequences: int = 2000
+
+
+@dataclass
 class DistributedConf:
     """jax.distributed settings for multi-host runs (all None: single process)."""
 
@@ -126,6 +140,7 @@ class Config:
     sim: SimConf = field(default_factory=SimConf)
     abps: AbpsConf = field(default_factory=AbpsConf)
     scenario: ScenarioConf = field(default_factory=ScenarioConf)
+    fit: FitConf = field(default_factory=FitConf)
     distributed: DistributedConf = field(default_factory=DistributedConf)
     seed: int = 0
     run_name: str = "default"
@@ -139,7 +154,7 @@ def register() -> None:
     cs.store(name="base_config", node=Config)
     for group, node in (
         ("model", ModelConf), ("humans", HumansConf), ("solver", SolverConf), ("library", LibraryConf),
-        ("sim", SimConf), ("abps", AbpsConf), ("scenario", ScenarioConf),
+        ("sim", SimConf), ("abps", AbpsConf), ("scenario", ScenarioConf), ("fit", FitConf),
     ):
         cs.store(group=group, name=f"base_{group}", node=node)
 

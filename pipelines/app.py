@@ -15,6 +15,8 @@ from pipelines import engine
 
 log = logging.getLogger("fabric_jax.pipeline")
 
+CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # absolute: works for -m, scripts and tests
+
 STAGE_MODULES = ("humans", "library", "abps_models", "evaluate", "export", "report", "fit")
 PIPELINE = ("humans", "library", "abps_models", "evaluate", "export", "report")
 
@@ -45,8 +47,9 @@ def run_stages(cfg: DictConfig, targets: tuple[str, ...]) -> dict[str, str]:
 def entry(targets: tuple[str, ...]):
     """A Hydra main function that runs ``targets`` (and their upstream stages)."""
 
-    @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
+    @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> None:
+        logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no "no TPU" noise on CPUs
         keys = run_stages(cfg, targets)
         rd = run_dir()
         from pipelines.summary import print_summary

@@ -55,8 +55,6 @@ class LibraryConf:
 
     n_candidates: int = 64
     concentration: float = 50.0
-    perturb_T: bool = True
-    perturb_O: bool = True
     n_eval_humans: int = 16
     eval_tasks: int = 2
     prune_fraction: float = 0.25
@@ -64,7 +62,6 @@ class LibraryConf:
     cluster: str = "kmedoids"  # kmedoids | agglomerative
     policy_files: list[str] = field(default_factory=list)  # a published library (POMDPX robot models)
     include_reactive: bool = True
-    include_base: bool = True
 
 
 @dataclass

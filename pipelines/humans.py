@@ -73,7 +73,7 @@ def compute(ctx: engine.StageContext) -> dict:
     sc = common.scenario(cfg, n_tasks=2)
     steps, tasks, ids = rollout(common.stage_key(cfg, "humans/behaviour"), alone, traits, sc, n_seeds=4,
                                 event_params=common.event_params(cfg))
-    tt = task_table(tasks, ids)
+    tt = task_table(tasks, {"policy_id": ids[0], "type_id": ids[1], "seed": ids[2]})
     ha = np.asarray(steps.human_action)
     valid = np.asarray(steps.valid)
     beh = tt.groupby("type_id")[["success_rate", "human_success_rate", "warnings", "duration", "n_steps"]].mean()
@@ -85,9 +85,30 @@ def compute(ctx: engine.StageContext) -> dict:
         beh[f"frac_{nm}"] = pd.Series(frac).groupby(tid).mean()
     beh = beh.reset_index().merge(types[["type_id", "name", "kind"]], on="type_id")
     beh.to_parquet(ctx.out / "behaviour.parquet")
+    lik = likelihood_table(cfg, params, names)
+    lik.to_parquet(ctx.out / "likelihood.parquet")
+    own = lik[lik.true_type == lik.model_type]
     log.info("humans: %d types (%d known), VI converged for %d", len(names), kinds.count("known"), int(conv.sum()))
     return {"types": len(names), "known": kinds.count("known"), "unknown": kinds.count("unknown"),
-            "vi_converged": int(conv.sum())}
+            "vi_converged": int(conv.sum()), "likelihood_own_type_first": float((own["rank"] == 1).mean())}
+
+
+def likelihood_table(cfg, params, names) -> pd.DataFrame:
+    """Validation by likelihood: sequences of each type scored under every type's model.
+
+    Long table (true_type, model_type, loglik = mean log-likelihood per sequence, rank of
+    model_type among all models for the true type's sequences, 1 = most likely).
+    """
+    from fabric_jax.humans.likelihood import likelihood_matrix
+
+    M, _ = likelihood_matrix(common.stage_key(cfg, "humans/likelihood"), params,
+                             n_seq=int(cfg.humans.likelihood_episodes))
+    M = np.asarray(M, np.float64)
+    rank = (-M).argsort(1).argsort(1) + 1
+    i, j = np.meshgrid(np.arange(len(names)), np.arange(len(names)), indexing="ij")
+    nm = np.asarray(names)
+    return pd.DataFrame({"true_type": nm[i.ravel()], "model_type": nm[j.ravel()], "loglik": M.ravel(),
+                         "rank": rank.ravel()})
 
 
 main = entry(("humans",))

@@ -1,0 +1,80 @@
+"""Stage ``abps_models``: the ABPS performance and observation models.
+
+Every (library policy, known human type) pair is rolled out over ``abps.n_tasks``
+sequential tasks (paper scale 20 × 16 × 90) and the models are fitted from the logs.
+
+Writes ``models.npz`` (mu, sigma [n_types, n_policies], obs_log_probs [n_policies, n_types,
+n_codes], optional ECDF samples/counts, type and policy names), ``performance.parquet``,
+``tasks.parquet`` (one row per (pair, task)) and ``steps.parquet`` (the step table of
+the first ``STEP_PAIRS`` seeds of each pair, the input of ``pipelines.fit``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+
+from pipelines import common, engine
+from pipelines.app import entry
+
+log = logging.getLogger("fabric_jax.pipeline")
+
+STEP_PAIRS = 64  # pairs whose full step table is kept
+
+
+@engine.register("abps_models", sections=("abps", "sim", "humans.temperature", "humans.epsilon",
+                                          "humans.responsive", "seed"), upstream=("humans", "library"))
+def compute(ctx: engine.StageContext) -> dict:
+    from fabric_jax.abps.tables import step_table
+    from fabric_jax.abps.training import train_abps
+
+    cfg, ac = ctx.cfg, ctx.cfg.abps
+    lib = common.load_library(ctx.inputs["library"] / "library.npz")
+    traits, names, _ = common.read_types(ctx.inputs["humans"], kind="known")
+    if len(names) == 0:
+        traits, names, _ = common.read_types(ctx.inputs["humans"])
+    n_pairs = lib.n_policies * len(names)
+    sc = common.scenario(cfg, n_tasks=int(ac.n_tasks))
+    with common.progress(ctx, n_pairs * int(ac.n_tasks), "abps_models: tasks simulated") as bar:
+        perf, obs, tt, (steps, _) = train_abps(
+            common.stage_key(cfg, "abps_models"), lib, traits, scenario=sc, n_tasks=int(ac.n_tasks),
+            perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
+            return_logs=True)
+        bar.update(n_pairs * int(ac.n_tasks))
+    tt["policy"] = np.asarray(lib.names, object)[tt.policy_id.to_numpy()]
+    tt["type"] = np.asarray(names, object)[tt.type_id.to_numpy()]
+    tt.to_parquet(ctx.out / "tasks.parquet")
+
+    mu, sigma = np.asarray(perf.mu), np.asarray(perf.sigma)
+    ti, pi = np.meshgrid(np.arange(len(names)), np.arange(lib.n_policies), indexing="ij")
+    pd.DataFrame({"policy_id": pi.ravel(), "policy": np.asarray(lib.names)[pi.ravel()], "type_id": ti.ravel(),
+                  "type": np.asarray(names)[ti.ravel()], "mu": mu.ravel(), "sigma": sigma.ravel()}
+                 ).to_parquet(ctx.out / "performance.parquet")
+    arrays = dict(mu=mu, sigma=sigma, obs_log_probs=np.asarray(obs.log_probs), type_names=np.asarray(names),
+                  policy_names=np.asarray(lib.names), traits=traits, kind=np.asarray(perf.kind),
+                  obs_code=np.asarray(str(ac.obs_code)))
+    if perf.samples is not None:
+        arrays.update(samples=np.asarray(perf.samples), counts=np.asarray(perf.counts))
+    common.save_npz(ctx.out / "models.npz", **arrays)
+
+    n_keep = min(STEP_PAIRS, n_pairs)
+    sub = type(steps)(*[None if v is None else np.asarray(v)[:n_keep] for v in steps])
+    pid = tt.groupby("pair").policy_id.first().to_numpy()[:n_keep]
+    tid = tt.groupby("pair").type_id.first().to_numpy()[:n_keep]
+    st = step_table(sub, ids={"policy_id": pid, "type_id": tid})
+    st.to_parquet(ctx.out / "steps.parquet")
+
+    best = mu.argmax(1)
+    table = pd.DataFrame({"type": names, "best_policy": np.asarray(lib.names)[best], "mu_best": mu.max(1)})
+    log.info("abps_models: %d policies x %d types x %d tasks", lib.n_policies, len(names), int(ac.n_tasks))
+    return {"policies": lib.n_policies, "types": len(names), "tasks": int(len(tt)),
+            "mean_utility": float(tt.utility.mean()), "steps_logged": int(len(st)),
+            "best_policy_per_type": dict(zip(table.type, table.best_policy))}
+
+
+main = entry(("abps_models",))
+
+if __name__ == "__main__":
+    main()

@@ -33,6 +33,7 @@ failed and ``truncated`` is set).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -45,10 +46,12 @@ from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.scene import SceneConfig
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
 __all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs", "make_scenario",
-           "pair_grid", "run_task", "n_humans", "index_humans", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
+           "pair_grid", "run_task", "n_humans", "index_humans", "backend_params", "get_backend", "Resolution",
+          "EventBackend", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
 
 TEAM_SUCCESS, TEAM_FAIL, TEAM_WARNING = 6.0, -6.0, -3.0
 
@@ -71,7 +74,9 @@ class Scenario:
     n_tasks: tasks per pair; max_steps: decision steps per task (static array size);
     task_ids: which task rules (index into ``task_config``) each task uses, cycled;
     obs_model: "user_study" | "simulation" (the A-POMDP's observation alphabet);
-    backend: "event" | "mjx"; log_steps: keep the per-step log (else only codes and masks).
+    backend: "event" | "mjx"; log_steps: keep the per-step log (else only codes and masks);
+    scene: the conveyor scene (``SceneConfig``) the mjx backend simulates (its tray count must
+    match ``task_config``); log_poses: the mjx backend logs the bodies' poses at every decision.
     """
 
     n_tasks: int = 10
@@ -84,6 +89,8 @@ class Scenario:
     backend: str = "event"
     human_config: HumanConfig = HumanConfig()
     log_steps: bool = True
+    scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
+    log_poses: bool = True
 
     def __post_init__(self):
         self.validate()
@@ -109,6 +116,22 @@ class Scenario:
             bad("obs_model", f"unknown {self.obs_model!r} (expected one of {obsmod.MODELS})")
         if self.backend not in ("event", "mjx"):
             bad("backend", f"unknown {self.backend!r} (expected 'event' or 'mjx')")
+        if not isinstance(self.task_config, TaskConfig):
+            bad("task_config", f"must be a TaskConfig, got {type(self.task_config).__name__}")
+        if not isinstance(self.scene, SceneConfig):
+            bad("scene", f"must be a SceneConfig, got {type(self.scene).__name__}")
+        if self.backend == "mjx":
+            if self.scene.n_trays != self.task_config.n_trays:
+                bad("scene.tray_x", f"{self.scene.n_trays} trays in the scene, the task config names "
+                                    f"{self.task_config.n_trays} ({self.task_config.trays})")
+            if self.task_config.same_action_timeout < self.scene.control_dt:
+                bad("task_config.same_action_timeout",
+                    f"{self.task_config.same_action_timeout} s is shorter than one control tick "
+                    f"({self.scene.control_dt} s)")
+            ticks = math.ceil((self.task_config.same_action_timeout + self.task_config.decision_latency)
+                              / self.scene.control_dt)
+            if ticks > 10_000:
+                bad("task_config.same_action_timeout", f"{ticks} control ticks per decision step (max 10000)")
 
 
 def make_scenario(**kw) -> Scenario:
@@ -131,6 +154,10 @@ class StepLog(NamedTuple):
     reward: Any  # team reward of the step (undiscounted)
     duration: Any  # seconds
     subtask: Any  # index of the subtask the step belongs to
+    placed_by: Any = None  # int32: who placed a cube this step (0 nobody, 1 human, 2 robot)
+    placed_ok: Any = None  # bool: a cube placed this step landed in the rule's tray
+    action_duration: Any = None  # s the human's action took when it started and ended in the step, else 0
+    poses: Any = None  # (n_bodies, 7) body poses at the decision (mjx backend only; else None)
 
 
 class TaskLog(NamedTuple):
@@ -151,18 +178,43 @@ class TaskLog(NamedTuple):
     recovered: Any  # zero-probability observations recovered by the belief update
     policy_id: Any
     type_id: Any
+    expertise: Any = None  # the type's effective expertise in the task (drives speed and accuracy)
+    fatigue: Any = None  # 1 - effective stamina in the task
+
+
+class Resolution(NamedTuple):
+    """What a backend's ``resolve`` reports for one decision step (scalars unless noted).
+
+    env: the backend's state after the step; duration: seconds until the next decision (trigger
+    + latency); obs5: (5,) bool sensed detected / looking / grasp / warning / idle (gestures after
+    recognition); sub_success / sub_fail: the subtask ended this step; placed_by: HOLDER code of
+    whoever placed the cube this step (0 none, 1 human, 2 robot); placed_ok: it landed in the
+    rule's tray; action_duration: s the human's action took when it started and finished within
+    the step (0 where it was cut by a trigger, continued, or not measured); poses: (n_bodies, 7)
+    body poses at the decision (xyz + quaternion wxyz) or None.
+    """
+
+    env: Any
+    duration: Any
+    obs5: Any
+    sub_success: Any
+    sub_fail: Any
+    placed_by: Any
+    placed_ok: Any
+    action_duration: Any
+    poses: Any = None
 
 
 class _Step(NamedTuple):
     hs: HumanState
     rs: ctl.RobotState
+    env: Any  # backend state (event: time the cube has waited; mjx: PhysState)
     subtask: Any
     n_succ: Any
     n_fail: Any
     h_attempts: Any
     h_succ: Any
     warnings: Any
-    elapsed_sub: Any  # time the current cube has waited
     t_total: Any
     utility: Any
     disc: Any
@@ -180,22 +232,81 @@ def _confuse(key, action, accuracy):
     return jnp.where(jax.random.uniform(k1) < accuracy, action, other).astype(jnp.int32)
 
 
-def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, scenario: Scenario, task_index):
-    """One task for one pair. Returns (human history after the task, step log, task log)."""
+class EventBackend:
+    """Durations and outcomes drawn from ``EventParams`` (see ``fabric_jax.sim.event``).
+
+    bparams: ``EventParams``. State: the time (s) the current cube has waited.
+    """
+
+    name = "event"
+
+    @staticmethod
+    def task_context(bparams: EventParams, scenario, expertise, fatigue):
+        return dict(ev=bparams, expertise=expertise, p_correct=human_accuracy(bparams, expertise, fatigue))
+
+    @staticmethod
+    def init(key, ctx, scenario, task_index):
+        return jnp.float32(0)
+
+    @staticmethod
+    def resolve(keys, ctx, env, r, h, hs_prev, hs, scenario, live):
+        k_d, k_r, k_place, k_conf = keys
+        ev, expertise = ctx["ev"], ctx["expertise"]
+        cfg = scenario.task_config
+        warned = h == _WARN
+        d_raw = sample_duration(k_d, ev, h, expertise)
+        d_h = jnp.minimum(d_raw, cfg.same_action_timeout)
+        robot_takes = (r == ctl.GRASP) & ~warned
+        d_r = sample_robot_duration(k_r, ev)
+        human_places = (h == _GA) & (hs.s == _SUCCESS) & ~robot_takes
+        dur = jnp.where(robot_takes, jnp.maximum(d_h, d_r), d_h) + cfg.decision_latency
+        ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, ctx["p_correct"])
+        placed = robot_takes | human_places
+        elapsed = env + dur
+        lost = ~placed & (elapsed > ev.wait_time)
+        human_fail = (hs.s == _FAIL) & ~placed
+        sub_success = placed & ok
+        sub_fail = (placed & ~ok) | lost | human_fail
+        rec = _confuse(k_conf, h, scenario.recognition_accuracy)
+        detected = (hs.s != _RECOVERY) & (rec != _WALK)
+        obs5 = jnp.stack([detected, detected & (rec == _LOOK), detected & (rec == _GA), rec == _WARN, rec == _IDLE])
+        placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
+        return Resolution(env=jnp.where(sub_success | sub_fail, 0.0, elapsed), duration=dur, obs5=obs5,
+                          sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
+                          action_duration=jnp.where(d_raw < cfg.same_action_timeout, d_raw, 0.0))
+
+
+def get_backend(name: str):
+    """The backend object for ``Scenario.backend`` (the MJX one is imported on first use)."""
+    if name == "event":
+        return EventBackend
+    if name == "mjx":
+        from fabric_jax.sim.mjx_backend import MjxBackend
+
+        return MjxBackend
+    raise ScenarioError(f"Scenario: field 'backend': unknown {name!r} (expected 'event' or 'mjx')")
+
+
+def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: Scenario, task_index):
+    """One task for one pair. Returns (human history after the task, step log, task log).
+
+    The decision-step logic (robot, human, rewards, belief, counters) is shared; the backend
+    (``scenario.backend``) resolves what happens physically during the step.
+    """
+    backend = get_backend(scenario.backend)
     cfg = scenario.task_config
     hp = make_params(traits, hs0, scenario.human_config)
     has_traits = hp.traits[0] >= 0  # a TableType (reference MDP) has no traits: average expertise
-    expertise = jnp.where(has_traits, hp.eff_traits[0], 0.5)
+    expertise = jnp.clip(jnp.where(has_traits, hp.eff_traits[0], 0.5), 0.0, 1.0)
     fatigue = jnp.where(has_traits, jnp.clip(1.0 - hp.eff_traits[1], 0.0, 1.0), 0.0)
-    p_correct = human_accuracy(ev, jnp.clip(expertise, 0.0, 1.0), fatigue)
-    timeout = cfg.same_action_timeout
-    latency = cfg.decision_latency
+    ctx = backend.task_context(bparams, scenario, expertise, fatigue)
     apomdp_states = rp.model.states if rp.model.states else hspec.APOMDP_STATES
 
     rs0 = ctl.robot_reset(rp)
-    init = _Step(hs=hs0.replace(s=jnp.int32(_TASKHUMAN)), rs=rs0, subtask=jnp.int32(0), n_succ=jnp.int32(0),
+    init = _Step(hs=hs0.replace(s=jnp.int32(_TASKHUMAN)), rs=rs0,
+                 env=backend.init(key, ctx, scenario, task_index), subtask=jnp.int32(0), n_succ=jnp.int32(0),
                  n_fail=jnp.int32(0), h_attempts=jnp.int32(0), h_succ=jnp.int32(0), warnings=jnp.int32(0),
-                 elapsed_sub=jnp.float32(0), t_total=jnp.float32(0), utility=jnp.float32(0), disc=jnp.float32(1),
+                 t_total=jnp.float32(0), utility=jnp.float32(0), disc=jnp.float32(1),
                  done=jnp.bool_(False), last_warn=jnp.bool_(False), last_detected=jnp.bool_(True),
                  est_hits=jnp.int32(0), n_steps=jnp.int32(0))
 
@@ -205,30 +316,19 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, sc
         r = ctl.robot_act(rp, c.rs, c.last_warn, c.last_detected)
         hs, h = human_step(k_h, hp, c.hs, r)
         warned = h == _WARN
-        # durations: the step ends at the action's end or the timeout (interrupts end it early)
-        d_h = jnp.minimum(sample_duration(k_d, ev, h, jnp.clip(expertise, 0.0, 1.0)), timeout)
-        robot_takes = (r == ctl.GRASP) & ~warned
-        d_r = sample_robot_duration(k_r, ev)
-        human_places = (h == _GA) & (hs.s == _SUCCESS) & ~robot_takes
-        dur = jnp.where(robot_takes, jnp.maximum(d_h, d_r), d_h) + latency
-        ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, p_correct)
-        placed = robot_takes | human_places
-        elapsed = c.elapsed_sub + dur
-        lost = ~placed & (elapsed > ev.wait_time)
-        human_fail = (hs.s == _FAIL) & ~placed
-        sub_success = placed & ok
-        sub_fail = (placed & ~ok) | lost | human_fail
+        res = backend.resolve((k_d, k_r, k_place, k_conf), ctx, c.env, r, h, c.hs, hs, scenario, live)
+        dur = res.duration
+        sub_success, sub_fail = res.sub_success, res.sub_fail
+        placed = res.placed_by > 0
+        human_places = res.placed_by == 1
+        ok = res.placed_ok
         sub_end = sub_success | sub_fail
         n_succ = c.n_succ + sub_success
         n_fail = c.n_fail + sub_fail
         subtask = c.subtask + sub_end
         task_success = sub_end & (n_succ >= cfg.global_success)
         task_fail = sub_end & ~task_success & ((n_fail >= cfg.global_fail) | (subtask >= cfg.n_subtasks))
-        # sensing: recognised action through the confusion model
-        rec = _confuse(k_conf, h, scenario.recognition_accuracy)
-        detected = (hs.s != _RECOVERY) & (rec != _WALK)
-        obs = jnp.stack([detected, detected & (rec == _LOOK), detected & (rec == _GA), rec == _WARN,
-                         rec == _IDLE, task_success, task_fail, sub_success, sub_fail])
+        obs = jnp.concatenate([res.obs5, jnp.stack([task_success, task_fail, sub_success, sub_fail])])
         code9 = obsmod.encode(obs)
         cls = obsmod.code_to_class(code9, scenario.obs_model)
         code6 = obsmod.abps_code6(obs)
@@ -243,17 +343,19 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, sc
         # the human starts the next cube fresh
         hs_next = hs.replace(s=jnp.where(sub_end, jnp.int32(_TASKHUMAN), hs.s),
                              n_fail=jnp.where(sub_end, 0, hs.n_fail))
-        new = _Step(hs=hs_next, rs=rs, subtask=subtask, n_succ=n_succ, n_fail=n_fail,
+        new = _Step(hs=hs_next, rs=rs, env=res.env, subtask=subtask, n_succ=n_succ, n_fail=n_fail,
                     h_attempts=c.h_attempts + human_places + (h == _GA) * (hs.s == _FAIL),
                     h_succ=c.h_succ + (human_places & ok), warnings=c.warnings + warned,
-                    elapsed_sub=jnp.where(sub_end, 0.0, elapsed), t_total=c.t_total + dur,
+                    t_total=c.t_total + dur,
                     utility=c.utility + c.disc * reward, disc=c.disc * scenario.gamma,
                     done=task_success | task_fail, last_warn=obs[3], last_detected=obs[0],
                     est_hits=c.est_hits + hit, n_steps=c.n_steps + 1)
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new, c)
         log = StepLog(valid=live, obs=obs, code9=code9, code6=code6, obs_class=cls, robot_action=r,
                       human_action=h, human_state=hs.s, true_state=truth, belief=rs.belief,
-                      reward=jnp.where(live, reward, 0.0), duration=dur, subtask=c.subtask)
+                      reward=jnp.where(live, reward, 0.0), duration=dur, subtask=c.subtask,
+                      placed_by=jnp.where(live, res.placed_by, 0), placed_ok=live & placed & ok,
+                      action_duration=jnp.where(live, res.action_duration, 0.0), poses=res.poses)
         return new, log
 
     final, steps = jax.lax.scan(step, init, jax.random.split(key, scenario.max_steps))
@@ -265,20 +367,27 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, ev: EventParams, sc
         human_success_rate=final.h_succ / jnp.maximum(final.h_attempts, 1), human_contribution=contrib,
         efficiency=succ_rate * contrib, warnings=final.warnings, duration=final.t_total, n_steps=final.n_steps,
         n_subtasks=final.subtask, estimation_accuracy=final.est_hits / jnp.maximum(final.n_steps, 1),
-        truncated=~final.done, recovered=final.rs.recovered, policy_id=jnp.int32(-1), type_id=jnp.int32(-1))
+        truncated=~final.done, recovered=final.rs.recovered, policy_id=jnp.int32(-1), type_id=jnp.int32(-1),
+        expertise=expertise.astype(jnp.float32), fatigue=fatigue.astype(jnp.float32))
     hist = next_task(final.hs.replace(interfered=final.hs.interfered))
     return hist, steps, tl
 
 
-def run_task(key, rp: ctl.RobotPolicy, human, human_history: HumanState, event_params: EventParams,
-             scenario: Scenario, task_index):
+def run_task(key, rp: ctl.RobotPolicy, human, human_history: HumanState, event_params, scenario: Scenario,
+             task_index):
     """One task of one (robot policy, human) pair: the public form of the per-task step scan.
 
     rp: one (unstacked) ``RobotPolicy``; human: traits (4,) or one ``TableType``;
     human_history: the human's ``HumanState`` at the task start (``initial_state()`` for a new
-    person); task_index: index into ``scenario.task_config`` (may be traced).
+    person); task_index: index into ``scenario.task_config`` (may be traced); event_params: the
+    backend's parameters (``backend_params(scenario)``; ``EventParams`` or None for the event
+    backend, None or the loaded scene for mjx).
     Returns (history after the task, StepLog (max_steps, ...), TaskLog of scalars). Jittable.
     """
+    if scenario.backend == "mjx" and (event_params is None or isinstance(event_params, EventParams)):
+        event_params = backend_params(scenario)
+    elif event_params is None:
+        event_params = backend_params(scenario)
     return _task(key, rp, human, human_history, event_params, scenario, task_index)
 
 
@@ -305,7 +414,8 @@ def _pair(key, rp, traits, ev, scenario: Scenario):
         if not scenario.log_steps:
             steps = StepLog(valid=steps.valid, obs=None, code9=steps.code9, code6=steps.code6,
                             obs_class=steps.obs_class, robot_action=None, human_action=None, human_state=None,
-                            true_state=None, belief=None, reward=None, duration=None, subtask=None)
+                            true_state=None, belief=None, reward=None, duration=None, subtask=None,
+                            placed_by=None, placed_ok=None, action_duration=None, poses=None)
         return hs, (steps, tl)
 
     keys = jax.random.split(key, scenario.n_tasks)
@@ -342,11 +452,23 @@ def rollout_pairs(key, robot_policies: ctl.RobotPolicy, traits, policy_ids, type
     Returns (StepLog, TaskLog) with leading axes (n_pairs, n_tasks[, max_steps]).
     """
     _check_batch(robot_policies, traits, policy_ids, type_ids)
-    ev = default_event_params(timeout=scenario.task_config.same_action_timeout) if event_params is None else event_params
+    bparams = backend_params(scenario, event_params)
     keys = jax.random.split(key, int(np.shape(policy_ids)[0]))
     humans = traits if isinstance(traits, TableType) else jnp.asarray(traits, jnp.float32)
     return _rollout_jit(keys, robot_policies, humans, jnp.asarray(policy_ids),
-                        jnp.asarray(type_ids), ev, scenario)
+                        jnp.asarray(type_ids), bparams, scenario)
+
+
+def backend_params(scenario: Scenario, event_params: EventParams | None = None):
+    """The traced parameters of ``scenario.backend``: ``EventParams`` (event) or the loaded scene and
+    sensing parameters (mjx; ``event_params`` is then unused)."""
+    if scenario.backend == "mjx":
+        from fabric_jax.sim import mjx_backend
+
+        return mjx_backend.backend_params(scenario)
+    if event_params is None:
+        return default_event_params(timeout=scenario.task_config.same_action_timeout)
+    return event_params
 
 
 @jax.jit
@@ -355,11 +477,6 @@ def _gather(tree, idx):
 
 
 def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenario):
-    if scenario.backend != "event":
-        from fabric_jax.sim import mjx_backend  # noqa: F401  (raises a clear error until it exists)
-
-        raise ScenarioError("Scenario: field 'backend': the mjx backend is run through fabric_jax.sim.mjx_backend")
-
     def one(k, p, t):
         rp = jax.tree_util.tree_map(lambda x: x[p], robot_policies)
         steps, tasks = _pair(k, rp, index_humans(traits, t), ev, scenario)

@@ -23,3 +23,6 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  callbacks:
+    collect:
+      _target_: pipelines.collect.CollectSweep

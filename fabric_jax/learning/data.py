@@ -66,15 +66,15 @@ def _to_index(values: pd.Series, names: tuple[str, ...], n: int, column: str, so
     for j, (row, v) in enumerate(zip(rows, values)):
         if isinstance(v, str) and not v.lstrip("-").isdigit():
             if v not in lookup:
-                raise ValueError(f"{source}: row {row}: unknown {column} {v!r} (known: {', '.join(names)})")
+                raise ValueError(f"{source}: {row}: unknown {column} {v!r} (known: {', '.join(names)})")
             out[j] = lookup[v]
         else:
             try:
                 iv = int(v)
             except (TypeError, ValueError):
-                raise ValueError(f"{source}: row {row}: {column} {v!r} is neither a name nor an index") from None
+                raise ValueError(f"{source}: {row}: {column} {v!r} is neither a name nor an index") from None
             if not 0 <= iv < n:
-                raise ValueError(f"{source}: row {row}: {column} {iv} out of range 0..{n - 1}")
+                raise ValueError(f"{source}: {row}: {column} {iv} out of range 0..{n - 1}")
             out[j] = iv
     return out
 
@@ -90,17 +90,20 @@ def sequences_from_table(df: pd.DataFrame, model: POMDP, source: str = "table", 
     if missing:
         raise ValueError(f"{source}: missing column(s) {', '.join(missing)} (have: {', '.join(map(str, df.columns))})")
     rows = np.arange(len(df))
-    act = _to_index(df["action"], model.actions, model.n_actions, "action", source, rows)
-    obs = _to_index(df["observation"], model.observations, model.n_obs, "observation", source, rows)
+    # errors name the row, or the MCAP message index for tables read from recordings
+    labels = np.array([f"message {m}" for m in df["message"]] if "message" in df.columns
+                      else [f"row {r}" for r in rows], dtype=object)
+    act = _to_index(df["action"], model.actions, model.n_actions, "action", source, labels)
+    obs = _to_index(df["observation"], model.observations, model.n_obs, "observation", source, labels)
     has_state = "state" in df.columns
-    st = _to_index(df["state"], model.states, model.n_states, "state", source, rows) if has_state else None
+    st = _to_index(df["state"], model.states, model.n_states, "state", source, labels) if has_state else None
     before = None
     if has_state and "state_before" in df.columns:
         sb = df["state_before"]
         ok = sb.notna().to_numpy()
         before = np.full(len(df), -1)
         if ok.any():
-            before[ok] = _to_index(sb[ok], model.states, model.n_states, "state_before", source, rows[ok])
+            before[ok] = _to_index(sb[ok], model.states, model.n_states, "state_before", source, labels[ok])
     default_s0 = int(np.argmax(np.asarray(model.b0)))
     A, Z, S = [], [], []
     order = df.assign(_row=rows).sort_values(["sequence", "step"], kind="stable") if len(df) else df
@@ -108,7 +111,7 @@ def sequences_from_table(df: pd.DataFrame, model: POMDP, source: str = "table", 
         idx = g["_row"].to_numpy()
         steps = g["step"].to_numpy()
         if len(np.unique(steps)) != len(steps):
-            raise ValueError(f"{source}: row {int(idx[0])}: sequence {g['sequence'].iloc[0]!r} repeats a step number")
+            raise ValueError(f"{source}: {labels[int(idx[0])]}: sequence {g['sequence'].iloc[0]!r} repeats a step number")
         A.append(act[idx])
         Z.append(obs[idx])
         if has_state:

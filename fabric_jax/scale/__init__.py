@@ -1,0 +1,1 @@
+"""Scale-out: batch axes sharded over a device mesh (``sharding``) and multi-process runs (``distributed``)."""

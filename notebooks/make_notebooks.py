@@ -108,6 +108,8 @@ def write(directory: Path = HERE) -> list[Path]:
     """Write every notebook (outputs empty) into ``directory``; returns the paths."""
     paths = []
     for name, cells in NOTEBOOKS.items():
+        for i, cell in enumerate(cells):  # stable ids: regenerating gives identical files
+            cell.id = f"{Path(name).stem[:3]}-cell-{i:02d}"
         nb = new_notebook(cells=cells, metadata={
             "kernelspec": {"name": "python3", "display_name": "Python 3", "language": "python"},
             "language_info": {"name": "python"}})

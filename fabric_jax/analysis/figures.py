@@ -144,8 +144,7 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, c
             _mark_switches(ax, es, label=(i == 0 and j == 0))
             if i == 0:
                 ax.set_title(f"scenario: {sc}")
-            if j == 0:
-                ax.set_ylabel(f"{label}\n(moving avg., w={w})")
+            ax.set_ylabel(f"{label}\n(moving avg., w={w})")
             if i == len(metrics) - 1:
                 ax.set_xlabel("task")
             ax.grid(alpha=0.3)

@@ -26,6 +26,7 @@ fully observable MDP file, e.g. ``reactive.pomdpx``, becomes the REACTIVE entry)
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -120,6 +121,13 @@ def check_library(library: Library) -> None:
 # --------------------------------------------------------------------------- clustering
 
 
+def _key_seed(key) -> np.ndarray:
+    """Host seed words from a typed (``jax.random.key``) or raw (``PRNGKey``) key."""
+    if jax.dtypes.issubdtype(getattr(key, "dtype", np.uint32), jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.asarray(key).ravel().astype(np.uint32)
+
+
 def kmedoids(key, X, k: int, n_iter: int = 50):
     """k-medoids (alternating, k-medoids++ seeding) of the rows of X (n, d), Euclidean.
 
@@ -133,7 +141,7 @@ def kmedoids(key, X, k: int, n_iter: int = 50):
     D = np.sqrt(((X[:, None, :] - X[None, :, :]) ** 2).sum(-1))
     if k >= n:
         return np.arange(n), np.arange(n)
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32))
+    rng = np.random.default_rng(_key_seed(key))
     med = [int(rng.integers(n))]
     for _ in range(1, k):
         d2 = D[:, med].min(1) ** 2
@@ -219,6 +227,9 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
         raise LibraryError(f"generate_library: cluster must be 'kmedoids' or 'agglomerative', got {cluster!r}")
     if n_eval_humans < 1 or eval_tasks < 1:
         raise LibraryError("generate_library: n_eval_humans and eval_tasks must be >= 1")
+    if n_candidates < k - n_named:
+        raise LibraryError(f"generate_library: n_candidates={n_candidates} cannot fill k={k} entries "
+                           f"({k - n_named} besides the {n_named} named ones)")
     obs_alpha = obs_model_of(base)
     k_pert, k_solve, k_hum, k_roll, k_clu = jax.random.split(key, 5)
     base_j = jax.tree_util.tree_map(jnp.asarray, base)
@@ -251,7 +262,12 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     valid_c = cand[~invalid]
     n_prune = int(np.floor(prune_fraction * n_candidates))
     order = valid_c[np.argsort(mean_u[valid_c], kind="stable")]  # worst first
-    n_prune_valid = max(0, n_prune - int(invalid.sum()))
+    # invalid candidates count toward the pruned fraction; pruning never leaves fewer than k - n_named
+    n_prune_valid = min(max(0, n_prune - int(invalid.sum())), max(0, valid_c.size - (k - n_named)))
+    if valid_c.size < k - n_named:
+        warnings.warn(f"generate_library: only {valid_c.size} valid candidates (NaN bound or non-finite utility "
+                      f"for {int(invalid.sum())}); the library has {valid_c.size + n_named} < k={k} entries",
+                      stacklevel=2)
     pruned = set(order[:n_prune_valid].tolist())
     survivors = np.array(sorted(set(valid_c.tolist()) - pruned), int)
     n_keep = k - n_named

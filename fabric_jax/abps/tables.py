@@ -17,7 +17,21 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-__all__ = ["task_table", "step_table", "evaluation_table"]
+__all__ = ["task_table", "step_table", "evaluation_table", "performance_table", "EVALUATION_COLUMNS",
+           "SHORT_TERM_COLUMNS", "TASK_COLUMNS", "PERFORMANCE_COLUMNS"]
+
+# the run-directory contract's columns (abps_models/tasks.parquet, performance.parquet,
+# evaluate/evaluation.parquet, evaluate/short_term.parquet)
+TASK_COLUMNS = ("pair", "task", "policy_id", "type_id", "policy", "type", "utility", "task_success",
+                "success_rate", "human_success_rate", "human_contribution", "efficiency", "warnings", "duration",
+                "n_steps", "n_subtasks", "estimation_accuracy", "truncated", "recovered")
+PERFORMANCE_COLUMNS = ("policy_id", "policy", "type_id", "type", "mu", "sigma")
+EVALUATION_COLUMNS = ("scenario", "method", "seed", "task", "true_type", "type_name", "policy_id", "policy",
+                      "policy_changed", "switch", "utility", "oracle_utility", "regret", "regret_model",
+                      "success_rate", "task_success", "human_success_rate", "human_contribution", "efficiency",
+                      "warnings", "belief_true")
+SHORT_TERM_COLUMNS = ("controller", "type_id", "type", "seed", "task", "task_success", "success_rate",
+                      "human_success_rate", "human_contribution", "efficiency", "warnings", "utility", "duration")
 
 
 def _per_pair(ids, n_pairs):
@@ -106,3 +120,16 @@ def evaluation_table(log, method: str, seeds=None, extra=None) -> pd.DataFrame:
             continue
         cols[k] = a.ravel()
     return pd.DataFrame(cols)
+
+
+def performance_table(perf, policy_names, type_names) -> pd.DataFrame:
+    """A PerformanceModel ([n_types, n_policies] mu, sigma) -> one row per (type, policy), PERFORMANCE_COLUMNS."""
+    mu, sg = np.asarray(perf.mu, np.float64), np.asarray(perf.sigma, np.float64)
+    n_t, n_p = mu.shape
+    if len(policy_names) != n_p or len(type_names) != n_t:
+        raise ValueError(f"performance_table: {len(policy_names)} policy names / {len(type_names)} type names "
+                         f"for a model of {n_p} policies x {n_t} types")
+    ti, pi = np.meshgrid(np.arange(n_t), np.arange(n_p), indexing="ij")
+    return pd.DataFrame({"policy_id": pi.ravel(), "policy": np.asarray(policy_names, object)[pi.ravel()],
+                         "type_id": ti.ravel(), "type": np.asarray(type_names, object)[ti.ravel()],
+                         "mu": mu.ravel(), "sigma": sg.ravel()})

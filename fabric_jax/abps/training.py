@@ -24,7 +24,7 @@ import pandas as pd
 from fabric_jax.abps.library import Library, check_library
 from fabric_jax.abps.observation_model import ObservationModel, check_models, fit_observation_model
 from fabric_jax.abps.performance import PerformanceModel, fit_performance
-from fabric_jax.abps.tables import task_table
+from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.humans.model import HumanType, TableType
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout
 
@@ -38,24 +38,38 @@ def types_array(types):
     if isinstance(types, TableType):
         return types
     if isinstance(types, HumanType):
-        return types.traits
+        return np.asarray(types.traits, np.float32)
     return np.asarray(types, np.float32)
 
 
 def train_abps(key, library: Library, types, scenario: Scenario | None = None, n_tasks: int = 90,
                perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
-               sigma_floor: float = 1e-3, return_logs: bool = False):
+               sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None):
     """Roll out every (policy, type) pair for ``n_tasks`` tasks and fit both ABPS models.
 
+    type_names: names of the types (default: ``types.names`` if it has them, else the ids).
     Returns (PerformanceModel [n_types, n_policies], ObservationModel [n_policies, n_types,
-    n_codes], task_table DataFrame with policy_id/type_id/policy/type columns); with
-    ``return_logs`` also the raw (StepLog, TaskLog).
+    n_codes], task table DataFrame with the contract's ``TASK_COLUMNS``); with
+    ``return_logs`` also the raw (StepLog, TaskLog), leading axis the pairs (policy-major).
     """
     if obs_code not in OBS_CODES:
         raise ValueError(f"train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
+    if perf_kind not in ("gaussian", "ecdf"):
+        raise ValueError(f"train_abps: perf_kind must be 'gaussian' or 'ecdf', got {perf_kind!r}")
+    if not isinstance(n_tasks, (int, np.integer)) or isinstance(n_tasks, bool) or n_tasks < 1:
+        raise ValueError(f"train_abps: n_tasks must be a positive integer, got {n_tasks!r}")
     check_library(library)
     humans = types_array(types)
+    if not isinstance(humans, TableType):
+        if humans.ndim != 2 or humans.shape[-1] != 4:
+            raise ValueError(f"train_abps: types must be traits (n_types, 4), got shape {humans.shape}")
+        if not np.all(np.isfinite(humans)) or np.any((humans < 0) | (humans > 1)):
+            bad = np.argwhere(~(np.isfinite(humans) & (humans >= 0) & (humans <= 1)))[0]
+            raise ValueError(f"train_abps: types[{bad[0]}, {bad[1]}] = {humans[tuple(bad)]} is not a trait in [0, 1]")
     n_t = n_humans(humans)
+    names = tuple(type_names) if type_names is not None else tuple(getattr(types, "names", ()) or ())
+    if names and len(names) != n_t:
+        raise ValueError(f"train_abps: {len(names)} type names for {n_t} types")
     n_p = library.n_policies
     sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(n_tasks),
                              obs_model=library.obs_model, log_steps=return_logs)
@@ -67,11 +81,11 @@ def train_abps(key, library: Library, types, scenario: Scenario | None = None, n
     mask = np.asarray(steps.valid).reshape(n_p, n_t, -1)
     obs = fit_observation_model(codes, mask, n_codes=OBS_CODES[obs_code], smoothing=smoothing)
     check_models(perf, obs)
-    names = getattr(types, "names", ()) or ()
     tt = task_table(tasks)
     tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
-    if len(names) == n_t:
-        tt["type"] = np.asarray(names, object)[tt.type_id.to_numpy()]
+    tnames = np.asarray(names if names else [str(i) for i in range(n_t)], object)
+    tt["type"] = tnames[tt.type_id.to_numpy()]
+    tt = tt[list(TASK_COLUMNS)]
     if return_logs:
         return perf, obs, tt, (steps, tasks)
     return perf, obs, tt

@@ -85,9 +85,9 @@ class AbpsConf:
     obs_code: str = "code6"  # code6 | code9
     smoothing: float = 1.0
     methods: list[str] = field(
-        default_factory=lambda: ["ei", "pi", "greedy", "ucb", "thompson", "random", "fixed", "oracle"]
+        default_factory=lambda: ["ei", "pi", "greedy", "ucb", "thompson", "random", "fixed", "reactive", "oracle"]
     )
-    hazard: float = 0.0
+    hazard: float = 0.1  # per-task belief forgetting toward uniform (switch-aware selection)
     within_task: bool = False
 
 
@@ -99,9 +99,10 @@ class ScenarioConf:
     switch_every: int = 6
     order: str = "random"  # random | given
     types: list[str] = field(default_factory=list)  # given order of type names
-    unknown: bool = False
-    drift: bool = False
+    unknown: bool = True  # also a scenario of unknown humans from trait space
+    drift: bool = True  # also a human whose traits drift over the session
     n_seeds: int = 4
+    short_term_tasks: int = 6  # tasks per (controller, type, seed) of the short-term comparison
 
 
 @dataclass

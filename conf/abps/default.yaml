@@ -2,4 +2,4 @@ n_tasks: 30
 performance: gaussian
 obs_code: code6
 smoothing: 1.0
-hazard: 0.0
+hazard: 0.1

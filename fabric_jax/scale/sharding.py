@@ -42,9 +42,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from fabric_jax.abps.library import check_library
 from fabric_jax.abps.observation_model import ObservationModel, check_models
 from fabric_jax.abps.performance import fit_performance
-from fabric_jax.abps.tables import task_table
+from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.abps.training import OBS_CODES, types_array
 from fabric_jax.humans.model import TableType
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, check
@@ -345,27 +346,44 @@ def _training_scenario(library, scenario, n_tasks, return_logs):
                                obs_model=library.obs_model, log_steps=bool(return_logs))
 
 
-def fit_from_rollouts(library, types, tasks, counts, n_tasks: int, perf_kind: str = "gaussian",
-                      smoothing: float = 1.0, sigma_floor: float = 1e-3):
+def _type_names(types, type_names, n_t):
+    names = tuple(type_names) if type_names is not None else tuple(getattr(types, "names", ()) or ())
+    if names and len(names) != n_t:
+        raise ValueError(f"sharded_train_abps: {len(names)} type names for {n_t} types")
+    return names
+
+
+def _check_types(humans):
+    if isinstance(humans, TableType):
+        return
+    if humans.ndim != 2 or humans.shape[-1] != 4:
+        raise ValueError(f"sharded_train_abps: types must be traits (n_types, 4), got shape {humans.shape}")
+    ok = np.isfinite(humans) & (humans >= 0) & (humans <= 1)
+    if not np.all(ok):
+        bad = tuple(np.argwhere(~ok)[0])
+        raise ValueError(f"sharded_train_abps: types[{bad[0]}, {bad[1]}] = {humans[bad]} is not a trait in [0, 1]")
+
+
+def fit_from_rollouts(library, n_types: int, tasks, counts, n_tasks: int, perf_kind: str = "gaussian",
+                      smoothing: float = 1.0, sigma_floor: float = 1e-3, type_names=()):
     """The ABPS models and task table of ``train_abps`` from the grid's TaskLog (policy-major
-    pairs, leading axis n_policies * n_types) and the observation counts [n_p, n_t, n_codes]."""
-    n_t, n_p = n_humans(types_array(types)), library.n_policies
+    pairs, leading axis n_policies * n_types) and the observation counts (n_p * n_t, n_codes)."""
+    n_t, n_p = int(n_types), library.n_policies
     u = np.asarray(tasks.utility).reshape(n_p, n_t, int(n_tasks))
     perf = fit_performance(u, kind=perf_kind, sigma_floor=sigma_floor)
     obs = observation_model_from_counts(np.asarray(counts).reshape(n_p, n_t, -1), smoothing)
     check_models(perf, obs)
     tt = task_table(tasks)
     tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
-    names = getattr(types, "names", ()) or ()
-    if len(names) == n_t:
-        tt["type"] = np.asarray(names, object)[tt.type_id.to_numpy()]
-    return perf, obs, tt
+    tnames = np.asarray(type_names if type_names else [str(i) for i in range(n_t)], object)
+    tt["type"] = tnames[tt.type_id.to_numpy()]
+    return perf, obs, tt[list(TASK_COLUMNS)]
 
 
 def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_tasks: int = 90,
                        perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
-                       sigma_floor: float = 1e-3, return_logs: bool = False, mesh: Mesh | int | None = None,
-                       chunk: int | None = None):
+                       sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None,
+                       mesh: Mesh | int | None = None, chunk: int | None = None):
     """``train_abps`` with the (policy, type) pairs sharded over the mesh's devices.
 
     The grid is rolled out sharded (same per-pair keys as ``train_abps``); the observation
@@ -376,12 +394,16 @@ def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_
     """
     if obs_code not in OBS_CODES:
         raise ValueError(f"sharded_train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
-    from fabric_jax.abps.library import check_library
-
+    if perf_kind not in ("gaussian", "ecdf"):
+        raise ValueError(f"sharded_train_abps: perf_kind must be 'gaussian' or 'ecdf', got {perf_kind!r}")
+    if not isinstance(n_tasks, (int, np.integer)) or isinstance(n_tasks, bool) or n_tasks < 1:
+        raise ValueError(f"sharded_train_abps: n_tasks must be a positive integer, got {n_tasks!r}")
     check_library(library)
     mesh = make_mesh(mesh)
     humans = types_array(types)
+    _check_types(humans)
     n_t, n_p = n_humans(humans), library.n_policies
+    names = _type_names(types, type_names, n_t)
     sc = _training_scenario(library, scenario, n_tasks, return_logs)
     pid, tid, _ = pair_grid(n_p, n_t)
     (steps, tasks), n_pad, mask = _rollout_sharded(key, library.robot_policies, humans, pid, tid, sc, None, mesh,
@@ -391,7 +413,8 @@ def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_
                                 mesh)
     n = pid.shape[0]
     tasks_h = unpad(jax.device_get(tasks), n)
-    perf, obs, tt = fit_from_rollouts(library, types, tasks_h, counts, sc.n_tasks, perf_kind, smoothing, sigma_floor)
+    perf, obs, tt = fit_from_rollouts(library, n_t, tasks_h, counts, sc.n_tasks, perf_kind, smoothing, sigma_floor,
+                                     names)
     if return_logs:
         return perf, obs, tt, (unpad(jax.device_get(steps), n), tasks_h)
     return perf, obs, tt

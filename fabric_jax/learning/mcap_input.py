@@ -108,7 +108,7 @@ def runtime_table(path) -> pd.DataFrame:
             if k and step == rs[k - 1][2]:
                 raise ValueError(f"{path}: {DECISIONS_TOPIC} message {i}: task {task} repeats step {step}")
             prev = "idle" if k == 0 else rs[k - 1][3]
-            rows.append(dict(sequence=int(task), step=int(step), action=prev, observation=int(z), code9=int(code),
+            rows.append(dict(sequence=int(task), task=int(task), step=int(step), action=prev, observation=int(z), code9=int(code),
                              robot_action=prev, t=t, message=int(i)))
     return pd.DataFrame(rows)
 

@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
-__all__ = ["Sequences", "make_sequences"]
+__all__ = ["Sequences", "make_sequences", "concat_sequences", "take"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -93,3 +93,30 @@ def _check_range(source, i, what, seq, n):
     if bad.size:
         t = int(bad[0])
         raise ValueError(f"{source}: sequence {i} step {t}: unknown {what} {int(arr[t])} (expected 0..{n - 1})")
+
+
+def concat_sequences(batches: list[Sequences]) -> Sequences:
+    """One batch from several (padded to the longest); states kept only if every batch has them."""
+    if not batches:
+        raise ValueError("concat_sequences: no batches")
+    L = max(b.length for b in batches)
+    with_states = all(b.states is not None for b in batches)
+
+    def pad(x, n, fill=0):
+        x = np.asarray(x)
+        return np.pad(x, ((0, 0), (0, n - x.shape[1])), constant_values=fill)
+
+    return Sequences(
+        actions=np.concatenate([pad(b.actions, L) for b in batches]).astype(np.int32),
+        obs=np.concatenate([pad(b.obs, L) for b in batches]).astype(np.int32),
+        mask=np.concatenate([pad(b.mask, L, False) for b in batches]).astype(bool),
+        states=np.concatenate([pad(b.states, L + 1) for b in batches]).astype(np.int32) if with_states else None,
+    )
+
+
+def take(seqs: Sequences, idx) -> Sequences:
+    """The sequences at ``idx`` (numpy indexing)."""
+    idx = np.asarray(idx)
+    return Sequences(actions=np.asarray(seqs.actions)[idx], obs=np.asarray(seqs.obs)[idx],
+                     mask=np.asarray(seqs.mask)[idx],
+                     states=None if seqs.states is None else np.asarray(seqs.states)[idx])

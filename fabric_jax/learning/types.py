@@ -46,7 +46,8 @@ from fabric_jax.humans.tables import blend, trait_basis
 from fabric_jax.models.observations import N_CODES
 from fabric_jax.solvers.value_iteration import value_iteration
 
-__all__ = ["TypeFit", "differentiable_params", "type_loglik", "trait_grid", "fit_type", "check_type_data"]
+__all__ = ["TypeFit", "differentiable_params", "type_loglik", "trait_grid", "fit_type", "check_type_data",
+           "type_data_from_table"]
 
 _EDGE = 1e-3  # traits are kept in [_EDGE, 1 - _EDGE] (sigmoid never reaches 0 or 1)
 
@@ -236,16 +237,22 @@ def fit_type(codes, mask=None, robot_actions=None, *, k_t=None, n_r=None, config
     """
     c, m, r = check_type_data(codes, mask, robot_actions, source)
     hk, hr, hidx = _history_index(k_t, n_r, c.shape[0])
+    n_seq, n_real = int(c.shape[0]), len(hk)
+    # pad to shape buckets so that many humans share a few compiled functions
+    N, L, H = _bucket(c.shape[0], 8), -(-c.shape[1] // 16) * 16, _bucket(len(hk), 1)
+    c, m, r = (np.pad(x, ((0, N - x.shape[0]), (0, L - x.shape[1]))) for x in (c, m, r))
+    hidx = np.pad(hidx, (0, N - len(hidx)))
+    hk, hr = np.pad(hk, (0, H - len(hk)), mode="edge"), np.pad(hr, (0, H - len(hr)), mode="edge")
     basis = trait_basis()
     grid = trait_grid(grid_points)
     C, Mk, Ra = jnp.asarray(c), jnp.asarray(m), jnp.asarray(r)
     gll = np.zeros(len(grid))
-    for h in range(len(hk)):  # one batched solve of the grid per distinct history
-        sel = np.flatnonzero(hidx == h)
+    for h in range(n_real):  # one batched solve of the grid per distinct history
         hist = HumanState(s=jnp.int32(0), k_t=jnp.int32(hk[h]), n_r=jnp.int32(hr[h]), interfered=jnp.bool_(False),
                           n_fail=jnp.int32(0), t=jnp.int32(0))
         gp = make_params_batch(grid, history=hist, config=config)
-        gll += np.asarray(sequence_loglik(gp, C[sel], Mk[sel], Ra[sel], emission), np.float64).sum(0)
+        Mh = Mk & jnp.asarray(hidx == h)[:, None]
+        gll += np.asarray(sequence_loglik(gp, C, Mh, Ra, emission), np.float64).sum(0)
     gll = np.where(np.isfinite(gll), gll, -np.inf)
     w = np.exp(gll - gll.max())
     w /= w.sum()
@@ -266,7 +273,12 @@ def fit_type(codes, mask=None, robot_actions=None, *, k_t=None, n_r=None, config
         H = np.asarray(_value_and_hessian(x, *H_args, config, emission)[1], np.float64)
     return TypeFit(traits=np.asarray(x, np.float64), std=_laplace_std(H), grid_traits=g_mean, grid_std=g_std,
                    loglik=ll, grid=grid, grid_loglik=gll, history=np.asarray(hist, np.float64), hessian=H,
-                   n_sequences=int(c.shape[0]), n_steps=int(m.sum()))
+                   n_sequences=n_seq, n_steps=int(m.sum()))
+
+
+def _bucket(n: int, lo: int) -> int:
+    """The next power of two >= max(n, lo)."""
+    return 1 << max(int(np.ceil(np.log2(max(n, lo, 1)))), 0)
 
 
 def _laplace_std(H) -> np.ndarray:
@@ -280,3 +292,67 @@ def _laplace_std(H) -> np.ndarray:
         d = np.diag(H)
         return np.where(d > 0, 1.0 / np.sqrt(np.where(d > 0, d, 1.0)), np.nan)
     return np.sqrt(np.diag(np.linalg.inv(H)))
+
+
+def type_data_from_table(df, source: str = "table") -> dict:
+    """Per logged human, the inputs of ``fit_type`` from a step table.
+
+    Needs ``code9`` and ``robot_action`` (a name of ``spec.ROBOT_ACTIONS`` or its index) and
+    ``step``; the human is ``type_id`` (rollout tables; its pairs pooled), else ``pair``, else one
+    human; a sequence is (pair, task) or ``sequence``. With a ``task`` column the history of a
+    sequence is k_t = task and n_r = the earlier tasks of its pair with a robot grasp.
+    Returns {human id: dict(codes, mask, robot_actions, k_t, n_r)}.
+    """
+    import pandas as pd
+
+    missing = [k for k in ("code9", "robot_action", "step") if k not in df.columns]
+    if missing:
+        raise ValueError(f"{source}: type fitting needs column(s) {', '.join(missing)} (have: {', '.join(map(str, df.columns))})")
+    df = df.reset_index(drop=True)
+    ra = df["robot_action"].to_numpy()
+    if ra.dtype.kind in "iu":
+        r = ra.astype(np.int64)
+    else:
+        lookup = {n: i for i, n in enumerate(spec.ROBOT_ACTIONS)}
+        r = np.array([lookup.get(v, -1) if isinstance(v, str) else int(v) for v in ra], np.int64)
+    bad = np.flatnonzero((r < 0) | (r >= spec.R_A))
+    if len(bad):
+        raise ValueError(f"{source}: row {int(bad[0])}: unknown robot action {ra[bad[0]]!r} "
+                         f"(known: {', '.join(spec.ROBOT_ACTIONS)})")
+    code = pd.to_numeric(df["code9"], errors="coerce").to_numpy()
+    bad = np.flatnonzero(~np.isfinite(code) | (code < 0) | (code >= N_CODES))
+    if len(bad):
+        raise ValueError(f"{source}: row {int(bad[0])}: observation code {df['code9'].iloc[bad[0]]!r} (expected 0..{N_CODES - 1})")
+    df = df.assign(_r=r, _z=code.astype(np.int64))
+    human = "type_id" if "type_id" in df.columns else ("pair" if "pair" in df.columns else None)
+    pair = "pair" if "pair" in df.columns else None
+    seq_cols = [c for c in (pair, "task") if c is not None and c in df.columns] or (
+        ["sequence"] if "sequence" in df.columns else [])
+    if not seq_cols:
+        raise ValueError(f"{source}: no sequence id (columns pair/task or sequence)")
+    out = {}
+    for hid, g in (df.groupby(human, sort=True) if human else [(0, df)]):
+        codes, ras, kt, nr = [], [], [], []
+        for _pid, gp in (g.groupby(pair, sort=True) if pair else [(0, g)]):
+            grasped_before = 0
+            for key, gs in gp.groupby(seq_cols, sort=True):
+                gs = gs.sort_values("step", kind="stable")
+                if gs["step"].duplicated().any():
+                    raise ValueError(f"{source}: row {int(gs.index[gs['step'].duplicated()][0])}: sequence {key!r} "
+                                     "repeats a step number")
+                codes.append(gs["_z"].to_numpy())
+                ras.append(gs["_r"].to_numpy())
+                task = int(gs["task"].iloc[0]) if "task" in gs.columns else 0
+                kt.append(task)
+                nr.append(min(grasped_before, task))
+                grasped_before += int((gs["_r"] == spec.robot_action("grasp")).any())
+        L = max(len(x) for x in codes)
+        n = len(codes)
+        C = np.zeros((n, L), np.int32)
+        Rr = np.zeros((n, L), np.int32)
+        M = np.zeros((n, L), bool)
+        for i, (z, a) in enumerate(zip(codes, ras)):
+            C[i, : len(z)], Rr[i, : len(a)], M[i, : len(z)] = z, a, True
+        out[hid.item() if hasattr(hid, "item") else hid] = dict(codes=C, mask=M, robot_actions=Rr, k_t=np.array(kt),
+                                                                n_r=np.array(nr))
+    return out

@@ -11,6 +11,7 @@ Everything is batched over sequences and jitted.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -21,7 +22,7 @@ import optax
 from fabric_jax.learning.sequences import Sequences
 from fabric_jax.models.pomdp import POMDP, check
 
-__all__ = ["sequence_loglik", "fit_gradient", "fit_em", "UnsupervisedFit"]
+__all__ = ["sequence_loglik", "fit_gradient", "fit_em", "expected_counts", "UnsupervisedFit"]
 
 _NEG = -1e30
 
@@ -116,6 +117,38 @@ def _backward(logT, logO, actions, obs, mask, S):
     return betas  # betas[t] = message after step t (for the state reached at step t)
 
 
+def _estep(T, O, *, logb0, A, Z, M):
+    """Expected transition counts (A, S, S), emission counts (A, S, Z) and the total log-likelihood."""
+    Aa, S, Zn = O.shape
+    logT, logO = _log(T), _log(O)
+
+    def one(a, z, k):
+        ll, alphas = _forward(logT, logO, logb0, a, z, k)
+        betas = _backward(logT, logO, a, z, k, S)
+        # xi_t(s, s') ∝ alpha_t(s) T[a_t, s, s'] O[a_t, s', z_t] beta_t(s')
+        lx = alphas[:, :, None] + logT[a] + (logO[a, :, z] + betas)[:, None, :]
+        lx = lx - jax.nn.logsumexp(lx, axis=(1, 2), keepdims=True)
+        xi = jnp.exp(lx) * k[:, None, None]
+        gamma_next = xi.sum(1)  # (L, S') posterior of the state after step t
+        cT = jnp.zeros((Aa, S, S)).at[a].add(xi)
+        cO = jnp.zeros((Aa, S, Zn)).at[a, :, z].add(gamma_next)
+        return cT, cO, ll
+
+    cT, cO, ll = jax.vmap(one)(A, Z, M)
+    return cT.sum(0), cO.sum(0), ll.sum()
+
+
+def expected_counts(model: POMDP, seqs: Sequences):
+    """Posterior expected counts under ``model``: (C_T (A, S, S), C_O (A, S, Z)) over the unmasked steps.
+
+    Their row sums are the data each row of T and O effectively rests on (for unsupervised fits).
+    """
+    m = model.as_jax()
+    cT, cO, _ = jax.jit(_estep)(m.T, m.O, logb0=_log(m.b0), A=jnp.asarray(seqs.actions), Z=jnp.asarray(seqs.obs),
+                                M=jnp.asarray(seqs.mask))
+    return np.asarray(cT, np.float64), np.asarray(cO, np.float64)
+
+
 def fit_em(base: POMDP, seqs: Sequences, *, iterations: int = 50, prior: float = 1e-3) -> UnsupervisedFit:
     """Baum–Welch: expected transition and emission counts, rows renormalised on the base support.
 
@@ -123,28 +156,11 @@ def fit_em(base: POMDP, seqs: Sequences, *, iterations: int = 50, prior: float =
     """
     base = check(base)
     m = base.as_jax()
-    S, Aa, Zn = base.n_states, base.n_actions, base.n_obs
     supT, supO = m.T > 0, m.O > 0
     logb0 = _log(m.b0)
     A, Z, M = jnp.asarray(seqs.actions), jnp.asarray(seqs.obs), jnp.asarray(seqs.mask)
 
-    def estep(T, O):
-        logT, logO = _log(T), _log(O)
-
-        def one(a, z, k):
-            ll, alphas = _forward(logT, logO, logb0, a, z, k)
-            betas = _backward(logT, logO, a, z, k, S)
-            # xi_t(s, s') ∝ alpha_t(s) T[a_t, s, s'] O[a_t, s', z_t] beta_t(s')
-            lx = alphas[:, :, None] + logT[a] + (logO[a, :, z] + betas)[:, None, :]
-            lx = lx - jax.nn.logsumexp(lx, axis=(1, 2), keepdims=True)
-            xi = jnp.exp(lx) * k[:, None, None]
-            gamma_next = xi.sum(1)  # (L, S') posterior of the state after step t
-            cT = jnp.zeros((Aa, S, S)).at[a].add(xi)
-            cO = jnp.zeros((Aa, S, Zn)).at[a, :, z].add(gamma_next)
-            return cT, cO, ll
-
-        cT, cO, ll = jax.vmap(one)(A, Z, M)
-        return cT.sum(0), cO.sum(0), ll.sum()
+    estep = functools.partial(_estep, logb0=logb0, A=A, Z=Z, M=M)
 
     @jax.jit
     def run(T, O):

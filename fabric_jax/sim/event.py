@@ -27,7 +27,7 @@ import numpy as np
 from fabric_jax.humans.spec import HUMAN_ACTIONS
 
 __all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
-           "save_calibration", "load_calibration", "CalibrationError"]
+           "calibration_table", "save_calibration", "load_calibration", "CalibrationError"]
 
 N_H = len(HUMAN_ACTIONS)
 
@@ -135,13 +135,43 @@ def human_accuracy(params: EventParams, expertise, fatigue):
 # --------------------------------------------------------------------------- calibration
 
 
+def calibration_table(steps, tasks):
+    """The valid steps of a rollout as the table ``calibrate`` reads (one row per decision step).
+
+    steps/tasks: ``StepLog`` (n_pairs, n_tasks, max_steps) and ``TaskLog`` (n_pairs, n_tasks) of a
+    full-log rollout (either backend). Columns: pair, task, step, human_action, action_duration
+    (0 where cut), expertise, fatigue, human_placed, human_correct, robot_placed, robot_correct.
+    """
+    import pandas as pd
+
+    if steps.placed_by is None or steps.human_action is None:
+        raise CalibrationError("calibration_table: the step log lacks actions/placements (log_steps=False?)")
+    valid = np.asarray(steps.valid)
+    if valid.ndim != 3:
+        raise CalibrationError(f"calibration_table: StepLog.valid has shape {valid.shape}, expected 3 axes")
+    sel = valid.ravel()
+    p, t, k = np.meshgrid(*(np.arange(n) for n in valid.shape), indexing="ij")
+    by = np.asarray(steps.placed_by).ravel()[sel]
+    ok = np.asarray(steps.placed_ok).ravel()[sel]
+    per_task = lambda a: np.broadcast_to(np.asarray(a)[..., None], valid.shape).ravel()[sel]
+    return pd.DataFrame({
+        "pair": p.ravel()[sel], "task": t.ravel()[sel], "step": k.ravel()[sel],
+        "human_action": np.asarray(steps.human_action).ravel()[sel],
+        "action_duration": np.asarray(steps.action_duration, np.float64).ravel()[sel],
+        "expertise": per_task(tasks.expertise), "fatigue": per_task(tasks.fatigue),
+        "human_placed": by == 1, "human_correct": (by == 1) & ok,
+        "robot_placed": by == 2, "robot_correct": (by == 2) & ok,
+    })
+
+
 def calibrate(steps, base: EventParams | None = None) -> EventParams:
     """Fit durations and outcome rates from a step table of (MJX) rollouts.
 
     Needs the columns ``human_action`` (index), ``action_duration`` (s, the completed action's
-    duration, NaN where it was cut by a trigger), ``expertise``, and for outcome rates
+    duration, NaN or 0 where it was cut by a trigger), ``expertise``, and for outcome rates
     ``human_placed``, ``human_correct``, ``robot_placed``, ``robot_correct``, ``fatigue``.
-    Log-durations are regressed on log(ref_speed / hand speed) per action (median and spread);
+    Log-durations are regressed on log(ref_speed / hand speed) per action (median and robust
+    spread: 1.4826 x the median absolute deviation);
     accuracies by least squares on expertise and fatigue. Missing actions keep ``base``'s values.
     """
     import pandas as pd
@@ -164,7 +194,11 @@ def calibrate(steps, base: EventParams | None = None) -> EventParams:
         speed = float(base.hand_speed_lo) + (float(base.hand_speed_hi) - float(base.hand_speed_lo)) * g["expertise"].to_numpy()
         y = np.log(g["action_duration"].to_numpy()) - exps[a] * np.log(ref / speed)
         log_med[a] = float(np.median(y))
-        log_sig[a] = float(max(np.std(y), 1e-3))
+        # robust spread (1.4826 x median absolute deviation = sigma for a log-normal): physics
+        # durations are multi-modal (an action already at its pose ends within a tick), and a
+        # std inflated by those would censor the event backend's samples at the timeout far
+        # more often than the MJX runs were
+        log_sig[a] = float(max(1.4826 * np.median(np.abs(y - log_med[a])), 1e-3))
     kw = dict(log_median=jnp.asarray(log_med, jnp.float32), log_sigma=jnp.asarray(log_sig, jnp.float32))
     if {"human_placed", "human_correct", "fatigue"} <= set(df.columns):
         h = df[df["human_placed"].astype(bool)]

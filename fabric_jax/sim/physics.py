@@ -62,6 +62,7 @@ __all__ = [
     "HOLDER_NONE", "HOLDER_HUMAN", "HOLDER_ROBOT",
     "actor_params",
     "actor_params_from_traits",
+    "actor_params_traced",
     "check_actor_params",
     "env_reset",
     "env_step",
@@ -172,20 +173,40 @@ def actor_params_from_traits(expertise, stamina, fatigue=0.0, **robot_overrides:
         if np.any(~np.isfinite(v)) or np.any((v < 0) | (v > 1)):
             raise ActorParamsError(f"actor_params_from_traits: '{name}' outside [0, 1]")
     e, s, f = np.broadcast_arrays(e, s, f)
-    eff = f * (1.0 - 0.5 * s)
+    skills = _trait_skills(e, s, f, np)
     return actor_params(
-        human_hand_speed=(0.3 + 0.4 * e) * (1.0 - 0.4 * eff),
-        human_walk_speed=np.full(e.shape, 1.0) * (1.0 - 0.3 * eff),
-        human_yaw_speed=np.full(e.shape, 2.0),
-        human_p_grasp=np.clip(0.75 + 0.23 * e - 0.15 * eff, 0.0, 1.0),
-        human_p_correct=np.clip(0.70 + 0.28 * e - 0.15 * eff, 0.0, 1.0),
-        human_idle_hold=np.full(e.shape, 1.0),
-        human_warn_hold=np.full(e.shape, 0.5),
+        **skills,
         **{k: np.full(e.shape, v) for k, v in {
             "robot_speed": _ACTOR_DEFAULTS["robot_speed"],
             "robot_p_grasp": _ACTOR_DEFAULTS["robot_p_grasp"],
             "robot_p_correct": _ACTOR_DEFAULTS["robot_p_correct"], **robot_overrides}.items()},
     )
+
+
+def _trait_skills(e, s, f, xp):
+    """The human fields of ``actor_params_from_traits`` (``xp``: numpy or jax.numpy)."""
+    eff = f * (1.0 - 0.5 * s)
+    one = xp.ones_like(e)
+    return dict(
+        human_hand_speed=(0.3 + 0.4 * e) * (1.0 - 0.4 * eff),
+        human_walk_speed=one * (1.0 - 0.3 * eff),
+        human_yaw_speed=one * 2.0,
+        human_p_grasp=xp.clip(0.75 + 0.23 * e - 0.15 * eff, 0.0, 1.0),
+        human_p_correct=xp.clip(0.70 + 0.28 * e - 0.15 * eff, 0.0, 1.0),
+        human_idle_hold=one * 1.0,
+        human_warn_hold=one * 0.5,
+    )
+
+
+def actor_params_traced(expertise, stamina, fatigue) -> ActorParams:
+    """``actor_params_from_traits`` for traced values inside jit (no host-side checks; the inputs
+    are clipped to [0, 1]); the robot keeps the defaults."""
+    e, s, f = (jnp.clip(jnp.asarray(x, jnp.float32), 0.0, 1.0) for x in (expertise, stamina, fatigue))
+    e, s, f = jnp.broadcast_arrays(e, s, f)
+    skills = _trait_skills(e, s, f, jnp)
+    robot = {k: jnp.full(e.shape, _ACTOR_DEFAULTS[k], jnp.float32)
+             for k in ("robot_speed", "robot_p_grasp", "robot_p_correct")}
+    return ActorParams(**{k: jnp.asarray(v, jnp.float32) for k, v in skills.items()}, **robot)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

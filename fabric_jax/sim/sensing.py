@@ -46,6 +46,7 @@ __all__ = [
     "true_observables",
     "gesture_label",
     "observe",
+    "recognise",
 ]
 
 OBSERVABLES = (
@@ -151,9 +152,17 @@ def observe(key: jax.Array, params: SceneParams, state: PhysState,
     """
     sp = sensing_params() if sensing is None else sensing
     true = true_observables(params, state, sp)
-    lab = gesture_label(true)
-    rec = jax.random.categorical(key, jnp.log(jnp.maximum(sp.confusion[lab], 1e-30)))
-    rec = jnp.where(true[0], rec, 0)
-    bits = jnp.asarray(_GESTURE_BIT)[rec]
-    gest = (jnp.arange(1, 5) == bits)
+    gest = recognise(key, gesture_label(true), true[0], sp)
     return jnp.concatenate([true[:1], gest, true[5:]])
+
+
+def recognise(key: jax.Array, label, detected, sensing: SensingParams) -> jax.Array:
+    """bool ``(4,)``: the looking / grasp / warning / idle bits of the recognised gesture.
+
+    ``label``: true gesture (``GESTURES`` index), passed through ``sensing.confusion``; nothing
+    is reported when ``detected`` is false.
+    """
+    rec = jax.random.categorical(key, jnp.log(jnp.maximum(sensing.confusion[label], 1e-30)))
+    rec = jnp.where(detected, rec, 0)
+    bits = jnp.asarray(_GESTURE_BIT)[rec]
+    return jnp.arange(1, 5) == bits

@@ -1,0 +1,170 @@
+"""The MJX backend of the rollout: same outputs as the event backend, physics-driven durations and
+outcomes, reproducible, no NaN; the event backend calibrated from MJX runs matches them.
+
+One MJX rollout is compiled for the module (24 pairs x 1 task x 40 decision steps on a short
+belt); the event-backend comparison run is compiled once too.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fabric_jax.humans.model import known_types
+from fabric_jax.models.library import user_study_apomdp
+from fabric_jax.models.pomdp import stack
+from fabric_jax.sim import controllers as ctl
+from fabric_jax.sim.event import calibrate, calibration_table
+from fabric_jax.sim.mjx_backend import BODIES, step_ticks
+from fabric_jax.sim.rollout import Scenario, ScenarioError, StepLog, TaskLog, rollout_pairs
+from fabric_jax.sim.scene import SceneConfig
+from fabric_jax.solvers.policy import Policy
+
+SCENE = SceneConfig(belt_start=-0.4, belt_end=0.3, wait_time=4.0)
+SC = Scenario(n_tasks=1, max_steps=40, backend="mjx", scene=SCENE)
+TYPES = np.array([0, 3, 5, 6, 9, 10, 12, 15], np.int32)
+PID = np.repeat(np.arange(3, dtype=np.int32), len(TYPES))
+TID = np.tile(TYPES, 3)
+# tolerances of the event-vs-MJX comparison (see test_calibrated_event_backend_matches_mjx)
+LOG_MEDIAN_TOL = 0.25  # |log(median_event / median_mjx)| per human action
+RATE_TOL = 0.12  # absolute difference of the right-tray rates
+
+
+def _policy(model):
+    m = model.as_jax()
+    r = jnp.sum(m.T * m.R, -1)
+    A = r.shape[0]
+    return Policy(alphas=r, actions=jnp.arange(A, dtype=jnp.int32), valid=jnp.ones(A, bool),
+                  lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(False))
+
+
+@pytest.fixture(scope="module")
+def library():
+    m = user_study_apomdp()
+    pol = _policy(m)
+    return stack([ctl.make_robot_policy(k, m, pol) for k in (ctl.APOMDP, ctl.REACTIVE, ctl.NONE)])
+
+
+@pytest.fixture(scope="module")
+def mjx_run(library):
+    return rollout_pairs(jax.random.key(0), library, known_types().traits, PID, TID, SC)
+
+
+def _np(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def test_same_log_structure_as_event_backend(mjx_run):
+    steps, tasks = mjx_run
+    assert isinstance(steps, StepLog) and isinstance(tasks, TaskLog)
+    n = len(PID)
+    assert steps.obs.shape == (n, 1, SC.max_steps, 9)
+    assert steps.belief.shape[:3] == (n, 1, SC.max_steps)
+    assert steps.poses.shape == (n, 1, SC.max_steps, len(BODIES), 7)
+    assert tasks.utility.shape == (n, 1)
+    np.testing.assert_array_equal(np.asarray(tasks.policy_id)[:, 0], PID)
+    np.testing.assert_array_equal(np.asarray(tasks.type_id)[:, 0], TID)
+
+
+def test_no_nan_and_consistent_metrics(mjx_run):
+    steps, tasks = _np(mjx_run)
+    for leaf in jax.tree_util.tree_leaves((steps, tasks)):
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf))
+    np.testing.assert_allclose(tasks.utility, (steps.reward * SC.gamma ** np.arange(SC.max_steps)).sum(-1),
+                               rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(tasks.duration, (steps.duration * steps.valid).sum(-1), rtol=1e-5)
+    # every ended subtask is one success or one fail; the counts agree with the task table
+    succ, fail = steps.obs[..., 7] & steps.valid, steps.obs[..., 8] & steps.valid
+    assert not np.any(succ & fail)
+    np.testing.assert_array_equal((succ | fail).sum(-1), tasks.n_subtasks)
+    assert np.all(tasks.n_subtasks >= 1)  # the physics ran cubes to an outcome in every pair
+    # the no-robot entries never place a cube
+    assert not np.any(steps.placed_by[PID == ctl.NONE] == 2)
+
+
+def test_durations_come_from_ticks_and_triggers(mjx_run):
+    steps, _ = _np(mjx_run)
+    v = steps.valid
+    dur = steps.duration[v]
+    dt = SCENE.control_dt
+    n_to, n_lat = step_ticks(SC)
+    np.testing.assert_allclose(dur / dt, np.round(dur / dt), atol=1e-3)  # whole control ticks
+    assert dur.min() >= dt and dur.max() <= (n_to + n_lat) * dt + 1e-5
+    # interrupts and action ends make many steps shorter than the timeout, idle runs to it
+    assert np.mean(dur < SC.task_config.same_action_timeout) > 0.3
+    idle = (steps.human_action == 2) & v & ~steps.obs[..., 7] & ~steps.obs[..., 8]
+    assert np.median(steps.duration[idle]) == pytest.approx((n_to + n_lat) * dt, abs=1e-5)
+    # a subtask outcome ends the step at once: the decision follows within the latency
+    ended = (steps.obs[..., 7] | steps.obs[..., 8]) & v
+    assert np.mean(steps.duration[ended] < SC.task_config.same_action_timeout) > 0.5
+
+
+def test_poses_follow_the_scene(mjx_run):
+    steps, _ = _np(mjx_run)
+    poses = steps.poses[steps.valid]
+    q = poses[..., 3:]
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-4)  # unit quaternions
+    cube_z = poses[:, 0, 2]
+    assert cube_z.min() > -1e-3  # the cube never sinks through the table
+    hand = poses[:, 1, :3]
+    assert np.any(hand[:, 1] < SCENE.workspace_y[0])  # some humans walked away ...
+    away = steps.obs[..., 0][steps.valid] == 0
+    np.testing.assert_array_equal(away, (hand[:, 1] < SCENE.workspace_y[0]) | (hand[:, 1] > SCENE.workspace_y[1])
+                                  | (hand[:, 0] < SCENE.workspace_x[0]) | (hand[:, 0] > SCENE.workspace_x[1]))
+
+
+def test_reproducible_per_key(library, mjx_run):
+    again = rollout_pairs(jax.random.key(0), library, known_types().traits, PID, TID, SC)
+    np.testing.assert_array_equal(np.asarray(again[0].code9), np.asarray(mjx_run[0].code9))
+    np.testing.assert_array_equal(np.asarray(again[0].poses), np.asarray(mjx_run[0].poses))
+    other = rollout_pairs(jax.random.key(1), library, known_types().traits, PID, TID, SC)
+    assert not np.array_equal(np.asarray(other[0].code9), np.asarray(mjx_run[0].code9))
+
+
+def test_calibrated_event_backend_matches_mjx(library, mjx_run):
+    """event.calibrate on the MJX steps, then the event backend on the same pairs (8 seeds each):
+    per-action median durations within LOG_MEDIAN_TOL in log space, right-tray rates within RATE_TOL."""
+    mjx_tab = calibration_table(*mjx_run)
+    params = calibrate(mjx_tab)
+    rep = 8
+    ev_sc = dataclasses.replace(SC, backend="event", log_poses=False)
+    ev_run = rollout_pairs(jax.random.key(5), library, known_types().traits, np.tile(PID, rep), np.tile(TID, rep),
+                           ev_sc, event_params=params)
+    ev_tab = calibration_table(*ev_run)
+    compared = 0
+    for a in range(5):
+        d_m = mjx_tab.action_duration[(mjx_tab.human_action == a) & (mjx_tab.action_duration > 0)]
+        d_e = ev_tab.action_duration[(ev_tab.human_action == a) & (ev_tab.action_duration > 0)]
+        if len(d_m) < 15:
+            continue
+        compared += 1
+        assert len(d_e) > 0, f"action {a}: the calibrated event backend never completes it"
+        gap = abs(np.log(np.median(d_e) / np.median(d_m)))
+        assert gap < LOG_MEDIAN_TOL, f"action {a}: median {np.median(d_e):.3f} s (event) vs {np.median(d_m):.3f} s (mjx)"
+    assert compared >= 2
+    for who in ("human", "robot"):
+        m = mjx_tab[mjx_tab[f"{who}_placed"]]
+        e = ev_tab[ev_tab[f"{who}_placed"]]
+        if len(m) < 10:
+            continue
+        assert abs(e[f"{who}_correct"].mean() - m[f"{who}_correct"].mean()) < RATE_TOL, who
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(scene=SceneConfig(tray_x=(-0.3, 0.3))), "scene.tray_x"),
+    (dict(task_config=Scenario().task_config.replace(same_action_timeout=0.05)), "task_config.same_action_timeout"),
+    (dict(scene="default"), "scene"),
+])
+def test_bad_mjx_scenarios_name_the_field(kw, field):
+    with pytest.raises(ScenarioError, match=rf"field '{field}'"):
+        Scenario(backend="mjx", **kw)
+
+
+def test_bad_scene_config_fails_before_compiling():
+    from fabric_jax.sim.scene import SceneConfigError
+
+    with pytest.raises(SceneConfigError, match="field 'wait_time'"):
+        Scenario(backend="mjx", scene=SceneConfig(wait_time=-1.0))

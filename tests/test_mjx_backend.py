@@ -168,3 +168,22 @@ def test_bad_scene_config_fails_before_compiling():
 
     with pytest.raises(SceneConfigError, match="field 'wait_time'"):
         Scenario(backend="mjx", scene=SceneConfig(wait_time=-1.0))
+
+
+def test_mcap_recording_with_body_poses_round_trips(mjx_run, tmp_path):
+    from fabric_jax.abps.tables import step_table
+    from fabric_jax.sim.recording import read_recording, record_rollout
+
+    steps, _ = mjx_run
+    ids = dict(policy_id=PID, type_id=TID)
+    path = record_rollout(tmp_path / "mjx.mcap", steps, pairs=[0, 13], ids=ids)
+    got = read_recording(path, poses=True)
+    want = step_table(steps, ids)
+    want = want[want.pair.isin([0, 13])].reset_index(drop=True)
+    import pandas as pd
+
+    pd.testing.assert_frame_equal(got[want.columns.tolist()], want)
+    poses = np.asarray(steps.poses)[0, 0][np.asarray(steps.valid)[0, 0]]
+    g0 = got[got.pair == 0]
+    np.testing.assert_allclose(g0[["pose_cube_x", "pose_cube_y", "pose_cube_z"]].to_numpy(), poses[:, 0, :3], atol=1e-6)
+    np.testing.assert_allclose(g0[["pose_head_qw", "pose_head_qz"]].to_numpy(), poses[:, 2, [3, 6]], atol=1e-6)

@@ -99,7 +99,7 @@ def test_regret_curve_lines_are_the_moving_average_of_the_table(run):
         x, y = lines[method].get_data()
         np.testing.assert_allclose(x, expected.index.to_numpy())
         np.testing.assert_allclose(y, expected.to_numpy(), rtol=1e-6, atol=1e-9, err_msg=method)
-    switches = sorted(d0.loc[d0.switch, "task"].unique())
+    switches = sorted(t for t in d0.loc[d0.switch, "task"].unique() if t > d0.task.min())
     vlines = sorted(ln.get_xdata()[0] + 0.5 for ln in ax.get_lines() if ln.get_linestyle() == "--")
     assert vlines == switches, "type switches must be marked where the table says switch"
 

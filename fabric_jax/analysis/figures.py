@@ -107,6 +107,7 @@ def _mark_switches(ax, ev: pd.DataFrame, label: bool) -> None:
     if "switch" not in ev.columns:
         return
     frac = ev.groupby("task")["switch"].mean()
+    frac = frac[frac.index > frac.index.min()]  # the first human's arrival is not a switch
     first = True
     for task, f in frac[frac > 0].items():
         ax.axvline(task - 0.5, color="0.3", ls="--", lw=0.9, alpha=float(0.3 + 0.7 * f),
@@ -122,6 +123,8 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, c
     scenarios = _ordered(ev.scenario, SCENARIO_ORDER)
     methods = _ordered(ev.method)
     col = _colours(methods)
+    mk = dict(zip(methods, "osD^vP*Xh<>p"))
+    mk = {m: mk.get(m, "o") for m in methods}
     n_tasks = int(ev.task.max()) + 1
     w = default_window(n_tasks) if window is None else int(window)
     if w < 1:
@@ -139,8 +142,9 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, c
                 if d.empty:
                     continue
                 b = _band(d, "_ma")
-                ax.plot(b.task, b["mean"], color=col[meth], lw=1.6, label=meth)
-                ax.fill_between(b.task, b["mean"] - b.sd, b["mean"] + b.sd, color=col[meth], alpha=0.18, lw=0)
+                ax.plot(b.task, b["mean"], color=col[meth], lw=1.5, label=meth, marker=mk[meth], ms=4,
+                        markevery=max(1, n_tasks // 12))
+                ax.fill_between(b.task, b["mean"] - b.sd, b["mean"] + b.sd, color=col[meth], alpha=0.12, lw=0)
             _mark_switches(ax, es, label=(i == 0 and j == 0))
             if i == 0:
                 ax.set_title(f"scenario: {sc}")
@@ -151,9 +155,10 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, c
             if change_points and i == 0 and "policy_changed" in es.columns:
                 ax2 = ax.twinx()
                 rate = es.groupby(["method", "task"])["policy_changed"].mean().reset_index()
-                for meth in methods:
+                offs = np.linspace(-0.25, 0.25, len(methods)) if len(methods) > 1 else [0.0]
+                for off, meth in zip(offs, methods):  # offset per method so coinciding rates stay visible
                     r = rate[rate.method == meth]
-                    ax2.scatter(r.task, r.policy_changed, color=col[meth], s=14, marker="o", alpha=0.8,
+                    ax2.scatter(r.task + off, r.policy_changed, color=col[meth], s=12, marker="o", alpha=0.85,
                                 edgecolors="none")
                 ax2.set_ylim(-0.05, 1.05)
                 ax2.set_ylabel("policy-change rate (points)")

@@ -158,3 +158,143 @@ def test_empty_file_refused(tmp_path, truth):
     p.write_text("")
     with pytest.raises(ValueError, match="empty.csv: empty file"):
         load_sequences(p, _named(truth))
+
+
+# ----------------------------------------------------------------------------- human types
+
+import jax.numpy as jnp  # noqa: E402
+
+from fabric_jax.humans import likelihood as HL  # noqa: E402
+from fabric_jax.humans import model as HM  # noqa: E402
+from fabric_jax.learning import types as TY  # noqa: E402
+
+_TRUE_TRAITS = np.array([0.3, 0.7, 0.6, 0.2], np.float32)
+
+
+@pytest.fixture(scope="module")
+def human_logs():
+    """60 sequences of 30 observation codes of one simulated human against random robot actions."""
+    prm = HM.make_params(jnp.asarray(_TRUE_TRAITS))
+    n, length = 60, 30
+    ra = jax.random.categorical(jax.random.key(10), jnp.log(jnp.asarray(HL.DEFAULT_ROBOT_PROBS)), shape=(n, length))
+    ra = ra.astype(jnp.int32)
+    codes = jax.vmap(lambda k, r: HL.simulate(k, prm, r)[2])(jax.random.split(jax.random.key(11), n), ra)
+    return np.asarray(codes), np.asarray(ra)
+
+
+def test_differentiable_params_match_make_params_and_gradient_matches_finite_differences(human_logs):
+    x = jnp.asarray(_TRUE_TRAITS)
+    ref, d = HM.make_params(x), TY.differentiable_params(x)
+    scale = float(jnp.abs(ref.Q).max())
+    np.testing.assert_allclose(np.asarray(d.Q), np.asarray(ref.Q), atol=1e-3 * scale)
+    np.testing.assert_allclose(np.asarray(d.pi), np.asarray(ref.pi), atol=1e-3)
+    codes, ra = human_logs[0][:8], human_logs[1][:8]
+    g = np.asarray(jax.grad(lambda y: TY.type_loglik(y, codes, None, ra))(x))
+    assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    h = 1e-3  # small: the greedy policy switches between 0.30 and 0.32 in expertise (a kink of the likelihood)
+    for j in range(4):
+        e = np.eye(4, dtype=np.float32)[j] * h
+        fd = (float(TY.type_loglik(x + e, codes, None, ra)) - float(TY.type_loglik(x - e, codes, None, ra))) / (2 * h)
+        assert abs(fd - g[j]) <= 0.1 * abs(g[j]) + 0.2, (j, fd, g[j])
+
+
+def test_fitted_traits_of_a_simulated_human_lie_near_its_truth(human_logs):
+    codes, ra = human_logs
+    fit = TY.fit_type(codes, None, ra, grid_points=3, steps=40)
+    err = np.abs(fit.traits - _TRUE_TRAITS)
+    assert np.all(err < 0.25), (fit.traits, _TRUE_TRAITS)
+    ll_truth = float(TY.type_loglik(jnp.asarray(_TRUE_TRAITS), codes, None, ra))
+    assert fit.loglik >= ll_truth - 1.0, "the fit must explain the data at least as well as the truth (noise aside)"
+    assert fit.loglik >= fit.grid_loglik.max() and fit.grid_loglik.shape == (81,)
+    assert np.all(np.isfinite(fit.std)) and np.all(fit.std > 0) and np.all(fit.std < 0.5)
+    assert fit.n_sequences == 60 and fit.n_steps == 60 * 30
+
+
+@pytest.mark.parametrize(
+    "codes, mask, ra, message",
+    [
+        (np.zeros((0, 3), int), None, None, "shape"),
+        (np.array([[1, 600]]), None, None, "sequence 0 step 1: observation code 600"),
+        (np.array([[1, 1]]), None, np.array([[0, 9]]), "sequence 0 step 1: unknown robot action 9"),
+        (np.array([[1, 1]]), np.array([[True]]), None, "mask of shape"),
+        (np.array([[1, 1]]), np.array([[False, False]]), None, "no unmasked steps"),
+    ],
+)
+def test_bad_type_data_refused(codes, mask, ra, message):
+    with pytest.raises(ValueError, match=message):
+        TY.check_type_data(codes, mask, ra, source="lab")
+
+
+def test_type_data_from_table_pools_pairs_and_derives_history():
+    rows = []
+    for pair in (0, 1):
+        for task in (0, 1, 2):
+            for step in range(3):
+                rows.append(dict(pair=pair, type_id=7, task=task, step=step, code9=1 + step,
+                                 robot_action="grasp" if (pair == 0 and task == 0 and step == 1) else "idle"))
+    d = TY.type_data_from_table(pd.DataFrame(rows).sample(frac=1.0, random_state=0), "t")
+    assert list(d) == [7]
+    assert d[7]["codes"].shape == (6, 3) and np.all(d[7]["codes"] == [1, 2, 3])
+    np.testing.assert_array_equal(d[7]["k_t"], [0, 1, 2, 0, 1, 2])
+    np.testing.assert_array_equal(d[7]["n_r"], [0, 1, 1, 0, 0, 0])
+    with pytest.raises(ValueError, match="row .*: unknown robot action 'wave'"):
+        TY.type_data_from_table(pd.DataFrame([dict(step=0, code9=1, robot_action="wave", sequence=0)]), "t")
+
+
+# ----------------------------------------------------------------------------- MCAP recordings
+
+from fabric_jax.learning.mcap_input import table_from_mcap  # noqa: E402
+from fabric_jax.runtime.recorder import McapRecorder  # noqa: E402
+
+
+def _decision(task, step, action, z, obs=None):
+    obs = [True] + [False] * 8 if obs is None else obs
+    return dict(t=0.1 * step, reason="timeout", action=action, action_index=0, obs=obs, obs_class=z,
+                belief=[0.25] * 4, latency_ms=1.0, task=task, step=step)
+
+
+def test_runtime_recording_becomes_sequences(tmp_path, truth):
+    model = _named(truth)
+    path = tmp_path / "run.mcap"
+    with McapRecorder(path) as rec:
+        rec.write("observations", {"t": 0.0, "obs": [True] * 9})
+        for task, acts in ((0, ["grasp", "idle", "grasp"]), (1, ["idle", "grasp"])):
+            for k, a in enumerate(acts):
+                rec.write("decisions", _decision(task, k + 1, a, (k + task) % 3), t=task + 0.1 * k)
+    df = table_from_mcap(path)
+    assert list(df.sequence.unique()) == [0, 1] and len(df) == 5
+    seqs = load_sequences(path, model)
+    # row k: the action of decision k - 1 (idle first), the observation class of decision k
+    np.testing.assert_array_equal(seqs.actions, [[0, 1, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(seqs.obs, [[0, 1, 2], [1, 2, 0]])
+    np.testing.assert_array_equal(seqs.mask, [[True] * 3, [True, True, False]])
+    assert int(df.code9.iloc[0]) == 1
+
+
+def test_bad_recordings_refused(tmp_path, truth):
+    model = _named(truth)
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(ValueError, match="empty.mcap: empty file"):
+        load_sequences(empty, model)
+    none = tmp_path / "none.mcap"
+    with McapRecorder(none) as rec:
+        rec.write("observations", {"t": 0.0})
+    with pytest.raises(ValueError, match="none.mcap: no decision messages"):
+        load_sequences(none, model)
+    bad = tmp_path / "bad.mcap"
+    with McapRecorder(bad) as rec:
+        rec.write("decisions", _decision(0, 1, "fly", 0))
+        rec.write("decisions", _decision(0, 2, "grasp", 1))
+    with pytest.raises(ValueError, match="bad.mcap: message 1: unknown action 'fly'"):
+        load_sequences(bad, model)
+    short = tmp_path / "short.mcap"
+    with McapRecorder(short) as rec:
+        rec.write("decisions", _decision(0, 1, "idle", 0))
+        rec.write("decisions", _decision(0, 2, "idle", 1, obs=[True] * 7))
+    with pytest.raises(ValueError, match="short.mcap: /fabric/decisions message 1: obs has 7 values"):
+        load_sequences(short, model)
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(b"not an mcap file at all")
+    with pytest.raises(ValueError, match="garbage.mcap: not a readable MCAP"):
+        load_sequences(garbage, model)

@@ -11,6 +11,8 @@ and through the solved policy: value iteration (a ``while_loop``) runs on stoppe
 gradients and only picks the greedy policy pi*; the returned Q is then the exact policy
 evaluation of pi* (a 12x12 linear solve), which equals the value-iteration fixed point
 and is differentiable in T and R (the greedy policy is piecewise constant in the traits).
+One jitted value-and-gradient function serves the refinement and the curvature (central
+differences of the exact gradient), so a fit compiles once per data-shape bucket.
 
 Uncertainty: the Laplace standard deviation sqrt(diag(H^-1)), H the curvature of the total
 negative log-likelihood in trait space (where H is not positive definite, e.g. a trait the
@@ -155,6 +157,7 @@ def _history_index(k_t, n_r, n: int):
     return pairs[:, 0].astype(np.int32), pairs[:, 1].astype(np.int32), inv.reshape(-1).astype(np.int32)
 
 
+@functools.partial(jax.jit, static_argnames=("config", "emission"))
 def _loglik_hist(traits, codes, mask, robot_actions, hk, hr, hidx, config, emission, basis):
     def params(k, r):
         h = HumanState(s=jnp.int32(0), k_t=k, n_r=r, interfered=jnp.bool_(False), n_fail=jnp.int32(0), t=jnp.int32(0))
@@ -194,35 +197,45 @@ def trait_grid(points: int = 5) -> np.ndarray:
     return np.array(list(itertools.product(v, repeat=len(spec.TRAITS))), np.float32)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "emission", "steps", "learning_rate"))
-def _refine(theta0, codes, mask, ra, hk, hr, hidx, basis, config, emission, steps, learning_rate):
-    def nll(theta):
-        x = _EDGE + (1 - 2 * _EDGE) * jax.nn.sigmoid(theta)
-        return -_loglik_hist(x, codes, mask, ra, hk, hr, hidx, config, emission, basis)
-
-    opt = optax.adam(learning_rate)
-
-    def body(carry, _):
-        theta, state, best, best_val = carry
-        val, g = jax.value_and_grad(nll)(theta)
-        g = jnp.nan_to_num(g)
-        better = val < best_val
-        best = jnp.where(better, theta, best)
-        best_val = jnp.where(better, val, best_val)
-        upd, state = opt.update(g, state, theta)
-        return (optax.apply_updates(theta, upd), state, best, best_val), -val
-
-    init = (theta0, opt.init(theta0), theta0, jnp.float32(jnp.inf))
-    (theta, _, best, best_val), hist = jax.lax.scan(body, init, None, length=steps)
-    last = nll(theta)
-    best = jnp.where(last < best_val, theta, best)
-    return best, hist
-
-
 @functools.partial(jax.jit, static_argnames=("config", "emission"))
-def _value_and_hessian(x, codes, mask, ra, hk, hr, hidx, basis, config, emission):
+def _nll_and_grad(x, codes, mask, ra, hk, hr, hidx, basis, config, emission):
+    """Negative total log-likelihood at traits x (4,) and its gradient in x (one compile serves all)."""
     f = lambda y: -_loglik_hist(y, codes, mask, ra, hk, hr, hidx, config, emission, basis)  # noqa: E731
-    return f(x), jax.hessian(f)(x)
+    return jax.value_and_grad(f)(x)
+
+
+def _refine(theta0, args, config, emission, steps, learning_rate):
+    """Adam on theta, traits = _EDGE + (1 - 2 _EDGE) sigmoid(theta); returns the best theta and the history."""
+    opt = optax.adam(learning_rate)
+    state = opt.init(theta0)
+    theta, best, best_val, hist = theta0, theta0, np.inf, []
+    for _ in range(steps + 1):
+        sig = jax.nn.sigmoid(theta)
+        val, gx = _nll_and_grad(_EDGE + (1 - 2 * _EDGE) * sig, *args, config, emission)
+        val = float(val)
+        hist.append(-val)
+        if val < best_val:
+            best, best_val = theta, val
+        g = jnp.nan_to_num(gx * (1 - 2 * _EDGE) * sig * (1 - sig))
+        upd, state = opt.update(g, state, theta)
+        theta = optax.apply_updates(theta, upd)
+    return best, np.asarray(hist[:-1] if steps else hist)
+
+
+def _hessian(x, args, config, emission, h: float = 1e-2):
+    """(4, 4) Hessian of the negative log-likelihood by central differences of the exact gradient.
+
+    Steps are kept inside [0, 1] (one-sided at the cube's faces). Symmetrised.
+    """
+    x = np.asarray(x, np.float64)
+    H = np.zeros((x.size, x.size))
+    for j in range(x.size):
+        lo, hi = x.copy(), x.copy()
+        lo[j], hi[j] = max(x[j] - h, 0.0), min(x[j] + h, 1.0)
+        g_hi = np.asarray(_nll_and_grad(jnp.asarray(hi, jnp.float32), *args, config, emission)[1], np.float64)
+        g_lo = np.asarray(_nll_and_grad(jnp.asarray(lo, jnp.float32), *args, config, emission)[1], np.float64)
+        H[:, j] = (g_hi - g_lo) / (hi[j] - lo[j])
+    return 0.5 * (H + H.T)
 
 
 def fit_type(codes, mask=None, robot_actions=None, *, k_t=None, n_r=None, config: HumanConfig = HumanConfig(),
@@ -260,17 +273,13 @@ def fit_type(codes, mask=None, robot_actions=None, *, k_t=None, n_r=None, config
     g_std = np.sqrt(np.maximum((w[:, None] * (grid - g_mean) ** 2).sum(0), 0.0))
     x0 = np.clip(grid[int(np.argmax(gll))], 0.05, 0.95)
     theta0 = jnp.asarray(np.log(x0 / (1 - x0)), jnp.float32)
-    H_args = (C, Mk, Ra, jnp.asarray(hk), jnp.asarray(hr), jnp.asarray(hidx), basis)
-    if steps > 0:
-        theta, hist = _refine(theta0, *H_args, config, emission, int(steps), float(learning_rate))
-    else:
-        theta, hist = theta0, jnp.zeros((0,))
+    args = (C, Mk, Ra, jnp.asarray(hk), jnp.asarray(hr), jnp.asarray(hidx), basis)
+    theta, hist = _refine(theta0, args, config, emission, int(steps), float(learning_rate))
     x = _EDGE + (1 - 2 * _EDGE) * jax.nn.sigmoid(theta)
-    nll, H = _value_and_hessian(x, *H_args, config, emission)
-    ll, H = -float(nll), np.asarray(H, np.float64)
+    ll = -float(_nll_and_grad(x, *args, config, emission)[0])
     if not ll >= gll.max():  # the refinement must never end below its start
         x, ll = jnp.asarray(grid[int(np.argmax(gll))]), float(gll.max())
-        H = np.asarray(_value_and_hessian(x, *H_args, config, emission)[1], np.float64)
+    H = _hessian(x, args, config, emission)
     return TypeFit(traits=np.asarray(x, np.float64), std=_laplace_std(H), grid_traits=g_mean, grid_std=g_std,
                    loglik=ll, grid=grid, grid_loglik=gll, history=np.asarray(hist, np.float64), hessian=H,
                    n_sequences=n_seq, n_steps=int(m.sum()))

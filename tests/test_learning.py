@@ -298,3 +298,24 @@ def test_bad_recordings_refused(tmp_path, truth):
     garbage.write_bytes(b"not an mcap file at all")
     with pytest.raises(ValueError, match="garbage.mcap: not a readable MCAP"):
         load_sequences(garbage, model)
+
+
+def test_simulator_recording_becomes_labelled_sequences(tmp_path):
+    from fabric_jax.models.library import base_apomdp
+    from fabric_jax.sim.recording import record_rollout
+    from fabric_jax.sim.rollout import StepLog
+
+    base = base_apomdp("user_study")
+    seqs = sample_sequences(jax.random.key(12), base, 2, 5)
+    P, L = 2, 5
+    z = np.zeros((P, 1, L), np.int32)
+    steps = StepLog(valid=np.ones((P, 1, L), bool), obs=np.zeros((P, 1, L, 9), bool), code9=z, code6=z,
+                    obs_class=seqs.obs.reshape(P, 1, L), robot_action=seqs.actions.reshape(P, 1, L),
+                    human_action=z, human_state=z, true_state=seqs.states[:, 1:].reshape(P, 1, L),
+                    belief=np.full((P, 1, L, base.n_states), 1.0 / base.n_states, np.float32),
+                    reward=np.zeros((P, 1, L), np.float32), duration=np.ones((P, 1, L), np.float32), subtask=z)
+    path = record_rollout(tmp_path / "sim.mcap", steps, ids={"type_id": np.array([3, 4])}, state_names=base.states)
+    back = load_sequences(path, base, need_states=True)
+    np.testing.assert_array_equal(back.actions, seqs.actions)
+    np.testing.assert_array_equal(back.obs, seqs.obs)
+    np.testing.assert_array_equal(back.states[:, 1:], seqs.states[:, 1:])

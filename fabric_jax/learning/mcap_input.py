@@ -11,8 +11,10 @@ bit i = observable i), ``t`` (s) and ``message`` (the message's index on the cha
 The runtime does not know the true state, so these tables have no ``state`` column
 (unsupervised fitting only).
 
-Simulator recordings (``fabric_jax.sim.recording``): read by that module's reader, when
-it is installed, into the same schema.
+Simulator recordings (``fabric_jax.sim.recording.record_rollout``, ``/sim/pair<p>/...``
+channels): ``fabric_jax.sim.recording.read_recording`` joins them back into the rollout step
+table (pair, task, subtask, step, robot_action, obs_class, true_state, code9, ...), which has
+the true states (supervised fitting works on it).
 
 Errors name the file and the message index.
 """
@@ -123,16 +125,15 @@ def table_from_mcap(path) -> pd.DataFrame:
     topics = _topics(path)
     if DECISIONS_TOPIC in topics:
         return runtime_table(path)
-    try:
-        from fabric_jax.sim import recording as sim_recording  # written alongside the simulator
-    except ImportError:
-        sim_recording = None
-    reader = getattr(sim_recording, "read_step_table", None) if sim_recording is not None else None
-    if reader is None:
-        raise ValueError(f"{path}: no {DECISIONS_TOPIC} channel (topics: {', '.join(sorted(topics)) or 'none'}); "
-                         "not a runtime recording, and no simulator-recording reader "
-                         "(fabric_jax.sim.recording.read_step_table) is available")
-    df = reader(path)
-    if len(df) == 0:
-        raise ValueError(f"{path}: the simulator recording has no steps")
-    return df
+    if any(t.startswith("/sim/") for t in topics):
+        from fabric_jax.sim.recording import RecordingError, read_recording
+
+        try:
+            df = read_recording(path)
+        except RecordingError as e:
+            raise ValueError(str(e)) from None
+        if len(df) == 0:
+            raise ValueError(f"{path}: the simulator recording has no steps")
+        return df
+    raise ValueError(f"{path}: neither a runtime recording ({DECISIONS_TOPIC}) nor a simulator recording "
+                     f"(/sim/pair<p>/... channels); topics: {', '.join(sorted(topics)) or 'none'}")

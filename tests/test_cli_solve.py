@@ -13,7 +13,8 @@ from fabric_jax.solvers.policy_io import read_policy
 
 TIGER_SARSOP_LOWER = 19.3711  # benchmarks/README.md: SARSOP at b0 (upper 19.3721)
 
-KEYS = {"model", "lower", "upper", "gap", "n_alpha", "iterations", "converged", "seconds", "out", "policy_verified"}
+KEYS = {"model", "lower", "upper", "gap", "n_alpha", "iterations", "converged", "seconds", "compile_seconds", "out",
+        "policy_verified"}
 
 
 @pytest.fixture(scope="module")
@@ -95,6 +96,7 @@ def test_module_entry_point_with_time_limit(bench_dir, tmp_path):
     lines = proc.stdout.splitlines()
     assert len(lines) == 1
     rec = json.loads(lines[0])
-    # a 1 ms limit allows no more than the first chunk of iterations: not converged, but a valid policy
-    assert not rec["converged"] and rec["iterations"] <= 10 and rec["policy_verified"]
+    # a 1 ms limit (counted after compilation) allows one iteration: not converged, but a valid policy
+    assert not rec["converged"] and rec["iterations"] == 1 and rec["policy_verified"]
+    assert rec["compile_seconds"] is not None and 0 < rec["compile_seconds"] <= rec["seconds"]
     assert read_policy(out).alphas.shape[0] == rec["n_alpha"]

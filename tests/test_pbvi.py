@@ -120,4 +120,21 @@ def test_hallway_lower_bound_within_2pct_of_sarsop(bench_dir):
     assert lo <= SARSOP_HALLWAY_100S[1]  # below SARSOP's upper bound
     assert up >= SARSOP_HALLWAY_100S[0]  # above SARSOP's lower bound
     assert not bool(p.converged)  # FIB alone is far from tight here, and the result says so
-    assert int(p.iterations) == 100
+    assert 1 <= int(p.iterations) <= 100  # stops at the cap or when the bounds stall, never claiming convergence
+    assert float(p.gap) > 0.01 * abs(up)
+
+
+def test_apomdp_policy_graph_sweeps_raise_lower_bound_and_bounds_stay_consistent():
+    """On the base A-POMDP (gamma 0.98) the cheap policy-graph sweeps raise the lower bound at equal
+    iterations, and every solve's bounds bracket every other's (both are valid bounds)."""
+    from fabric_jax.models.library import user_study_apomdp
+
+    m = user_study_apomdp()
+    plain = solve_pomdp(m, PBVIConfig(n_beliefs=16, max_iter=12, sweeps=0, stall_iter=100))
+    swept = solve_pomdp(m, PBVIConfig(n_beliefs=16, max_iter=12, sweeps=30, stall_iter=100))
+    assert int(plain.iterations) == int(swept.iterations) == 12
+    assert float(swept.lower) > float(plain.lower) + 5.0
+    for p in (plain, swept):
+        assert not bool(p.converged) and float(p.gap) > 0
+    assert float(swept.lower) <= float(plain.upper) and float(plain.lower) <= float(swept.upper)
+    assert float(swept.upper) <= float(plain.upper) + 1e-3  # sweeps never loosen the upper bound

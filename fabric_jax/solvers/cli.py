@@ -8,18 +8,18 @@ Usage (like APPL's ``pomdpsol``)::
 Prints exactly one JSON line on stdout::
 
     {"model": ..., "lower": ..., "upper": ..., "gap": ..., "n_alpha": ..., "iterations": ...,
-     "converged": ..., "seconds": ..., "out": ..., "policy_verified": ...}
+     "converged": ..., "seconds": ..., "compile_seconds": ..., "out": ..., "policy_verified": ...}
 
 ``lower``/``upper`` bound the optimal value at the model's ``b0``; ``seconds`` is
-the wall time of the solve (compilation included); ``policy_verified`` says the
+the wall time of the solve (compilation included; ``compile_seconds`` is its
+compilation part under ``--time-limit``, null otherwise); ``policy_verified`` says the
 written file was read back and gives the same value at ``b0``. The default output
 is ``<model stem>.policy`` in the current directory.
 
-Time limit: the point-based solver runs a fixed number of iterations per call,
-so under ``--time-limit`` it is called with 10, 20, 40, ... iterations (same seed:
-each run extends the previous one) while the next run is predicted to fit in the
-time left (twice the last run's time); the last completed run is written. If the
-solver's config offers a ``time_limit`` field, that is used instead.
+Time limit: the solver iterates in chunks (one compile) and stops when the time
+is spent (counted after compilation, at least one iteration), when the gap at ``b0`` is
+within ``--precision``, when the bounds stall, or after ``--max-iter`` iterations;
+the JSON line says which through ``converged`` and ``iterations``.
 
 Exit codes: 0 solved; 2 bad input (unreadable or malformed model file, bad
 option), the message on stderr names the file and line; 1 other failures.
@@ -28,7 +28,6 @@ option), the message on stderr names the file and line; 1 other failures.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -62,7 +61,8 @@ def _finite(x: float):
 
 
 def solve_file(path, *, time_limit=None, belief_points=256, max_iter=300, precision=1e-3, alphas=None, seed=0):
-    """Load ``path`` and solve it. Returns ``(model, policy, seconds)``."""
+    """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
+    under ``time_limit`` compilation is timed apart and not counted against the limit."""
     import jax
 
     from fabric_jax.models.io import load_model
@@ -71,24 +71,18 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=300, precis
     model = load_model(path)
     key = jax.random.PRNGKey(seed)
     base = dict(n_beliefs=belief_points, n_alphas=alphas, max_iter=max_iter, tol=precision)
-    fields = {f.name for f in dataclasses.fields(PBVIConfig)}
+    cfg = PBVIConfig(**base)
     t0 = time.perf_counter()
     if time_limit is None:
-        policy = jax.block_until_ready(solve_pomdp(model, PBVIConfig(**base), key))
-    elif "time_limit" in fields:
-        policy = jax.block_until_ready(solve_pomdp(model, PBVIConfig(**base, time_limit=time_limit), key))
+        policy = jax.block_until_ready(solve_pomdp(model, cfg, key))
+        compile_s = None
     else:
-        iters = min(10, max_iter)
-        policy = None
-        while True:
-            ts = time.perf_counter()
-            policy = jax.block_until_ready(solve_pomdp(model, PBVIConfig(**{**base, "max_iter": iters}), key))
-            run_s = time.perf_counter() - ts
-            left = time_limit - (time.perf_counter() - t0)
-            if bool(policy.converged) or iters >= max_iter or 2.0 * run_s > left:
-                break
-            iters = min(2 * iters, max_iter)
-    return model, policy, time.perf_counter() - t0
+        from fabric_jax.solvers.pbvi import _check_solvable, _leaves, _solve_timed
+
+        _check_solvable(model)
+        policy, compile_s = _solve_timed(_leaves(model), cfg, key, float(time_limit))
+        policy = jax.block_until_ready(policy).replace(action_names=tuple(model.actions))
+    return model, policy, time.perf_counter() - t0, compile_s
 
 
 def main(argv=None) -> int:
@@ -126,7 +120,7 @@ def main(argv=None) -> int:
     try:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
-        model, policy, seconds = solve_file(
+        model, policy, seconds, compile_s = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
             precision=args.precision, alphas=args.alphas, seed=args.seed,
         )
@@ -157,6 +151,7 @@ def main(argv=None) -> int:
         "iterations": int(policy.iterations),
         "converged": bool(policy.converged),
         "seconds": round(seconds, 4),
+        "compile_seconds": None if compile_s is None else round(compile_s, 4),
         "out": str(out),
         "policy_verified": verified,
     }

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -79,6 +80,9 @@ class PBVIConfig:
     ub_greedy: float = 0.5
     min_dist: float = 1e-3
     chunk: int = 64
+    sweeps: int = 30
+    stall_iter: int = 25
+    stall_tol: float = 1e-4
     fib_iter: int = 5000
     fib_tol: float = 1e-7
 
@@ -96,6 +100,10 @@ class PBVIConfig:
             errs.append(f"explore={self.explore}, ub_greedy={self.ub_greedy} (expected probabilities summing to <= 1)")
         if self.n_walkers < 1 or self.horizon < 1 or self.chunk < 1:
             errs.append(f"n_walkers={self.n_walkers}, horizon={self.horizon}, chunk={self.chunk} (expected >= 1)")
+        if self.stall_iter < 1 or self.stall_tol < 0:
+            errs.append(f"stall_iter={self.stall_iter}, stall_tol={self.stall_tol} (expected >= 1, >= 0)")
+        if self.sweeps < 0:
+            errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
             errs.append(f"tol={self.tol}, atol={self.atol} (expected >= 0)")
         if errs:
@@ -143,7 +151,9 @@ def fib_bound(T, O, r, gamma, max_iter=5000, tol=1e-7):
 # --------------------------------------------------------------------------- the solver core (one model)
 
 
-def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
+def _parts(T, O, R, gamma, b0, config: PBVIConfig, pre=None):
+    """The solver as (init(key) -> state, run(state, it_limit) -> state, finish(state) -> (Policy, n_beliefs),
+    pre = (blind, Qf)): ``run`` can be called repeatedly (anytime solving under a wall-clock limit)."""
     dt = jnp.result_type(float)
     T, O, R, gamma, b0 = (jnp.asarray(x, dt) for x in (T, O, R, gamma, b0))
     A, S, _ = T.shape
@@ -157,29 +167,58 @@ def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
     r = jnp.sum(T * R, axis=-1)  # (A, S)
     M = T[..., None] * O[:, None, :, :]  # (A, S, S', Z)
     Oz = jnp.transpose(O, (0, 2, 1))  # (A, Z, S')
-    blind = blind_alphas(T, r, gamma)  # (A, S)
-    Qf, _, _ = fib_bound(T, O, r, gamma, config.fib_iter, config.fib_tol)
+    if pre is None:
+        blind = blind_alphas(T, r, gamma)  # (A, S)
+        Qf, _, _ = fib_bound(T, O, r, gamma, config.fib_iter, config.fib_tol)
+    else:
+        blind, Qf = (jnp.asarray(x, dt) for x in pre)
     vc0 = jnp.max(Qf, axis=0)  # corner upper values (S,), improved by backups at the corners
     ar_a = jnp.arange(A)
+    blind_succ = jnp.broadcast_to((NB + ar_a)[:, None], (A, Z)).astype(jnp.int32)  # "always a" loops on itself
 
     def tau_of(Bc):
         """Unnormalised successor beliefs (C, A, Z, S') = O[a,s',z] sum_s b(s) T[a,s,s']."""
         bt = jnp.einsum("cs,ast->cat", Bc, T)
         return bt[:, :, None, :] * Oz[None]
 
-    def u_hom(tau, B, bvalid, ub, vc):
-        """Upper bound, positively homogeneous, at unnormalised beliefs tau (..., S) -> (...)."""
-        fib = jnp.max(jnp.einsum("...s,as->...a", tau, Qf), axis=-1)
-        if not sawtooth:
-            return fib
+    def saw_terms(tau, B, bvalid, ub, vc):
+        """Sawtooth pieces at unnormalised beliefs tau (..., S).
+
+        With anchor point j and ratio rho_j = min_s tau(s) / b_j(s), convexity gives
+        V(tau) <= rho_j ub_j + U(tau - rho_j b_j) for any upper bound U of the remainder:
+        the corner values (classic sawtooth) or FIB. Returns the FIB value at tau, the
+        corner value tau . vc, FIB's action values at tau (..., A), and the best anchor
+        j with its ratio (the anchor minimising the FIB-remainder bound).
+        """
+        tq = jnp.einsum("...s,as->...a", tau, Qf)  # (..., A)
+        fib = jnp.max(tq, axis=-1)
         corner = tau @ vc
-        coef = jnp.where(bvalid, ub - B @ vc, 0.0)  # (NB,) <= 0 up to rounding
         pos = B > 0
         inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)  # (NB, S)
         ratio = jnp.min(jnp.where(pos, tau[..., None, :] * inv, jnp.inf), axis=-1)  # (..., NB)
-        term = jnp.where(bvalid, coef * jnp.where(jnp.isfinite(ratio), ratio, 0.0), 0.0)
-        saw = corner + jnp.minimum(0.0, jnp.min(term, axis=-1))
-        return jnp.minimum(fib, saw)
+        ratio = jnp.where(bvalid & jnp.isfinite(ratio), ratio, 0.0)
+        bq = B @ Qf.T  # (NB, A)
+        rem = ratio * ub + jnp.max(tq[..., None, :] - ratio[..., None] * bq, axis=-1)  # (..., NB)
+        coef = jnp.where(bvalid, ub - B @ vc, 0.0)
+        rem = jnp.minimum(rem, corner[..., None] + jnp.minimum(0.0, ratio * coef))
+        rem = jnp.where(bvalid, rem, jnp.inf)
+        j = jnp.argmin(rem, axis=-1).astype(jnp.int32)
+        rj = jnp.take_along_axis(ratio, j[..., None], axis=-1)[..., 0]
+        return fib, corner, tq, j, rj
+
+    def saw_value(fib, corner, tq, j, rj, ub, coef, bq):
+        """The upper bound from the pieces of ``saw_terms`` with (possibly newer) point values ub;
+        coef = ub - B @ vc (valid slots), bq = B @ Qf.T."""
+        rem_fib = rj * ub[j] + jnp.max(tq - rj[..., None] * bq[j], axis=-1)
+        rem_cor = corner + jnp.minimum(0.0, rj * coef[j])
+        return jnp.minimum(fib, jnp.minimum(rem_fib, rem_cor))
+
+    def u_hom(tau, B, bvalid, ub, vc):
+        """Upper bound, positively homogeneous, at unnormalised beliefs tau (..., S) -> (...)."""
+        if not sawtooth:
+            return jnp.max(jnp.einsum("...s,as->...a", tau, Qf), axis=-1)
+        coef = jnp.where(bvalid, ub - B @ vc, 0.0)
+        return saw_value(*saw_terms(tau, B, bvalid, ub, vc), ub, coef, B @ Qf.T)
 
     def upper_q(Bc, B, bvalid, ub, vc):
         """Upper-bound action values at beliefs Bc: (C, A)."""
@@ -190,13 +229,19 @@ def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
         return (jnp.concatenate([alphas, blind]), jnp.concatenate([acts, ar_a.astype(jnp.int32)]),
                 jnp.concatenate([bvalid, jnp.ones((A,), bool)]))
 
-    def best_alpha(beliefs, al, ac, av):
+    def best_index(beliefs, al, av):
         v = jnp.where(av, beliefs @ al.T, _NEG)
-        k = jnp.argmax(v, axis=-1)
-        return al[k], ac[k], jnp.max(v, axis=-1)
+        return jnp.argmax(v, axis=-1), jnp.max(v, axis=-1)
 
-    def lower_backup(B, bvalid, alphas, acts):
+    def best_alpha(beliefs, al, ac, av):
+        k, v = best_index(beliefs, al, av)
+        return al[k], ac[k], v
+
+    # ---- lower bound: full point-based backup, then cheap sweeps over the fixed policy graph
+
+    def lower_backup(B, bvalid, alphas, acts, succ):
         al, ac, av = all_alphas(alphas, acts, bvalid)
+        sc = jnp.concatenate([succ, blind_succ])
         proj = gamma * jnp.einsum("astz,kt->azks", M, al)  # (A, Z, K, S)
 
         def chunk_fn(Bc):
@@ -207,27 +252,61 @@ def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
             q = jnp.einsum("cas,cs->ca", alpha_ca, Bc)
             a_new = jnp.argmax(q, axis=-1)
             new_alpha = jnp.take_along_axis(alpha_ca, a_new[:, None, None], axis=1)[:, 0]
+            new_succ = jnp.take_along_axis(idx, a_new[:, None, None], axis=1)[:, 0].astype(jnp.int32)  # (C, Z)
             new_val = jnp.max(q, axis=-1)
-            old_alpha, old_act, old_val = best_alpha(Bc, al, ac, av)
+            k_old, old_val = best_index(Bc, al, av)
             keep = old_val > new_val
-            return (jnp.where(keep[:, None], old_alpha, new_alpha),
-                    jnp.where(keep, old_act, a_new.astype(jnp.int32)))
+            return (jnp.where(keep[:, None], al[k_old], new_alpha),
+                    jnp.where(keep, ac[k_old], a_new.astype(jnp.int32)),
+                    jnp.where(keep[:, None], sc[k_old], new_succ))
 
-        na, nc = jax.lax.map(chunk_fn, B.reshape(NB // C, C, S))
-        na, nc = na.reshape(NB, S), nc.reshape(NB)
-        return jnp.where(bvalid[:, None], na, alphas), jnp.where(bvalid, nc, acts)
+        na, nc, ns = jax.lax.map(chunk_fn, B.reshape(NB // C, C, S))
+        na, nc, ns = na.reshape(NB, S), nc.reshape(NB), ns.reshape(NB, Z)
+        return (jnp.where(bvalid[:, None], na, alphas), jnp.where(bvalid, nc, acts),
+                jnp.where(bvalid[:, None], ns, succ))
+
+    def lower_sweeps(B, bvalid, alphas, acts, succ):
+        """Evaluate the policy graph (action, successor vector per observation) by ``sweeps`` Jacobi
+        sweeps; a node takes its new vector only where that is better at its own belief."""
+        Ta, Oa, ra = T[acts], O[acts], r[acts]  # (NB, S, S'), (NB, S', Z), (NB, S)
+
+        def sweep(_, al_nb):
+            al = jnp.concatenate([al_nb, blind])
+            G = jnp.einsum("kzt,ktz->kt", al[succ], Oa)  # (NB, S')
+            cand = ra + gamma * jnp.einsum("kst,kt->ks", Ta, G)
+            better = bvalid & (jnp.sum(cand * B, -1) >= jnp.sum(al_nb * B, -1))
+            return jnp.where(better[:, None], cand, al_nb)
+
+        return jax.lax.fori_loop(0, config.sweeps, sweep, alphas)
+
+    # ---- upper bound: full sawtooth backup (choosing each successor's anchor), then cheap sweeps
 
     def upper_backup(B, bvalid, ub, vc):
-        q = jax.lax.map(lambda Bc: upper_q(Bc, B, bvalid, ub, vc), B.reshape(NB // C, C, S)).reshape(NB, A)
-        ub_new = jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
-        # the corners are beliefs too: back them up so the interpolation's anchors tighten
-        qc = upper_q(jnp.eye(S, dtype=dt), B, bvalid, ub, vc)
-        return ub_new, jnp.minimum(vc, jnp.max(qc, axis=-1))
+        def structure(Bc):
+            return saw_terms(tau_of(Bc), B, bvalid, ub, vc)
+
+        fib, cor, tq, j, rj = jax.lax.map(structure, B.reshape(NB // C, C, S))
+        fib, cor, j, rj = (x.reshape((NB, A, Z)) for x in (fib, cor, j, rj))
+        tq = tq.reshape((NB, A, Z, A))
+        cstruct = structure(jnp.eye(S, dtype=dt))  # the corners are beliefs too
+        rb, rc = B @ r.T, r.T  # (NB, A), (S, A)
+        bq = B @ Qf.T
+
+        def sweep(_, ub):
+            coef = jnp.where(bvalid, ub - B @ vc, 0.0)
+            q = rb + gamma * jnp.sum(saw_value(fib, cor, tq, j, rj, ub, coef, bq), axis=-1)
+            return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
+
+        ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, ub)
+        coef = jnp.where(bvalid, ub - B @ vc, 0.0)
+        qc = rc + gamma * jnp.sum(saw_value(*cstruct, ub, coef, bq), axis=-1)
+        return ub, jnp.minimum(vc, jnp.max(qc, axis=-1))
 
     def expand(st, key):
-        B, bvalid, nfill, alphas, acts, ub, vc, wb, wt = st
+        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt = st
         k_u, k_a, k_z = jax.random.split(key, 3)
         al, ac, av = all_alphas(alphas, acts, bvalid)
+        sc = jnp.concatenate([succ, blind_succ])
         # action choice per walker
         a_lb = best_alpha(wb, al, ac, av)[1]
         a_ub = jnp.argmax(upper_q(wb, B, bvalid, ub, vc), axis=-1).astype(jnp.int32)
@@ -238,27 +317,30 @@ def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
         pz = jnp.sum(tau, axis=-1)  # (NW, Z)
         z = jax.random.categorical(k_z, jnp.log(jnp.maximum(pz, 0.0)), axis=-1)
         nb = tau[jnp.arange(NW), z] / jnp.maximum(pz[jnp.arange(NW), z], 1e-30)[:, None]  # (NW, S)
-        nb_alpha, nb_act, _ = best_alpha(nb, al, ac, av)
+        nb_k, _ = best_index(nb, al, av)
         nb_ub = u_hom(nb, B, bvalid, ub, vc) if sawtooth else jnp.zeros((NW,), dt)
 
         def add(i, c):
-            B, bvalid, nfill, alphas, acts, ub = c
+            B, bvalid, nfill, alphas, acts, succ, ub = c
             d = jnp.min(jnp.where(bvalid, jnp.sum(jnp.abs(B - nb[i]), axis=-1), jnp.inf))
             ok = (d > config.min_dist) & (nfill < NB)
             slot = jnp.minimum(nfill, NB - 1)
+            k = nb_k[i]
             B = jnp.where(ok, B.at[slot].set(nb[i]), B)
             bvalid = jnp.where(ok, bvalid.at[slot].set(True), bvalid)
-            alphas = jnp.where(ok, alphas.at[slot].set(nb_alpha[i]), alphas)
-            acts = jnp.where(ok, acts.at[slot].set(nb_act[i]), acts)
+            alphas = jnp.where(ok, alphas.at[slot].set(al[k]), alphas)
+            acts = jnp.where(ok, acts.at[slot].set(ac[k]), acts)
+            succ = jnp.where(ok, succ.at[slot].set(sc[k]), succ)
             ub = jnp.where(ok, ub.at[slot].set(nb_ub[i]), ub)
-            return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, ub
+            return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, succ, ub
 
-        B, bvalid, nfill, alphas, acts, ub = jax.lax.fori_loop(0, NW, add, (B, bvalid, nfill, alphas, acts, ub))
+        B, bvalid, nfill, alphas, acts, succ, ub = jax.lax.fori_loop(
+            0, NW, add, (B, bvalid, nfill, alphas, acts, succ, ub))
         wt = wt + 1
         restart = wt >= config.horizon
         wb = jnp.where(restart[:, None], b0[None], nb)
         wt = jnp.where(restart, 0, wt)
-        return B, bvalid, nfill, alphas, acts, ub, vc, wb, wt
+        return B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt
 
     def bounds(alphas, acts, bvalid, ub):
         al, ac, av = all_alphas(alphas, acts, bvalid)
@@ -271,37 +353,62 @@ def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
     def done(lo, up):
         return (up - lo) <= config.atol + config.tol * jnp.maximum(jnp.abs(lo), jnp.abs(up))
 
-    # initial state: b0 alone in the set, its best blind vector, FIB upper value
-    B = jnp.zeros((NB, S), dt).at[0].set(b0)
-    bvalid = jnp.zeros((NB,), bool).at[0].set(True)
-    k0 = jnp.argmax(blind @ b0)
-    alphas = jnp.zeros((NB, S), dt).at[0].set(blind[k0])
-    acts = jnp.zeros((NB,), jnp.int32).at[0].set(k0.astype(jnp.int32))
-    ub = jnp.zeros((NB,), dt).at[0].set(jnp.max(Qf @ b0))
-    wb = jnp.broadcast_to(b0, (NW, S))
-    wt = jnp.zeros((NW,), jnp.int32)
-    lo, up = bounds(alphas, acts, bvalid, ub)
-    state0 = (B, bvalid, jnp.int32(1), alphas, acts, ub, vc0, wb, wt, key, jnp.int32(0), lo, up)
+    def init(key):
+        """Initial state: b0 alone in the set, its best blind vector, FIB upper value."""
+        B = jnp.zeros((NB, S), dt).at[0].set(b0)
+        bvalid = jnp.zeros((NB,), bool).at[0].set(True)
+        k0 = jnp.argmax(blind @ b0)
+        alphas = jnp.zeros((NB, S), dt).at[0].set(blind[k0])
+        acts = jnp.zeros((NB,), jnp.int32).at[0].set(k0.astype(jnp.int32))
+        succ = jnp.zeros((NB, Z), jnp.int32).at[0].set(blind_succ[k0])
+        ub = jnp.zeros((NB,), dt).at[0].set(jnp.max(Qf @ b0))
+        wb = jnp.broadcast_to(b0, (NW, S))
+        wt = jnp.zeros((NW,), jnp.int32)
+        lo, up = bounds(alphas, acts, bvalid, ub)
+        stall0 = (lo, up, jnp.int32(0))
+        return (B, bvalid, jnp.int32(1), alphas, acts, succ, ub, vc0, wb, wt, stall0, key, jnp.int32(0), lo, up)
 
-    def cond(st):
+    def finished(st):
+        """Converged (gap within tolerance) or stalled (no bound moved for ``stall_iter`` iterations)."""
         it, lo, up = st[-3], st[-2], st[-1]
-        return (it < config.max_iter) & ~done(lo, up)
+        _, _, it_ref = st[-5]
+        return done(lo, up) | (it - it_ref >= config.stall_iter)
 
     def body(st):
-        B, bvalid, nfill, alphas, acts, ub, vc, wb, wt, key, it, _, _ = st
+        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, stall, key, it, _, _ = st
         key, k_e = jax.random.split(key)
-        alphas, acts = lower_backup(B, bvalid, alphas, acts)
+        alphas, acts, succ = lower_backup(B, bvalid, alphas, acts, succ)
+        if config.sweeps > 0:
+            alphas = lower_sweeps(B, bvalid, alphas, acts, succ)
         if sawtooth:
             ub, vc = upper_backup(B, bvalid, ub, vc)
-        B, bvalid, nfill, alphas, acts, ub, vc, wb, wt = expand((B, bvalid, nfill, alphas, acts, ub, vc, wb, wt), k_e)
+        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt = expand(
+            (B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt), k_e)
         lo, up = bounds(alphas, acts, bvalid, ub)
-        return B, bvalid, nfill, alphas, acts, ub, vc, wb, wt, key, it + 1, lo, up
+        # stall detection: reference bounds move on when either bound moved by more than stall_tol
+        lo_ref, up_ref, it_ref = stall
+        moved = (jnp.abs(lo - lo_ref) + jnp.abs(up - up_ref)) > config.stall_tol * jnp.maximum(
+            1.0, jnp.maximum(jnp.abs(lo), jnp.abs(up)))
+        stall = (jnp.where(moved, lo, lo_ref), jnp.where(moved, up, up_ref), jnp.where(moved, it + 1, it_ref))
+        return B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, stall, key, it + 1, lo, up
 
-    B, bvalid, nfill, alphas, acts, ub, vc, wb, wt, key, it, lo, up = jax.lax.while_loop(cond, body, state0)
-    al, ac, av = all_alphas(alphas, acts, bvalid)
-    al, ac, av = _compact(al, ac, av, B, bvalid, b0, config.n_alphas)
-    lo = jnp.max(jnp.where(av, al @ b0, _NEG))
-    return Policy(alphas=al, actions=ac, valid=av, lower=lo, upper=up, iterations=it, converged=done(lo, up)), nfill
+    def run(st, it_limit):
+        return jax.lax.while_loop(lambda st: (st[-3] < it_limit) & ~finished(st), body, st)
+
+    def finish(st):
+        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, _, key, it, lo, up = st
+        al, ac, av = all_alphas(alphas, acts, bvalid)
+        al, ac, av = _compact(al, ac, av, B, bvalid, b0, config.n_alphas)
+        lo = jnp.max(jnp.where(av, al @ b0, _NEG))
+        pol = Policy(alphas=al, actions=ac, valid=av, lower=lo, upper=up, iterations=it, converged=done(lo, up))
+        return pol, nfill
+
+    return init, run, finish, finished, (blind, Qf)
+
+
+def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
+    init, run, finish, _, _ = _parts(T, O, R, gamma, b0, config)
+    return finish(run(init(key), config.max_iter))
 
 
 def _compact(al, ac, av, B, bvalid, b0, n_alphas):
@@ -333,6 +440,49 @@ def _batched(config: PBVIConfig):
     return jax.jit(jax.vmap(functools.partial(_solve_core, config=config)))
 
 
+@functools.lru_cache(maxsize=None)
+def _anytime(config: PBVIConfig):
+    """Jitted (init, run, finish) for a solve in chunks of iterations (one compile for any chunk size)."""
+
+    def init(T, O, R, gamma, b0, key):
+        f_init, _, _, _, pre = _parts(T, O, R, gamma, b0, config)
+        return f_init(key), pre
+
+    def run(T, O, R, gamma, b0, pre, st, it_limit):
+        _, f_run, _, f_done, _ = _parts(T, O, R, gamma, b0, config, pre)
+        st = f_run(st, it_limit)
+        return st, f_done(st)
+
+    def finish(T, O, R, gamma, b0, pre, st):
+        return _parts(T, O, R, gamma, b0, config, pre)[2](st)[0]
+
+    return jax.jit(init), jax.jit(run), jax.jit(finish)
+
+
+def _solve_timed(leaves, config: PBVIConfig, key, time_limit: float):
+    """Iterate in chunks until converged, stalled, ``max_iter`` or ``time_limit`` seconds of solving (the
+    clock starts after compilation; at least one iteration is done). Chunks last about a second so the
+    time per iteration is re-measured as the belief set grows. Returns (policy, compile seconds)."""
+    tc = time.perf_counter()
+    init, run, finish = _anytime(config)
+    st, pre = init(*leaves, key)
+    run_c = run.lower(*leaves, pre, st, jnp.int32(1)).compile()
+    compile_s = time.perf_counter() - tc
+    t0 = time.perf_counter()
+    it, n = 0, 1
+    while it < config.max_iter:
+        ts = time.perf_counter()
+        st, fin = run_c(*leaves, pre, st, jnp.int32(it + n))
+        fin = bool(fin)
+        dt_it = (time.perf_counter() - ts) / max(1, int(st[-3]) - it)
+        it = int(st[-3])
+        left = time_limit - (time.perf_counter() - t0)
+        if fin or left <= dt_it:
+            break
+        n = int(max(1, min(left / dt_it * 0.9, max(1.0, 1.0 / dt_it), config.max_iter - it)))
+    return finish(*leaves, pre, st), compile_s
+
+
 # --------------------------------------------------------------------------- public API
 
 
@@ -348,11 +498,13 @@ def _leaves(model: POMDP):
     return model.T, model.O, model.R, model.gamma, model.b0
 
 
-def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None) -> Policy:
+def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None, time_limit: float | None = None) -> Policy:
     """Solve one POMDP: a ``Policy`` with its lower and upper bound at ``b0``.
 
     The model is validated first (``models.pomdp.check``; ``ModelError`` on wrong shapes,
     non-stochastic rows or ``gamma >= 1``). ``key`` (default ``PRNGKey(0)``) drives expansion.
+    ``time_limit`` (seconds of solving, compilation not counted): stop iterating when it is
+    spent (at least one iteration); the result is the same as a run with that many iterations.
     """
     config = config or PBVIConfig()
     if not isinstance(model, POMDP):
@@ -361,7 +513,12 @@ def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None) -> Pol
         raise ValueError(f"solve_pomdp: model has batch shape {model.batch_shape}; use solve_pomdp_batch")
     _check_solvable(model)
     key = jax.random.PRNGKey(0) if key is None else key
-    pol, _ = _single(config)(*_leaves(model), key)
+    if time_limit is not None:
+        if not time_limit > 0:
+            raise ValueError(f"solve_pomdp: time_limit={time_limit} (expected a positive number of seconds)")
+        pol, _ = _solve_timed(_leaves(model), config, key, float(time_limit))
+    else:
+        pol, _ = _single(config)(*_leaves(model), key)
     return pol.replace(action_names=tuple(model.actions))
 
 

@@ -11,13 +11,17 @@ One decision step:
    vectors, reactive triggers, or no robot;
 2. the human acts and moves (``humans.human_step``: the robot's action rules first,
    then the type's noisy policy);
-3. the environment resolves the step (``backend``): a warning cancels the robot's
-   motion; a robot grasp takes the cube over (right tray with ``robot_accuracy``);
-   a human grasp that reaches GlobalSuccess places it (right tray with a probability
-   following expertise and fatigue); GlobalFail or the cube waiting past the belt's
-   wait time fails the subtask. The step lasts until the next decision trigger:
-   the action's end, a tray update or warning (interrupts), or the same-action
-   timeout, plus the decision latency;
+3. the environment resolves the step (``scenario.backend``: an object with ``task_context``,
+   ``init`` and ``resolve`` returning a ``Resolution``; the scan, vmap, rewards, belief update and
+   counters below are shared). ``"event"`` (``EventBackend``): a warning cancels the robot's
+   motion; a robot grasp takes the cube over (right tray with ``robot_accuracy``); a human grasp
+   that reaches GlobalSuccess places it (right tray with a probability following expertise and
+   fatigue); GlobalFail or the cube waiting past the belt's wait time fails the subtask. The step
+   lasts until the next decision trigger: the action's end, a tray update or warning
+   (interrupts), or the same-action timeout, plus the decision latency. ``"mjx"``
+   (``fabric_jax.sim.mjx_backend``, imported on first use): the conveyor scene's physics runs
+   tick by tick until the trigger and decides durations and outcomes, sensing reads the
+   observables off the physical state;
 4. sensing: the 9 observables from what happened, with the recognised human action
    passed through the gesture-recognition confusion (``recognition_accuracy``), then
    the 9-bit code, the A-POMDP observation class and the 6-bit ABPS code;

@@ -22,7 +22,8 @@ Scenarios (``EvalScenario.kind``):
 - ``"known"``: the model's types (``types``), a new one every ``switch_every`` tasks, in a
   random order (each next type drawn uniformly among the *other* types) or a given order
   (type ids or names, cycled);
-- ``"unknown"``: humans drawn from the interior of trait space (``sample_types``), a new one
+- ``"unknown"``: humans drawn from the interior of trait space (Beta(a, b) per trait, as
+  ``sample_types``), a new one
   every ``switch_every`` tasks; they are not in the model (true_type = -1);
 - ``"drift"``: one human per segment whose nominal traits move linearly from
   ``drift_start`` to ``drift_end`` over the segment (default: expertise 0.1 -> 0.9,
@@ -77,7 +78,7 @@ from fabric_jax.abps.selection import METHODS, SelectionConfig, policy_scores
 from fabric_jax.abps.tables import EVALUATION_COLUMNS, SHORT_TERM_COLUMNS
 from fabric_jax.abps.type_belief import apply_hazard, type_belief_update, uniform_log_belief
 from fabric_jax.humans import spec as hspec
-from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_state, next_task, sample_types
+from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_state, next_task
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, index_humans, n_humans, rollout_pairs, run_task
@@ -176,8 +177,10 @@ class EvalScenario:
             v = np.asarray(getattr(self, f), np.float64)
             if v.shape != (len(hspec.TRAITS),) or not np.all((v >= 0) & (v <= 1)):
                 bad(f, f"must be {len(hspec.TRAITS)} traits in [0, 1], got {getattr(self, f)!r}")
-        if self.kind == "unknown":
-            sample_types(jax.random.key(0), 1, self.unknown_distribution, self.unknown_a, self.unknown_b)
+        if self.unknown_distribution not in ("beta", "uniform"):
+            bad("unknown_distribution", f"unknown {self.unknown_distribution!r} (expected 'beta' or 'uniform')")
+        if not (self.unknown_a > 0 and self.unknown_b > 0):
+            bad("unknown_a", f"beta parameters must be > 0, got a={self.unknown_a!r}, b={self.unknown_b!r}")
 
     def replace(self, **kw) -> "EvalScenario":
         return dataclasses.replace(self, **kw)
@@ -263,8 +266,11 @@ def session_humans(key, types, cfg: EvalScenario, n_seeds: int, type_names: Sequ
         names = np.asarray(type_names, object)[tt] if len(type_names) == n_t else tt.astype(str).astype(object)
         return humans, tt, switch, pos, names
     if cfg.kind == "unknown":
-        tr = np.asarray(sample_types(key, n_seeds * n_seg, cfg.unknown_distribution, cfg.unknown_a,
-                                     cfg.unknown_b).traits, np.float32).reshape(n_seeds, n_seg, -1)
+        # the distribution of ``sample_types``, drawn on the host (no jax.random.beta compile)
+        rng = np.random.default_rng(_key_seed(key))
+        shape = (n_seeds, n_seg, len(hspec.TRAITS))
+        tr = (rng.beta(cfg.unknown_a, cfg.unknown_b, shape) if cfg.unknown_distribution == "beta"
+              else rng.uniform(0.0, 1.0, shape)).astype(np.float32)
         humans = jnp.asarray(np.take_along_axis(tr, seg[..., None], 1))
         names = np.asarray([[f"unknown/{j}" for j in row] for row in seg], object)
     else:  # drift
@@ -519,7 +525,7 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
                  within=bool(cfg.within_task), code_field=_code_field(obs), sim_sc=sim_sc, seg_sc=seg_sc)
     S, K, reps = int(n_seeds), library.n_policies, int(cfg.oracle_reps)
     seed_keys = jax.random.split(k_s, S)
-    n_rows = max(len(run_methods) * S, K * S * reps)  # equal for every scenario kind: one compile
+    n_rows = max(len(EVAL_METHODS) * S, K * S * reps)  # equal for every kind and method subset: one compile
     pm = jax.tree_util.tree_map(jnp.asarray, perf)
     sw = jnp.asarray(switch)
 

@@ -96,11 +96,14 @@ _DEVICES = _SETUP + textwrap.dedent("""
     np.savez(out, **res)
 """)
 
-_PROCESS = _SETUP + textwrap.dedent("""
+_PROCESS = textwrap.dedent("""
+    import sys
     from fabric_jax.scale import distributed as dist
 
     port, pid, outdir = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    # before any JAX computation (the setup below builds the library)
     info = dist.init_distributed(dict(coordinator=f"localhost:{port}", num_processes=2, process_id=pid))
+""") + _SETUP + textwrap.dedent("""
     assert (info.process_id, info.num_processes, info.n_local_devices) == (pid, 2, 2), info
     r = dist.distributed_train_abps(KEY, LIB, TYPES, outdir, SC, n_tasks=N_TASKS, type_names=NAMES)
     if info.is_main:

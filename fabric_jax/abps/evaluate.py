@@ -81,7 +81,7 @@ from fabric_jax.humans import spec as hspec
 from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_state, next_task
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
-from fabric_jax.sim.rollout import Scenario, index_humans, n_humans, rollout_pairs, run_task
+from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
 
 __all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]

@@ -30,6 +30,20 @@ def load_stages() -> None:
                 raise
 
 
+def enable_compilation_cache() -> None:
+    """Persist XLA compilations across runs (``$FABRIC_JAX_CACHE``, default ~/.cache/fabric_jax/jax;
+    empty: off): a rerun or a resumed run skips the compiles, which dominate small runs on a CPU."""
+    import os
+
+    path = os.environ.get("FABRIC_JAX_CACHE", str(Path.home() / ".cache" / "fabric_jax" / "jax"))
+    if not path:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def run_dir() -> Path:
     return Path(HydraConfig.get().runtime.output_dir)
 
@@ -50,6 +64,7 @@ def entry(targets: tuple[str, ...]):
     @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> None:
         logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no "no TPU" noise on CPUs
+        enable_compilation_cache()
         keys = run_stages(cfg, targets)
         rd = run_dir()
         from pipelines.summary import print_summary

@@ -116,6 +116,8 @@ class FitConf:
     learning_rate: float = 0.05
     em_iterations: int = 50
     fit_types: bool = True  # also fit one trait vector per logged human
+    type_grid_points: int = 4  # per-trait grid resolution of the type fit's start
+    type_steps: int = 60  # Adam refinement steps of the type fit
     max_sequences: int = 2000
 
 

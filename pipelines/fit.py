@@ -140,7 +140,8 @@ def _fit_types(ctx, tables, paths) -> int:
             continue
         for hid, d in type_data_from_table(df, source=str(p)).items():
             tf = fit_type(d["codes"], d["mask"], d["robot_actions"], k_t=d["k_t"], n_r=d["n_r"],
-                          config=common.human_config(ctx.cfg), source=f"{p} (human {hid})")
+                          config=common.human_config(ctx.cfg), grid_points=int(ctx.cfg.fit.type_grid_points),
+                          steps=int(ctx.cfg.fit.type_steps), source=f"{p} (human {hid})")
             row = dict(file=str(p), human=str(hid), n_sequences=tf.n_sequences, n_steps=tf.n_steps,
                        loglik=tf.loglik, loglik_per_step=tf.loglik / max(tf.n_steps, 1))
             for j, t in enumerate(TRAITS):

@@ -76,7 +76,7 @@ def test_em_stage_fits_model_and_human_type_from_codes(tmp_path):
     from pipelines import common
 
     cfg = _cfg([f"fit.inputs=[{tmp_path / 'robot.parquet'}]", "fit.method=em", "fit.em_iterations=5",
-                "fit.fit_types=true"])
+                "fit.fit_types=true", "fit.type_grid_points=3", "fit.type_steps=20"])
     truth = np.array([0.8, 0.7, 0.3, 0.6], np.float32)
     prm = M.make_params(jnp.asarray(truth), config=common.human_config(cfg))
     n, length = 24, 24

@@ -7,8 +7,8 @@
 Stages, each through the sharded path (``fabric_jax.scale.sharding``) on the first N devices:
 
 - ``solve``: ``sharded_solve`` of C perturbed user-study A-POMDPs (the library's candidates);
-- ``train``: ``sharded_train_abps`` on a P × T × K grid (P policies: the first P solved
-  candidates; T types: the 16 known corners, then humans sampled from the trait cube; K
+- ``train``: ``sharded_train_abps`` on a P × T × K grid (P policies: P solved perturbed
+  models, the same for every device count; T types: the 16 known corners, then humans sampled from the trait cube; K
   sequential tasks per pair): the rollout of every pair plus the fit of both ABPS models.
 
 Each stage runs once cold (compile + run) and ``--repeat`` times warm; the best warm time
@@ -87,25 +87,30 @@ def _library(models, pols, n):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--devices", type=int, default=None, help="use the first N devices (default: all)")
-    ap.add_argument("--candidates", type=int, nargs="*", default=[1024, 10240], help="candidate batch sizes")
-    ap.add_argument("--grid", type=_grid, nargs="*", default=[(20, 16, 90), (20, 160, 90)],
-                    help="PxTxK grids (policies x types x tasks)")
-    ap.add_argument("--n-beliefs", type=int, default=256)
-    ap.add_argument("--max-iter", type=int, default=200)
+    ap.add_argument("--candidates", type=int, nargs="*", default=None,
+                    help="candidate batch sizes (default 1024 10240; none: skip the stage)")
+    ap.add_argument("--grid", type=_grid, nargs="*", default=None,
+                    help="PxTxK grids, policies x types x tasks (default 20x16x90 20x160x90; none: skip)")
+    ap.add_argument("--n-beliefs", type=int, default=None, help="default 256")
+    ap.add_argument("--max-iter", type=int, default=None, help="default 200")
     ap.add_argument("--tol", type=float, default=0.01)
-    ap.add_argument("--max-steps", type=int, default=64, help="decision steps per task (static)")
+    ap.add_argument("--max-steps", type=int, default=None, help="decision steps per task (static; default 64)")
     ap.add_argument("--solve-chunk", type=int, default=256,
                     help="models per lax.map step per device (bounds the solver's memory; 0: the whole block)")
     ap.add_argument("--rollout-chunk", type=int, default=None, help="pairs per lax.map step per device")
     ap.add_argument("--repeat", type=int, default=1, help="warm runs after the cold one")
     ap.add_argument("--small", action="store_true",
-                    help="CPU check: candidates 16 64, grid 4x4x3 4x40x3, n_beliefs 16, max_iter 20, max_steps 32")
+                    help="CPU-sized defaults: candidates 16 64, grid 4x4x3 4x40x3, n_beliefs 16, max_iter 20, max_steps 32")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="JSON file for the records")
     a = ap.parse_args(argv)
-    if a.small:
-        a.candidates, a.grid = [16, 64], [(4, 4, 3), (4, 40, 3)]
-        a.n_beliefs, a.max_iter, a.max_steps = 16, 20, 32
+    preset = (dict(candidates=[16, 64], grid=[(4, 4, 3), (4, 40, 3)], n_beliefs=16, max_iter=20, max_steps=32)
+              if a.small else
+              dict(candidates=[1024, 10240], grid=[(20, 16, 90), (20, 160, 90)], n_beliefs=256, max_iter=200,
+                   max_steps=64))
+    for k, v in preset.items():  # explicit options win over the preset
+        if getattr(a, k) is None:
+            setattr(a, k, v)
 
     mesh = make_mesh(a.devices)
     nd = int(mesh.shape["batch"])
@@ -125,8 +130,6 @@ def main(argv=None):
         records.append(rec)
         print(json.dumps(rec), flush=True)
 
-    need = max([p for p, _, _ in a.grid] or [1])
-    lib_models = lib_pols = None
     for c in a.candidates:
         models = perturb_batch(k_pert, base, int(c))
         jax.block_until_ready(models)
@@ -138,12 +141,10 @@ def main(argv=None):
                   chunk=chunk, cold_s=round(cold, 3), warm_s=None if warm is None else round(warm, 3),
                   models_per_s=round(c / t, 2), models_per_s_per_device=round(c / t / nd, 2),
                   converged_fraction=conv, mean_iterations=float(np.mean(np.asarray(pols.iterations)))))
-        have = None if lib_models is None else int(lib_models.batch_shape[0])
-        if have is None or (have < need and c > have) or (need <= c < have):
-            lib_models, lib_pols = models, pols  # the smallest batch with enough policies
-    if a.grid and lib_models is None:  # no candidate stage: solve just the library's models
+    if a.grid:  # the library: its own solve, 8 models per step, so it is the same for every device count
+        need = max(p for p, _, _ in a.grid)
         lib_models = perturb_batch(k_pert, base, need)
-        lib_pols = sharded_solve(lib_models, cfg, k_solve, mesh=mesh)
+        lib_pols = sharded_solve(lib_models, cfg, k_solve, mesh=mesh, chunk=min(8, need))
 
     sc = Scenario(max_steps=a.max_steps)
     for p, t_, k in a.grid:

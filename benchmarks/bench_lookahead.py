@@ -1,6 +1,6 @@
 """Online lookahead latency on the A-POMDP, on the CPU: p50/p99 per decision at depths 1-3 and under a budget.
 
-    python benchmarks/bench_lookahead.py [--model PATH] [--decisions 1000] [--budget-ms 20]
+    python benchmarks/bench_lookahead.py [--model PATH] [--decisions 1000] [--budget-ms 20] [--out result.json]
 
 The offline policy is a PBVI solve of the user-study A-POMDP. Beliefs are the ones
 met along simulated episodes of that policy (exact Bayes updates), so the timing
@@ -12,7 +12,10 @@ decision function as it is called. Prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import datetime
+import json
 import os
+import sys
 import platform
 import time
 from pathlib import Path
@@ -67,6 +70,7 @@ def main(argv=None):
     p.add_argument("--budget-ms", type=float, default=20.0)
     p.add_argument("--max-depth", type=int, default=3)
     p.add_argument("--belief-points", type=int, default=256)
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
     args = p.parse_args(argv)
 
     model = load_model(args.model)
@@ -80,6 +84,14 @@ def main(argv=None):
           f"{int(np.asarray(policy.valid).sum())} vectors, {solve_s:.1f} s")
     print(f"device {jax.devices()[0].device_kind} ({platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} cores), jax {jax.__version__}, {args.decisions} decisions per row\n")
+    dev = jax.devices()[0]
+    result = {"benchmark": "bench_lookahead", "date": datetime.datetime.now().isoformat(timespec="seconds"),
+              "command": " ".join([Path(sys.executable).name, *sys.argv]),
+              "device": {"platform": dev.platform, "kind": dev.device_kind,
+                         "host": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()},
+              "jax": jax.__version__, "model": str(args.model), "decisions": args.decisions,
+              "offline": {"belief_points": args.belief_points, "lower": float(policy.lower),
+                          "upper": float(policy.upper), "solve_s": solve_s}, "rows": []}
     print("| search | leaves | alphas kept | p50 ms | p99 ms | max ms | depth reached |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     rows = [(f"depth {d} (fixed)", d, d, 1e9) for d in range(1, args.max_depth + 1)]
@@ -90,7 +102,14 @@ def main(argv=None):
         k = int(np.asarray(la.tables.valid).sum())
         hist = ", ".join(f"d{d}: {np.mean(depths == d):.0%}" for d in np.unique(depths))
         print(f"| {name} | {(A * Z) ** dmax:,} | {k} | {np.percentile(lat, 50):.2f} | {np.percentile(lat, 99):.2f} "
-              f"| {lat.max():.2f} | {hist} |")
+              f"| {lat.max():.2f} | {hist} |", flush=True)
+        result["rows"].append({"search": name, "max_depth": dmax, "budget_s": budget if budget < 1e8 else None,
+                               "alphas": k, "p50_ms": float(np.percentile(lat, 50)),
+                               "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
+                               "depths": {int(d): float(np.mean(depths == d)) for d in np.unique(depths)}})
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -3,9 +3,10 @@
     python benchmarks/bench_solve.py [--n 1 64 1024] [--belief-points 64] [--max-iter 300]
                                      [--pomdppy /work/venv-pomdppy/bin/python] [--out result.json]
 
-Per N: ``perturb_batch`` (concentration 50) of the user-study A-POMDP, then one
-``solve_pomdp_batch`` call. The first call's wall time includes compilation; the
-second (same shapes, other models) is the steady-state time reported as "solve s".
+Per N: ``perturb_batch`` (concentration 50) of the user-study A-POMDP, then the
+jitted vmapped solve that ``solve_pomdp_batch`` runs: compiled ahead of time
+("compile s"), then run once ("solve s"); "validate s" is the per-model check
+``solve_pomdp_batch`` does before solving.
 Memory: the device's peak bytes in use where the backend reports them (GPU),
 else the process' peak RSS (CPU; ``ru_maxrss``, so it includes everything the
 process did before). Gaps: upper - lower at b0, relative to |upper|, over the batch.
@@ -187,20 +188,25 @@ def _gap_stats(pol):
 
 
 def bench_batch(jax, base, n, cfg, seed):
+    """Compile (AOT, timed apart) and run once the batched solve of n perturbed models."""
     from fabric_jax.models.perturb import perturb_batch
-    from fabric_jax.solvers.pbvi import solve_pomdp_batch
+    from fabric_jax.solvers.pbvi import _batched, _check_solvable, _leaves
 
-    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-    first = jax.block_until_ready(perturb_batch(k1, base, n))
-    second = jax.block_until_ready(perturb_batch(k2, base, n))
+    k_models, k_solve = jax.random.split(jax.random.PRNGKey(seed))
+    models = jax.block_until_ready(perturb_batch(k_models, base, n))
+    keys = jax.random.split(k_solve, n)
     t0 = time.perf_counter()
-    jax.block_until_ready(solve_pomdp_batch(first, cfg))
-    t_first = time.perf_counter() - t0
+    compiled = _batched(cfg).lower(*_leaves(models), keys).compile()
+    compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pol = jax.block_until_ready(solve_pomdp_batch(second, cfg))
-    t_solve = time.perf_counter() - t0
-    return {"n": n, "first_call_s": t_first, "solve_s": t_solve, "compile_s_est": max(0.0, t_first - t_solve),
-            "models_per_s": n / t_solve, **_gap_stats(pol), "memory": _peak_memory(jax)}
+    pol, _ = jax.block_until_ready(compiled(*_leaves(models), keys))
+    solve_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for i in range(n):  # the validation solve_pomdp_batch does before solving
+        _check_solvable(jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), models))
+    check_s = time.perf_counter() - t0
+    return {"n": n, "compile_s": compile_s, "solve_s": solve_s, "validate_s": check_s,
+            "models_per_s": n / solve_s, **_gap_stats(pol), "memory": _peak_memory(jax)}
 
 
 def bench_pomdppy(jax, base, cfg, args):
@@ -253,6 +259,8 @@ def main(argv=None):
     p.add_argument("--belief-points", type=int, default=64)
     p.add_argument("--max-iter", type=int, default=300)
     p.add_argument("--tol", type=float, default=0.01, help="relative gap target at b0 (default 1 %%)")
+    p.add_argument("--chunk", type=int, default=64, help="beliefs per backup chunk (lower: less memory)")
+    p.add_argument("--sweeps", type=int, default=30, help="policy-graph sweeps per iteration")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pomdppy", default="/work/venv-pomdppy/bin/python",
                    help="python interpreter with pomdp_py installed ('' to skip)")
@@ -275,7 +283,8 @@ def main(argv=None):
     from fabric_jax.solvers.pbvi import PBVIConfig
 
     base = user_study_apomdp()
-    cfg = PBVIConfig(n_beliefs=args.belief_points, max_iter=args.max_iter, tol=args.tol)
+    cfg = PBVIConfig(n_beliefs=args.belief_points, max_iter=args.max_iter, tol=args.tol, chunk=args.chunk,
+                     sweeps=args.sweeps)
     dev = jax.devices()[0]
     result = {
         "benchmark": "bench_solve", "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -287,13 +296,13 @@ def main(argv=None):
     }
     print(f"device {dev.platform}/{dev.device_kind}; model user_study_apomdp S={base.n_states} A={base.n_actions} "
           f"Z={base.n_obs}; PBVIConfig(n_beliefs={cfg.n_beliefs}, max_iter={cfg.max_iter}, tol={cfg.tol})", flush=True)
-    print("| N | first call s (compile incl.) | solve s | models/s | lower (mean) | upper (mean) | "
+    print("| N | compile s | solve s | validate s | models/s | lower (mean) | upper (mean) | "
           "rel. gap median / max | within 1 % | iterations median / max | peak memory |", flush=True)
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     for n in args.n:
         row = bench_batch(jax, base, n, cfg, args.seed)
         result["batches"].append(row)
-        print(f"| {n} | {row['first_call_s']:.2f} | {row['solve_s']:.2f} | {row['models_per_s']:.2f} | "
+        print(f"| {n} | {row['compile_s']:.2f} | {row['solve_s']:.2f} | {row['validate_s']:.2f} | {row['models_per_s']:.2f} | "
               f"{row['lower_mean']:.2f} | {row['upper_mean']:.2f} | {row['rel_gap_median']:.2%} / "
               f"{row['rel_gap_max']:.2%} | {row['frac_within_1pct']:.0%} | {row['iterations_median']:.0f} / "
               f"{row['iterations_max']} | {row['memory']['bytes'] / 2**20:.0f} MiB ({row['memory']['kind']}) |",

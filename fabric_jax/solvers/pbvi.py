@@ -7,27 +7,41 @@ that grows by reachable-belief expansion, and iterates:
    parallel. The alpha set is one vector per belief slot plus the ``A`` blind-policy
    vectors ("always do a", exact values, so valid lower bounds). A belief keeps its
    previous vector when the backup is not better there (Perseus' rule), so the
-   value at every belief of ``B`` never decreases. Every vector is the value of a
-   conditional plan, so ``max_k alpha_k . b`` is a lower bound everywhere.
+   value at every belief of ``B`` never decreases. Each vector remembers its action
+   and, per observation, the vector it continues with: a policy graph. ``sweeps``
+   cheap Jacobi sweeps then evaluate that graph (alpha_k <- r_a + gamma sum_z
+   P_a,z alpha_succ(k,z), O(K Z S^2) each instead of the backup's O(B A Z K S)),
+   kept where better at the vector's own belief (point-based policy iteration).
+   Every vector is the value of a conditional plan, so ``max_k alpha_k . b`` is a
+   lower bound everywhere. With gamma near 1 (the A-POMDP: 0.98) this is what
+   makes the lower bound converge in tens of iterations instead of hundreds.
 2. **Upper bound** — the fast informed bound (FIB, an upper bound tighter than
    QMDP, iterated from ``max r / (1 - gamma)`` downwards so every iterate is an
    upper bound) and, with ``upper="sawtooth"``, point upper values at the beliefs
-   of ``B`` improved by Bellman backups through the sawtooth interpolation
-   (Hauskrecht 2000) of FIB's corner values and the point values.
+   of ``B`` improved by Bellman backups through a sawtooth interpolation
+   (Hauskrecht 2000): at a successor belief t, anchor j with ratio
+   rho = min_s t(s) / b_j(s) gives V(t) <= rho ub_j + U(t - rho b_j), with U the
+   corner values (classic sawtooth) or FIB (tighter where the remainder is
+   interior); the best anchor per successor is chosen in the full backup, then
+   ``sweeps`` cheap sweeps reuse those anchors with the improving point values.
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
    a free slot of ``B`` when its L1 distance to every belief of ``B`` exceeds
    ``min_dist``. Walkers restart from ``b0`` after ``horizon`` steps.
 
-The loop stops when the gap at ``b0`` is within ``atol + tol * max(|lower|, |upper|)``
-or after ``max_iter`` iterations; ``Policy.converged`` tells which. Everything is
-jitted with static shapes; ``solve_pomdp_batch`` vmaps the solve over a stacked batch
-of models of equal shape inside one ``jit``.
+The loop stops when the gap at ``b0`` is within ``atol + tol * max(|lower|, |upper|)``,
+when neither bound at ``b0`` moved by more than ``stall_tol`` (relative) for
+``stall_iter`` iterations, or after ``max_iter`` iterations; ``Policy.converged`` says
+whether the gap was reached, ``Policy.iterations`` how many iterations ran. Everything
+is jitted with static shapes; ``solve_pomdp_batch`` vmaps the solve over a stacked batch
+of models of equal shape inside one ``jit``. ``solve_pomdp(..., time_limit=S)`` runs the
+same iterations in chunks (one compile) and stops when S seconds of solving are spent.
 
 Cost per iteration and model: O(B·A·Z·K·S) for the lower backup (K = B + A) and,
 with the sawtooth, O(B·A·Z·B·S) for the upper backup; beliefs are processed in
-chunks of ``chunk`` to bound memory.
+chunks of ``chunk`` to bound memory. Sweeps cost O(K·Z·S²) (lower) and O(B·A·Z)
+(upper) each.
 """
 
 from __future__ import annotations
@@ -65,6 +79,9 @@ class PBVIConfig:
         upper-bound-greedy action (else lower-bound-greedy).
     min_dist: L1 distance under which a new belief counts as already in the set.
     chunk: beliefs per backup chunk (memory O(chunk·A·Z·K) per model).
+    sweeps: policy-graph evaluation sweeps per iteration, for both bounds (0: plain PBVI).
+    stall_iter, stall_tol: stop (unconverged) when neither bound at b0 moved by more than
+        stall_tol * max(1, |bound|) for stall_iter iterations.
     fib_iter, fib_tol: FIB iteration cap and relative residual tolerance.
     """
 

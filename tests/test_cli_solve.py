@@ -85,6 +85,14 @@ def test_bad_arguments_exit_2_with_a_message(argv, pattern, tmp_path, bench_dir,
     assert re.search(pattern, cap.err), cap.err
 
 
+def test_mdp_file_exits_2_saying_it_is_not_a_pomdp(reference_dir, tmp_path, capsys):
+    mdp = reference_dir / "robot_models" / "user_study" / "exp1_reactive.pomdpx"
+    assert main([str(mdp), "--time-limit", "1", "--out", str(tmp_path / "r.policy")]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "exp1_reactive.pomdpx" in cap.err and "MDP" in cap.err
+    assert not (tmp_path / "r.policy").exists()
+
+
 def test_module_entry_point_with_time_limit(bench_dir, tmp_path):
     out = tmp_path / "tiger_x.policy"
     proc = subprocess.run(

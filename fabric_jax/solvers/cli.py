@@ -68,7 +68,12 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=300, precis
     from fabric_jax.models.io import load_model
     from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp
 
+    from fabric_jax.models.pomdp import POMDP
+
     model = load_model(path)
+    if not isinstance(model, POMDP):
+        raise ValueError(f"{path}: the file defines an {type(model).__name__} (no observations); "
+                         "fabric-solve solves POMDPs")
     key = jax.random.PRNGKey(seed)
     base = dict(n_beliefs=belief_points, n_alphas=alphas, max_iter=max_iter, tol=precision)
     cfg = PBVIConfig(**base)

@@ -28,7 +28,6 @@ STEP_PAIRS = 64  # pairs whose full step table is kept
                                           "humans.responsive", "seed"), upstream=("humans", "library"))
 def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.abps.tables import step_table
-    from fabric_jax.abps.training import train_abps
 
     cfg, ac = ctx.cfg, ctx.cfg.abps
     lib = common.load_library(ctx.inputs["library"] / "library.npz")
@@ -38,7 +37,7 @@ def compute(ctx: engine.StageContext) -> dict:
     n_pairs = lib.n_policies * len(names)
     sc = common.scenario(cfg, n_tasks=int(ac.n_tasks))
     with common.progress(ctx, n_pairs * int(ac.n_tasks), "abps_models: tasks simulated") as bar:
-        perf, obs, tt, (steps, _) = train_abps(
+        perf, obs, tt, (steps, _) = common.train_fn()(
             common.stage_key(cfg, "abps_models"), lib, traits, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
             return_logs=True)

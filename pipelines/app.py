@@ -65,6 +65,9 @@ def entry(targets: tuple[str, ...]):
     def _main(cfg: DictConfig) -> None:
         logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no "no TPU" noise on CPUs
         enable_compilation_cache()
+        from fabric_jax.scale.distributed import init_distributed
+
+        init_distributed(cfg.distributed)  # no-op for one process; before any other JAX work
         keys = run_stages(cfg, targets)
         rd = run_dir()
         from pipelines.summary import print_summary

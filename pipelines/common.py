@@ -133,3 +133,45 @@ def progress(ctx, total: int, desc: str):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, desc=desc, disable=not ctx.progress, leave=False)
+
+
+# --------------------------------------------------------------------------- devices
+
+
+def multi_device() -> bool:
+    """True when more than one local device is visible: the stages then shard their batch axes."""
+    import jax
+
+    return jax.local_device_count() > 1
+
+
+def solve_fn(cfg):
+    """The library's batch solver: sharded over the devices when there are several, else None (default)."""
+    if not multi_device():
+        return None
+    from fabric_jax.scale.sharding import sharded_solve
+
+    import jax
+
+    pc = pbvi_config(cfg)
+
+    def solve(models, key):
+        n = int(np.shape(models.T)[0])
+        per_device = -(-n // jax.local_device_count())
+        return sharded_solve(models, pc, key, chunk=min(SOLVE_CHUNK, per_device))
+
+    return solve
+
+
+SOLVE_CHUNK = 256  # models per device step: bounds the solver's memory, results independent of device count
+
+
+def train_fn():
+    """``train_abps``, or its sharded form on several devices (same results)."""
+    if not multi_device():
+        from fabric_jax.abps.training import train_abps
+
+        return train_abps
+    from fabric_jax.scale.sharding import sharded_train_abps
+
+    return sharded_train_abps

@@ -43,8 +43,8 @@ class HumansConf:
 class SolverConf:
     """Point-based solver settings (see fabric_jax.solvers.pbvi.PBVIConfig)."""
 
-    n_beliefs: int = 256
-    n_alphas: int = 256
+    n_beliefs: int = 64
+    n_alphas: int = 128
     max_iter: int = 200
     tol: float = 0.01
 

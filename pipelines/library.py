@@ -29,7 +29,8 @@ def compute(ctx: engine.StageContext) -> dict:
     key = common.stage_key(cfg, "library")
     if lc.policy_files:
         with common.progress(ctx, len(lc.policy_files), "library: solving given models") as bar:
-            lib = library_from_files(list(lc.policy_files), pbvi_config=common.pbvi_config(cfg), key=key)
+            lib = library_from_files(list(lc.policy_files), pbvi_config=common.pbvi_config(cfg), key=key,
+                                    solve_fn=common.solve_fn(cfg))
             bar.update(len(lc.policy_files))
     else:
         base = common.base_model(cfg)
@@ -39,7 +40,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 n_eval_humans=int(lc.n_eval_humans), eval_tasks=int(lc.eval_tasks),
                 prune_fraction=float(lc.prune_fraction), k=int(lc.k), cluster=str(lc.cluster),
                 pbvi_config=common.pbvi_config(cfg), scenario=common.scenario(cfg, n_tasks=int(lc.eval_tasks)),
-                include_reactive=bool(lc.include_reactive))
+                include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg))
             bar.update(int(lc.n_candidates) + 1)
     common.save_library(ctx.out / "library.npz", lib)
     lib.report.to_parquet(ctx.out / "report.parquet")

@@ -13,3 +13,6 @@ scenario:
   switch_every: 10
   n_seeds: 16
 run_name: paper
+solver:
+  n_beliefs: 128
+  n_alphas: 256

@@ -1,4 +1,4 @@
-n_beliefs: 256
-n_alphas: 256
+n_beliefs: 64
+n_alphas: 128
 max_iter: 200
 tol: 0.01

@@ -6,7 +6,8 @@ sequential tasks (paper scale 20 × 16 × 90) and the models are fitted from the
 Writes ``models.npz`` (mu, sigma [n_types, n_policies], obs_log_probs [n_policies, n_types,
 n_codes], optional ECDF samples/counts, type and policy names), ``performance.parquet``,
 ``tasks.parquet`` (one row per (pair, task)) and ``steps.parquet`` (the step table of
-the first ``STEP_PAIRS`` seeds of each pair, the input of ``pipelines.fit``).
+the first ``STEP_PAIRS`` pairs, the input of ``pipelines.fit``) and ``rollouts.mcap`` (the first
+``sim.record_pairs`` pairs, step by step, for Foxglove; ``sim.recording.read_recording`` reads it back).
 """
 
 from __future__ import annotations
@@ -64,6 +65,13 @@ def compute(ctx: engine.StageContext) -> dict:
     tid = tt.groupby("pair").type_id.first().to_numpy()[:n_keep]
     st = step_table(sub, ids={"policy_id": pid, "type_id": tid})
     st.to_parquet(ctx.out / "steps.parquet")
+    n_rec = min(int(cfg.sim.get("record_pairs", 0)), n_keep)
+    if n_rec > 0:
+        from fabric_jax.sim.recording import record_rollout
+
+        record_rollout(ctx.out / "rollouts.mcap", sub, pairs=np.arange(n_rec), ids={"policy_id": pid, "type_id": tid},
+                       state_names=tuple(lib.models.states),
+                       metadata={"policies": ",".join(lib.names), "types": ",".join(names)})
 
     best = mu.argmax(1)
     table = pd.DataFrame({"type": names, "best_policy": np.asarray(lib.names)[best], "mu_best": mu.max(1)})

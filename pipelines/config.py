@@ -74,6 +74,7 @@ class SimConf:
     same_action_timeout: float = 3.0
     max_steps_per_task: int = 64
     calibration: Optional[str] = None  # event-backend durations fitted to MJX runs
+    record_pairs: int = 2  # (policy, type) pairs of the ABPS training grid recorded to MCAP (Foxglove)
 
 
 @dataclass

@@ -13,7 +13,12 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 run() { local name=$1 limit=$2; shift 2; echo "=== $name ($(date -u +%H:%M:%S))"; timeout "$limit" "$@" > "$out/$name.log" 2>&1; echo "rc=$? $name"; tail -n 4 "$out/$name.log"; }
-if [ "$part" = C ]; then  # the essentials in one call
+if [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
+  run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
+  run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"
+  run scale 90 python3 benchmarks/bench_scale.py --candidates 1024 --grid 20x16x90 200x16x90 --n-beliefs 64 --out "$out/scale.json"
+  run fit 50 python3 benchmarks/bench_fit.py --n 10000 --repeat 1 --steps 50 --em-iterations 10 --out "$out/fit.json"
+elif [ "$part" = C ]; then  # the essentials in one call
   run solve 120 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run abps 130 python3 benchmarks/bench_abps.py --paper --candidates 32 --k 20 --train-tasks 90 --seeds 16 --no-within --out "$out/abps.json"
   run physics 200 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 2 --out "$out/physics.json"

@@ -41,10 +41,8 @@ def compute(ctx: engine.StageContext) -> dict:
         perf, obs, tt, (steps, _) = common.train_fn()(
             common.stage_key(cfg, "abps_models"), lib, traits, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
-            return_logs=True)
+            return_logs=True, type_names=names)
         bar.update(n_pairs * int(ac.n_tasks))
-    tt["policy"] = np.asarray(lib.names, object)[tt.policy_id.to_numpy()]
-    tt["type"] = np.asarray(names, object)[tt.type_id.to_numpy()]
     tt.to_parquet(ctx.out / "tasks.parquet")
 
     mu, sigma = np.asarray(perf.mu), np.asarray(perf.sigma)

@@ -28,7 +28,7 @@ from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.humans.model import HumanType, TableType
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout
 
-__all__ = ["train_abps", "types_array", "OBS_CODES"]
+__all__ = ["train_abps", "training_setup", "fit_grid", "types_array", "OBS_CODES"]
 
 OBS_CODES = {"code6": 64, "code9": 512}
 
@@ -42,6 +42,55 @@ def types_array(types):
     return np.asarray(types, np.float32)
 
 
+def training_setup(library: Library, types, scenario: Scenario | None, n_tasks, perf_kind: str, obs_code: str,
+                   return_logs: bool, type_names=None, caller: str = "train_abps"):
+    """Check the arguments of a training run; return (humans, type names, training Scenario).
+
+    Shared by ``train_abps`` and its sharded/distributed forms (``fabric_jax.scale``); ``caller``
+    names the function in the error messages.
+    """
+    if obs_code not in OBS_CODES:
+        raise ValueError(f"{caller}: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
+    if perf_kind not in ("gaussian", "ecdf"):
+        raise ValueError(f"{caller}: perf_kind must be 'gaussian' or 'ecdf', got {perf_kind!r}")
+    if not isinstance(n_tasks, (int, np.integer)) or isinstance(n_tasks, bool) or n_tasks < 1:
+        raise ValueError(f"{caller}: n_tasks must be a positive integer, got {n_tasks!r}")
+    check_library(library)
+    humans = types_array(types)
+    if not isinstance(humans, TableType):
+        if humans.ndim != 2 or humans.shape[-1] != 4:
+            raise ValueError(f"{caller}: types must be traits (n_types, 4), got shape {humans.shape}")
+        ok = np.isfinite(humans) & (humans >= 0) & (humans <= 1)
+        if not np.all(ok):
+            bad = tuple(np.argwhere(~ok)[0])
+            raise ValueError(f"{caller}: types[{bad[0]}, {bad[1]}] = {humans[bad]} is not a trait in [0, 1]")
+    n_t = n_humans(humans)
+    names = tuple(type_names) if type_names is not None else tuple(getattr(types, "names", ()) or ())
+    if names and len(names) != n_t:
+        raise ValueError(f"{caller}: {len(names)} type names for {n_t} types")
+    sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(n_tasks),
+                             obs_model=library.obs_model, log_steps=bool(return_logs))
+    return humans, names, sc
+
+
+def fit_grid(library: Library, n_types: int, type_names, tasks, obs: ObservationModel, n_tasks: int,
+             perf_kind: str = "gaussian", sigma_floor: float = 1e-3):
+    """The performance model and the task table from the grid's TaskLog (policy-major pairs,
+    leading axis n_policies * n_types), checked against the observation model ``obs``.
+
+    Returns (PerformanceModel, obs, task table with ``TASK_COLUMNS``).
+    """
+    n_t, n_p = int(n_types), library.n_policies
+    u = np.asarray(tasks.utility).reshape(n_p, n_t, int(n_tasks))
+    perf = fit_performance(u, kind=perf_kind, sigma_floor=sigma_floor)
+    check_models(perf, obs)
+    tt = task_table(tasks)
+    tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
+    tnames = np.asarray(type_names if type_names else [str(i) for i in range(n_t)], object)
+    tt["type"] = tnames[tt.type_id.to_numpy()]
+    return perf, obs, tt[list(TASK_COLUMNS)]
+
+
 def train_abps(key, library: Library, types, scenario: Scenario | None = None, n_tasks: int = 90,
                perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
                sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None):
@@ -52,40 +101,15 @@ def train_abps(key, library: Library, types, scenario: Scenario | None = None, n
     n_codes], task table DataFrame with the contract's ``TASK_COLUMNS``); with
     ``return_logs`` also the raw (StepLog, TaskLog), leading axis the pairs (policy-major).
     """
-    if obs_code not in OBS_CODES:
-        raise ValueError(f"train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
-    if perf_kind not in ("gaussian", "ecdf"):
-        raise ValueError(f"train_abps: perf_kind must be 'gaussian' or 'ecdf', got {perf_kind!r}")
-    if not isinstance(n_tasks, (int, np.integer)) or isinstance(n_tasks, bool) or n_tasks < 1:
-        raise ValueError(f"train_abps: n_tasks must be a positive integer, got {n_tasks!r}")
-    check_library(library)
-    humans = types_array(types)
-    if not isinstance(humans, TableType):
-        if humans.ndim != 2 or humans.shape[-1] != 4:
-            raise ValueError(f"train_abps: types must be traits (n_types, 4), got shape {humans.shape}")
-        if not np.all(np.isfinite(humans)) or np.any((humans < 0) | (humans > 1)):
-            bad = np.argwhere(~(np.isfinite(humans) & (humans >= 0) & (humans <= 1)))[0]
-            raise ValueError(f"train_abps: types[{bad[0]}, {bad[1]}] = {humans[tuple(bad)]} is not a trait in [0, 1]")
-    n_t = n_humans(humans)
-    names = tuple(type_names) if type_names is not None else tuple(getattr(types, "names", ()) or ())
-    if names and len(names) != n_t:
-        raise ValueError(f"train_abps: {len(names)} type names for {n_t} types")
-    n_p = library.n_policies
-    sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(n_tasks),
-                             obs_model=library.obs_model, log_steps=return_logs)
-    steps, tasks, (pid, tid, _) = rollout(key, library.robot_policies, humans, sc)
+    humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, return_logs,
+                                       type_names)
+    n_t, n_p = n_humans(humans), library.n_policies
+    steps, tasks, _ = rollout(key, library.robot_policies, humans, sc)
     # grid order is policy-major: reshape to [n_policies, n_types, ...]
-    u = np.asarray(tasks.utility).reshape(n_p, n_t, sc.n_tasks)
-    perf = fit_performance(u, kind=perf_kind, sigma_floor=sigma_floor)
     codes = np.asarray(getattr(steps, obs_code)).reshape(n_p, n_t, -1)
     mask = np.asarray(steps.valid).reshape(n_p, n_t, -1)
     obs = fit_observation_model(codes, mask, n_codes=OBS_CODES[obs_code], smoothing=smoothing)
-    check_models(perf, obs)
-    tt = task_table(tasks)
-    tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
-    tnames = np.asarray(names if names else [str(i) for i in range(n_t)], object)
-    tt["type"] = tnames[tt.type_id.to_numpy()]
-    tt = tt[list(TASK_COLUMNS)]
+    perf, obs, tt = fit_grid(library, n_t, names, tasks, obs, sc.n_tasks, perf_kind, sigma_floor)
     if return_logs:
         return perf, obs, tt, (steps, tasks)
     return perf, obs, tt

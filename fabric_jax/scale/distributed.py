@@ -282,18 +282,16 @@ def distributed_train_abps(key, library, types, out_dir, scenario=None, n_tasks:
     (TaskLog arrays, partial counts, ``tasks-shard-*.parquet``). Process 0 assembles them, fits
     both models and writes ``tasks.parquet``; it returns (PerformanceModel, ObservationModel, task
     table), the others None."""
-    from fabric_jax.abps.training import OBS_CODES, types_array
+    from fabric_jax.abps.training import OBS_CODES, training_setup
     from fabric_jax.abps.tables import task_table
     from fabric_jax.sim.rollout import TaskLog, n_humans, pair_grid
 
     info = info or process_info()
     if obs_code not in OBS_CODES:
         raise DistributedError(f"distributed_train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
-    humans = types_array(types)
-    shd._check_types(humans)
+    humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, False, type_names,
+                                       caller="distributed_train_abps")
     n_t, n_p = n_humans(humans), library.n_policies
-    names = shd._type_names(types, type_names, n_t)
-    sc = shd._training_scenario(library, scenario, n_tasks, False)
     pid, tid, _ = pair_grid(n_p, n_t)
     n = pid.shape[0]
     keys = jax.random.split(key, n)

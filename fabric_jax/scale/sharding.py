@@ -32,7 +32,6 @@ the step logs never leave the devices.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Any, Callable, Sequence
@@ -42,11 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from fabric_jax.abps.library import check_library
-from fabric_jax.abps.observation_model import ObservationModel, check_models
-from fabric_jax.abps.performance import fit_performance
-from fabric_jax.abps.tables import TASK_COLUMNS, task_table
-from fabric_jax.abps.training import OBS_CODES, types_array
+from fabric_jax.abps.observation_model import ObservationModel
+from fabric_jax.abps.training import OBS_CODES, fit_grid, training_setup
 from fabric_jax.humans.model import TableType
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, check
 from fabric_jax.sim import rollout as _ro
@@ -341,43 +337,12 @@ def observation_model_from_counts(counts, smoothing: float = 1.0) -> Observation
 # --------------------------------------------------------------------------- ABPS training
 
 
-def _training_scenario(library, scenario, n_tasks, return_logs):
-    return dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(n_tasks),
-                               obs_model=library.obs_model, log_steps=bool(return_logs))
-
-
-def _type_names(types, type_names, n_t):
-    names = tuple(type_names) if type_names is not None else tuple(getattr(types, "names", ()) or ())
-    if names and len(names) != n_t:
-        raise ValueError(f"sharded_train_abps: {len(names)} type names for {n_t} types")
-    return names
-
-
-def _check_types(humans):
-    if isinstance(humans, TableType):
-        return
-    if humans.ndim != 2 or humans.shape[-1] != 4:
-        raise ValueError(f"sharded_train_abps: types must be traits (n_types, 4), got shape {humans.shape}")
-    ok = np.isfinite(humans) & (humans >= 0) & (humans <= 1)
-    if not np.all(ok):
-        bad = tuple(np.argwhere(~ok)[0])
-        raise ValueError(f"sharded_train_abps: types[{bad[0]}, {bad[1]}] = {humans[bad]} is not a trait in [0, 1]")
-
-
 def fit_from_rollouts(library, n_types: int, tasks, counts, n_tasks: int, perf_kind: str = "gaussian",
                       smoothing: float = 1.0, sigma_floor: float = 1e-3, type_names=()):
     """The ABPS models and task table of ``train_abps`` from the grid's TaskLog (policy-major
     pairs, leading axis n_policies * n_types) and the observation counts (n_p * n_t, n_codes)."""
-    n_t, n_p = int(n_types), library.n_policies
-    u = np.asarray(tasks.utility).reshape(n_p, n_t, int(n_tasks))
-    perf = fit_performance(u, kind=perf_kind, sigma_floor=sigma_floor)
-    obs = observation_model_from_counts(np.asarray(counts).reshape(n_p, n_t, -1), smoothing)
-    check_models(perf, obs)
-    tt = task_table(tasks)
-    tt["policy"] = np.asarray(library.names, object)[tt.policy_id.to_numpy()]
-    tnames = np.asarray(type_names if type_names else [str(i) for i in range(n_t)], object)
-    tt["type"] = tnames[tt.type_id.to_numpy()]
-    return perf, obs, tt[list(TASK_COLUMNS)]
+    obs = observation_model_from_counts(np.asarray(counts).reshape(library.n_policies, int(n_types), -1), smoothing)
+    return fit_grid(library, n_types, type_names, tasks, obs, n_tasks, perf_kind, sigma_floor)
 
 
 def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_tasks: int = 90,
@@ -392,19 +357,10 @@ def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_
     (PerformanceModel, ObservationModel, task table) [+ (StepLog, TaskLog) with ``return_logs``],
     equal to ``train_abps``'s.
     """
-    if obs_code not in OBS_CODES:
-        raise ValueError(f"sharded_train_abps: obs_code must be one of {tuple(OBS_CODES)}, got {obs_code!r}")
-    if perf_kind not in ("gaussian", "ecdf"):
-        raise ValueError(f"sharded_train_abps: perf_kind must be 'gaussian' or 'ecdf', got {perf_kind!r}")
-    if not isinstance(n_tasks, (int, np.integer)) or isinstance(n_tasks, bool) or n_tasks < 1:
-        raise ValueError(f"sharded_train_abps: n_tasks must be a positive integer, got {n_tasks!r}")
-    check_library(library)
+    humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, return_logs,
+                                       type_names, caller="sharded_train_abps")
     mesh = make_mesh(mesh)
-    humans = types_array(types)
-    _check_types(humans)
     n_t, n_p = n_humans(humans), library.n_policies
-    names = _type_names(types, type_names, n_t)
-    sc = _training_scenario(library, scenario, n_tasks, return_logs)
     pid, tid, _ = pair_grid(n_p, n_t)
     (steps, tasks), n_pad, mask = _rollout_sharded(key, library.robot_policies, humans, pid, tid, sc, None, mesh,
                                                    chunk, None, gather=False)

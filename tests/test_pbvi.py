@@ -120,7 +120,8 @@ def test_hallway_lower_bound_within_2pct_of_sarsop(bench_dir):
     assert lo <= SARSOP_HALLWAY_100S[1]  # below SARSOP's upper bound
     assert up >= SARSOP_HALLWAY_100S[0]  # above SARSOP's lower bound
     assert not bool(p.converged)  # FIB alone is far from tight here, and the result says so
-    assert 1 <= int(p.iterations) <= 100  # stops at the cap or when the bounds stall, never claiming convergence
+    # unconverged: stopped at the cap, or after at least stall_iter iterations without a bound moving
+    assert PBVIConfig().stall_iter <= int(p.iterations) <= 100
     assert float(p.gap) > 0.01 * abs(up)
 
 

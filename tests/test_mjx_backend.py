@@ -8,19 +8,16 @@ belt); the event-backend comparison run is compiled once too.
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fabric_jax.humans.model import known_types
-from fabric_jax.models.library import user_study_apomdp
-from fabric_jax.models.pomdp import stack
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import calibrate, calibration_table
 from fabric_jax.sim.mjx_backend import BODIES, step_ticks
 from fabric_jax.sim.rollout import Scenario, ScenarioError, StepLog, TaskLog, rollout_pairs
 from fabric_jax.sim.scene import SceneConfig
-from fabric_jax.solvers.policy import Policy
+from tests.cheap_policy import controller_library
 
 SCENE = SceneConfig(belt_start=-0.4, belt_end=0.3, wait_time=4.0)
 SC = Scenario(n_tasks=1, max_steps=40, backend="mjx", scene=SCENE)
@@ -32,19 +29,9 @@ LOG_MEDIAN_TOL = 0.25  # |log(median_event / median_mjx)| per human action
 RATE_TOL = 0.12  # absolute difference of the right-tray rates
 
 
-def _policy(model):
-    m = model.as_jax()
-    r = jnp.sum(m.T * m.R, -1)
-    A = r.shape[0]
-    return Policy(alphas=r, actions=jnp.arange(A, dtype=jnp.int32), valid=jnp.ones(A, bool),
-                  lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(False))
-
-
 @pytest.fixture(scope="module")
 def library():
-    m = user_study_apomdp()
-    pol = _policy(m)
-    return stack([ctl.make_robot_policy(k, m, pol) for k in (ctl.APOMDP, ctl.REACTIVE, ctl.NONE)])
+    return controller_library()
 
 
 @pytest.fixture(scope="module")

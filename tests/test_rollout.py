@@ -1,34 +1,20 @@
 """Batched rollouts over sequential tasks with the event backend: shapes, reproducibility, no NaN, controllers."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fabric_jax.humans.model import known_types, sample_types
-from fabric_jax.models.library import user_study_apomdp
-from fabric_jax.models.pomdp import stack
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario, ScenarioError, rollout, rollout_pairs
-from fabric_jax.solvers.policy import Policy
+from tests.cheap_policy import controller_library
 
 SC = Scenario(n_tasks=2, max_steps=48)
 
 
-def _qmdp_like_policy(model):
-    """A cheap valid alpha set (one vector per action: immediate expected reward) for controller tests."""
-    m = model.as_jax()
-    r = jnp.sum(m.T * m.R, -1)  # (A, S)
-    A = r.shape[0]
-    return Policy(alphas=r, actions=jnp.arange(A, dtype=jnp.int32), valid=jnp.ones(A, bool),
-                  lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(False))
-
-
 @pytest.fixture(scope="module")
 def library():
-    m = user_study_apomdp()
-    pol = _qmdp_like_policy(m)
-    return stack([ctl.make_robot_policy(k, m, pol) for k in (ctl.APOMDP, ctl.REACTIVE, ctl.NONE)])
+    return controller_library()
 
 
 @pytest.fixture(scope="module")

@@ -3,30 +3,23 @@
 import json
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
 
 from fabric_jax.abps.tables import step_table
 from fabric_jax.humans.model import known_types
-from fabric_jax.models.library import user_study_apomdp
-from fabric_jax.models.pomdp import stack
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.recording import CHANNELS, RecordingError, read_recording, record_rollout
 from fabric_jax.sim.rollout import Scenario, rollout
-from fabric_jax.solvers.policy import Policy
+from tests.cheap_policy import controller_library
 
 SC = Scenario(n_tasks=2, max_steps=24)
 
 
 @pytest.fixture(scope="module")
 def run():
-    m = user_study_apomdp().as_jax()
-    r = jnp.sum(m.T * m.R, -1)
-    pol = Policy(alphas=r, actions=jnp.arange(r.shape[0], dtype=jnp.int32), valid=jnp.ones(r.shape[0], bool),
-                 lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(False))
-    lib = stack([ctl.make_robot_policy(k, user_study_apomdp(), pol) for k in (ctl.APOMDP, ctl.REACTIVE)])
+    lib = controller_library((ctl.APOMDP, ctl.REACTIVE))
     steps, tasks, (pid, tid, seed) = rollout(jax.random.key(2), lib, known_types().traits[:3], SC)
     return steps, tasks, dict(policy_id=pid, type_id=tid)
 

@@ -82,6 +82,7 @@ from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_st
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
+from fabric_jax.vocab import HumanAction, HumanState
 
 __all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]
@@ -90,9 +91,9 @@ EVAL_METHODS = METHODS + ("reactive",)
 SWITCHING_METHODS = ("ei", "pi", "greedy", "ucb")  # re-select within a task (deterministic, belief-driven)
 KINDS = ("known", "unknown", "drift")
 
-_GA = hspec.action("graspAttempt")
-_SUCCESS = hspec.state("GlobalSuccess")
-_FAIL = hspec.state("GlobalFail")
+_GA = int(HumanAction.graspAttempt)
+_SUCCESS = int(HumanState.GlobalSuccess)
+_FAIL = int(HumanState.GlobalFail)
 
 
 class EvalError(ValueError):

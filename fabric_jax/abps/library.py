@@ -42,6 +42,7 @@ from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario, rollout
 from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp_batch
 from fabric_jax.solvers.policy import Policy
+from fabric_jax.vocab import REACTIVE_ACTIONS
 
 __all__ = ["Library", "LibraryError", "generate_library", "library_from_files", "types_from_files",
            "check_library", "kmedoids", "obs_model_of", "library_scenario"]
@@ -349,7 +350,7 @@ def library_from_files(paths: Sequence, pbvi_config: PBVIConfig | None = None, k
             kinds.append(ctl.APOMDP)
             j += 1
         elif isinstance(m, MDP):
-            if not set(m.actions) <= {"idle", "grasp", "cancel"}:
+            if not set(m.actions) <= set(REACTIVE_ACTIONS):
                 raise LibraryError(f"{p}: an MDP entry must be a reactive model (actions idle/grasp/cancel), "
                                    f"got {list(m.actions)}")
             idx.append(0)

@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from fabric_jax.vocab import N_OBSERVABLES
+
 __all__ = ["table_from_mcap", "runtime_table", "DECISIONS_TOPIC"]
 
 DECISIONS_TOPIC = "/fabric/decisions"
-_N_OBSERVABLES = 9
 
 
 def _topics(path: Path) -> set[str]:
@@ -93,9 +94,9 @@ def runtime_table(path) -> pd.DataFrame:
         obs = d.get("obs")
         code = -1
         if obs is not None:
-            if not isinstance(obs, list) or len(obs) != _N_OBSERVABLES:
+            if not isinstance(obs, list) or len(obs) != N_OBSERVABLES:
                 n = len(obs) if isinstance(obs, list) else type(obs).__name__
-                raise ValueError(f"{where}: obs has {n} values (expected {_N_OBSERVABLES} observables)")
+                raise ValueError(f"{where}: obs has {n} values (expected {N_OBSERVABLES} observables)")
             code = int(sum(int(bool(b)) << k for k, b in enumerate(obs)))
         recs.append((i, d["task"], d["step"], d["action"], d["obs_class"], code, float(d.get("t", np.nan))))
     if not recs:

@@ -100,6 +100,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax.vocab import ABPS_BITS, N_ABPS_BITS, N_OBSERVABLES, OBSERVABLES
+
 __all__ = [
     "OBSERVABLES",
     "N_OBSERVABLES",
@@ -123,29 +125,8 @@ __all__ = [
     "abps_decode6",
 ]
 
-OBSERVABLES: tuple[str, ...] = (
-    "human_detected",
-    "looking_around",
-    "grasp_attempt",
-    "warning",
-    "idle",
-    "task_success",
-    "task_fail",
-    "subtask_success",
-    "subtask_fail",
-)
-N_OBSERVABLES = len(OBSERVABLES)
 N_CODES = 1 << N_OBSERVABLES  # 512
-
-ABPS_BITS: tuple[str, ...] = (
-    "human_detected",
-    "looking_around",
-    "grasped_successfully",
-    "grasp_failed",
-    "warning",
-    "idle",
-)
-N_ABPS_CODES = 1 << len(ABPS_BITS)  # 64
+N_ABPS_CODES = 1 << N_ABPS_BITS  # 64
 
 CLASS_NAMES_USER_STUDY: tuple[str, ...] = (
     "not_detected",

@@ -13,14 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
+from fabric_jax.vocab import OBSERVABLES, ROBOT_ACTIONS
+
 __all__ = ["OBSERVABLES", "ACTIONS", "random_library_entry", "random_abps", "random_coding", "write_random_export"]
 
-#: The raw observables in the design's order (bit i of the packed code).
-OBSERVABLES = (
-    "human_detected", "looking_around", "grasp_attempt", "warning", "idle",
-    "task_success", "task_fail", "subtask_success", "subtask_fail",
-)
-ACTIONS = ("idle", "grasp", "cancel", "point", "graspPlanning")
+#: The robot actions of the synthetic models (the A-POMDP order).
+ACTIONS = ROBOT_ACTIONS
 
 
 def _stoch(rng, shape, sparsity=0.3):

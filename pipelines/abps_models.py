@@ -3,8 +3,8 @@
 Every (library policy, known human type) pair is rolled out over ``abps.n_tasks``
 sequential tasks (paper scale 20 × 16 × 90) and the models are fitted from the logs.
 
-Writes ``models.npz`` (mu, sigma [n_types, n_policies], obs_log_probs [n_policies, n_types,
-n_codes], optional ECDF samples/counts, type and policy names), ``performance.parquet``,
+Writes ``models.npz`` (``fabric_jax.abps.store.ABPSModels``: mu, sigma [n_types, n_policies], obs_log_probs
+[n_policies, n_types, n_codes], optional ECDF samples/counts, type and policy names), ``performance.parquet``,
 ``tasks.parquet`` (one row per (pair, task)) and ``steps.parquet`` (the step table of
 the first ``STEP_PAIRS`` pairs, the input of ``pipelines.fit``) and ``rollouts.mcap`` (the first
 ``sim.record_pairs`` pairs, step by step, for Foxglove; ``sim.recording.read_recording`` reads it back).
@@ -28,10 +28,11 @@ STEP_PAIRS = 64  # pairs whose full step table is kept
 @engine.register("abps_models", sections=("abps", "sim", "humans.temperature", "humans.epsilon",
                                           "humans.responsive", "seed"), upstream=("humans", "library"))
 def compute(ctx: engine.StageContext) -> dict:
+    from fabric_jax.abps.store import ABPSModels, load_library, save_abps_models
     from fabric_jax.abps.tables import step_table
 
     cfg, ac = ctx.cfg, ctx.cfg.abps
-    lib = common.load_library(ctx.inputs["library"] / "library.npz")
+    lib = load_library(ctx.inputs["library"] / "library.npz")
     traits, names, _ = common.read_types(ctx.inputs["humans"], kind="known")
     if len(names) == 0:
         traits, names, _ = common.read_types(ctx.inputs["humans"])
@@ -50,12 +51,11 @@ def compute(ctx: engine.StageContext) -> dict:
     pd.DataFrame({"policy_id": pi.ravel(), "policy": np.asarray(lib.names)[pi.ravel()], "type_id": ti.ravel(),
                   "type": np.asarray(names)[ti.ravel()], "mu": mu.ravel(), "sigma": sigma.ravel()}
                  ).to_parquet(ctx.out / "performance.parquet")
-    arrays = dict(mu=mu, sigma=sigma, obs_log_probs=np.asarray(obs.log_probs), type_names=np.asarray(names),
-                  policy_names=np.asarray(lib.names), traits=traits, kind=np.asarray(perf.kind),
-                  obs_code=np.asarray(str(ac.obs_code)))
-    if perf.samples is not None:
-        arrays.update(samples=np.asarray(perf.samples), counts=np.asarray(perf.counts))
-    common.save_npz(ctx.out / "models.npz", **arrays)
+    save_abps_models(ctx.out / "models.npz", ABPSModels(
+        mu=mu, sigma=sigma, obs_log_probs=np.asarray(obs.log_probs), type_names=tuple(names),
+        policy_names=tuple(lib.names), traits=np.asarray(traits), kind=str(perf.kind), obs_code=str(ac.obs_code),
+        samples=None if perf.samples is None else np.asarray(perf.samples),
+        counts=None if perf.counts is None else np.asarray(perf.counts)))
 
     n_keep = min(STEP_PAIRS, n_pairs)
     sub = type(steps)(*[None if v is None else np.asarray(v)[:n_keep] for v in steps])

@@ -75,51 +75,6 @@ def load_npz(path: Path) -> dict:
         return {k: z[k] for k in z.files}
 
 
-# --------------------------------------------------------------------------- library on disk
-
-_MODEL_FIELDS = ("T", "O", "R", "gamma", "b0")
-_POLICY_FIELDS = ("alphas", "actions", "valid", "lower", "upper", "iterations", "converged")
-
-
-def save_library(path: Path, library) -> None:
-    """A ``fabric_jax.abps.library.Library`` as one npz (stacked arrays, names, kinds, metadata)."""
-    m, p = library.models, library.policies
-    arrays = {f"model.{f}": np.asarray(getattr(m, f)) for f in _MODEL_FIELDS}
-    arrays.update({f"policy.{f}": np.asarray(getattr(p, f)) for f in _POLICY_FIELDS})
-    arrays.update(names=np.asarray(library.names), kinds=np.asarray(library.kinds), obs_model=np.asarray(library.obs_model),
-                  states=np.asarray(m.states), actions=np.asarray(m.actions), observations=np.asarray(m.observations),
-                  reactive_time_limit=np.asarray(library.robot_policies.reactive_time_limit))
-    save_npz(path, **arrays)
-
-
-def load_library(path: Path, report=None):
-    """Inverse of ``save_library``; the robot controllers are rebuilt from models, policies and kinds."""
-    import jax
-    import jax.numpy as jnp
-    import pandas as pd
-
-    from fabric_jax.abps.library import Library, check_library
-    from fabric_jax.models.pomdp import POMDP, stack
-    from fabric_jax.sim import controllers as ctl
-    from fabric_jax.solvers.policy import Policy
-
-    z = load_npz(path)
-    names = tuple(str(s) for s in z["names"])
-    meta = dict(states=tuple(map(str, z["states"])), actions=tuple(map(str, z["actions"])),
-                observations=tuple(map(str, z["observations"])))
-    models = POMDP(**{f: jnp.asarray(z[f"model.{f}"]) for f in _MODEL_FIELDS}, name="library", **meta)
-    policies = Policy(**{f: jnp.asarray(z[f"policy.{f}"]) for f in _POLICY_FIELDS})
-    kinds = np.asarray(z["kinds"], np.int32)
-    rtl = np.asarray(z["reactive_time_limit"], np.float32)
-    take = lambda tree, i: jax.tree_util.tree_map(lambda x: x[i], tree)  # noqa: E731
-    rps = stack([ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]))
-                 for i in range(len(names))])
-    lib = Library(names=names, robot_policies=rps, models=models, policies=policies, kinds=kinds,
-                  obs_model=str(z["obs_model"]), report=pd.DataFrame() if report is None else report)
-    check_library(lib)
-    return lib
-
-
 def read_types(humans_dir: Path, kind: str | None = None):
     """(traits (n, 4) float32, names, type_ids) of the humans stage, optionally one kind only."""
     z = load_npz(humans_dir / "humans.npz")

@@ -46,18 +46,15 @@ def compute(ctx: engine.StageContext) -> dict:
     import jax
 
     from fabric_jax.abps.evaluate import EvalScenario, evaluate, short_term
-    from fabric_jax.abps.observation_model import ObservationModel
-    from fabric_jax.abps.performance import PerformanceModel
+    from fabric_jax.abps.store import load_abps_models, load_library
 
     cfg = ctx.cfg
     if cfg.scenario.order == "given" and not cfg.scenario.types:
         raise ValueError("scenario.order=given needs scenario.types (a list of type names)")
-    lib = common.load_library(ctx.inputs["library"] / "library.npz")
-    m = common.load_npz(ctx.inputs["abps_models"] / "models.npz")
-    perf = PerformanceModel(mu=m["mu"], sigma=m["sigma"], samples=m.get("samples"), counts=m.get("counts"),
-                            kind=str(m["kind"]))
-    obs = ObservationModel(log_probs=m["obs_log_probs"])
-    traits, names = m["traits"], [str(n) for n in m["type_names"]]
+    lib = load_library(ctx.inputs["library"] / "library.npz")
+    m = load_abps_models(ctx.inputs["abps_models"] / "models.npz")
+    perf, obs = m.performance(), m.observation()
+    traits, names = m.traits, list(m.type_names)
     sim = common.scenario(cfg, n_tasks=1)
     ev = common.event_params(cfg)
     methods = list(cfg.abps.methods)

@@ -40,24 +40,25 @@ def coding(obs_model: str, obs_code: str) -> dict:
 def compute(ctx: engine.StageContext) -> dict:
     import jax
 
+    from fabric_jax.abps.store import load_abps_models, load_library
     from fabric_jax.artifacts.export import export_artifacts, load_artifacts
     from fabric_jax.sim import controllers as ctl
 
     cfg = ctx.cfg
-    lib = common.load_library(ctx.inputs["library"] / "library.npz")
-    m = common.load_npz(ctx.inputs["abps_models"] / "models.npz")
+    lib = load_library(ctx.inputs["library"] / "library.npz")
+    m = load_abps_models(ctx.inputs["abps_models"] / "models.npz")
     keep = [i for i in range(lib.n_policies) if int(lib.kinds[i]) == ctl.APOMDP]
     if not keep:
         raise ValueError("export: the library has no A-POMDP entry (only reactive/none baselines)")
     take = lambda tree, i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
     entries = [(lib.names[i], take(lib.models, i), take(lib.policies, i)) for i in keep]
-    abps = {"mu": m["mu"][:, keep], "sigma": m["sigma"][:, keep], "obs_log_probs": m["obs_log_probs"][keep],
-            "type_names": [str(t) for t in m["type_names"]], "policy_names": [lib.names[i] for i in keep],
-            "obs_code": str(m["obs_code"]), "performance_kind": str(m["kind"]),
+    abps = {"mu": m.mu[:, keep], "sigma": m.sigma[:, keep], "obs_log_probs": m.obs_log_probs[keep],
+            "type_names": list(m.type_names), "policy_names": [lib.names[i] for i in keep],
+            "obs_code": m.obs_code, "performance_kind": m.kind,
             "excluded": [lib.names[i] for i in range(lib.n_policies) if i not in keep]}
     target = Path(cfg.export_dir) if cfg.get("export_dir") else ctx.out / "artifacts"
     path = export_artifacts(target, library=entries, abps=abps, config=OmegaConf.to_container(cfg, resolve=True),
-                            coding=coding(lib.obs_model, str(m["obs_code"])), overwrite=True)
+                            coding=coding(lib.obs_model, m.obs_code), overwrite=True)
     art = load_artifacts(path)
     final = target if cfg.get("export_dir") else ctx.run_dir / "export" / "artifacts"  # after the stage's rename
     log.info("export: %d policies, %d types -> %s", len(art.names), len(art.type_names), final)

@@ -4,7 +4,7 @@ Generated from the base A-POMDP (perturb N candidates, solve them in one batch, 
 against random humans, prune, merge near-duplicates down to K; ``base`` and ``reactive``
 always kept), or given as POMDPX robot models (``library.policy_files``).
 
-Writes ``library.npz`` (stacked models, policies, kinds, names; ``pipelines.common.load_library``)
+Writes ``library.npz`` (stacked models, policies, kinds, names; ``fabric_jax.abps.store.load_library``)
 and ``report.parquet`` (one row per candidate: mean utility, bounds, pruned/cluster/medoid, why).
 """
 
@@ -24,6 +24,7 @@ log = logging.getLogger("fabric_jax.pipeline")
                                       "humans.epsilon", "humans.responsive", "seed"))
 def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.abps.library import generate_library, library_from_files
+    from fabric_jax.abps.store import save_library
 
     cfg, lc = ctx.cfg, ctx.cfg.library
     key = common.stage_key(cfg, "library")
@@ -42,7 +43,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 pbvi_config=common.pbvi_config(cfg), scenario=common.scenario(cfg, n_tasks=int(lc.eval_tasks)),
                 include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg))
             bar.update(int(lc.n_candidates) + 1)
-    common.save_library(ctx.out / "library.npz", lib)
+    save_library(ctx.out / "library.npz", lib)
     lib.report.to_parquet(ctx.out / "report.parquet")
     lower = np.asarray(lib.policies.lower, np.float64)
     upper = np.asarray(lib.policies.upper, np.float64)

@@ -45,7 +45,7 @@ from fabric_jax.solvers.policy import Policy
 from fabric_jax.vocab import REACTIVE_ACTIONS
 
 __all__ = ["Library", "LibraryError", "generate_library", "library_from_files", "types_from_files",
-           "check_library", "kmedoids", "obs_model_of", "library_scenario"]
+           "check_library", "kmedoids", "obs_model_of"]
 
 
 class LibraryError(ValueError):
@@ -91,12 +91,6 @@ def obs_model_of(model: POMDP) -> str:
     if z == 12:
         return "simulation"
     raise LibraryError(f"library: model {model.name!r} has {z} observation classes (expected 14 or 12)")
-
-
-def library_scenario(library: Library, scenario: Scenario | None = None, **kw) -> Scenario:
-    """``scenario`` (default ``Scenario()``) with the library's observation alphabet and ``kw`` set."""
-    sc = Scenario() if scenario is None else scenario
-    return dataclasses.replace(sc, obs_model=library.obs_model, **kw)
 
 
 def check_library(library: Library) -> None:

@@ -1,4 +1,10 @@
-"""Shared test fixtures. Tests may read ../shared (the reference data); the product never does."""
+"""Shared test fixtures. Tests read the vendored reference data in tests/data (the product never does).
+
+``tests/data/reference/`` (GPL-3.0, from cangorur/human_robot_collaboration) and
+``tests/data/benchmarks/`` (GPL-2.0, from AdaCompNUS/sarsop) are copies of the files the tests
+read; see the README in each. ``FABRIC_SHARED`` (a directory holding ``reference/`` and
+``benchmarks/``) overrides the location, e.g. to test against a fuller copy.
+"""
 
 import os
 from pathlib import Path
@@ -6,15 +12,18 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("FABRIC_SHARED", REPO.parent / "shared"))
+DATA = Path(__file__).resolve().parent / "data"
+SHARED = Path(os.environ["FABRIC_SHARED"]) if os.environ.get("FABRIC_SHARED") else DATA
 REFERENCE = SHARED / "reference"
 BENCH = SHARED / "benchmarks"
 
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
-    if not SHARED.is_dir():
-        pytest.fail(f"reference data not found at {SHARED} (set FABRIC_SHARED)")
+    """The directory holding ``reference/`` and ``benchmarks/`` (tests/data unless FABRIC_SHARED)."""
+    for d in (REFERENCE, BENCH):
+        if not d.is_dir():
+            pytest.fail(f"reference data not found at {d} (FABRIC_SHARED={os.environ.get('FABRIC_SHARED')!r})")
     return SHARED
 
 

@@ -17,7 +17,7 @@ from fabric_jax.models.pomdp import MDP, POMDP, ModelError
 from fabric_jax.models.pomdpx import parse_pomdpx, write_pomdpx
 
 # same location rule as tests/conftest.py (needed at collection time for parametrisation)
-_SHARED = Path(os.environ.get("FABRIC_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
+_SHARED = Path(os.environ.get("FABRIC_SHARED") or Path(__file__).resolve().parent / "data")
 
 
 def _model_files():

@@ -11,6 +11,7 @@ defaults:
   - fit: default
   - _self_
   - optional experiment: null
+  - override hydra/help: fabric   # fabric-train --help (conf/hydra/help/fabric.yaml)
 
 seed: 0
 run_name: default

@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
         prog="fabric-solve",
         description="Solve a POMDP model file (.pomdp Cassandra or .pomdpx APPL) and write a SARSOP .policy file.",
     )
+    from fabric_jax import __version__
+
+    p.add_argument("--version", action="version", version=f"fabric-solve (fabric_jax) {__version__}")
     p.add_argument("path", metavar="PATH", help="model file (.pomdp or .pomdpx)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="wall-clock limit for the solve, seconds (default: none, run --max-iter iterations)")

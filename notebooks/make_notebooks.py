@@ -1,7 +1,8 @@
 """Write the analysis notebooks (no outputs): ``python notebooks/make_notebooks.py``.
 
 Each notebook loads a run directory (``FABRIC_RUN_DIR``, default the README's main job
-output ``outputs/default``) and shows figures from ``fabric_jax.analysis``. The notebooks
+output ``outputs/default``, found from the repository root when the notebook is opened in
+``notebooks/``; needs the ``notebooks`` extra: ``pip install -e '.[notebooks]'``) and shows figures from ``fabric_jax.analysis``. The notebooks
 are generated so that their cells stay in step with the analysis API; edit here, rerun.
 """
 
@@ -25,13 +26,33 @@ from fabric_jax.analysis import load_run
 from fabric_jax.analysis import figures as F"""
 
 PARAMS = """\
-# parameters: the run directory (a `python -m pipelines.train` output)
+# parameters: the run directory (a `python -m pipelines.train` output); a relative path is
+# taken from the working directory if it exists there, else from the repository root
 RUN_DIR = os.environ.get("FABRIC_RUN_DIR", "outputs/default")"""
+
+#: run-directory resolution (its own cell after the parameters, so papermill's injected RUN_DIR
+#: is resolved too): Jupyter starts the kernel in notebooks/, the pipeline writes outputs/ at the
+#: repository root (the first folder upwards holding conf/config.yaml and pipelines/).
+RESOLVE = """\
+def resolve_run_dir(run_dir, start=None):
+    \"\"\"``run_dir`` as an absolute path: as given if absolute or present under ``start`` (the working
+    directory), else under the repository root found upwards from ``start``.\"\"\"
+    p, start = Path(run_dir).expanduser(), Path(start or Path.cwd()).resolve()
+    if p.is_absolute() or (start / p).exists():
+        return (start / p).resolve()
+    for d in (start, *start.parents):
+        if (d / "conf" / "config.yaml").is_file() and (d / "pipelines").is_dir():
+            return (d / p).resolve()
+    raise FileNotFoundError(f"run directory {run_dir!r} not found under {start} nor under a repository root "
+                            "above it; set FABRIC_RUN_DIR or RUN_DIR to a `python -m pipelines.train` output")
+
+
+RUN_DIR = resolve_run_dir(RUN_DIR)"""
 
 
 def _load(tables) -> str:
     return (f"run = load_run(RUN_DIR, tables={tuple(tables)!r})\n"
-            "print(f\"run directory: {Path(RUN_DIR).resolve()}\")")
+            "print(f\"run directory: {RUN_DIR}\")")
 
 
 NOTEBOOKS = {
@@ -43,6 +64,7 @@ NOTEBOOKS = {
                           "long-term figures: success rate, human contribution, task efficiency and warnings."),
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
+        new_code_cell(RESOLVE),
         new_code_cell(_load(["evaluation"])),
         new_markdown_cell("## Regret curves\n`WINDOW = None` picks the moving-average length from the "
                           "sequence length (`F.default_window`)."),
@@ -66,6 +88,7 @@ NOTEBOOKS = {
                           "human types and the types' behaviour working alone."),
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
+        new_code_cell(RESOLVE),
         new_code_cell(_load(["tasks", "performance", "library_report", "likelihood", "behaviour", "types"])),
         new_markdown_cell("## Per-type mean utility (policies × types)"),
         new_code_cell("display(F.library_heatmap(run.tasks))"),
@@ -92,6 +115,7 @@ NOTEBOOKS = {
                           "one-way ANOVA across the three controllers per metric (`scipy.stats.f_oneway`)."),
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
+        new_code_cell(RESOLVE),
         new_code_cell(_load(["short_term"])),
         new_markdown_cell("## Box plots and ANOVA\n`UNIT = \"episode\"`: one sample per (controller, type, "
                           "seed), the mean over its tasks; `\"task\"`: one sample per task."),

@@ -58,17 +58,24 @@ def run_stages(cfg: DictConfig, targets: tuple[str, ...]) -> dict[str, str]:
     return keys
 
 
+def check_at_start(cfg: DictConfig) -> None:
+    """Every config section, the experiment name and the input files checked before any stage runs."""
+    _config.check_config(cfg, HydraConfig.get().runtime.choices.get("experiment"), CONF_DIR)
+
+
 def entry(targets: tuple[str, ...]):
     """A Hydra main function that runs ``targets`` (and their upstream stages)."""
 
     @hydra.main(config_path=CONF_DIR, config_name="config", version_base="1.3")
     def _main(cfg: DictConfig) -> None:
         logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)  # no "no TPU" noise on CPUs
-        enable_compilation_cache()
-        from fabric_jax.scale.distributed import init_distributed
+        with engine.user_errors():  # bad config or input: its message and exit 2, no traceback
+            check_at_start(cfg)
+            enable_compilation_cache()
+            from fabric_jax.scale.distributed import init_distributed
 
-        init_distributed(cfg.distributed)  # no-op for one process; before any other JAX work
-        keys = run_stages(cfg, targets)
+            init_distributed(cfg.distributed)  # no-op for one process; before any other JAX work
+            keys = run_stages(cfg, targets)
         rd = run_dir()
         from pipelines.summary import print_summary
 

@@ -7,7 +7,9 @@ the wrong type fails at start with Hydra's own message, not an hour into a run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -147,6 +149,149 @@ class Config:
     run_name: str = "default"
     export_dir: Optional[str] = None  # default: <run dir>/export
     progress: bool = True
+
+
+# --------------------------------------------------------------------------- checks at start
+
+
+class ConfigError(ValueError):
+    """The config is invalid; the message names every bad key (``sim.backend``), its value and what is valid."""
+
+
+SECTIONS = tuple(f.name for f in fields(Config))
+FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "library.policy_files",
+             "humans.reference_types")  # config keys naming input files (a file or a list of files)
+
+_CHOICES = {
+    "model.name": ("user_study", "simulation"),
+    "humans.distribution": ("beta", "uniform"),
+    "library.cluster": ("kmedoids", "agglomerative"),
+    "sim.backend": ("event", "mjx"),
+    "abps.performance": ("gaussian", "ecdf"),
+    "abps.obs_code": ("code6", "code9"),
+    "scenario.order": ("random", "given"),
+    "fit.method": ("supervised", "gradient", "em"),
+}
+_METHODS = ("ei", "pi", "greedy", "ucb", "thompson", "random", "fixed", "reactive", "oracle")  # abps.methods
+
+# key: (low, high, low inclusive, high inclusive); None: unbounded on that side
+_RANGES = {
+    "humans.n_unknown": (0, None, True, True),
+    "humans.beta_a": (0, None, False, True),
+    "humans.beta_b": (0, None, False, True),
+    "humans.temperature": (0, None, False, True),
+    "humans.epsilon": (0, 1, True, True),
+    "humans.likelihood_episodes": (1, None, True, True),
+    "solver.n_beliefs": (1, None, True, True),
+    "solver.n_alphas": (1, None, True, True),
+    "solver.max_iter": (0, None, True, True),
+    "solver.tol": (0, None, True, True),
+    "library.n_candidates": (1, None, True, True),
+    "library.concentration": (0, None, False, True),
+    "library.n_eval_humans": (1, None, True, True),
+    "library.eval_tasks": (1, None, True, True),
+    "library.prune_fraction": (0, 1, True, False),
+    "library.k": (1, None, True, True),
+    "sim.recognition_accuracy": (0, 1, True, True),
+    "sim.decision_latency": (0, None, True, True),
+    "sim.same_action_timeout": (0, None, False, True),
+    "sim.max_steps_per_task": (1, None, True, True),
+    "sim.record_pairs": (0, None, True, True),
+    "abps.n_tasks": (1, None, True, True),
+    "abps.smoothing": (0, None, True, True),
+    "abps.hazard": (0, 1, True, False),
+    "scenario.n_tasks": (1, None, True, True),
+    "scenario.switch_every": (1, None, True, True),
+    "scenario.n_seeds": (1, None, True, True),
+    "scenario.short_term_tasks": (1, None, True, True),
+    "fit.prior_strength": (0, None, False, True),
+    "fit.steps": (1, None, True, True),
+    "fit.learning_rate": (0, None, False, True),
+    "fit.em_iterations": (1, None, True, True),
+    "fit.type_grid_points": (1, None, True, True),
+    "fit.type_steps": (0, None, True, True),
+    "fit.max_sequences": (1, None, True, True),
+    "distributed.num_processes": (1, None, True, True),
+    "distributed.process_id": (0, None, True, True),
+}
+
+
+def _get(cfg, key):
+    node = cfg
+    for part in key.split("."):
+        if node is None or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _range_text(lo, hi, lo_in, hi_in) -> str:
+    if hi is None:
+        return f"{'>=' if lo_in else '>'} {lo}"
+    return f"in {'[' if lo_in else '('}{lo}, {hi}{']' if hi_in else ')'}"
+
+
+def config_problems(cfg, experiment: str | None = None, conf_dir: str | Path | None = None) -> list[str]:
+    """Every problem of a composed config, each naming its key: unknown top-level sections, an unknown
+    ``experiment`` (when ``experiment`` and ``conf_dir`` are given), out-of-range numbers, unknown
+    choices and input files that do not exist."""
+    problems = []
+    unknown = [k for k in cfg.keys() if k not in SECTIONS and k != "hydra"]
+    for k in unknown:
+        problems.append(f"unknown config section {k!r} (valid sections: {', '.join(SECTIONS)})")
+    if experiment is not None and conf_dir is not None:
+        valid = sorted(p.stem for p in (Path(conf_dir) / "experiment").glob("*.yaml"))
+        if experiment not in valid:
+            problems.append(f"experiment={experiment}: no such experiment (valid experiments: {', '.join(valid)})")
+    for key, allowed in _CHOICES.items():
+        v = _get(cfg, key)
+        if v is not None and v not in allowed:
+            problems.append(f"{key}={v!r}: unknown (expected one of {', '.join(allowed)})")
+    for key, (lo, hi, lo_in, hi_in) in _RANGES.items():
+        v = _get(cfg, key)
+        if v is None or isinstance(v, bool):
+            continue
+        x = float(v)
+        ok = math.isfinite(x) and (x >= lo if lo_in else x > lo)
+        if hi is not None:
+            ok = ok and (x <= hi if hi_in else x < hi)
+        if not ok:
+            problems.append(f"{key}={v!r}: out of range (expected {_range_text(lo, hi, lo_in, hi_in)})")
+    methods = _get(cfg, "abps.methods")
+    if methods is not None:
+        bad = [m for m in methods if m not in _METHODS]
+        if bad:
+            problems.append(f"abps.methods: unknown method(s) {', '.join(map(repr, bad))} "
+                            f"(expected some of {', '.join(_METHODS)})")
+        elif not len(methods):
+            problems.append("abps.methods: empty (expected some of " + ", ".join(_METHODS) + ")")
+        elif len(set(methods)) != len(methods):
+            problems.append(f"abps.methods: duplicate methods in {list(methods)}")
+    if _get(cfg, "scenario.order") == "given" and not _get(cfg, "scenario.types"):
+        problems.append("scenario.order='given' needs scenario.types (a list of type names)")
+    n, pid = _get(cfg, "distributed.num_processes"), _get(cfg, "distributed.process_id")
+    if n is not None and pid is not None and not pid < n:
+        problems.append(f"distributed.process_id={pid}: out of range (expected < distributed.num_processes={n})")
+    if _get(cfg, "humans.known") is False and _get(cfg, "humans.n_unknown") == 0:
+        problems.append("humans.known=false and humans.n_unknown=0: no human types")
+    for key in FILE_KEYS:
+        v = _get(cfg, key)
+        paths = [] if v is None else [v] if isinstance(v, str) else list(v)
+        for i, p in enumerate(paths):
+            where = key if isinstance(v, str) else f"{key}[{i}]"
+            if not Path(str(p)).is_file():
+                problems.append(f"{where}={str(p)!r}: no such file")
+    return problems
+
+
+def check_config(cfg, experiment: str | None = None, conf_dir: str | Path | None = None) -> None:
+    """Raise ``ConfigError`` listing every problem of ``config_problems`` (nothing if the config is valid)."""
+    problems = config_problems(cfg, experiment, conf_dir)
+    if len(problems) == 1:
+        raise ConfigError(f"invalid config: {problems[0]}")
+    if problems:
+        raise ConfigError("invalid config, {} problems:\n".format(len(problems))
+                          + "\n".join(f"  - {p}" for p in problems))
 
 
 def register() -> None:

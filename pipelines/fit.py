@@ -175,9 +175,11 @@ def _main():
 
     @hydra.main(config_path="../conf", config_name="config", version_base="1.3")
     def run(cfg: DictConfig) -> None:
-        app.load_stages()
-        register(cfg)  # inputs given: no upstream stage needed
-        keys = app.run_stages(cfg, ("fit",))
+        with engine.user_errors("pipelines.fit"):  # bad config or input: its message and exit 2, no traceback
+            app.check_at_start(cfg)
+            app.load_stages()
+            register(cfg)  # inputs given: no upstream stage needed
+            keys = app.run_stages(cfg, ("fit",))
         from pipelines.summary import print_summary
 
         print_summary(app.run_dir(), list(keys))

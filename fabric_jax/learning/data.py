@@ -51,13 +51,44 @@ def read_table(path) -> pd.DataFrame:
             df = pd.read_csv(path)
         else:
             raise ValueError(f"{path}: unknown table format {suf!r} (expected .parquet or .csv)")
-    except (ValueError, OSError) as e:
-        if str(path) in str(e):
-            raise
-        raise ValueError(f"{path}: cannot read step table: {e}") from e
+    except (ValueError, OSError) as e:  # pyarrow's ArrowInvalid is a ValueError
+        msg = str(e)
+        if msg.startswith(str(path)):
+            raise ValueError(msg) from None
+        raise ValueError(f"{path}: cannot read step table ({type(e).__name__}: {msg})") from None
     if len(df) == 0:
         raise ValueError(f"{path}: the table has no rows")
     return df
+
+
+def _integer(v) -> int | None:
+    """``v`` as an int if it is an integral number (2, 2.0, "2"); None for 2.7, NaN, inf, bools, text."""
+    if isinstance(v, (bool, np.bool_)) or v is None:
+        return None
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, str):
+        return int(v) if v.lstrip("-").isdigit() else None
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return None
+    return int(x) if np.isfinite(x) and x == int(x) else None
+
+
+def _show(v) -> str:
+    return repr(v.item() if isinstance(v, np.generic) else v)
+
+
+def _check_steps(df: pd.DataFrame, source: str, labels) -> None:
+    """Step numbers must be integers and sequence ids present (NaN ids would be dropped by grouping)."""
+    for j, v in enumerate(df["step"].to_numpy()):
+        if _integer(v) is None:
+            raise ValueError(f"{source}: {labels[j]}: step {_show(v)} is not an integer")
+    seq = df["sequence"]
+    if seq.isna().any():
+        j = int(np.flatnonzero(seq.isna().to_numpy())[0])
+        raise ValueError(f"{source}: {labels[j]}: sequence id is missing ({_show(seq.iloc[j])})")
 
 
 def _to_index(values: pd.Series, names: tuple[str, ...], n: int, column: str, source: str, rows) -> np.ndarray:
@@ -69,10 +100,9 @@ def _to_index(values: pd.Series, names: tuple[str, ...], n: int, column: str, so
                 raise ValueError(f"{source}: {row}: unknown {column} {v!r} (known: {', '.join(names)})")
             out[j] = lookup[v]
         else:
-            try:
-                iv = int(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{source}: {row}: {column} {v!r} is neither a name nor an index") from None
+            iv = _integer(v)
+            if iv is None:
+                raise ValueError(f"{source}: {row}: {column} {_show(v)} is neither a name nor an integer index") from None
             if not 0 <= iv < n:
                 raise ValueError(f"{source}: {row}: {column} {iv} out of range 0..{n - 1}")
             out[j] = iv
@@ -93,6 +123,7 @@ def sequences_from_table(df: pd.DataFrame, model: POMDP, source: str = "table", 
     # errors name the row, or the MCAP message index for tables read from recordings
     labels = np.array([f"message {m}" for m in df["message"]] if "message" in df.columns
                       else [f"row {r}" for r in rows], dtype=object)
+    _check_steps(df, source, labels)
     act = _to_index(df["action"], model.actions, model.n_actions, "action", source, labels)
     obs = _to_index(df["observation"], model.observations, model.n_obs, "observation", source, labels)
     has_state = "state" in df.columns

@@ -1,5 +1,6 @@
 """Runtime core: trigger state machine, decision queue, numpy FABRIC agent, persisted type belief."""
 
+import dataclasses
 import json
 import math
 
@@ -130,13 +131,13 @@ def test_belief_update_matches_bayes_rule_and_recovers_from_impossible_observati
     b = rng.dirichlet(np.ones(m.n_states))
     for a in range(m.n_actions):
         for z in range(m.n_obs):
-            nb, p, rec = belief_update(m.T, m.O, b, a, z)
+            nb, p, rec = belief_update(m, b, a, z)
             ref = np.array([m.O[a, s2, z] * sum(m.T[a, s, s2] * b[s] for s in range(m.n_states)) for s2 in range(m.n_states)])
             assert math.isclose(p, ref.sum(), rel_tol=1e-12) and not rec
             np.testing.assert_allclose(nb, ref / ref.sum(), rtol=1e-12)
     O = m.O.copy()
-    O[1, :, 3] = 0.0
-    nb, p, rec = belief_update(m.T, O, b, 1, 3)
+    O[1, :, 3] = 0.0  # no state can emit z=3 under a=1: the observation is ignored
+    nb, p, rec = belief_update(dataclasses.replace(m, O=O), b, 1, 3)
     assert rec and p == 0.0
     np.testing.assert_allclose(nb, b @ m.T[1])
 
@@ -159,7 +160,7 @@ def test_lookahead_depth_one_is_the_one_step_backup(art):
     for a in range(m.n_actions):
         q[a] = b @ r[a]
         for z in range(m.n_obs):
-            nb, pz, rec = belief_update(m.T, m.O, b, a, z)
+            nb, pz, rec = belief_update(m, b, a, z)
             if not rec:
                 q[a] += m.gamma * pz * (alphas @ nb).max()
     a, v, st = la.decide(b)

@@ -22,7 +22,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import ndtr
+
+from fabric_jax import online
 
 __all__ = [
     "PerformanceModel",
@@ -151,7 +152,7 @@ def cdf_table(pm: PerformanceModel, u):
     """F(u | tau, pi) for every pair, [n_types, n_policies]. u: scalar or broadcastable to that."""
     u = jnp.asarray(u, jnp.float32)
     if pm.kind == "gaussian":
-        return ndtr((u - pm.mu) / pm.sigma)
+        return online.normal_cdf((u - pm.mu) / pm.sigma, xp=jnp)
     # ECDF: fraction of real samples <= u (padding is +inf, never <= a finite u).
     ub = jnp.broadcast_to(u, pm.mu.shape)[..., None]
     le = (pm.samples <= ub).sum(-1)
@@ -162,7 +163,7 @@ def cdf(pm: PerformanceModel, u, type_, policy):
     """F(u | tau=type_, pi=policy): P(U <= u). Scalars or broadcastable index arrays."""
     u = jnp.asarray(u, jnp.float32)
     if pm.kind == "gaussian":
-        return ndtr((u - pm.mu[type_, policy]) / pm.sigma[type_, policy])
+        return online.normal_cdf((u - pm.mu[type_, policy]) / pm.sigma[type_, policy], xp=jnp)
     s = pm.samples[type_, policy]
     le = (s <= jnp.asarray(u)[..., None]).sum(-1)
     return le / jnp.maximum(pm.counts[type_, policy], 1)
@@ -170,12 +171,9 @@ def cdf(pm: PerformanceModel, u, type_, policy):
 
 def expected_utility(pm: PerformanceModel, belief):
     """Sum_tau beta(tau) E[U | tau, pi], [n_policies]. belief: [n_types] probabilities."""
-    return jnp.asarray(belief, jnp.float32) @ pm.mu
+    return online.expected_utility(jnp.asarray(belief, jnp.float32), pm.mu, xp=jnp)
 
 
 def mixture_std(pm: PerformanceModel, belief):
     """Std of U under the belief mixture sum_tau beta(tau) P(U | tau, pi), [n_policies]."""
-    b = jnp.asarray(belief, jnp.float32)
-    m1 = b @ pm.mu
-    m2 = b @ (pm.sigma**2 + pm.mu**2)
-    return jnp.sqrt(jnp.maximum(m2 - m1**2, 0.0))
+    return online.mixture_std(jnp.asarray(belief, jnp.float32), pm.mu, pm.sigma, xp=jnp)

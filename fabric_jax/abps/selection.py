@@ -25,6 +25,8 @@ model's CDF; mu, sigma: its mean / std tables [n_types, n_policies]):
 
 Ties go to the lowest index (deterministic; the original added 1e-5 noise).
 ``method`` is a static string: one compile per method; everything else may be traced.
+The scores of "ei", "pi", "greedy", "ucb" and "thompson" are ``fabric_jax.online.selection_scores``
+(shared with the numpy runtime); the CDF is the performance model's (Gaussian or ECDF).
 """
 
 from __future__ import annotations
@@ -34,8 +36,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from fabric_jax import online
 from fabric_jax.abps.observation_model import ObservationModel
-from fabric_jax.abps.performance import PerformanceModel, cdf_table, expected_utility, is_traced, mixture_std
+from fabric_jax.abps.performance import PerformanceModel, cdf_table, is_traced
 from fabric_jax.abps.type_belief import type_belief_update
 
 __all__ = [
@@ -91,7 +94,7 @@ def _check_inputs(method, belief, pm: PerformanceModel, config: SelectionConfig)
 
 def u_beta(pm: PerformanceModel, belief):
     """U^beta = max_pi sum_tau beta(tau) mu(tau, pi), scalar."""
-    return expected_utility(pm, belief).max()
+    return online.improvement_target("ei", jnp.asarray(belief, jnp.float32), pm.mu, pm.sigma, xp=jnp)
 
 
 def policy_scores(method: str, key, belief, pm: PerformanceModel, t=0, config: SelectionConfig = SelectionConfig()):
@@ -103,19 +106,11 @@ def policy_scores(method: str, key, belief, pm: PerformanceModel, t=0, config: S
     _check_method(method)
     b = jnp.asarray(belief, jnp.float32)
     n_p = pm.n_policies
-    if method in ("ei", "pi"):
-        ub = u_beta(pm, b)
-        if method == "pi":
-            umax = (pm.mu + pm.sigma).max()
-            ub = ub + jnp.asarray(config.pi_margin, jnp.float32) * jnp.maximum(umax - ub, 0.0)
-        return b @ (1.0 - cdf_table(pm, ub))
-    if method == "greedy":
-        return expected_utility(pm, b)
-    if method == "ucb":
-        return expected_utility(pm, b) + jnp.asarray(config.ucb_c, jnp.float32) * mixture_std(pm, b)
-    if method == "thompson":
-        tau = jax.random.categorical(key, jnp.log(b))
-        return pm.mu[tau]
+    if method in online.SCORE_METHODS:
+        tau = jax.random.categorical(key, jnp.log(b)) if method == "thompson" else None
+        return online.selection_scores(
+            method, b, pm.mu, pm.sigma, ucb_c=jnp.asarray(config.ucb_c, jnp.float32),
+            pi_margin=jnp.asarray(config.pi_margin, jnp.float32), tau=tau, cdf=lambda u: cdf_table(pm, u), xp=jnp)
     if method == "random":
         return jax.random.uniform(key, (n_p,))
     if method == "fixed":

@@ -23,6 +23,9 @@ the uniform prior with the same evidence, as if a new human had arrived
 (``info.recovery == 1``); if that is zero everywhere too (two steps, each
 impossible for a different set of types, rule out every type), the belief is
 reset to uniform (``info.recovery == 2``). ``info.recovered`` is recovery > 0.
+
+The formulas (hazard, step likelihoods, update and recoveries) are those of
+``fabric_jax.online``, shared with the numpy runtime; this module adds the checks.
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import logsumexp
 
+from fabric_jax import online
 from fabric_jax.abps.observation_model import ObservationModel, validate_codes
 from fabric_jax.abps.performance import is_traced
 
@@ -65,11 +68,7 @@ def uniform_log_belief(n_types: int):
 
 def apply_hazard(log_belief, hazard):
     """Mix toward uniform: log((1 - h) beta + h / n). h in [0, 1]; h = 0 returns beta unchanged."""
-    lb = jnp.asarray(log_belief, jnp.float32)
-    h = jnp.asarray(hazard, jnp.float32)
-    n = lb.shape[-1]
-    mixed = jnp.logaddexp(jnp.log1p(-h) + lb, jnp.log(h) - jnp.log(float(n)))
-    return jnp.where(h > 0, mixed, lb)
+    return online.apply_hazard(jnp.asarray(log_belief, jnp.float32), jnp.asarray(hazard, jnp.float32), xp=jnp)
 
 
 def _is_concrete(*xs) -> bool:
@@ -112,50 +111,23 @@ def step_log_likelihoods(obs_model: ObservationModel, policy, codes, mask=None):
 
     Out-of-alphabet or masked-out steps are False in the mask (their rows are 0).
     """
-    n_p, n_t, n_c = obs_model.log_probs.shape
     c = jnp.asarray(codes, jnp.int32)
     m = jnp.ones(c.shape, bool) if mask is None else jnp.asarray(mask, bool)
-    pol = jnp.broadcast_to(jnp.asarray(policy, jnp.int32), c.shape)
-    in_range = (c >= 0) & (c < n_c) & (pol >= 0) & (pol < n_p)
-    cs = jnp.clip(c, 0, n_c - 1)
-    ps = jnp.clip(pol, 0, n_p - 1)
-    lp = obs_model.log_probs[ps, :, cs]  # [L, n_types]
-    use = m & in_range
-    return jnp.where(use[:, None], lp, 0.0), use, m & ~in_range
+    return online.step_log_likelihoods(obs_model.log_probs, jnp.asarray(policy, jnp.int32), c, m, xp=jnp)
 
 
 def _update(obs_model, log_belief, policy, codes, mask, hazard):
-    n_t = obs_model.log_probs.shape[-2]
-    lp, use, bad = step_log_likelihoods(obs_model, policy, codes, mask)
-    step_max = lp.max(-1)  # [L]
-    impossible = use & ~jnp.isfinite(step_max)
-    use = use & ~impossible
-    centred = jnp.where(use[:, None], lp - jnp.where(use, step_max, 0.0)[:, None], 0.0)
-    ll_c = centred.sum(0)  # [n_types], <= 0, -inf where some used step is impossible for that type
-    loglik = ll_c + jnp.where(use, step_max, 0.0).sum()
-
-    prior = apply_hazard(log_belief, hazard)
-    prior = prior - logsumexp(prior)
-    post = prior + ll_c
-    lse = logsumexp(post)
-    ok = jnp.isfinite(lse) & ~jnp.any(jnp.isnan(post))
-
-    uni = uniform_log_belief(n_t)
-    post1 = uni + ll_c
-    lse1 = logsumexp(post1)
-    ok1 = jnp.isfinite(lse1)
-
-    out = jnp.where(ok, post - lse, jnp.where(ok1, post1 - lse1, uni))
-    recovery = jnp.where(ok, 0, jnp.where(ok1, 1, 2)).astype(jnp.int32)
+    u = online.type_belief_update(obs_model.log_probs, log_belief, policy, codes, mask, hazard, xp=jnp)
+    recovery = u.recovery.astype(jnp.int32)
     info = BeliefInfo(
-        log_likelihood=loglik,
-        n_steps=use.sum().astype(jnp.int32),
-        n_bad_codes=bad.sum().astype(jnp.int32),
-        n_impossible_steps=impossible.sum().astype(jnp.int32),
+        log_likelihood=u.log_likelihood,
+        n_steps=u.n_steps.astype(jnp.int32),
+        n_bad_codes=u.n_bad_codes.astype(jnp.int32),
+        n_impossible_steps=u.n_impossible_steps.astype(jnp.int32),
         recovered=recovery > 0,
         recovery=recovery,
     )
-    return out, info
+    return u.log_belief, info
 
 
 _update_jit = jax.jit(_update)

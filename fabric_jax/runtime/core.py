@@ -3,19 +3,21 @@ update and action choice per decision, type-belief update per task, persisted ty
 
 Everything here is numpy (microseconds for the user-study sizes: 12 states, 5 actions,
 14 observation classes, 16 types, 20 policies), so the first decision needs no JIT compile.
-The formulas are those of ``fabric_jax.solvers.belief`` / ``fabric_jax.abps`` (tests
-compare them):
+The formulas are ``fabric_jax.online`` with ``xp=numpy``: the very definitions the offline
+code (``fabric_jax.solvers.belief``, ``fabric_jax.abps``) runs with ``xp=jax.numpy``, so the
+deployed robot is the evaluated one, recoveries included:
 
 - state belief: b'(s') ∝ O[a, s', z] Σ_s T[a, s, s'] b(s). An observation impossible
-  under b (P(z | b, a) = 0) keeps the prediction Σ_s T[a, s, s'] b(s) and is reported as
-  ``recovered``.
+  under b (P(z | b, a) = 0) moves to the smoothed posterior (the states that can emit z),
+  or keeps the prediction if no state can emit z; an unusable belief is replaced by b0.
+  Both are reported as ``recovered``.
 - action: the action of argmax_k α_k · b over the valid vectors (policy lookup), or a
   depth-limited expectimax lookahead whose leaves are valued by the policy (``Lookahead``).
 - type belief (log space): prior ← log((1-h) β + h/n); post = prior + Σ_l log P(code_l | τ, π);
   steps impossible under every type are skipped; if the posterior vanishes it restarts from
   the uniform prior with the same evidence, else resets to uniform.
-- selection: the ``fabric_jax.abps.selection`` heuristics "ei", "pi", "greedy", "ucb",
-  "thompson" on a Gaussian performance model (mu, sigma).
+- selection: the heuristics "ei", "pi", "greedy", "ucb", "thompson" on a Gaussian
+  performance model (mu, sigma); "thompson" draws its type with the agent's numpy generator.
 
 The first decision of a task takes b0 as the belief before it and "idle" (or action 0) as the
 action before it.
@@ -32,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fabric_jax import online
 from fabric_jax.artifacts.export import ArtifactError, Artifacts, atomic_write_bytes, load_artifacts, pack_bits
 
 __all__ = [
@@ -48,29 +51,29 @@ __all__ = [
     "SELECTION_METHODS",
 ]
 
-SELECTION_METHODS = ("ei", "pi", "greedy", "ucb", "thompson")
+SELECTION_METHODS = online.SCORE_METHODS
 STATE_SCHEMA_VERSION = 1
-_NEG = -1e30
 
 
 # --------------------------------------------------------------------------- state belief and action
 
 
-def belief_update(T, O, belief, action: int, obs: int):
-    """(b', P(z | b, a), recovered). T (A,S,S), O (A,S,Z), belief (S,)."""
-    pred = belief @ T[action]
-    joint = pred * O[action, :, obs]
-    p = float(joint.sum())
-    if p > 0.0 and math.isfinite(p):
-        return joint / p, p, False
-    return pred / pred.sum(), 0.0, True
+def belief_update(model, belief, action: int, obs: int, floor: float = online.DEFAULT_FLOOR):
+    """(b' (S,), P(z | b, a), recovered) with ``fabric_jax.online.belief_update``'s recoveries.
+
+    model: T (A,S,S), O (A,S,Z), b0 (S,) (a ``ModelTables``); belief (S,); action, obs: ints.
+    """
+    T = np.asarray(model.T, np.float64)
+    out = online.belief_update(T, np.asarray(model.O, np.float64), np.asarray(model.b0, np.float64),
+                               np.asarray(belief, np.float64), int(action), int(obs), floor=floor, xp=np)
+    return out.belief, float(out.prob_obs), bool(out.recovered)
 
 
 def policy_lookup(alphas, actions, valid, belief):
     """(action, value, vector index) of the best valid alpha vector at ``belief``."""
-    v = np.where(valid, alphas @ belief, _NEG)
-    k = int(np.argmax(v))
-    return int(actions[k]), float(v[k]), k
+    a, v, k = online.policy_lookup(np.asarray(alphas), np.asarray(actions), np.asarray(valid, bool),
+                                   np.asarray(belief), xp=np)
+    return int(a), float(v), int(k)
 
 
 def _rows_matmul(X, W, chunk: int = 256):
@@ -161,28 +164,20 @@ class Lookahead:
 # --------------------------------------------------------------------------- ABPS
 
 
-def _ndtr(x):
-    return 0.5 * (1.0 + np.vectorize(math.erf, otypes=[float])(np.asarray(x, float) / math.sqrt(2.0)))
-
-
 def selection_scores(method, belief, mu, sigma, rng=None, ucb_c=1.0, pi_margin=0.25):
-    """Scores [n_policies] of a heuristic (see ``fabric_jax.abps.selection``); pick the argmax."""
-    b = np.asarray(belief, float)
-    eu = b @ mu
-    if method in ("ei", "pi"):
-        ub = eu.max()
-        if method == "pi":
-            ub = ub + pi_margin * max((mu + sigma).max() - ub, 0.0)
-        return b @ (1.0 - _ndtr((ub - mu) / sigma))
-    if method == "greedy":
-        return eu
-    if method == "ucb":
-        m2 = b @ (sigma**2 + mu**2)
-        return eu + ucb_c * np.sqrt(np.maximum(m2 - eu**2, 0.0))
+    """Scores [n_policies] of a heuristic (``fabric_jax.online.selection_scores``); pick the argmax.
+
+    "thompson" draws its type from the belief with ``rng`` (a numpy Generator; fresh if None).
+    """
+    if method not in SELECTION_METHODS:
+        raise ValueError(f"unknown selection method {method!r}; choose one of {SELECTION_METHODS}")
+    b = np.asarray(belief, np.float64)
+    tau = None
     if method == "thompson":
         rng = rng if rng is not None else np.random.default_rng()
-        return mu[int(rng.choice(len(b), p=b / b.sum()))]
-    raise ValueError(f"unknown selection method {method!r}; choose one of {SELECTION_METHODS}")
+        tau = int(rng.choice(len(b), p=b / b.sum()))
+    return online.selection_scores(method, b, np.asarray(mu, np.float64), np.asarray(sigma, np.float64),
+                                   ucb_c=ucb_c, pi_margin=pi_margin, tau=tau, xp=np)
 
 
 def select_policy(method, belief, mu, sigma, rng=None, **kw) -> int:
@@ -191,40 +186,23 @@ def select_policy(method, belief, mu, sigma, rng=None, **kw) -> int:
 
 
 def _lse(x):
-    m = np.max(x)
-    if not np.isfinite(m):
-        return m
-    return m + math.log(np.sum(np.exp(x - m)))
+    return float(online.logsumexp(np.asarray(x, np.float64), xp=np))
 
 
 def apply_hazard(log_belief, hazard):
-    lb = np.asarray(log_belief, float)
-    if hazard <= 0:
-        return lb
-    with np.errstate(divide="ignore"):
-        return np.logaddexp(math.log1p(-hazard) + lb, math.log(hazard) - math.log(lb.size))
+    """log((1 - h) β + h / n), ``fabric_jax.online.apply_hazard``."""
+    return online.apply_hazard(np.asarray(log_belief, np.float64), float(hazard), xp=np)
 
 
 def type_belief_update(log_probs, log_belief, policy: int, codes, hazard=0.0):
-    """(log posterior [n_types], recovery 0/1/2). log_probs (n_policies, n_types, n_codes)."""
-    n_t = log_probs.shape[1]
-    lp = log_probs[policy][:, np.asarray(codes, int)].T if len(codes) else np.zeros((0, n_t))  # (L, n_types)
-    step_max = lp.max(-1) if len(lp) else np.zeros(0)
-    use = np.isfinite(step_max)
-    with np.errstate(invalid="ignore"):
-        ll = (lp[use] - step_max[use, None]).sum(0) if use.any() else np.zeros(n_t)
-    prior = apply_hazard(log_belief, hazard)
-    prior = prior - _lse(prior)
-    post = prior + ll
-    z = _lse(post)
-    if np.isfinite(z) and not np.any(np.isnan(post)):
-        return post - z, 0
-    uni = np.full(n_t, -math.log(n_t))
-    post1 = uni + ll
-    z1 = _lse(post1)
-    if np.isfinite(z1):
-        return post1 - z1, 1
-    return uni, 2
+    """(log posterior [n_types], recovery 0/1/2) by ``fabric_jax.online.type_belief_update``.
+
+    log_probs (n_policies, n_types, n_codes); codes: this task's ABPS codes (a sequence of ints).
+    """
+    c = np.asarray(codes, np.int64).reshape(-1)
+    u = online.type_belief_update(np.asarray(log_probs, np.float64), np.asarray(log_belief, np.float64),
+                                  np.int64(policy), c, np.ones(c.shape, bool), float(hazard), xp=np)
+    return u.log_belief, int(u.recovery)
 
 
 # --------------------------------------------------------------------------- the agent
@@ -390,7 +368,7 @@ class FabricAgent:
         c = int(self.art.coding.abps_code_of_code[code])
         i = self.policy_index
         m, p = self.art.models[i], self.art.policies[i]
-        self.belief, _, recovered = belief_update(m.T, m.O, self.belief, self.last_action, z)
+        self.belief, _, recovered = belief_update(m, self.belief, self.last_action, z)
         depth = 0
         if force_cancel and "cancel" in m.actions:
             a, value, how = m.actions.index("cancel"), None, "cancel"

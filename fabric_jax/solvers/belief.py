@@ -25,6 +25,9 @@ Recovery (``recovered=True``), never NaN:
 
 In cases 2 and 3 ``prob_obs`` is 0 (the model's probability of z, unsmoothed).
 
+The formulas are those of ``fabric_jax.online`` (one definition, shared with the
+numpy runtime); this module adds the checks and the POMDP interface.
+
 Shapes: the model is unbatched (T (A, S, S)); belief (..., S), action (...) and
 obs (...) broadcast against each other. For a batch of models use ``jax.vmap``
 (e.g. ``jax.vmap(belief_update, in_axes=(0, 0, None, None))``). All functions
@@ -40,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import online
 from fabric_jax.models.pomdp import POMDP
 
 __all__ = [
@@ -52,7 +56,7 @@ __all__ = [
     "DEFAULT_FLOOR",
 ]
 
-DEFAULT_FLOOR = 1e-6
+DEFAULT_FLOOR = online.DEFAULT_FLOOR
 
 
 class BeliefUpdate(NamedTuple):
@@ -108,23 +112,12 @@ def _float(x):
 # --------------------------------------------------------------------------- core
 
 
-def _usable_belief(b, b0):
-    """Normalised belief; unusable rows replaced by b0. Returns (belief, replaced)."""
-    b = jnp.where(jnp.isfinite(b), jnp.maximum(b, 0.0), 0.0)
-    total = jnp.sum(b, axis=-1, keepdims=True)
-    bad = ~(total > 0) | ~jnp.all(jnp.isfinite(b), axis=-1, keepdims=True)
-    b = jnp.where(bad, b0, b / jnp.where(bad, 1.0, total))
-    return b, bad[..., 0]
-
-
 def predict(model: POMDP, belief, action):
     """Predicted next-state belief sum_s b(s) T[a, s, :], (..., S); belief (..., S), action (...)."""
     _check_model(model, "predict")
     _check_belief(belief, model.n_states, "predict")
     _check_index(action, model.n_actions, "predict", "action")
-    T = _float(model.T)
-    Ta = T[jnp.clip(jnp.asarray(action), 0, model.n_actions - 1)]  # (..., S, S)
-    return jnp.einsum("...s,...st->...t", _float(belief).astype(T.dtype), Ta)
+    return online.predict(_float(model.T), _float(belief), jnp.asarray(action), xp=jnp)
 
 
 def obs_probs(model: POMDP, belief, action):
@@ -133,35 +126,6 @@ def obs_probs(model: POMDP, belief, action):
     O = _float(model.O)
     Oa = O[jnp.clip(jnp.asarray(action), 0, model.n_actions - 1)]  # (..., S, Z)
     return jnp.einsum("...s,...sz->...z", pred, Oa)
-
-
-def _update_from_pred(pred, lik, floor):
-    """Guarded posterior from a predicted belief (..., S) and likelihood column (..., S)."""
-    dtype = pred.dtype
-    S = pred.shape[-1]
-    log_joint = jnp.log(pred) + jnp.log(lik)  # -inf where either is 0; no NaN (both >= 0)
-    lse = jax.nn.logsumexp(log_joint, axis=-1, keepdims=True)
-    ok = jnp.isfinite(lse)
-    post = jnp.exp(log_joint - jnp.where(ok, lse, 0.0))
-    post = post / jnp.maximum(jnp.sum(post, axis=-1, keepdims=True), jnp.finfo(dtype).tiny)
-    # recovery 2: smoothed prediction
-    smoothed = lik * ((1.0 - floor) * pred + floor / S)
-    s_tot = jnp.sum(smoothed, axis=-1, keepdims=True)
-    can_emit = s_tot > 0
-    rec = smoothed / jnp.where(can_emit, s_tot, 1.0)
-    # recovery 3: ignore the observation
-    rec = jnp.where(can_emit, rec, pred)
-    post = jnp.where(ok, post, rec)
-    log_p = jnp.where(ok, lse, -jnp.inf)[..., 0]
-    return post, log_p, ~ok[..., 0]
-
-
-def _column(model: POMDP, action, obs):
-    O = _float(model.O)
-    a = jnp.clip(jnp.asarray(action), 0, model.n_actions - 1)
-    z = jnp.clip(jnp.asarray(obs), 0, model.n_obs - 1)
-    a, z = jnp.broadcast_arrays(a, z)
-    return O[a, :, z]  # (..., S)
 
 
 def belief_update(model: POMDP, belief, action, obs, *, floor: float = DEFAULT_FLOOR) -> BeliefUpdate:
@@ -176,14 +140,9 @@ def belief_update(model: POMDP, belief, action, obs, *, floor: float = DEFAULT_F
     _check_index(action, model.n_actions, "belief_update", "action")
     _check_index(obs, model.n_obs, "belief_update", "observation")
     T = _float(model.T)
-    b, replaced = _usable_belief(_float(belief).astype(T.dtype), _float(model.b0).astype(T.dtype))
-    pred = predict(model, b, action)
-    pred = pred / jnp.maximum(jnp.sum(pred, axis=-1, keepdims=True), jnp.finfo(T.dtype).tiny)
-    lik = _column(model, action, obs).astype(T.dtype)
-    pred, lik = jnp.broadcast_arrays(pred, lik)
-    post, log_p, rec = _update_from_pred(pred, lik, jnp.asarray(floor, T.dtype))
-    recovered = rec | jnp.broadcast_to(replaced, rec.shape)
-    return BeliefUpdate(belief=post, prob_obs=jnp.exp(log_p), recovered=recovered)
+    out = online.belief_update(T, _float(model.O), _float(model.b0), _float(belief), jnp.asarray(action),
+                               jnp.asarray(obs), floor=jnp.asarray(floor, T.dtype), xp=jnp)
+    return BeliefUpdate(*out)
 
 
 def log_belief_update(model: POMDP, log_belief, action, obs, *, floor: float = DEFAULT_FLOOR) -> LogBeliefUpdate:
@@ -198,27 +157,6 @@ def log_belief_update(model: POMDP, log_belief, action, obs, *, floor: float = D
     _check_index(action, model.n_actions, "log_belief_update", "action")
     _check_index(obs, model.n_obs, "log_belief_update", "observation")
     T = _float(model.T)
-    dtype = T.dtype
-    lb = _float(log_belief).astype(dtype)
-    lb = jnp.where(jnp.isnan(lb), -jnp.inf, lb)
-    norm = jax.nn.logsumexp(lb, axis=-1, keepdims=True)
-    bad = ~jnp.isfinite(norm)
-    log_b0 = jnp.log(_float(model.b0).astype(dtype))
-    lb = jnp.where(bad, log_b0, lb - jnp.where(bad, 0.0, norm))
-    a = jnp.clip(jnp.asarray(action), 0, model.n_actions - 1)
-    logTa = jnp.log(T[a])  # (..., S, S)
-    log_pred = jax.nn.logsumexp(lb[..., :, None] + logTa, axis=-2)  # (..., S)
-    log_lik = jnp.log(_column(model, action, obs).astype(dtype))
-    log_pred, log_lik = jnp.broadcast_arrays(log_pred, log_lik)
-    log_joint = log_pred + log_lik
-    lse = jax.nn.logsumexp(log_joint, axis=-1, keepdims=True)
-    ok = jnp.isfinite(lse)
-    log_post = log_joint - jnp.where(ok, lse, 0.0)
-    # recoveries in linear space (the prediction is normalised there; exp is safe after max-shift)
-    pm = jnp.max(log_pred, axis=-1, keepdims=True)
-    pred = jnp.exp(log_pred - jnp.where(jnp.isfinite(pm), pm, 0.0))
-    pred = pred / jnp.maximum(jnp.sum(pred, axis=-1, keepdims=True), jnp.finfo(dtype).tiny)
-    rec_post, _, _ = _update_from_pred(pred, jnp.exp(log_lik), jnp.asarray(floor, dtype))
-    log_post = jnp.where(ok, log_post, jnp.log(rec_post))
-    recovered = ~ok[..., 0] | jnp.broadcast_to(bad[..., 0], ok.shape[:-1])
-    return LogBeliefUpdate(log_belief=log_post, log_prob_obs=jnp.where(ok, lse, -jnp.inf)[..., 0], recovered=recovered)
+    out = online.log_belief_update(T, _float(model.O), _float(model.b0), _float(log_belief), jnp.asarray(action),
+                                   jnp.asarray(obs), floor=jnp.asarray(floor, T.dtype), xp=jnp)
+    return LogBeliefUpdate(*out)

@@ -56,9 +56,11 @@ def test_decisions_and_events_from_lines(export):
     out = rt.handle_line(line(0.1, DETECTED))
     assert out[0]["reason"] == "first_observation" and out[0]["action"] in ACTIONS
     assert rt.handle_line(line(0.2, DETECTED)) == []
-    out = rt.handle_line(line(7.0, DETECTED))  # timeouts due at 3.1 and 6.1 fire first, then nothing new
-    assert [o["reason"] for o in out] == ["timeout", "timeout"] and [o["t"] for o in out] == [3.1, 6.1]
-    out = rt.handle_line(line(7.5, DETECTED, event="task_end"))
+    out = rt.handle_line(line(3.5, DETECTED))  # the timeout due at 3.1 fires first, then nothing new
+    assert [o["reason"] for o in out] == ["timeout"] and [o["t"] for o in out] == [3.1]
+    out = rt.handle_line(line(10.0, DETECTED))  # due at 6.1 and 9.1: one overdue timeout, at the latest
+    assert [o["reason"] for o in out] == ["timeout"] and [o["t"] for o in out] == [9.1]
+    out = rt.handle_line(line(10.5, DETECTED, event="task_end"))
     assert out[-1]["event"] == "task_end" and out[-1]["steps"] == 3
     assert rt.handle_line("   ") == []
 

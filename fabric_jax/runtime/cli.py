@@ -11,15 +11,43 @@ a refused line (the runtime keeps running, its state unchanged). Every decision,
 belief, type belief and latency, is recorded to the MCAP file given by --record (--out in
 replay mode). --sync answers each line at once with timeouts simulated from the timestamps
 (deterministic; for piped recordings); the default is real time (wall-clock timeouts, a
-decision queue). Exit status: 0, or 2 for an export/state file that cannot be loaded.
+decision queue). Socket clients are served concurrently, each in its own session (its own
+clock, trigger and task; the type belief, state file and recording shared).
+
+Exit status: 0; 2 for bad arguments or anything found at start (an export or state file that
+cannot be loaded, a state path or recording target that cannot be written, a replay input that
+is not a readable MCAP recording, --out naming the replay input, a port that cannot be used);
+3 if the runtime fails while running (after a {"error": ..., "fatal": true} line).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 __all__ = ["main", "build_parser"]
+
+
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"{v} is not a TCP port (0-65535; 0 picks a free one)")
+    return v
+
+
+def _same_file(a, b) -> bool:
+    a, b = Path(a), Path(b)
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return a.resolve() == b.resolve()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("export_dir", help="export directory (fabric_jax.artifacts)")
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--socket", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT instead of stdin (0: any free port)")
+    src.add_argument("--socket", type=_port, metavar="PORT", help="serve on 127.0.0.1:PORT instead of stdin (0: any free port)")
     src.add_argument("--replay", metavar="IN.mcap", help="replay the recording's /fabric/observations channel")
     p.add_argument("--out", metavar="OUT.mcap", help="replay: where the decisions are written")
     p.add_argument("--record", metavar="R.mcap", help="record observations and decisions to this MCAP file")
@@ -38,42 +66,90 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=3.0, help="decision timeout without a trigger (s, default 3)")
     p.add_argument("--sync", action="store_true", help="answer each line at once, timeouts from timestamps")
     p.add_argument("--seed", type=int, default=0, help="seed of the Thompson-sampling selection")
+    p.add_argument("--max-clients", type=int, default=64, help="socket: clients served at once (default 64)")
+    p.add_argument("--idle-timeout", type=float, default=None, metavar="S",
+                   help="socket: close a client silent for S seconds (default: never)")
     return p
+
+
+def _say(msg: str) -> None:
+    print(f"fabric-runtime: {msg}", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     from fabric_jax.artifacts.export import ArtifactError
-    from fabric_jax.runtime.session import Runtime, _dump, replay, run_stream, serve_socket
+    from fabric_jax.runtime.protocol import read_lines
+    from fabric_jax.runtime.recorder import RecordingError, read_messages
+    from fabric_jax.runtime.session import Runtime, RuntimeFailure, _dump, iter_replay, run_stream, serve_socket
 
     if args.replay and not args.out:
-        print("fabric-runtime: --replay needs --out OUT.mcap", file=sys.stderr)
+        _say("--replay needs --out OUT.mcap")
         return 2
-    if args.timeout <= 0 or args.budget_ms <= 0:
-        print("fabric-runtime: --timeout and --budget-ms must be > 0", file=sys.stderr)
+    if args.out and not args.replay:
+        _say("--out is for --replay; record a live run with --record")
         return 2
+    if not args.timeout > 0 or not args.budget_ms > 0:
+        _say("--timeout and --budget-ms must be > 0")
+        return 2
+    if args.max_clients < 1 or (args.idle_timeout is not None and not args.idle_timeout > 0):
+        _say("--max-clients must be >= 1 and --idle-timeout > 0")
+        return 2
+    record = args.out if args.replay else args.record
+    protected = [("--replay", args.replay), ("--state-file", args.state_file)]
+    for flag, path in protected:
+        if record and path and _same_file(record, path):
+            _say(f"{'--out' if args.replay else '--record'} {record} is the {flag} file; refusing to overwrite it")
+            return 2
+    if args.replay:
+        try:
+            next(iter(read_messages(args.replay)), None)  # a missing, empty, garbage or truncated file fails here
+        except RecordingError as e:
+            _say(str(e))
+            return 2
     try:
         rt = Runtime.open(args.export_dir, state_file=args.state_file, lookahead=args.lookahead,
                           lookahead_budget_s=args.budget_ms / 1e3, method=args.method, timeout=args.timeout,
-                          record=args.out if args.replay else args.record, seed=args.seed)
-    except (ArtifactError, ValueError) as e:
-        print(f"fabric-runtime: {e}", file=sys.stderr)
+                          record=record, seed=args.seed)
+    except (ArtifactError, RecordingError, ValueError) as e:
+        _say(str(e))
         return 2
+    status = 0
     try:
         if args.replay:
-            for out in replay(rt, args.replay):
-                print(_dump(out))
+            for out in iter_replay(rt, args.replay):
+                print(_dump(out), flush=False)
+            sys.stdout.flush()
         elif args.socket is not None:
-            def ready(port):
-                print(f"fabric-runtime: listening on 127.0.0.1:{port}", file=sys.stderr, flush=True)
-            serve_socket(rt, args.socket, ready=ready, realtime=not args.sync)
+            try:
+                serve_socket(rt, args.socket, ready=lambda port: _say(f"listening on 127.0.0.1:{port}"),
+                             realtime=not args.sync, max_clients=args.max_clients, idle_timeout=args.idle_timeout,
+                             log=_say)
+            except OSError as e:
+                _say(f"cannot listen on 127.0.0.1:{args.socket}: {e.strerror or e}")
+                status = 2
         else:
-            run_stream(rt, sys.stdin, realtime=not args.sync)
+            run_stream(rt, read_lines(lambda: sys.stdin.buffer.read1(65536)), realtime=not args.sync)
     except KeyboardInterrupt:
         pass
+    except RecordingError as e:
+        print(_dump({"error": str(e), "fatal": True}), flush=True)
+        _say(str(e))
+        status = 2 if args.replay else 3
+    except RuntimeFailure as e:
+        _say(f"runtime failure: {e}")
+        status = 3
+    except Exception as e:  # noqa: BLE001 -- e.g. replay: a failure of the runtime, not of a line
+        print(_dump({"error": f"runtime failure: {type(e).__name__}: {e}", "fatal": True}), flush=True)
+        _say(f"runtime failure: {type(e).__name__}: {e}")
+        status = 3
     finally:
-        rt.close()
-    return 0
+        try:
+            rt.close()
+        except RecordingError as e:
+            _say(str(e))
+            status = status or 3
+    return status
 
 
 if __name__ == "__main__":

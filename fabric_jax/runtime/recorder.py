@@ -9,6 +9,11 @@ Channels (JSON messages, JSON-schema described; log_time = the message's ``t`` i
   latency_ms, queue_ms, depth, type_belief;
 - ``/fabric/events``: task_start (policy chosen) / task_end (type belief after the update);
 - ``/fabric/errors``: refused input lines and the reason.
+
+With several socket clients every record of client k carries ``"session": k`` (1, 2, ...).
+Problems with a recording are ``RecordingError``s naming the file: a target that cannot be
+written fails when the recorder is made (the header is written and flushed at once), a file
+that is missing, empty, not MCAP or truncated fails when read.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import json
 import threading
 from pathlib import Path
 
-__all__ = ["McapRecorder", "read_messages", "TOPICS"]
+__all__ = ["McapRecorder", "RecordingError", "read_messages", "TOPICS"]
 
 TOPICS = {
     "observations": "/fabric/observations",
@@ -55,44 +60,71 @@ _SCHEMAS = {
 }
 
 
+class RecordingError(Exception):
+    """An MCAP recording that cannot be written or read; the message names the file."""
+
+
+_MAX_NS = 2**64 - 1  # MCAP log times are unsigned 64-bit nanoseconds
+
+
 class McapRecorder:
-    """Append JSON records to an MCAP file; thread-safe; ``close()`` (or ``with``) finishes it."""
+    """Append JSON records to an MCAP file; thread-safe; ``close()`` (or ``with``) finishes it.
+
+    ``RecordingError`` at once if the file cannot be created or written (the header is flushed
+    here), or later if a write fails (e.g. the disk fills up).
+    """
 
     def __init__(self, path: str | Path, metadata: dict | None = None):
         from mcap.writer import Writer
 
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
-        self._w = Writer(self._f)
-        self._w.start(profile="", library="fabric_jax.runtime")
-        if metadata:
-            self._w.add_metadata("fabric", {str(k): str(v) for k, v in metadata.items()})
-        self._ch = {}
-        for key, topic in TOPICS.items():
-            sid = self._w.register_schema(name=_SCHEMAS[key]["title"], encoding="jsonschema",
-                                          data=json.dumps(_SCHEMAS[key]).encode())
-            self._ch[key] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._f = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "wb")
+            self._w = Writer(self._f)
+            self._w.start(profile="", library="fabric_jax.runtime")
+            if metadata:
+                self._w.add_metadata("fabric", {str(k): str(v) for k, v in metadata.items()})
+            self._ch = {}
+            for key, topic in TOPICS.items():
+                sid = self._w.register_schema(name=_SCHEMAS[key]["title"], encoding="jsonschema",
+                                              data=json.dumps(_SCHEMAS[key]).encode())
+                self._ch[key] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._f.flush()  # a full or unwritable target fails here, not at the end
+        except OSError as e:
+            if self._f is not None:
+                try:
+                    self._f.close()
+                except OSError:
+                    pass
+            raise RecordingError(f"cannot record to {self.path}: {e.strerror or e}") from None
         self._seq = 0
         self._lock = threading.Lock()
         self._closed = False
 
     def write(self, kind: str, record: dict, t: float | None = None) -> None:
-        ns = max(0, int(round((t if t is not None else 0.0) * 1e9)))
+        ns = min(_MAX_NS, max(0, int(round((t if t is not None else 0.0) * 1e9))))
         data = json.dumps(record, allow_nan=False).encode()
         with self._lock:
             if self._closed:
                 return
             self._seq += 1
-            self._w.add_message(self._ch[kind], log_time=ns, data=data, publish_time=ns, sequence=self._seq)
+            try:
+                self._w.add_message(self._ch[kind], log_time=ns, data=data, publish_time=ns, sequence=self._seq)
+            except OSError as e:
+                raise RecordingError(f"cannot write the recording {self.path}: {e.strerror or e}") from None
 
     def close(self) -> None:
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._w.finish()
-            self._f.close()
+            try:
+                self._w.finish()
+                self._f.close()
+            except OSError as e:
+                raise RecordingError(f"cannot finish the recording {self.path}: {e.strerror or e}") from None
 
     def __enter__(self):
         return self
@@ -102,10 +134,31 @@ class McapRecorder:
 
 
 def read_messages(path: str | Path, topic: str = TOPICS["observations"]):
-    """Yield the decoded JSON messages of ``topic`` in log-time order (bytes kept as text lines)."""
+    """Yield the messages of ``topic`` as text lines in log-time order.
+
+    ``RecordingError`` naming the file if it is missing, empty, not MCAP, truncated or corrupt,
+    or has no ``topic`` channel. Read lazily: an error inside the file may come after messages.
+    """
     from mcap.reader import make_reader
 
-    with open(path, "rb") as f:
-        reader = make_reader(f)
-        for _schema, _channel, message in reader.iter_messages(topics=[topic], log_time_order=True):
-            yield message.data.decode("utf-8", errors="replace")
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise RecordingError(f"cannot read the recording {path}: {e.strerror or e}") from None
+    with f:
+        try:
+            if path.stat().st_size == 0:
+                raise RecordingError(f"{path}: empty file, not an MCAP recording")
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is not None and not any(ch.topic == topic for ch in summary.channels.values()):
+                raise RecordingError(f"{path}: no {topic} channel in this MCAP file (channels: "
+                                     f"{', '.join(sorted(ch.topic for ch in summary.channels.values())) or 'none'})")
+            for _schema, _channel, message in reader.iter_messages(topics=[topic], log_time_order=True):
+                yield message.data.decode("utf-8", errors="replace")
+        except RecordingError:
+            raise
+        except Exception as e:  # noqa: BLE001 -- mcap raises its own, struct and decompression errors
+            what = type(e).__name__ + (f": {e}" if str(e) else "")
+            raise RecordingError(f"{path}: not a readable MCAP recording (truncated or corrupt? {what})") from None

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from fabric_jax.artifacts import SCHEMA_VERSION, ArtifactError, export_artifacts, load_artifacts
+from fabric_jax.artifacts.export import manifest_digest
 from fabric_jax.runtime.synthetic import random_abps, random_coding, random_library_entry, write_random_export
 
 FILES = ["manifest.json", "library.json", "models.npz", "policies.npz", "abps.json", "abps.npz", "coding.json"]
@@ -34,6 +35,7 @@ def _rehash(path):
     for name in m["files"]:
         b = (path / name).read_bytes()
         m["files"][name] = {"sha256": hashlib.sha256(b).hexdigest(), "bytes": len(b)}
+    m["manifest_sha256"] = manifest_digest(m)
     (path / "manifest.json").write_text(json.dumps(m))
 
 
@@ -199,6 +201,7 @@ def test_bad_json_content_names_field(copy):
 def test_unlisted_path_in_manifest_is_refused(copy):
     m = json.loads((copy / "manifest.json").read_text())
     m["files"]["../escape"] = {"sha256": "0" * 64, "bytes": 1}
+    m["manifest_sha256"] = manifest_digest(m)
     (copy / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(ArtifactError, match="plain file name"):
         load_artifacts(copy)

@@ -3,7 +3,8 @@
 Layout of an export directory (schema version ``SCHEMA_VERSION``)::
 
     manifest.json   schema_version, package, package_version, created (UTC ISO-8601),
-                    config (the full resolved config), files {name: {sha256, bytes}}
+                    config (the full resolved config), files {name: {sha256, bytes}},
+                    manifest_sha256 (``manifest_digest``: the SHA-256 of the rest, canonical JSON)
     library.json    entries [{name, model: {name, states, actions, observations},
                     policy: {action_names, n_vectors}}]
     models.npz      "<i>.T" (A,S,S) "<i>.O" (A,S,Z) "<i>.R" (A,S,S) "<i>.gamma" () "<i>.b0" (S,)
@@ -23,8 +24,9 @@ no model code.
 
 Writing is atomic: everything goes to a temporary sibling directory, is fsynced, then
 renamed into place; a failure leaves no partial directory. Loading checks the schema
-version, every file's size and SHA-256, then every field's shape and values, and raises
-``ArtifactError`` naming the file and field at the first mismatch.
+version, the manifest's own checksum, every file's size and SHA-256, bounds what each
+``.npz`` unpacks to before decompressing it, then every field's shape and values, and
+raises ``ArtifactError`` naming the file and field at the first mismatch.
 
 This module uses numpy, json and hashlib only; ``load_artifacts(..., as_pytrees=True)``
 imports JAX (to build ``POMDP``/``Policy`` pytrees) only when asked.
@@ -61,10 +63,14 @@ __all__ = [
     "pack_bits",
     "sha256_file",
     "atomic_write_bytes",
+    "manifest_digest",
 ]
 
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
+SELF_DIGEST = "manifest_sha256"  # the manifest's checksum of its own content (config, file list, ...)
+NPZ_MAX_RATIO = 16  # an archive may hold at most this many times its size (or its size + NPZ_SLACK) unpacked
+NPZ_SLACK = 64 << 20
 _REQUIRED_ABPS = ("mu", "sigma", "obs_log_probs")
 _STOCH_ATOL = 1e-4
 
@@ -180,6 +186,14 @@ def sha256_file(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def manifest_digest(manifest: Mapping) -> str:
+    """SHA-256 of a manifest's canonical JSON (sorted keys, no spaces), its own ``manifest_sha256`` left out:
+    stored in the manifest, it detects any change to the config or the file list."""
+    body = {k: v for k, v in manifest.items() if k != SELF_DIGEST}
+    blob = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(blob.encode()).hexdigest()
 
 
 def _fsync_write(path: Path, data: bytes) -> None:
@@ -343,6 +357,7 @@ def export_artifacts(
         "config": _jsonable(dict(config)),
         "files": {n: {"sha256": hashlib.sha256(b).hexdigest(), "bytes": len(b)} for n, b in files.items()},
     }
+    manifest[SELF_DIGEST] = manifest_digest(manifest)
     files[MANIFEST] = _json_bytes(manifest)
 
     parent = out_dir.parent
@@ -378,11 +393,42 @@ def _read_json(path: Path, name: str):
         raise ArtifactError(name, "<json>", f"not valid JSON ({e})") from None
 
 
+def _check_npz_sizes(f: Path, name: str) -> None:
+    """Bound what an .npz unpacks to before anything is decompressed: every member a ``.npy`` whose header's
+    shape and dtype agree with the member's stated size, and all members together at most
+    ``NPZ_MAX_RATIO`` times the archive's size (or its size + ``NPZ_SLACK``): no zip bomb is inflated."""
+    size = f.stat().st_size
+    limit = max(NPZ_MAX_RATIO * size, size + NPZ_SLACK)
+    with zipfile.ZipFile(f) as zf:
+        infos = zf.infolist()
+        total = sum(i.file_size for i in infos)
+        if total > limit:
+            raise ArtifactError(name, "<npz>", f"unpacks to {total} bytes, more than {limit} allowed for a "
+                                              f"{size}-byte archive (a zip bomb or not an export)")
+        for info in infos:
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            with zf.open(info) as m:
+                try:
+                    version = np.lib.format.read_magic(m)
+                    read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                                   else np.lib.format.read_array_header_2_0)
+                    shape, _fortran, dtype = read_header(m)
+                except (ValueError, OSError, EOFError) as e:
+                    raise ArtifactError(name, key, f"not a .npy array ({e})") from None
+            need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+            if dtype.hasobject or need > info.file_size:
+                raise ArtifactError(name, key, f"header declares shape {shape} dtype {dtype} ({need} bytes), "
+                                               f"the member holds {info.file_size} bytes")
+
+
 def _read_npz(path: Path, name: str) -> dict[str, np.ndarray]:
     try:
+        _check_npz_sizes(path / name, name)
         with np.load(path / name, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, ValueError, OSError, EOFError, NotImplementedError) as e:
+        if isinstance(e, ArtifactError):
+            raise
         raise ArtifactError(name, "<npz>", f"not a readable .npz archive ({e})") from None
 
 
@@ -455,6 +501,10 @@ def _check_manifest(path: Path) -> dict:
     _need(m, "created", MANIFEST, str)
     _need(m, "config", MANIFEST, dict)
     files = _need(m, "files", MANIFEST, dict)
+    own = _need(m, SELF_DIGEST, MANIFEST, str)
+    if own != manifest_digest(m):
+        raise ArtifactError(MANIFEST, SELF_DIGEST, "the manifest's content (config, file list) does not match its "
+                                                   "own checksum: altered after export")
     for req in ("library.json", "models.npz", "policies.npz", "abps.json", "abps.npz"):
         if req not in files:
             raise ArtifactError(MANIFEST, f"files.{req}", "missing (every export lists it)")

@@ -13,7 +13,9 @@ Supported (Tony Cassandra's format, as used by pomdp-solve / SARSOP examples):
   action / state / observation; states etc. by name or by index.
 - ``R: a : s : s' : o v``, ``R: a : s : s'`` + Z values, ``R: a : s`` + S*Z values.
   Later lines overwrite earlier ones; unmentioned cells are 0.
-- ``#`` comments.
+- ``#`` comments; a UTF-8 byte-order mark at the start is ignored.
+- Declared sizes are checked against the memory their dense tables need before any
+  table is allocated (``io.check_declared_sizes``).
 
 Rewards that depend on the observation are reduced to ``R[a, s, s']`` by the
 expectation ``sum_o O[a, s', o] * R[a, s, s', o]`` (the value every solver
@@ -34,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import ModelFormatError, _num, _write_text, finish
+from .io import ModelFormatError, _num, _write_text, check_declared_sizes, finish
 from .pomdp import DEFAULT_ATOL, MDP, POMDP
 
 __all__ = ["parse_pomdp", "read_pomdp", "write_pomdp"]
@@ -130,10 +132,11 @@ def _index(tok, line, names, kind, ts, element):
 def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
     """Parse Cassandra ``.pomdp`` text into a float64 POMDP, as written (no normalisation/validation)."""
     if isinstance(text, bytes):
-        text = text.decode("utf-8", errors="replace")
+        text = text.decode("utf-8-sig", errors="replace")
+    text = text.removeprefix("\ufeff")  # a UTF-8 byte-order mark
     ts = _Tokens(text, source)
     gamma, sign = None, 1.0
-    names: dict[str, list[str]] = {}
+    names: dict[str, list[str] | int] = {}  # a count: names generated once the sizes are checked
     start_spec = None
     # ---- preamble
     while True:
@@ -173,7 +176,7 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
                 n = int(lst[0][0])
                 if n < 1:
                     raise ts.error(f"bad count {lst[0][0]!r}", lst[0][0], lst[0][1], f"{tok}:", "a positive integer")
-                names[tok] = [f"{_PREFIX[tok]}{i}" for i in range(n)]
+                names[tok] = n
             else:
                 nl = [t for t, _ in lst]
                 dup = sorted({x for x in nl if nl.count(x) > 1})
@@ -192,6 +195,13 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
         if (key == "discount" and gamma is None) or (key != "discount" and key not in names):
             raise ModelFormatError(f"missing '{key}:'", path=source, line=ts.peek()[1], element=None,
                                    expected=f"a '{key}:' line before the T:/O:/R: entries")
+    sizes = {k: v if isinstance(v, int) else len(v) for k, v in names.items()}
+    check_declared_sizes(source, sizes["states"], sizes["actions"], sizes["observations"],
+                         file_bytes=len(text.encode("utf-8", errors="replace")),
+                         generated_names=sum(v for v in names.values() if isinstance(v, int)))
+    for k, v in names.items():
+        if isinstance(v, int):
+            names[k] = [f"{_PREFIX[k]}{i}" for i in range(v)]
     sn, an, zn = names["states"], names["actions"], names["observations"]
     S, A, Z = len(sn), len(an), len(zn)
     # ---- start
@@ -293,7 +303,7 @@ def parse_pomdp(text: str | bytes, source: str = "<string>") -> POMDP:
 
 def read_pomdp(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP:
     """Read and validate a Cassandra file (see ``io.load_model`` for normalise/atol)."""
-    text = Path(path).read_text(encoding="utf-8", errors="replace")
+    text = Path(path).read_text(encoding="utf-8-sig", errors="replace")  # a leading BOM is dropped
     return finish(parse_pomdp(text, str(path)), str(path), normalise=normalise, atol=atol)
 
 

@@ -10,6 +10,11 @@ finishing step (``finish``):
    ``warnings.warn`` names the file and every rescaled row; with
    ``normalise=False`` the load is refused with ``ModelError``.
 2. ``models.pomdp.check`` validates the result; ``ModelError.source`` is the file.
+3. Values the float32 solvers cannot represent (``models.pomdp.float32_problems``: rewards
+   beyond float32, a discount below 1 rounding to 1.0) are refused with ``ModelError``.
+
+Declared sizes are checked before any table is allocated (``check_declared_sizes``): a
+model whose dense tables would need more than ``model_memory_limit()`` is refused.
 
 Arrays come back as float64 numpy; names are always filled (numbered variables
 get ``s0..``, ``a0..``, ``o0..``) so that export -> import round-trips exactly.
@@ -27,9 +32,69 @@ import os
 import warnings
 from pathlib import Path
 
-from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, check, normalise_rows, validate
+from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, check, float32_problems, normalise_rows, validate
 
-__all__ = ["ModelFormatError", "load_model", "save_model", "finish", "format_of"]
+__all__ = ["ModelFormatError", "load_model", "save_model", "finish", "format_of", "check_declared_sizes",
+           "model_memory_limit", "MAX_MODEL_BYTES_ENV"]
+
+MAX_MODEL_BYTES_ENV = "FABRIC_JAX_MAX_MODEL_BYTES"  # bytes a model file's dense tables may take (default 4 GiB)
+_DEFAULT_MAX_MODEL_BYTES = 4 << 30
+_BYTES_PER_NAME = 80  # a generated name (a Python str) and its list slot
+
+
+def _available_memory() -> int | None:
+    """MemAvailable of /proc/meminfo in bytes (None where unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def model_memory_limit() -> tuple[int, str]:
+    """(bytes, why): what a loaded model may take: ``$FABRIC_JAX_MAX_MODEL_BYTES`` (default 4 GiB),
+    at most half the memory available now."""
+    env = os.environ.get(MAX_MODEL_BYTES_ENV)
+    try:
+        cap = int(float(env)) if env else _DEFAULT_MAX_MODEL_BYTES
+    except ValueError:
+        cap = _DEFAULT_MAX_MODEL_BYTES
+    why = f"set by ${MAX_MODEL_BYTES_ENV}" if env else f"the default cap; ${MAX_MODEL_BYTES_ENV} raises it"
+    avail = _available_memory()
+    if avail is not None and avail // 2 < cap:
+        return avail // 2, f"half the {fmt_bytes(avail)} of memory available"
+    return cap, why
+
+
+def fmt_bytes(n: float) -> str:
+    """1536 -> '1.5 KiB'."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if abs(n) < 1024 or unit == "PiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} PiB"  # pragma: no cover
+
+
+def check_declared_sizes(source, n_states: int, n_actions: int, n_obs: int, *, file_bytes: int | None = None,
+                         generated_names: int = 0, line: int | None = None) -> None:
+    """Refuse a model whose declared sizes need more memory than ``model_memory_limit`` before any
+    table is allocated: T and R (A, S, S) and O (A, S, Z) in float64, twice (parsing and checking),
+    plus ``generated_names`` numbered names. Raises ``ModelFormatError`` naming the sizes, the
+    estimate, the file's size and the limit."""
+    S, A, Z = int(n_states), int(n_actions), int(n_obs)
+    need = 2 * 8 * A * S * (2 * S + Z) + _BYTES_PER_NAME * int(generated_names)
+    limit, why = model_memory_limit()
+    if need > limit:
+        size = f"a {file_bytes}-byte file declaring " if file_bytes is not None else "declared "
+        raise ModelFormatError(
+            f"{size}{S} states, {A} actions, {Z} observations: its dense tables need about {fmt_bytes(need)}, "
+            f"more than the {fmt_bytes(limit)} allowed ({why})", path=source, line=line)
 
 
 class ModelFormatError(ValueError):
@@ -81,7 +146,11 @@ def finish(model: POMDP | MDP, source: str, *, normalise: bool = True, atol: flo
             rows = "\n".join(f"  - {p}" for p in fixed)
             warnings.warn(f"{source}: {len(fixed)} row(s) did not sum to 1 within {atol:g} and were rescaled:\n{rows}",
                           stacklevel=3)
-    return check(model, atol, source=source)
+    model = check(model, atol, source=source)
+    f32 = float32_problems(model)  # finite in float64 but not in the float32 solvers
+    if f32:
+        raise ModelError(f32, source)
+    return model
 
 
 def load_model(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:

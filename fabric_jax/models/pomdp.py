@@ -40,6 +40,7 @@ __all__ = [
     "unstack",
     "expected_reward",
     "normalise_rows",
+    "float32_problems",
     "DEFAULT_ATOL",
 ]
 
@@ -273,6 +274,34 @@ def validate(model: POMDP | MDP, atol: float = DEFAULT_ATOL) -> list[Problem]:
             problems.append(
                 Problem("b0", "", f"not a distribution (min {np.nanmin(b0):g}, sum {b0.sum():.9g}, expected >= 0 and sum 1 ± {atol:g})")
             )
+    return problems
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def float32_problems(model: POMDP | MDP, margin: float = 16.0) -> list[Problem]:
+    """Problems of a valid float64 model that the float32 solvers cannot represent: rewards beyond
+    float32's range, a discount below 1 that rounds to 1.0, or values (max |R| / (1 - gamma)) within
+    ``margin`` of float32's largest number."""
+    problems: list[Problem] = []
+    R = np.asarray(model.R, np.float64)
+    rmax = float(np.max(np.abs(R))) if R.size else 0.0
+    if rmax > _F32_MAX:
+        idx = np.unravel_index(int(np.argmax(np.abs(R))), R.shape)
+        an = _names_for(model.actions, model.n_actions, "a")
+        sn = _names_for(model.states, model.n_states, "s")
+        problems.append(Problem("R", _loc(("a", "s", "s'"), (an, sn, sn), idx),
+                                f"entry is {R[idx]:g}, beyond float32's range (±{_F32_MAX:.4g}) of the solvers"))
+    g = float(np.asarray(model.gamma, np.float64))
+    g32 = float(np.float32(g))
+    if g < 1.0 and g32 >= 1.0:
+        problems.append(Problem("gamma", "", f"discount {g!r} rounds to 1.0 in float32 (the solvers' precision): "
+                                             "use at most 0.9999999, or exactly 1"))
+    elif g32 < 1.0 and rmax <= _F32_MAX and rmax / (1.0 - g32) * margin > _F32_MAX:
+        problems.append(Problem("R", "", f"rewards up to {rmax:g} with discount {g:g} give values up to "
+                                         f"{rmax / (1.0 - g32):.3g}, beyond float32's range (±{_F32_MAX:.4g}) "
+                                         "of the solvers"))
     return problems
 
 

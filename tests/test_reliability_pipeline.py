@@ -1,0 +1,270 @@
+"""Pipeline reliability (issue 15, items 7-9 and 12): the stage cache keys on input file contents and
+verifies its outputs before reuse; bad configs and inputs fail at start, by config key, without a traceback."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from pipelines import config as pconfig
+from pipelines import engine
+from pipelines.app import CONF_DIR
+
+REPO = Path(__file__).resolve().parents[1]
+CALLS: list[str] = []
+
+
+def _compose(overrides=()):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides), return_hydra_config=True)
+
+
+def _check(overrides) -> str:
+    cfg = _compose(overrides)
+    with pytest.raises(pconfig.ConfigError) as e:
+        pconfig.check_config(cfg, cfg.hydra.runtime.choices.get("experiment"), CONF_DIR)
+    return str(e.value)
+
+
+# --------------------------------------------------------------------------- item 7: content-keyed cache
+
+
+@pytest.fixture()
+def file_stages():
+    """toy_in reads the file named by cfg.src and writes out.json; toy_down reads toy_in's output."""
+    saved = engine.stages()
+
+    @engine.register("toy_in", sections=("src",))
+    def _in(ctx):
+        CALLS.append("in")
+        text = Path(ctx.cfg.src).read_text()
+        (ctx.out / "out.json").write_text(json.dumps({"n": len(text)}))
+        return {"n": len(text)}
+
+    @engine.register("toy_down", sections=("d",), upstream=("toy_in",))
+    def _down(ctx):
+        CALLS.append("down")
+        if ctx.cfg.get("explode"):
+            raise RuntimeError("boom")
+        n = json.loads((ctx.inputs["toy_in"] / "out.json").read_text())["n"]
+        (ctx.out / "down.json").write_text(json.dumps({"n": n + ctx.cfg.d}))
+        return {}
+
+    CALLS.clear()
+    yield
+    engine._REGISTRY.clear()
+    engine._REGISTRY.update(saved)
+
+
+def test_new_contents_behind_the_same_input_path_recompute(tmp_path, file_stages):
+    src = tmp_path / "data.txt"
+    src.write_text("abc")
+    cfg = OmegaConf.create({"src": str(src), "d": 1})
+    engine.run_stage("toy_down", cfg, tmp_path / "run")
+    engine.run_stage("toy_down", cfg, tmp_path / "run")
+    assert CALLS == ["in", "down"], "same contents: reused"
+    src.write_text("abcdefg")  # same path, new data
+    engine.run_stage("toy_down", cfg, tmp_path / "run")
+    assert CALLS == ["in", "down", "in", "down"]
+    assert json.loads((tmp_path / "run" / "toy_down" / "down.json").read_text())["n"] == 8
+    rec = json.loads((tmp_path / "run" / "toy_in" / "stage.json").read_text())
+    assert list(rec["input_files"]) == [str(src)] and len(rec["input_files"][str(src)]) == 64
+
+
+@pytest.mark.parametrize("damage", ["overwrite", "truncate", "delete"])
+def test_a_changed_output_is_detected_and_recomputed_with_a_warning(tmp_path, file_stages, caplog, damage):
+    src = tmp_path / "data.txt"
+    src.write_text("abc")
+    cfg = OmegaConf.create({"src": str(src), "d": 1})
+    run = tmp_path / "run"
+    engine.run_stage("toy_down", cfg, run)
+    out = run / "toy_in" / "out.json"
+    good = out.read_bytes()
+    if damage == "overwrite":
+        out.write_text("this is not json")
+    elif damage == "truncate":
+        out.write_bytes(good[:3])
+    else:
+        out.unlink()
+    with caplog.at_level(logging.WARNING, logger="fabric_jax.pipeline"):
+        engine.run_stage("toy_down", cfg, run)
+    assert CALLS == ["in", "down", "in"], "the damaged stage recomputes; identical bytes: downstream reused"
+    assert out.read_bytes() == good
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warned) == 1 and str(out) in warned[0] and "recomputing" in warned[0]
+
+
+def test_a_stage_record_without_output_checksums_is_not_trusted(tmp_path, file_stages):
+    src = tmp_path / "data.txt"
+    src.write_text("abc")
+    cfg = OmegaConf.create({"src": str(src), "d": 1})
+    engine.run_stage("toy_in", cfg, tmp_path)
+    rec_path = tmp_path / "toy_in" / "stage.json"
+    rec = json.loads(rec_path.read_text())
+    del rec["outputs"]
+    rec_path.write_text(json.dumps(rec))
+    engine.run_stage("toy_in", cfg, tmp_path)
+    assert CALLS == ["in", "in"]
+
+
+def test_a_failed_attempt_leaves_no_partial_directory(tmp_path, file_stages):
+    src = tmp_path / "data.txt"
+    src.write_text("abc")
+    with pytest.raises(RuntimeError, match="boom"):
+        engine.run_stage("toy_down", OmegaConf.create({"src": str(src), "d": 1, "explode": True}), tmp_path)
+    assert not list(tmp_path.glob(".*partial-*"))
+    assert (tmp_path / "toy_in" / "stage.json").exists() and not (tmp_path / "toy_down").exists()
+
+
+def test_the_library_key_follows_the_contents_of_model_path(tmp_path):
+    from fabric_jax.models.cassandra import write_pomdp
+    from fabric_jax.models.library import base_apomdp
+    from pipelines import app
+
+    app.load_stages()
+    lib = engine.stages()["library"]
+    path = tmp_path / "base.pomdp"
+    base = base_apomdp("user_study")
+    write_pomdp(base, path)
+    cfg = _compose([f"model.path={path}"])
+    k1, _ = engine.stage_key(cfg, lib, {})
+    assert engine.stage_key(cfg, lib, {})[0] == k1
+    write_pomdp(base.replace(gamma=np.float64(0.9)), path)  # same path, other model
+    assert engine.stage_key(cfg, lib, {})[0] != k1
+
+
+def test_the_fit_stage_key_follows_new_data_at_the_same_path(tmp_path):
+    from pipelines import app, fit
+
+    path = tmp_path / "lab.csv"
+    _table().to_csv(path, index=False)
+    cfg = _compose([f"fit.inputs=[{path}]", "fit.fit_types=false"])
+    app.load_stages()
+    fit.register(cfg)
+    stage = engine.stages()["fit"]
+    key, record = engine.stage_key(cfg, stage, {})
+    assert record["input_files"] == {str(path): engine.file_sha256(path)}
+    assert engine.stage_key(cfg, stage, {})[0] == key, "same data: the next run reuses the stage"
+    _table(observation=[0, 0, 0]).to_csv(path, index=False)  # new data at the same path
+    assert engine.stage_key(cfg, stage, {})[0] != key, "new data: the next run recomputes"
+
+
+# --------------------------------------------------------------------------- items 8, 9: config checked at start
+
+
+def test_an_unknown_experiment_is_refused_listing_the_valid_ones():
+    msg = _check(["experiment=tinyy"])
+    assert "experiment=tinyy" in msg and "valid experiments: paper, tiny" in msg
+
+
+def test_an_unknown_top_level_section_is_refused_listing_the_valid_ones():
+    msg = _check(["+librar.k=3"])
+    assert "'librar'" in msg and "valid sections: model, humans, solver, library" in msg
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("abps.hazard=1.5", "abps.hazard=1.5: out of range (expected in [0, 1))"),
+    ("library.k=0", "library.k=0: out of range (expected >= 1)"),
+    ("sim.backend=foo", "sim.backend='foo': unknown (expected one of event, mjx)"),
+    ("sim.recognition_accuracy=1.2", "sim.recognition_accuracy=1.2"),
+    ("solver.tol=-1", "solver.tol=-1"),
+    ("library.cluster=kmeans", "library.cluster='kmeans'"),
+    ("fit.method=magic", "fit.method='magic'"),
+    ("abps.methods=[ei,psychic]", "abps.methods: unknown method(s) 'psychic'"),
+    ("model.path=/nonexistent/m.pomdp", "model.path='/nonexistent/m.pomdp': no such file"),
+    ("fit.inputs=[/nonexistent/a.csv]", "fit.inputs[0]='/nonexistent/a.csv': no such file"),
+])
+def test_an_out_of_range_value_is_refused_by_its_config_key(override, needle):
+    msg = _check([override])
+    assert needle in msg
+    assert "Scenario:" not in msg and "field '" not in msg
+
+
+def test_every_problem_is_listed_and_the_shipped_configs_are_valid():
+    msg = _check(["abps.hazard=1.5", "library.k=0", "sim.backend=foo"])
+    assert "3 problems" in msg and all(k in msg for k in ("abps.hazard", "library.k", "sim.backend"))
+    for exp in (None, "tiny", "paper"):
+        cfg = _compose([] if exp is None else [f"experiment={exp}"])
+        assert pconfig.config_problems(cfg, exp, CONF_DIR) == []
+
+
+def _cli(module, *args, tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("HYDRA_FULL_ERROR", None)
+    return subprocess.run([sys.executable, "-m", module, *args, f"hydra.run.dir={tmp_path}"], cwd=REPO,
+                          capture_output=True, text=True, timeout=120, env=env)
+
+
+def test_cli_bad_config_exits_2_with_the_message_and_no_traceback(tmp_path):
+    r = _cli("pipelines.train", "experiment=tinyy", "abps.hazard=1.5", tmp_path=tmp_path)
+    assert r.returncode == 2
+    assert "valid experiments: paper, tiny" in r.stderr and "abps.hazard=1.5" in r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
+    assert not [p for p in tmp_path.iterdir() if p.name not in (".hydra",) and not p.name.endswith(".log")], \
+        "no stage may start"
+
+
+# --------------------------------------------------------------------------- item 12: fit inputs
+
+
+def _table(**cols):
+    base = dict(sequence=[0, 0, 0], step=[0, 1, 2], action=["grasp", "grasp", "grasp"], observation=[1, 2, 0])
+    base.update(cols)
+    return pd.DataFrame(base)
+
+
+@pytest.mark.parametrize("cols, needle", [
+    (dict(observation=[1, 2.7, 0]), "row 1: observation 2.7 is neither a name nor an integer index"),
+    (dict(observation=[1, np.nan, 0]), "row 1: observation nan"),
+    (dict(action=[0, 1.5, 0]), "row 1: action 1.5"),
+    (dict(step=[0, np.nan, 2]), "row 1: step nan is not an integer"),
+    (dict(step=[0, 1.5, 2]), "row 1: step 1.5 is not an integer"),
+    (dict(sequence=[0, np.nan, 0]), "row 1: sequence id is missing"),
+])
+def test_fit_refuses_fractional_or_missing_codes_and_steps(cols, needle):
+    from fabric_jax.learning.data import sequences_from_table
+    from fabric_jax.models.library import base_apomdp
+
+    with pytest.raises(ValueError) as e:
+        sequences_from_table(_table(**cols), base_apomdp("user_study"), source="t.csv")
+    assert str(e.value).startswith("t.csv: ") and needle in str(e.value)
+
+
+def test_fit_accepts_integral_floats():
+    from fabric_jax.learning.data import sequences_from_table
+    from fabric_jax.models.library import base_apomdp
+
+    seqs = sequences_from_table(_table(observation=[1.0, 2.0, 0.0], step=[0.0, 1.0, 2.0]), base_apomdp("user_study"))
+    assert np.asarray(seqs.obs)[0, :3].tolist() == [1, 2, 0]
+
+
+@pytest.mark.parametrize("blob", [bytes(range(256)) * 8, b"PAR1garbagePAR1"])
+def test_garbage_parquet_is_a_clear_error_naming_the_file(tmp_path, blob):
+    from fabric_jax.learning.data import read_table
+
+    p = tmp_path / "steps.parquet"
+    p.write_bytes(blob)
+    with pytest.raises(ValueError) as e:
+        read_table(p)
+    assert type(e.value) is ValueError, "not a raw pyarrow exception"
+    assert str(e.value).startswith(f"{p}: cannot read step table")
+
+
+def test_fit_cli_error_exits_2_with_the_message_and_no_traceback(tmp_path):
+    bad = tmp_path / "codes.csv"
+    _table(observation=[1, 2.7, 0]).to_csv(bad, index=False)
+    r = _cli("pipelines.fit", f"fit.inputs=[{bad}]", "fit.method=em", tmp_path=tmp_path / "run")
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert f"{bad}: row 1: observation 2.7" in r.stderr
+    assert "Traceback" not in r.stderr + r.stdout
+    assert not list((tmp_path / "run").glob(".*partial-*")), "the failed attempt is cleaned"

@@ -190,20 +190,21 @@ def _gap_stats(pol):
 def bench_batch(jax, base, n, cfg, seed):
     """Compile (AOT, timed apart) and run once the batched solve of n perturbed models."""
     from fabric_jax.models.perturb import perturb_batch
-    from fabric_jax.solvers.pbvi import _batched, _check_solvable, _leaves
+    from fabric_jax.solvers.pbvi import batch_solver, check_batch, plan_inputs, solver_inputs
 
     k_models, k_solve = jax.random.split(jax.random.PRNGKey(seed))
     models = jax.block_until_ready(perturb_batch(k_models, base, n))
     keys = jax.random.split(k_solve, n)
+    inp = solver_inputs(models, cfg)
+    plan = plan_inputs(cfg, inp, n)
     t0 = time.perf_counter()
-    compiled = _batched(cfg).lower(*_leaves(models), keys).compile()
+    compiled = batch_solver(plan.config).lower(inp, keys).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pol, _ = jax.block_until_ready(compiled(*_leaves(models), keys))
+    pol = jax.block_until_ready(compiled(inp, keys))
     solve_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    for i in range(n):  # the validation solve_pomdp_batch does before solving
-        _check_solvable(jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), models))
+    check_batch(models)  # the validation solve_pomdp_batch does before solving
     check_s = time.perf_counter() - t0
     return {"n": n, "compile_s": compile_s, "solve_s": solve_s, "validate_s": check_s,
             "models_per_s": n / solve_s, **_gap_stats(pol), "memory": _peak_memory(jax)}

@@ -44,10 +44,10 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from fabric_jax.abps.observation_model import ObservationModel
 from fabric_jax.abps.training import OBS_CODES, fit_grid, training_setup
 from fabric_jax.humans.model import TableType
-from fabric_jax.models.pomdp import POMDP, ModelError, Problem, check
+from fabric_jax.models.pomdp import POMDP
 from fabric_jax.sim import rollout as _ro
 from fabric_jax.sim.rollout import Scenario, n_humans, pair_grid
-from fabric_jax.solvers import pbvi as _pbvi
+from fabric_jax.solvers import pbvi
 from fabric_jax.solvers.pbvi import PBVIConfig
 from fabric_jax.solvers.policy import Policy
 
@@ -197,29 +197,13 @@ def shard_map_batch(fn: Callable, batched, *broadcast, mesh: Mesh | int | None =
 
 @functools.lru_cache(maxsize=None)
 def _solve_kernel(config: PBVIConfig):
-    core = functools.partial(_pbvi._solve_core, config=config)
+    core = functools.partial(pbvi.solve_kernel, config=config)
 
     def kernel(b):
-        (T, O, R, gamma, b0), keys = b
-        pol, _ = jax.vmap(core)(T, O, R, gamma, b0, keys)
-        return pol
+        inp, keys = b
+        return jax.vmap(core)(inp, keys)
 
     return kernel
-
-
-def _check_models(models: POMDP):
-    """Host validation of every model of a batch (the checks of ``solve_pomdp_batch``)."""
-    if not isinstance(models, POMDP) or len(models.batch_shape) != 1:
-        raise ValueError(f"sharded_solve: expected a POMDP batch with one leading axis, "
-                         f"got batch shape {getattr(models, 'batch_shape', None)}")
-    host = jax.tree_util.tree_map(np.asarray, models)
-    for i in range(models.batch_shape[0]):
-        m = jax.tree_util.tree_map(lambda x, i=i: x[i], host)
-        src = f"{models.name or 'model'} (batch index {i})"
-        check(m, source=src)
-        g = float(m.gamma)
-        if not g < 1.0:
-            raise ModelError([Problem("gamma", "", f"discount is {g:g}; the point-based solver needs gamma < 1")], src)
 
 
 def sharded_solve(models: POMDP, config: PBVIConfig | None = None, key=None, mesh: Mesh | int | None = None,
@@ -229,16 +213,20 @@ def sharded_solve(models: POMDP, config: PBVIConfig | None = None, key=None, mes
     models: a stacked POMDP (leading axis N); model i uses ``jax.random.split(key, N)[i]``
     (or ``keys[i]``), as ``solve_pomdp_batch`` does. Returns a ``Policy`` with leading axis N
     (host arrays). chunk: models per ``lax.map`` step on each device; with it the result is
-    bit-identical for every device count (see the module docstring).
+    bit-identical for every device count (see the module docstring). The memory plan
+    (``pbvi.plan_inputs``) counts the models one device solves at once.
     """
     config = config or PBVIConfig()
     if validate:
-        _check_models(models)
+        pbvi.check_batch(models, "sharded_solve")
     n = models.batch_shape[0]
     key = jax.random.PRNGKey(0) if key is None else key
     ks = element_keys(key, n, keys)
-    leaves = tuple(jnp.asarray(x) for x in (models.T, models.O, models.R, models.gamma, models.b0))
-    pol = shard_map_batch(_solve_kernel(config), (leaves, ks), mesh=mesh, chunk=chunk)
+    inp = pbvi.solver_inputs(models, config)
+    mesh = make_mesh(mesh)
+    at_once = chunk or -(-n // _n_devices(mesh))
+    plan = pbvi.plan_inputs(config, inp, at_once)
+    pol = shard_map_batch(_solve_kernel(plan.config), (inp, ks), mesh=mesh, chunk=chunk)
     return pol.replace(action_names=tuple(models.actions))
 
 

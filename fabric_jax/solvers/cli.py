@@ -85,11 +85,12 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=300, precis
         policy = jax.block_until_ready(solve_pomdp(model, cfg, key))
         compile_s = None
     else:
-        from fabric_jax.solvers.pbvi import _check_solvable, _leaves, _solve_timed
+        from fabric_jax.solvers.pbvi import check_solvable, solve_anytime, solver_inputs
 
-        _check_solvable(model)
-        policy, compile_s = _solve_timed(_leaves(model), cfg, key, float(time_limit))
+        check_solvable(model)
+        policy, info = solve_anytime(solver_inputs(model, cfg), cfg, key, float(time_limit))
         policy = jax.block_until_ready(policy).replace(action_names=tuple(model.actions))
+        compile_s = info.compile_s
     return model, policy, time.perf_counter() - t0, compile_s
 
 

@@ -49,8 +49,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import time
+from typing import Any, Callable, NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,7 +61,10 @@ import numpy as np
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, check
 from fabric_jax.solvers.policy import Policy
 
-__all__ = ["PBVIConfig", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
+__all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
+           "solver_inputs", "prepare", "init", "step", "run", "is_finished", "finish", "solve_kernel",
+           "batch_solver", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
+           "AnytimeInfo", "solve_anytime", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
 
 _NEG = -1e30
 
@@ -74,14 +80,26 @@ class PBVIConfig:
     max_iter: iterations (one lower backup, one upper backup, one expansion step each).
     tol, atol: stop when upper - lower <= atol + tol * max(|lower|, |upper|) at b0.
     upper: "sawtooth" (FIB + point-set sawtooth updates) or "fib" (FIB only; cheaper).
+    corners: with the sawtooth, also back up the corner (one-state) upper values; costs
+        O(S·A·Z·B·S) per iteration, so large models may turn it off.
     n_walkers, horizon: expansion trajectories and their length before restarting at b0.
     explore: probability of a random action in expansion; ub_greedy: probability of the
         upper-bound-greedy action (else lower-bound-greedy).
+    obs_sampling: "prob" (walkers draw z from P(z | b, a)) or "gap" (from P(z | b, a) times
+        the bound gap at the successor, plus a small share of P(z | b, a): SARSOP/HSVI-style
+        sampling toward the beliefs where the bounds disagree).
     min_dist: L1 distance under which a new belief counts as already in the set.
-    chunk: beliefs per backup chunk (memory O(chunk·A·Z·K) per model).
+    chunk: beliefs per lower-backup chunk; upper_chunk: successor beliefs per sawtooth
+        chunk; sweep_chunk: vectors per dense policy-graph sweep chunk. None: chosen by
+        ``plan_memory`` from ``memory_limit``.
+    memory_limit: bytes the solve may use (per call, all models of a batch together); None:
+        ``default_memory_limit()`` (half the device's memory). A solve that cannot fit raises
+        ``MemoryLimitError`` before any compilation.
+    sparse: "auto" (sparse successor/predecessor lists for T when its rows have at most S/4
+        non-zeros), True or False.
     sweeps: policy-graph evaluation sweeps per iteration, for both bounds (0: plain PBVI).
     stall_iter, stall_tol: stop (unconverged) when neither bound at b0 moved by more than
-        stall_tol * max(1, |bound|) for stall_iter iterations.
+        stall_tol * max(1, |bound|) for stall_iter iterations (not under ``solve_anytime``).
     fib_iter, fib_tol: FIB iteration cap and relative residual tolerance.
     """
 
@@ -91,12 +109,18 @@ class PBVIConfig:
     tol: float = 1e-3
     atol: float = 1e-6
     upper: str = "sawtooth"
+    corners: bool = True
     n_walkers: int = 16
     horizon: int = 60
     explore: float = 0.1
     ub_greedy: float = 0.5
+    obs_sampling: str = "prob"
     min_dist: float = 1e-3
-    chunk: int = 64
+    chunk: int | None = None
+    upper_chunk: int | None = None
+    sweep_chunk: int | None = None
+    memory_limit: float | None = None
+    sparse: Any = "auto"
     sweeps: int = 30
     stall_iter: int = 25
     stall_tol: float = 1e-4
@@ -113,10 +137,20 @@ class PBVIConfig:
             errs.append(f"max_iter={self.max_iter} (expected >= 0)")
         if self.upper not in ("sawtooth", "fib"):
             errs.append(f"upper={self.upper!r} (expected 'sawtooth' or 'fib')")
+        if self.obs_sampling not in ("prob", "gap"):
+            errs.append(f"obs_sampling={self.obs_sampling!r} (expected 'prob' or 'gap')")
         if not (0.0 <= self.explore <= 1.0 and 0.0 <= self.ub_greedy <= 1.0 and self.explore + self.ub_greedy <= 1.0):
             errs.append(f"explore={self.explore}, ub_greedy={self.ub_greedy} (expected probabilities summing to <= 1)")
-        if self.n_walkers < 1 or self.horizon < 1 or self.chunk < 1:
-            errs.append(f"n_walkers={self.n_walkers}, horizon={self.horizon}, chunk={self.chunk} (expected >= 1)")
+        if self.n_walkers < 1 or self.horizon < 1:
+            errs.append(f"n_walkers={self.n_walkers}, horizon={self.horizon} (expected >= 1)")
+        for f in ("chunk", "upper_chunk", "sweep_chunk"):
+            v = getattr(self, f)
+            if v is not None and v < 1:
+                errs.append(f"{f}={v} (expected >= 1 or None)")
+        if self.memory_limit is not None and not self.memory_limit > 0:
+            errs.append(f"memory_limit={self.memory_limit} (expected a positive number of bytes or None)")
+        if self.sparse not in ("auto", True, False):
+            errs.append(f"sparse={self.sparse!r} (expected 'auto', True or False)")
         if self.stall_iter < 1 or self.stall_tol < 0:
             errs.append(f"stall_iter={self.stall_iter}, stall_tol={self.stall_tol} (expected >= 1, >= 0)")
         if self.sweeps < 0:
@@ -126,9 +160,145 @@ class PBVIConfig:
         if errs:
             raise ValueError("PBVIConfig: " + "; ".join(errs))
 
+    def replace(self, **kw) -> "PBVIConfig":
+        return dataclasses.replace(self, **kw)
+
+
+# --------------------------------------------------------------------------- inputs, tables, state
+
+
+class SolverInputs(NamedTuple):
+    """One model's arrays as the kernels read them (a batch: the same with leading axes).
+
+    T: (A, S, S'); O: (A, S', Z); R: (A, S, S'); gamma: (); b0: (S,).
+    Sparse form of T (or all None): succ_idx, succ_val (A, S, kS) the non-zero successors
+    of each row (int32 index, probability; padding has probability 0); pred_idx, pred_val
+    (A, S', kP) the non-zero predecessors of each column.
+    """
+
+    T: Any
+    O: Any
+    R: Any
+    gamma: Any
+    b0: Any
+    succ_idx: Any = None
+    succ_val: Any = None
+    pred_idx: Any = None
+    pred_val: Any = None
+
     @property
-    def chunk_size(self) -> int:
-        return math.gcd(self.n_beliefs, min(self.chunk, self.n_beliefs))
+    def sparse(self) -> bool:
+        return self.succ_idx is not None
+
+
+class Tables(NamedTuple):
+    """What every iteration reads, computed once per solve by ``prepare``.
+
+    inp: the ``SolverInputs`` (float arrays in the solver's dtype); r: (A, S) expected
+    immediate reward; Oz: (A, Z, S') O transposed; blind: (A, S) "always a" values (exact
+    lower bounds); Qf: (A, S) fast informed bound (upper bound).
+    """
+
+    inp: SolverInputs
+    r: Any
+    Oz: Any
+    blind: Any
+    Qf: Any
+
+
+@chex.dataclass(frozen=True)
+class PBVIState:
+    """The solver's state between iterations (one model; a batch adds leading axes).
+
+    beliefs: (NB, S) the belief set, slot 0 is b0; belief_valid: (NB,) bool used slots;
+    n_filled: () int32 slots used; alphas: (NB, S) the lower-bound vector of each slot;
+    actions: (NB,) int32 its action; successors: (NB, Z) int32 the vector it continues
+    with per observation (index into alphas ++ blind, blind a at NB + a);
+    upper_points: (NB,) upper values at the beliefs; upper_corners: (S,) upper values at the
+    corners; walkers: (NW, S) expansion beliefs; walker_steps: (NW,) int32 steps since b0;
+    lower, upper: () bounds at b0; stall_lower, stall_upper: () the bounds when they last
+    moved, at iteration stall_since (() int32); iteration: () int32; key: PRNG key.
+    """
+
+    beliefs: jax.Array
+    belief_valid: jax.Array
+    n_filled: jax.Array
+    alphas: jax.Array
+    actions: jax.Array
+    successors: jax.Array
+    upper_points: jax.Array
+    upper_corners: jax.Array
+    walkers: jax.Array
+    walker_steps: jax.Array
+    lower: jax.Array
+    upper: jax.Array
+    stall_lower: jax.Array
+    stall_upper: jax.Array
+    stall_since: jax.Array
+    iteration: jax.Array
+    key: jax.Array
+
+
+def _nnz_lists(T: np.ndarray, k: int):
+    """Indices and values of the (at most k) non-zeros of each last-axis row of T."""
+    order = np.argsort(T == 0, axis=-1, kind="stable")[..., :k]  # non-zeros first, in index order
+    return order.astype(np.int32), np.take_along_axis(T, order, axis=-1)
+
+
+def solver_inputs(models: POMDP, config: PBVIConfig | None = None) -> SolverInputs:
+    """Host arrays of a model (or a stacked batch) for the kernels, with T's sparse form when
+    ``config.sparse`` asks for it ("auto": at most S/4 non-zeros in every row and column)."""
+    config = config or PBVIConfig()
+    dt = jnp.result_type(float)
+    T = np.asarray(models.T, dt)
+    base = SolverInputs(T=T, O=np.asarray(models.O, dt), R=np.asarray(models.R, dt),
+                        gamma=np.asarray(models.gamma, dt), b0=np.asarray(models.b0, dt))
+    if config.sparse is False:
+        return base
+    S = T.shape[-1]
+    nz = T != 0
+    k_s = max(1, int(nz.sum(-1).max()))
+    k_p = max(1, int(nz.sum(-2).max()))
+    if config.sparse == "auto" and 4 * max(k_s, k_p) > S:
+        return base
+    si, sv = _nnz_lists(T, k_s)
+    pi, pv = _nnz_lists(np.swapaxes(T, -1, -2), k_p)
+    return base._replace(succ_idx=si, succ_val=sv, pred_idx=pi, pred_val=pv)
+
+
+def _pred(inp: SolverInputs, bel):
+    """Predicted beliefs bel @ T[a] for every action: (..., S) -> (..., A, S')."""
+    if inp.sparse:
+        return jnp.sum(bel[..., inp.pred_idx] * inp.pred_val, axis=-1)
+    return jnp.einsum("...s,ast->...at", bel, inp.T)
+
+
+def _back(inp: SolverInputs, v):
+    """T[a] @ v[a] for every action: (..., A, S') -> (..., A, S)."""
+    if inp.sparse:
+        A, S, k = inp.succ_idx.shape
+        idx = jnp.broadcast_to(inp.succ_idx.reshape(A, S * k), v.shape[:-1] + (S * k,))
+        g = jnp.take_along_axis(v, idx, axis=-1).reshape(v.shape[:-1] + (S, k))
+        return jnp.sum(g * inp.succ_val, axis=-1)
+    return jnp.einsum("ast,...at->...as", inp.T, v)
+
+
+def _map_rows(fn, xs, rows: int):
+    """fn over the leading axis of the pytree xs in blocks of ``rows`` (``lax.map``; the last block
+    padded by repeating row 0, the padding dropped): bounds the memory of fn's intermediates."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    if rows >= n:
+        return fn(xs)
+    nb = -(-n // rows)
+    pad = nb * rows - n
+
+    def blocks(x):
+        if pad:
+            x = jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
+        return x.reshape((nb, rows) + x.shape[1:])
+
+    out = jax.lax.map(fn, jax.tree_util.tree_map(blocks, xs))
+    return jax.tree_util.tree_map(lambda y: y.reshape((nb * rows,) + y.shape[2:])[:n], out)
 
 
 # --------------------------------------------------------------------------- bounds used for initialisation
@@ -141,19 +311,14 @@ def blind_alphas(T, r, gamma):
     return jax.vmap(lambda Ta, ra: jnp.linalg.solve(eye - gamma * Ta, ra))(T, r)
 
 
-def fib_bound(T, O, r, gamma, max_iter=5000, tol=1e-7):
-    """Fast informed bound Q_F (A, S), iterated from max r / (1-gamma) (an upper bound at every step).
-
-    Q[a,s] = r[a,s] + gamma sum_z max_a' sum_s' T[a,s,s'] O[a,s',z] Q[a',s'].
-    Returns (Q, iterations, residual).
-    """
-    M = T[..., None] * O[:, None, :, :]  # (A, S, S', Z)
+def _fib(inp: SolverInputs, r, gamma, max_iter, tol):
     q0 = jnp.full_like(r, jnp.max(r) / (1.0 - gamma))
 
     def body(c):
         Q, _, it = c
-        nxt = jnp.einsum("astz,bt->aszb", M, Q)  # (A, S, Z, A')
-        Qn = r + gamma * jnp.sum(jnp.max(nxt, axis=-1), axis=-1)
+        OQ = inp.O[:, :, :, None] * Q.T[None, :, None, :]  # (A, S', Z, A')
+        nxt = _back(inp, jnp.transpose(OQ, (2, 3, 0, 1)))  # (Z, A', A, S)
+        Qn = r + gamma * jnp.sum(jnp.max(nxt, axis=1), axis=0)
         Qn = jnp.minimum(Qn, Q)  # monotone from above; min keeps float noise from rising
         return Qn, jnp.max(jnp.abs(Qn - Q)), it + 1
 
@@ -161,271 +326,354 @@ def fib_bound(T, O, r, gamma, max_iter=5000, tol=1e-7):
         Q, res, it = c
         return (it < max_iter) & (res > tol * jnp.maximum(1.0, jnp.max(jnp.abs(Q))))
 
-    Q, res, it = jax.lax.while_loop(cond, body, (q0, jnp.asarray(jnp.inf, r.dtype), jnp.int32(0)))
-    return Q, it, res
+    return jax.lax.while_loop(cond, body, (q0, jnp.asarray(jnp.inf, r.dtype), jnp.int32(0)))
 
 
-# --------------------------------------------------------------------------- the solver core (one model)
+def fib_bound(T, O, r, gamma, max_iter=5000, tol=1e-7):
+    """Fast informed bound Q_F (A, S), iterated from max r / (1-gamma) (an upper bound at every step).
+
+    Q[a,s] = r[a,s] + gamma sum_z max_a' sum_s' T[a,s,s'] O[a,s',z] Q[a',s'].
+    Returns (Q, iterations, residual).
+    """
+    return _fib(SolverInputs(T=T, O=O, R=None, gamma=gamma, b0=None), r, gamma, max_iter, tol)
 
 
-def _parts(T, O, R, gamma, b0, config: PBVIConfig, pre=None):
-    """The solver as (init(key) -> state, run(state, it_limit) -> state, finish(state) -> (Policy, n_beliefs),
-    pre = (blind, Qf)): ``run`` can be called repeatedly (anytime solving under a wall-clock limit)."""
+def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
+    """Tables of one model: expected rewards, blind-policy lower bounds, FIB upper bound."""
     dt = jnp.result_type(float)
-    T, O, R, gamma, b0 = (jnp.asarray(x, dt) for x in (T, O, R, gamma, b0))
-    A, S, _ = T.shape
-    Z = O.shape[-1]
-    NB = config.n_beliefs
-    C = config.chunk_size
-    NW = config.n_walkers
-    K = NB + A
-    sawtooth = config.upper == "sawtooth"
+    inp = inp._replace(**{f: jnp.asarray(getattr(inp, f), dt) for f in ("T", "O", "R", "gamma", "b0")
+                          + (("succ_val", "pred_val") if inp.sparse else ())})
+    r = jnp.sum(inp.T * inp.R, axis=-1)  # (A, S)
+    blind = blind_alphas(inp.T, r, inp.gamma)
+    Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
+    return Tables(inp=inp, r=r, Oz=jnp.transpose(inp.O, (0, 2, 1)), blind=blind, Qf=Qf)
 
-    r = jnp.sum(T * R, axis=-1)  # (A, S)
-    M = T[..., None] * O[:, None, :, :]  # (A, S, S', Z)
-    Oz = jnp.transpose(O, (0, 2, 1))  # (A, Z, S')
-    if pre is None:
-        blind = blind_alphas(T, r, gamma)  # (A, S)
-        Qf, _, _ = fib_bound(T, O, r, gamma, config.fib_iter, config.fib_tol)
+
+# --------------------------------------------------------------------------- the kernels (one model)
+
+
+def _dims(tb: Tables, st: PBVIState | None = None, config: PBVIConfig | None = None):
+    A, S = tb.r.shape
+    Z = tb.Oz.shape[1]
+    NB = st.beliefs.shape[0] if st is not None else config.n_beliefs
+    return A, S, Z, NB
+
+
+def _rows(config: PBVIConfig, n: int) -> int:
+    return n if config.upper_chunk is None else config.upper_chunk
+
+
+class _Anchors(NamedTuple):
+    """The sawtooth's point set for one iteration: beliefs (NB, S) with their upper values."""
+
+    B: Any
+    inv: Any  # (NB, S) 1 / B where B > 0 else 0
+    pos: Any  # (NB, S) B > 0
+    valid: Any  # (NB,)
+    ub: Any  # (NB,)
+    vc: Any  # (S,) corner values
+    bq: Any  # (NB, A) B @ Qf.T
+    coef: Any  # (NB,) ub - B @ vc on valid slots
+
+
+def _anchors(tb: Tables, B, valid, ub, vc) -> _Anchors:
+    pos = B > 0
+    inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)
+    return _Anchors(B, inv, pos, valid, ub, vc, B @ tb.Qf.T, jnp.where(valid, ub - B @ vc, 0.0))
+
+
+def _saw_terms(tb: Tables, tau, an: _Anchors):
+    """Sawtooth pieces at unnormalised beliefs tau (N, S).
+
+    With anchor point j and ratio rho_j = min_s tau(s) / b_j(s), convexity gives
+    V(tau) <= rho_j ub_j + U(tau - rho_j b_j) for any upper bound U of the remainder:
+    the corner values (classic sawtooth) or FIB. Returns the FIB value at tau (N,), the
+    corner value tau . vc (N,), FIB's action values at tau (N, A), and the best anchor
+    j (N,) with its ratio (N,) (the anchor minimising the FIB-remainder bound).
+    """
+    tq = tau @ tb.Qf.T  # (N, A)
+    fib = jnp.max(tq, axis=-1)
+    corner = tau @ an.vc
+    ratio = jnp.min(jnp.where(an.pos, tau[:, None, :] * an.inv, jnp.inf), axis=-1)  # (N, NB)
+    ratio = jnp.where(an.valid & jnp.isfinite(ratio), ratio, 0.0)
+    rem = ratio * an.ub + jnp.max(tq[:, None, :] - ratio[..., None] * an.bq, axis=-1)  # (N, NB)
+    rem = jnp.minimum(rem, corner[:, None] + jnp.minimum(0.0, ratio * an.coef))
+    rem = jnp.where(an.valid, rem, jnp.inf)
+    j = jnp.argmin(rem, axis=-1).astype(jnp.int32)
+    rj = jnp.take_along_axis(ratio, j[:, None], axis=-1)[:, 0]
+    return fib, corner, tq, j, rj
+
+
+def _saw_value(fib, corner, tq, j, rj, ub, coef, bq):
+    """The upper bound from the pieces of ``_saw_terms`` with (possibly newer) point values ub."""
+    rem_fib = rj * ub[j] + jnp.max(tq - rj[..., None] * bq[j], axis=-1)
+    rem_cor = corner + jnp.minimum(0.0, rj * coef[j])
+    return jnp.minimum(fib, jnp.minimum(rem_fib, rem_cor))
+
+
+def _saw_structure(tb: Tables, beliefs, an: _Anchors, config: PBVIConfig):
+    """Sawtooth pieces of every successor (a, z) of every belief (N, S): each (N, A, Z[, A]),
+    computed in chunks of ``upper_chunk`` successors."""
+    A, S = tb.r.shape
+    Z = tb.Oz.shape[1]
+    per = A * Z
+    rows = _rows(config, beliefs.shape[0] * per)
+
+    def one(Bc):
+        n = Bc.shape[0]
+        tau = (_pred(tb.inp, Bc)[:, :, None, :] * tb.Oz[None]).reshape(n * per, S)
+        out = _map_rows(lambda t: _saw_terms(tb, t, an), tau, rows)
+        return tuple(x.reshape((n, A, Z) + x.shape[1:]) for x in out)
+
+    return _map_rows(one, beliefs, max(1, rows // per))
+
+
+def _u_hom(tb: Tables, tau, an: _Anchors, config: PBVIConfig):
+    """Upper bound, positively homogeneous, at unnormalised beliefs tau (N, S) -> (N,)."""
+    if config.upper != "sawtooth":
+        return jnp.max(tau @ tb.Qf.T, axis=-1)
+    terms = _map_rows(lambda t: _saw_terms(tb, t, an), tau, _rows(config, tau.shape[0]))
+    return _saw_value(*terms, an.ub, an.coef, an.bq)
+
+
+def _upper_q(tb: Tables, beliefs, an: _Anchors, config: PBVIConfig):
+    """Upper-bound action values at beliefs (N, S): (N, A)."""
+    A, S = tb.r.shape
+    Z = tb.Oz.shape[1]
+    n = beliefs.shape[0]
+    tau = (_pred(tb.inp, beliefs)[:, :, None, :] * tb.Oz[None]).reshape(n * A * Z, S)
+    u = _u_hom(tb, tau, an, config).reshape(n, A, Z)
+    return beliefs @ tb.r.T + tb.inp.gamma * jnp.sum(u, axis=-1)
+
+
+def _all_alphas(tb: Tables, st: PBVIState):
+    """The lower bound's vectors: the belief slots then the A blind vectors, (K, S), (K,), (K,), (K, Z)."""
+    A = tb.r.shape[0]
+    NB, Z = st.successors.shape
+    ar = jnp.arange(A, dtype=jnp.int32)
+    blind_succ = jnp.broadcast_to((NB + ar)[:, None], (A, Z))  # "always a" loops on itself
+    return (jnp.concatenate([st.alphas, tb.blind]), jnp.concatenate([st.actions, ar]),
+            jnp.concatenate([st.belief_valid, jnp.ones((A,), bool)]), jnp.concatenate([st.successors, blind_succ]))
+
+
+def _best_index(beliefs, al, av):
+    v = jnp.where(av, beliefs @ al.T, _NEG)
+    return jnp.argmax(v, axis=-1), jnp.max(v, axis=-1)
+
+
+def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
+    """Full point-based backup at every belief of the set (chunks of ``chunk`` beliefs); a slot keeps its
+    vector where the backup is not better at its belief. Returns (alphas, actions, successors)."""
+    A, S, Z, NB = _dims(tb, st)
+    al, ac, av, sc = _all_alphas(tb, st)
+    gamma = tb.inp.gamma
+
+    def chunk_fn(Bc):
+        tau = _pred(tb.inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
+        vals = jnp.where(av, jnp.einsum("cazt,kt->cazk", tau, al), _NEG)
+        idx = jnp.argmax(vals, axis=-1)  # (C, A, Z)
+        W = jnp.sum(al[idx] * tb.Oz[None], axis=2)  # (C, A, S'): sum_z O[a,s',z] alpha_idx(s')
+        alpha_ca = tb.r[None] + gamma * _back(tb.inp, W)  # (C, A, S)
+        q = jnp.einsum("cas,cs->ca", alpha_ca, Bc)
+        a_new = jnp.argmax(q, axis=-1)
+        new_alpha = jnp.take_along_axis(alpha_ca, a_new[:, None, None], axis=1)[:, 0]
+        new_succ = jnp.take_along_axis(idx, a_new[:, None, None], axis=1)[:, 0].astype(jnp.int32)  # (C, Z)
+        new_val = jnp.max(q, axis=-1)
+        k_old, old_val = _best_index(Bc, al, av)
+        keep = old_val > new_val
+        return (jnp.where(keep[:, None], al[k_old], new_alpha),
+                jnp.where(keep, ac[k_old], a_new.astype(jnp.int32)),
+                jnp.where(keep[:, None], sc[k_old], new_succ))
+
+    na, nc, ns = _map_rows(chunk_fn, st.beliefs, config.chunk or NB)
+    v = st.belief_valid
+    return (jnp.where(v[:, None], na, st.alphas), jnp.where(v, nc, st.actions), jnp.where(v[:, None], ns, st.successors))
+
+
+def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
+    """Evaluate the policy graph (action, successor vector per observation) by ``sweeps`` Jacobi
+    sweeps; a node takes its new vector only where that is better at its own belief."""
+    acts, succ, B, bvalid = st.actions, st.successors, st.beliefs, st.belief_valid
+    NB = B.shape[0]
+    Oa, ra, gamma = tb.inp.O[acts], tb.r[acts], tb.inp.gamma  # (NB, S', Z), (NB, S)
+    inp = tb.inp
+    if inp.sparse:
+        A, S, k = inp.succ_idx.shape
+        idx, val = inp.succ_idx[acts].reshape(NB, S * k), inp.succ_val[acts]
+
+        def tdot(G):
+            return jnp.sum(jnp.take_along_axis(G, idx, axis=1).reshape(NB, S, k) * val, axis=-1)
     else:
-        blind, Qf = (jnp.asarray(x, dt) for x in pre)
-    vc0 = jnp.max(Qf, axis=0)  # corner upper values (S,), improved by backups at the corners
-    ar_a = jnp.arange(A)
-    blind_succ = jnp.broadcast_to((NB + ar_a)[:, None], (A, Z)).astype(jnp.int32)  # "always a" loops on itself
+        def tdot(G):
+            return _map_rows(lambda x: jnp.einsum("kst,kt->ks", inp.T[x[0]], x[1]), (acts, G),
+                             config.sweep_chunk or NB)
 
-    def tau_of(Bc):
-        """Unnormalised successor beliefs (C, A, Z, S') = O[a,s',z] sum_s b(s) T[a,s,s']."""
-        bt = jnp.einsum("cs,ast->cat", Bc, T)
-        return bt[:, :, None, :] * Oz[None]
+    def sweep(_, al_nb):
+        al = jnp.concatenate([al_nb, tb.blind])
+        G = jnp.einsum("kzt,ktz->kt", al[succ], Oa)  # (NB, S')
+        cand = ra + gamma * tdot(G)
+        better = bvalid & (jnp.sum(cand * B, -1) >= jnp.sum(al_nb * B, -1))
+        return jnp.where(better[:, None], cand, al_nb)
 
-    def saw_terms(tau, B, bvalid, ub, vc):
-        """Sawtooth pieces at unnormalised beliefs tau (..., S).
+    return jax.lax.fori_loop(0, config.sweeps, sweep, st.alphas)
 
-        With anchor point j and ratio rho_j = min_s tau(s) / b_j(s), convexity gives
-        V(tau) <= rho_j ub_j + U(tau - rho_j b_j) for any upper bound U of the remainder:
-        the corner values (classic sawtooth) or FIB. Returns the FIB value at tau, the
-        corner value tau . vc, FIB's action values at tau (..., A), and the best anchor
-        j with its ratio (the anchor minimising the FIB-remainder bound).
-        """
-        tq = jnp.einsum("...s,as->...a", tau, Qf)  # (..., A)
-        fib = jnp.max(tq, axis=-1)
-        corner = tau @ vc
-        pos = B > 0
-        inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)  # (NB, S)
-        ratio = jnp.min(jnp.where(pos, tau[..., None, :] * inv, jnp.inf), axis=-1)  # (..., NB)
-        ratio = jnp.where(bvalid & jnp.isfinite(ratio), ratio, 0.0)
-        bq = B @ Qf.T  # (NB, A)
-        rem = ratio * ub + jnp.max(tq[..., None, :] - ratio[..., None] * bq, axis=-1)  # (..., NB)
+
+def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
+    """Sawtooth backup at the beliefs (choosing each successor's anchor), ``sweeps`` cheap sweeps
+    reusing those anchors, then (``corners``) a backup of the corner values. Returns (ub, vc)."""
+    A, S, Z, NB = _dims(tb, st)
+    B, bvalid, vc = st.beliefs, st.belief_valid, st.upper_corners
+    an = _anchors(tb, B, bvalid, st.upper_points, vc)
+    fib, cor, tq, j, rj = _saw_structure(tb, B, an, config)
+    rb, gamma = B @ tb.r.T, tb.inp.gamma
+
+    def sweep(_, ub):
         coef = jnp.where(bvalid, ub - B @ vc, 0.0)
-        rem = jnp.minimum(rem, corner[..., None] + jnp.minimum(0.0, ratio * coef))
-        rem = jnp.where(bvalid, rem, jnp.inf)
-        j = jnp.argmin(rem, axis=-1).astype(jnp.int32)
-        rj = jnp.take_along_axis(ratio, j[..., None], axis=-1)[..., 0]
-        return fib, corner, tq, j, rj
+        q = rb + gamma * jnp.sum(_saw_value(fib, cor, tq, j, rj, ub, coef, an.bq), axis=-1)
+        return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
 
-    def saw_value(fib, corner, tq, j, rj, ub, coef, bq):
-        """The upper bound from the pieces of ``saw_terms`` with (possibly newer) point values ub;
-        coef = ub - B @ vc (valid slots), bq = B @ Qf.T."""
-        rem_fib = rj * ub[j] + jnp.max(tq - rj[..., None] * bq[j], axis=-1)
-        rem_cor = corner + jnp.minimum(0.0, rj * coef[j])
-        return jnp.minimum(fib, jnp.minimum(rem_fib, rem_cor))
-
-    def u_hom(tau, B, bvalid, ub, vc):
-        """Upper bound, positively homogeneous, at unnormalised beliefs tau (..., S) -> (...)."""
-        if not sawtooth:
-            return jnp.max(jnp.einsum("...s,as->...a", tau, Qf), axis=-1)
-        coef = jnp.where(bvalid, ub - B @ vc, 0.0)
-        return saw_value(*saw_terms(tau, B, bvalid, ub, vc), ub, coef, B @ Qf.T)
-
-    def upper_q(Bc, B, bvalid, ub, vc):
-        """Upper-bound action values at beliefs Bc: (C, A)."""
-        tau = tau_of(Bc)
-        return Bc @ r.T + gamma * jnp.sum(u_hom(tau, B, bvalid, ub, vc), axis=-1)
-
-    def all_alphas(alphas, acts, bvalid):
-        return (jnp.concatenate([alphas, blind]), jnp.concatenate([acts, ar_a.astype(jnp.int32)]),
-                jnp.concatenate([bvalid, jnp.ones((A,), bool)]))
-
-    def best_index(beliefs, al, av):
-        v = jnp.where(av, beliefs @ al.T, _NEG)
-        return jnp.argmax(v, axis=-1), jnp.max(v, axis=-1)
-
-    def best_alpha(beliefs, al, ac, av):
-        k, v = best_index(beliefs, al, av)
-        return al[k], ac[k], v
-
-    # ---- lower bound: full point-based backup, then cheap sweeps over the fixed policy graph
-
-    def lower_backup(B, bvalid, alphas, acts, succ):
-        al, ac, av = all_alphas(alphas, acts, bvalid)
-        sc = jnp.concatenate([succ, blind_succ])
-        proj = gamma * jnp.einsum("astz,kt->azks", M, al)  # (A, Z, K, S)
-
-        def chunk_fn(Bc):
-            vals = jnp.where(av, jnp.einsum("azks,cs->cazk", proj, Bc), _NEG)
-            idx = jnp.argmax(vals, axis=-1)  # (C, A, Z)
-            sel = proj[ar_a[None, :, None], jnp.arange(Z)[None, None, :], idx]  # (C, A, Z, S)
-            alpha_ca = r[None] + jnp.sum(sel, axis=2)  # (C, A, S)
-            q = jnp.einsum("cas,cs->ca", alpha_ca, Bc)
-            a_new = jnp.argmax(q, axis=-1)
-            new_alpha = jnp.take_along_axis(alpha_ca, a_new[:, None, None], axis=1)[:, 0]
-            new_succ = jnp.take_along_axis(idx, a_new[:, None, None], axis=1)[:, 0].astype(jnp.int32)  # (C, Z)
-            new_val = jnp.max(q, axis=-1)
-            k_old, old_val = best_index(Bc, al, av)
-            keep = old_val > new_val
-            return (jnp.where(keep[:, None], al[k_old], new_alpha),
-                    jnp.where(keep, ac[k_old], a_new.astype(jnp.int32)),
-                    jnp.where(keep[:, None], sc[k_old], new_succ))
-
-        na, nc, ns = jax.lax.map(chunk_fn, B.reshape(NB // C, C, S))
-        na, nc, ns = na.reshape(NB, S), nc.reshape(NB), ns.reshape(NB, Z)
-        return (jnp.where(bvalid[:, None], na, alphas), jnp.where(bvalid, nc, acts),
-                jnp.where(bvalid[:, None], ns, succ))
-
-    def lower_sweeps(B, bvalid, alphas, acts, succ):
-        """Evaluate the policy graph (action, successor vector per observation) by ``sweeps`` Jacobi
-        sweeps; a node takes its new vector only where that is better at its own belief."""
-        Ta, Oa, ra = T[acts], O[acts], r[acts]  # (NB, S, S'), (NB, S', Z), (NB, S)
-
-        def sweep(_, al_nb):
-            al = jnp.concatenate([al_nb, blind])
-            G = jnp.einsum("kzt,ktz->kt", al[succ], Oa)  # (NB, S')
-            cand = ra + gamma * jnp.einsum("kst,kt->ks", Ta, G)
-            better = bvalid & (jnp.sum(cand * B, -1) >= jnp.sum(al_nb * B, -1))
-            return jnp.where(better[:, None], cand, al_nb)
-
-        return jax.lax.fori_loop(0, config.sweeps, sweep, alphas)
-
-    # ---- upper bound: full sawtooth backup (choosing each successor's anchor), then cheap sweeps
-
-    def upper_backup(B, bvalid, ub, vc):
-        def structure(Bc):
-            return saw_terms(tau_of(Bc), B, bvalid, ub, vc)
-
-        fib, cor, tq, j, rj = jax.lax.map(structure, B.reshape(NB // C, C, S))
-        fib, cor, j, rj = (x.reshape((NB, A, Z)) for x in (fib, cor, j, rj))
-        tq = tq.reshape((NB, A, Z, A))
-        cstruct = structure(jnp.eye(S, dtype=dt))  # the corners are beliefs too
-        rb, rc = B @ r.T, r.T  # (NB, A), (S, A)
-        bq = B @ Qf.T
-
-        def sweep(_, ub):
-            coef = jnp.where(bvalid, ub - B @ vc, 0.0)
-            q = rb + gamma * jnp.sum(saw_value(fib, cor, tq, j, rj, ub, coef, bq), axis=-1)
-            return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
-
-        ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, ub)
-        coef = jnp.where(bvalid, ub - B @ vc, 0.0)
-        qc = rc + gamma * jnp.sum(saw_value(*cstruct, ub, coef, bq), axis=-1)
-        return ub, jnp.minimum(vc, jnp.max(qc, axis=-1))
-
-    def expand(st, key):
-        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt = st
-        k_u, k_a, k_z = jax.random.split(key, 3)
-        al, ac, av = all_alphas(alphas, acts, bvalid)
-        sc = jnp.concatenate([succ, blind_succ])
-        # action choice per walker
-        a_lb = best_alpha(wb, al, ac, av)[1]
-        a_ub = jnp.argmax(upper_q(wb, B, bvalid, ub, vc), axis=-1).astype(jnp.int32)
-        a_rand = jax.random.randint(k_a, (NW,), 0, A, dtype=jnp.int32)
-        u = jax.random.uniform(k_u, (NW,))
-        a = jnp.where(u < config.explore, a_rand, jnp.where(u < config.explore + config.ub_greedy, a_ub, a_lb))
-        tau = tau_of(wb)[jnp.arange(NW), a]  # (NW, Z, S)
-        pz = jnp.sum(tau, axis=-1)  # (NW, Z)
-        z = jax.random.categorical(k_z, jnp.log(jnp.maximum(pz, 0.0)), axis=-1)
-        nb = tau[jnp.arange(NW), z] / jnp.maximum(pz[jnp.arange(NW), z], 1e-30)[:, None]  # (NW, S)
-        nb_k, _ = best_index(nb, al, av)
-        nb_ub = u_hom(nb, B, bvalid, ub, vc) if sawtooth else jnp.zeros((NW,), dt)
-
-        def add(i, c):
-            B, bvalid, nfill, alphas, acts, succ, ub = c
-            d = jnp.min(jnp.where(bvalid, jnp.sum(jnp.abs(B - nb[i]), axis=-1), jnp.inf))
-            ok = (d > config.min_dist) & (nfill < NB)
-            slot = jnp.minimum(nfill, NB - 1)
-            k = nb_k[i]
-            B = jnp.where(ok, B.at[slot].set(nb[i]), B)
-            bvalid = jnp.where(ok, bvalid.at[slot].set(True), bvalid)
-            alphas = jnp.where(ok, alphas.at[slot].set(al[k]), alphas)
-            acts = jnp.where(ok, acts.at[slot].set(ac[k]), acts)
-            succ = jnp.where(ok, succ.at[slot].set(sc[k]), succ)
-            ub = jnp.where(ok, ub.at[slot].set(nb_ub[i]), ub)
-            return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, succ, ub
-
-        B, bvalid, nfill, alphas, acts, succ, ub = jax.lax.fori_loop(
-            0, NW, add, (B, bvalid, nfill, alphas, acts, succ, ub))
-        wt = wt + 1
-        restart = wt >= config.horizon
-        wb = jnp.where(restart[:, None], b0[None], nb)
-        wt = jnp.where(restart, 0, wt)
-        return B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt
-
-    def bounds(alphas, acts, bvalid, ub):
-        al, ac, av = all_alphas(alphas, acts, bvalid)
-        lo = best_alpha(b0[None], al, ac, av)[2][0]
-        up = jnp.max(Qf @ b0)
-        if sawtooth:
-            up = jnp.minimum(up, ub[0])
-        return lo, up
-
-    def done(lo, up):
-        return (up - lo) <= config.atol + config.tol * jnp.maximum(jnp.abs(lo), jnp.abs(up))
-
-    def init(key):
-        """Initial state: b0 alone in the set, its best blind vector, FIB upper value."""
-        B = jnp.zeros((NB, S), dt).at[0].set(b0)
-        bvalid = jnp.zeros((NB,), bool).at[0].set(True)
-        k0 = jnp.argmax(blind @ b0)
-        alphas = jnp.zeros((NB, S), dt).at[0].set(blind[k0])
-        acts = jnp.zeros((NB,), jnp.int32).at[0].set(k0.astype(jnp.int32))
-        succ = jnp.zeros((NB, Z), jnp.int32).at[0].set(blind_succ[k0])
-        ub = jnp.zeros((NB,), dt).at[0].set(jnp.max(Qf @ b0))
-        wb = jnp.broadcast_to(b0, (NW, S))
-        wt = jnp.zeros((NW,), jnp.int32)
-        lo, up = bounds(alphas, acts, bvalid, ub)
-        stall0 = (lo, up, jnp.int32(0))
-        return (B, bvalid, jnp.int32(1), alphas, acts, succ, ub, vc0, wb, wt, stall0, key, jnp.int32(0), lo, up)
-
-    def finished(st):
-        """Converged (gap within tolerance) or stalled (no bound moved for ``stall_iter`` iterations)."""
-        it, lo, up = st[-3], st[-2], st[-1]
-        _, _, it_ref = st[-5]
-        return done(lo, up) | (it - it_ref >= config.stall_iter)
-
-    def body(st):
-        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, stall, key, it, _, _ = st
-        key, k_e = jax.random.split(key)
-        alphas, acts, succ = lower_backup(B, bvalid, alphas, acts, succ)
-        if config.sweeps > 0:
-            alphas = lower_sweeps(B, bvalid, alphas, acts, succ)
-        if sawtooth:
-            ub, vc = upper_backup(B, bvalid, ub, vc)
-        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt = expand(
-            (B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt), k_e)
-        lo, up = bounds(alphas, acts, bvalid, ub)
-        # stall detection: reference bounds move on when either bound moved by more than stall_tol
-        lo_ref, up_ref, it_ref = stall
-        moved = (jnp.abs(lo - lo_ref) + jnp.abs(up - up_ref)) > config.stall_tol * jnp.maximum(
-            1.0, jnp.maximum(jnp.abs(lo), jnp.abs(up)))
-        stall = (jnp.where(moved, lo, lo_ref), jnp.where(moved, up, up_ref), jnp.where(moved, it + 1, it_ref))
-        return B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, stall, key, it + 1, lo, up
-
-    def run(st, it_limit):
-        return jax.lax.while_loop(lambda st: (st[-3] < it_limit) & ~finished(st), body, st)
-
-    def finish(st):
-        B, bvalid, nfill, alphas, acts, succ, ub, vc, wb, wt, _, key, it, lo, up = st
-        al, ac, av = all_alphas(alphas, acts, bvalid)
-        al, ac, av = _compact(al, ac, av, B, bvalid, b0, config.n_alphas)
-        lo = jnp.max(jnp.where(av, al @ b0, _NEG))
-        pol = Policy(alphas=al, actions=ac, valid=av, lower=lo, upper=up, iterations=it, converged=done(lo, up))
-        return pol, nfill
-
-    return init, run, finish, finished, (blind, Qf)
+    ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, st.upper_points)
+    if not config.corners:
+        return ub, vc
+    an = _anchors(tb, B, bvalid, ub, vc)
+    eye = jnp.eye(S, dtype=B.dtype)
+    cterms = _saw_structure(tb, eye, an, config)  # the corners are beliefs too
+    qc = tb.r.T + gamma * jnp.sum(_saw_value(*cterms, ub, an.coef, an.bq), axis=-1)
+    return ub, jnp.minimum(vc, jnp.max(qc, axis=-1))
 
 
-def _solve_core(T, O, R, gamma, b0, key, config: PBVIConfig):
-    init, run, finish, _, _ = _parts(T, O, R, gamma, b0, config)
-    return finish(run(init(key), config.max_iter))
+def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
+    """One step of every walker; new beliefs farther than ``min_dist`` from the set fill free slots."""
+    A, S, Z, NB = _dims(tb, st)
+    NW = st.walkers.shape[0]
+    sawtooth = config.upper == "sawtooth"
+    k_u, k_a, k_z = jax.random.split(key, 3)
+    al, ac, av, sc = _all_alphas(tb, st)
+    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners)
+    wb = st.walkers
+    a_lb = ac[_best_index(wb, al, av)[0]]
+    a_ub = jnp.argmax(_upper_q(tb, wb, an, config), axis=-1).astype(jnp.int32)
+    a_rand = jax.random.randint(k_a, (NW,), 0, A, dtype=jnp.int32)
+    u = jax.random.uniform(k_u, (NW,))
+    a = jnp.where(u < config.explore, a_rand, jnp.where(u < config.explore + config.ub_greedy, a_ub, a_lb))
+    tau = _pred(tb.inp, wb)[jnp.arange(NW), a][:, None, :] * tb.Oz[a]  # (NW, Z, S)
+    pz = jnp.sum(tau, axis=-1)  # (NW, Z)
+    w = jnp.maximum(pz, 0.0)
+    if config.obs_sampling == "gap":  # towards successors whose bounds disagree (homogeneous: scaled by P(z))
+        flat = tau.reshape(NW * Z, S)
+        gap = (_u_hom(tb, flat, an, config) - jnp.max(jnp.where(av, flat @ al.T, _NEG), axis=-1)).reshape(NW, Z)
+        gap = jnp.where(pz > 0, jnp.maximum(gap, 0.0), 0.0)
+        tot = jnp.sum(gap, axis=-1, keepdims=True)
+        w = jnp.where(tot > 0, gap / jnp.maximum(tot, 1e-30) + 0.1 * w, w)
+    z = jax.random.categorical(k_z, jnp.log(w), axis=-1)
+    nb = tau[jnp.arange(NW), z] / jnp.maximum(pz[jnp.arange(NW), z], 1e-30)[:, None]  # (NW, S)
+    nb_k, _ = _best_index(nb, al, av)
+    nb_ub = _u_hom(tb, nb, an, config) if sawtooth else jnp.zeros((NW,), nb.dtype)
+
+    def add(i, c):
+        B, bvalid, nfill, alphas, acts, succ, ub = c
+        d = jnp.min(jnp.where(bvalid, jnp.sum(jnp.abs(B - nb[i]), axis=-1), jnp.inf))
+        ok = (d > config.min_dist) & (nfill < NB)
+        slot = jnp.minimum(nfill, NB - 1)
+        k = nb_k[i]
+        B = jnp.where(ok, B.at[slot].set(nb[i]), B)
+        bvalid = jnp.where(ok, bvalid.at[slot].set(True), bvalid)
+        alphas = jnp.where(ok, alphas.at[slot].set(al[k]), alphas)
+        acts = jnp.where(ok, acts.at[slot].set(ac[k]), acts)
+        succ = jnp.where(ok, succ.at[slot].set(sc[k]), succ)
+        ub = jnp.where(ok, ub.at[slot].set(nb_ub[i]), ub)
+        return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, succ, ub
+
+    B, bvalid, nfill, alphas, acts, succ, ub = jax.lax.fori_loop(
+        0, NW, add, (st.beliefs, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors, st.upper_points))
+    wt = st.walker_steps + 1
+    restart = wt >= config.horizon
+    return st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
+                      upper_points=ub, walkers=jnp.where(restart[:, None], tb.inp.b0[None], nb),
+                      walker_steps=jnp.where(restart, 0, wt))
+
+
+def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
+    al, _, av, _ = _all_alphas(tb, st)
+    b0 = tb.inp.b0
+    lo = jnp.max(jnp.where(av, al @ b0, _NEG))
+    up = jnp.max(tb.Qf @ b0)
+    if config.upper == "sawtooth":
+        up = jnp.minimum(up, st.upper_points[0])
+    return lo, up
+
+
+def _converged(lo, up, config: PBVIConfig):
+    return (up - lo) <= config.atol + config.tol * jnp.maximum(jnp.abs(lo), jnp.abs(up))
+
+
+def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
+    """Initial state: b0 alone in the set, its best blind vector, FIB upper value."""
+    A, S, Z, NB = _dims(tb, None, config)
+    dt, b0 = tb.r.dtype, tb.inp.b0
+    k0 = jnp.argmax(tb.blind @ b0).astype(jnp.int32)
+    up0 = jnp.max(tb.Qf @ b0)
+    st = PBVIState(
+        beliefs=jnp.zeros((NB, S), dt).at[0].set(b0), belief_valid=jnp.zeros((NB,), bool).at[0].set(True),
+        n_filled=jnp.int32(1), alphas=jnp.zeros((NB, S), dt).at[0].set(tb.blind[k0]),
+        actions=jnp.zeros((NB,), jnp.int32).at[0].set(k0),
+        successors=jnp.zeros((NB, Z), jnp.int32).at[0].set(NB + k0),
+        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0),
+        walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
+        lower=jnp.zeros((), dt), upper=up0, stall_lower=jnp.zeros((), dt), stall_upper=up0,
+        stall_since=jnp.int32(0), iteration=jnp.int32(0), key=key)
+    lo, up = _bounds(tb, st, config)
+    return st.replace(lower=lo, upper=up, stall_lower=lo, stall_upper=up)
+
+
+def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
+    """One iteration: lower backup (+ sweeps), upper backup, expansion, bounds at b0, stall bookkeeping."""
+    key, k_e = jax.random.split(st.key)
+    alphas, acts, succ = _lower_backup(tb, st, config)
+    st = st.replace(alphas=alphas, actions=acts, successors=succ, key=key)
+    if config.sweeps > 0:
+        st = st.replace(alphas=_lower_sweeps(tb, st, config))
+    if config.upper == "sawtooth":
+        ub, vc = _upper_backup(tb, st, config)
+        st = st.replace(upper_points=ub, upper_corners=vc)
+    st = _expand(tb, st, k_e, config)
+    lo, up = _bounds(tb, st, config)
+    # stall detection: reference bounds move on when either bound moved by more than stall_tol
+    moved = (jnp.abs(lo - st.stall_lower) + jnp.abs(up - st.stall_upper)) > config.stall_tol * jnp.maximum(
+        1.0, jnp.maximum(jnp.abs(lo), jnp.abs(up)))
+    it = st.iteration + 1
+    return st.replace(lower=lo, upper=up, iteration=it, stall_lower=jnp.where(moved, lo, st.stall_lower),
+                      stall_upper=jnp.where(moved, up, st.stall_upper),
+                      stall_since=jnp.where(moved, it, st.stall_since))
+
+
+def is_finished(st: PBVIState, config: PBVIConfig, stall: bool = True):
+    """Converged (gap within tolerance) or, with ``stall``, stalled (no bound moved for ``stall_iter``)."""
+    fin = _converged(st.lower, st.upper, config)
+    if stall:
+        fin = fin | (st.iteration - st.stall_since >= config.stall_iter)
+    return fin
+
+
+def run(tb: Tables, st: PBVIState, config: PBVIConfig, it_limit, stall: bool = True) -> PBVIState:
+    """``step`` until ``is_finished`` or ``it_limit`` iterations in all (a ``while_loop``)."""
+    return jax.lax.while_loop(lambda s: (s.iteration < it_limit) & ~is_finished(s, config, stall),
+                              lambda s: step(tb, s, config), st)
+
+
+def finish(tb: Tables, st: PBVIState, config: PBVIConfig) -> Policy:
+    """The ``Policy`` of a state: every distinct vector (or the ``n_alphas`` best supported), the bounds."""
+    al, ac, av, _ = _all_alphas(tb, st)
+    al, ac, av = _compact(al, ac, av, st.beliefs, st.belief_valid, tb.inp.b0, config.n_alphas)
+    lo = jnp.max(jnp.where(av, al @ tb.inp.b0, _NEG))
+    return Policy(alphas=al, actions=ac, valid=av, lower=lo, upper=st.upper, iterations=st.iteration,
+                  converged=_converged(lo, st.upper, config))
+
+
+def solve_kernel(inp: SolverInputs, key, config: PBVIConfig) -> Policy:
+    """The whole solve of one model (prepare, init, run to ``max_iter``, finish): pure, jit/vmap-able."""
+    tb = prepare(inp, config)
+    return finish(tb, run(tb, init(tb, key, config), config, config.max_iter), config)
 
 
 def _compact(al, ac, av, B, bvalid, b0, n_alphas):
@@ -448,62 +696,230 @@ def _compact(al, ac, av, B, bvalid, b0, n_alphas):
 
 
 @functools.lru_cache(maxsize=None)
+def batch_solver(config: PBVIConfig, map_fn: Callable = jax.vmap):
+    """Jitted ``fn(inputs, keys) -> Policy`` solving a stacked batch with ``map_fn`` (``jax.vmap``; or e.g.
+    a ``lax.map`` to trade speed for memory) over ``solve_kernel``."""
+    return jax.jit(map_fn(functools.partial(solve_kernel, config=config)))
+
+
+@functools.lru_cache(maxsize=None)
 def _single(config: PBVIConfig):
-    return jax.jit(functools.partial(_solve_core, config=config))
+    return jax.jit(functools.partial(solve_kernel, config=config))
+
+
+# --------------------------------------------------------------------------- memory
+
+
+class MemoryLimitError(ValueError):
+    """The solve cannot fit its memory limit; the message gives the estimate and what to change."""
+
+
+class MemoryPlan(NamedTuple):
+    """A config with the chunk sizes fixed, its peak-memory estimate (bytes), the limit (bytes) and the
+    terms of the estimate (dict name -> bytes, per model)."""
+
+    config: PBVIConfig
+    estimate: int
+    limit: int
+    terms: dict
+
+
+def default_memory_limit(device=None) -> int:
+    """Half the device's memory: the accelerator's ``bytes_limit`` where reported, else the host's RAM."""
+    device = device or jax.devices()[0]
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        stats = {}
+    if stats.get("bytes_limit"):
+        return int(stats["bytes_limit"]) // 2
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")) // 2
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - non-POSIX
+        return 4 << 30
+
+
+def _fmt(b: float) -> str:
+    return f"{b / 2**20:.0f} MiB" if b < 2**30 else f"{b / 2**30:.2f} GiB"
+
+
+def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W):
+    NB, NW = config.n_beliefs, config.n_walkers
+    K = NB + A
+    saw = config.upper == "sawtooth"
+    sparse = k_s > 0
+    t = {
+        "model (T, R, O)": f * (2 * A * S * S + 2 * A * S * Z) + (4 + f) * A * S * (k_s + k_p),
+        "state (beliefs, vectors, bounds; x2 loop buffers)": 2 * (f * (2 * NB * S + NB + NW * S + S + 3 * A * S)
+                                                                   + 4 * (NB * Z + NB)),
+        "sawtooth structure": (NB + (S if config.corners else 0)) * A * Z * (3 * f + 4 + f * A) if saw else 0,
+    }
+    trans = {
+        "blind policies (LU)": f * 2 * A * S * S,
+        "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
+        "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S),
+        "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
+        "sawtooth chunk": f * R * (2 * NB * S + 4 * NB + 2 * A + 2 * S) if saw else 0,
+        "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * S + 4 * NB) if saw else 0),
+    }
+    return t, trans
+
+
+def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None) -> MemoryPlan:
+    """Chunk sizes that keep one call's peak memory under the limit, and the estimate.
+
+    shape: (A, S, Z); n_models: models solved at once (a vmapped batch multiplies the memory);
+    sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
+    or ``default_memory_limit()``). Raises ``MemoryLimitError`` when even chunks of one do not fit.
+    """
+    A, S, Z = (int(x) for x in shape)
+    k_s, k_p = (int(x) for x in sparse_k)
+    f = jnp.dtype(jnp.result_type(float)).itemsize
+    limit = int(limit or config.memory_limit or default_memory_limit())
+    budget = limit / max(1, n_models)
+    NB, K = config.n_beliefs, config.n_beliefs + A
+    fixed, trans = _terms(config, A, S, Z, k_s, k_p, f, 1, 1, 1)
+    persistent = sum(fixed.values())
+    avail = budget - persistent
+
+    def need(what):
+        return MemoryLimitError(
+            f"the solve needs more than the memory limit {_fmt(limit)}"
+            + (f" ({_fmt(budget)} per model for {n_models} models)" if n_models > 1 else "")
+            + f": {what}; model A={A} S={S} Z={Z}, {NB} beliefs. Persistent per model: "
+            + ", ".join(f"{k} {_fmt(v)}" for k, v in fixed.items())
+            + ". Lower --belief-points (n_beliefs), use upper='fib' or corners=False, or raise --memory-limit")
+
+    base = max(trans["blind policies (LU)"], trans["FIB iteration"])
+    if avail < base:
+        raise need(f"{_fmt(persistent + base)} before the first iteration")
+    per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
+    C = int(min(NB, config.chunk or NB, (avail - f * K * S) // per_b))
+    W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
+    rows_max = max(NB, S if config.corners else 0) * A * Z
+    per_r = f * (2 * NB * S + 4 * NB + 2 * A + 2 * S)
+    R = int(min(rows_max, config.upper_chunk or rows_max, (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
+    if C < 1:
+        raise need(f"one belief's lower backup needs {_fmt(per_b)}, {_fmt(max(0, avail))} left")
+    if config.upper == "sawtooth" and R < 1:
+        raise need(f"one successor's sawtooth needs {_fmt(per_r)}, {_fmt(max(0, avail))} left")
+    R = max(R, 1)
+    cfg = config.replace(chunk=C, sweep_chunk=W, upper_chunk=R)
+    fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W)
+    est = int(n_models * (sum(fixed.values()) + max(trans.values())))
+    return MemoryPlan(config=cfg, estimate=est, limit=limit, terms={**fixed, **trans})
+
+
+def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> MemoryPlan:
+    """``plan_memory`` for the shapes (dense or sparse) of ``solver_inputs``."""
+    sparse_k = (inp.succ_idx.shape[-1], inp.pred_idx.shape[-1]) if inp.sparse else (0, 0)
+    return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k)
+
+
+# --------------------------------------------------------------------------- anytime solving
+
+
+class AnytimeInfo(NamedTuple):
+    """What ``solve_anytime`` did: compile seconds (first compile), solve seconds, the belief capacity at
+    the end, how often it grew, the memory plan of the last capacity."""
+
+    compile_s: float
+    solve_s: float
+    n_beliefs: int
+    grown: int
+    plan: MemoryPlan
+
+
+def grow_state(st: PBVIState, n_beliefs: int) -> PBVIState:
+    """The state with its belief capacity raised to ``n_beliefs`` (new slots empty; successor indices of the
+    blind vectors moved past the new slots). Host or device arrays, one model."""
+    NB = st.beliefs.shape[0]
+    extra = n_beliefs - NB
+    if extra < 0:
+        raise ValueError(f"grow_state: {n_beliefs} < current capacity {NB}")
+
+    def pad(x, value=0):
+        return jnp.concatenate([x, jnp.full((extra,) + x.shape[1:], value, x.dtype)])
+
+    succ = jnp.where(st.successors >= NB, st.successors + extra, st.successors)
+    return st.replace(beliefs=pad(st.beliefs), belief_valid=pad(st.belief_valid, False), alphas=pad(st.alphas),
+                      actions=pad(st.actions), successors=pad(succ), upper_points=pad(st.upper_points))
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(config: PBVIConfig):
-    return jax.jit(jax.vmap(functools.partial(_solve_core, config=config)))
+def _anytime_fns(config: PBVIConfig):
+    prep = jax.jit(functools.partial(prepare, config=config))
+    ini = jax.jit(functools.partial(init, config=config))
+    fin = jax.jit(functools.partial(finish, config=config))
+
+    def chunk(tb, st, it_limit):
+        st = run(tb, st, config, it_limit, stall=False)
+        return st, is_finished(st, config, stall=False)
+
+    return prep, ini, jax.jit(chunk), fin
 
 
-@functools.lru_cache(maxsize=None)
-def _anytime(config: PBVIConfig):
-    """Jitted (init, run, finish) for a solve in chunks of iterations (one compile for any chunk size)."""
-
-    def init(T, O, R, gamma, b0, key):
-        f_init, _, _, _, pre = _parts(T, O, R, gamma, b0, config)
-        return f_init(key), pre
-
-    def run(T, O, R, gamma, b0, pre, st, it_limit):
-        _, f_run, _, f_done, _ = _parts(T, O, R, gamma, b0, config, pre)
-        st = f_run(st, it_limit)
-        return st, f_done(st)
-
-    def finish(T, O, R, gamma, b0, pre, st):
-        return _parts(T, O, R, gamma, b0, config, pre)[2](st)[0]
-
-    return jax.jit(init), jax.jit(run), jax.jit(finish)
-
-
-def _solve_timed(leaves, config: PBVIConfig, key, time_limit: float):
-    """Iterate in chunks until converged, stalled, ``max_iter`` or ``time_limit`` seconds of solving (the
-    clock starts after compilation; at least one iteration is done). Chunks last about a second so the
-    time per iteration is re-measured as the belief set grows. Returns (policy, compile seconds)."""
+def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float, grow: bool = True,
+                  max_beliefs: int | None = None, log: Callable[[str], None] | None = None):
+    """Iterate until converged, ``max_iter`` or ``time_limit`` seconds of solving (the clock starts after the
+    first compilation; at least one iteration). No stall stop: when the belief set is full and time is left,
+    its capacity doubles (``grow``; up to ``max_beliefs`` and what the memory limit allows; the new shape
+    compiles once, through the persistent cache where enabled) and the solve continues from its state.
+    Chunks of iterations last about a second, so the time per iteration is re-measured as the set grows;
+    the last chunk is sized to end at the limit. Returns (policy, ``AnytimeInfo``)."""
+    plan = plan_inputs(config, inp, 1)
+    cfg = plan.config
     tc = time.perf_counter()
-    init, run, finish = _anytime(config)
-    st, pre = init(*leaves, key)
-    run_c = run.lower(*leaves, pre, st, jnp.int32(1)).compile()
+    prep, ini, chunk, fin = _anytime_fns(cfg)
+    tb = prep(inp)
+    st = ini(tb, key)
+    chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
     compile_s = time.perf_counter() - tc
     t0 = time.perf_counter()
-    it, n = 0, 1
-    while it < config.max_iter:
+    it, n, grown, last_compile = 0, 1, 0, compile_s
+    while it < cfg.max_iter:
         ts = time.perf_counter()
-        st, fin = run_c(*leaves, pre, st, jnp.int32(it + n))
-        fin = bool(fin)
-        dt_it = (time.perf_counter() - ts) / max(1, int(st[-3]) - it)
-        it = int(st[-3])
+        st, fin_ = chunk_c(tb, st, jnp.int32(it + n))
+        fin_ = bool(fin_)
+        done_it = max(1, int(st.iteration) - it)
+        dt_it = (time.perf_counter() - ts) / done_it
+        it = int(st.iteration)
         left = time_limit - (time.perf_counter() - t0)
-        if fin or left <= dt_it:
+        if fin_ or left <= dt_it:
             break
-        n = int(max(1, min(left / dt_it * 0.9, max(1.0, 1.0 / dt_it), config.max_iter - it)))
-    return finish(*leaves, pre, st), compile_s
+        NB = st.beliefs.shape[0]
+        if grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs) \
+                and left > 3 * last_compile + 4 * dt_it:
+            try:
+                new_plan = plan_inputs(cfg.replace(n_beliefs=2 * NB, chunk=config.chunk, upper_chunk=config.upper_chunk,
+                                             sweep_chunk=config.sweep_chunk), inp, 1)
+            except MemoryLimitError:
+                new_plan = None
+            if new_plan is not None:
+                tg = time.perf_counter()
+                cfg, plan = new_plan.config, new_plan
+                prep, ini, chunk, fin = _anytime_fns(cfg)
+                st = grow_state(st, cfg.n_beliefs)
+                chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
+                last_compile = time.perf_counter() - tg
+                grown += 1
+                if log:
+                    log(f"belief set full at {NB}: grown to {cfg.n_beliefs} (compiled in {last_compile:.1f} s)")
+                dt_it *= 2.5
+                left = time_limit - (time.perf_counter() - t0)
+                if left <= dt_it:
+                    break
+        n = int(max(1, min(left / dt_it * 0.95, max(1.0, 1.0 / dt_it), cfg.max_iter - it)))
+    pol = fin(tb, st)
+    return pol, AnytimeInfo(compile_s=compile_s, solve_s=time.perf_counter() - t0, n_beliefs=cfg.n_beliefs,
+                            grown=grown, plan=plan)
 
 
 # --------------------------------------------------------------------------- public API
 
 
-def _check_solvable(model: POMDP, source: str | None = None):
+def check_solvable(model: POMDP, source: str | None = None):
+    """``models.pomdp.check`` plus gamma < 1; ``ModelError`` naming ``source`` otherwise."""
     check(model, source=source)
     g = float(np.asarray(model.gamma))
     if not g < 1.0:
@@ -511,31 +927,40 @@ def _check_solvable(model: POMDP, source: str | None = None):
                          source or model.name or None)
 
 
-def _leaves(model: POMDP):
-    return model.T, model.O, model.R, model.gamma, model.b0
+def check_batch(models: POMDP, what: str = "solve_pomdp_batch"):
+    """``check_solvable`` on every model of a stacked batch with one leading axis."""
+    if not isinstance(models, POMDP) or len(models.batch_shape) != 1:
+        raise ValueError(f"{what}: expected a POMDP batch with one leading axis, "
+                         f"got batch shape {getattr(models, 'batch_shape', None)}")
+    host = jax.tree_util.tree_map(np.asarray, models)
+    for i in range(models.batch_shape[0]):
+        check_solvable(jax.tree_util.tree_map(lambda x, i=i: x[i], host),
+                       source=f"{models.name or 'model'} (batch index {i})")
 
 
 def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None, time_limit: float | None = None) -> Policy:
     """Solve one POMDP: a ``Policy`` with its lower and upper bound at ``b0``.
 
     The model is validated first (``models.pomdp.check``; ``ModelError`` on wrong shapes,
-    non-stochastic rows or ``gamma >= 1``). ``key`` (default ``PRNGKey(0)``) drives expansion.
-    ``time_limit`` (seconds of solving, compilation not counted): stop iterating when it is
-    spent (at least one iteration); the result is the same as a run with that many iterations.
+    non-stochastic rows or ``gamma >= 1``); ``MemoryLimitError`` when it cannot fit
+    ``config.memory_limit``. ``key`` (default ``PRNGKey(0)``) drives expansion.
+    ``time_limit`` (seconds of solving, compilation not counted): ``solve_anytime`` (no stall
+    stop, the belief set grows when full) until it is spent (at least one iteration).
     """
     config = config or PBVIConfig()
     if not isinstance(model, POMDP):
         raise TypeError(f"solve_pomdp: expected a POMDP, got {type(model).__name__}")
     if model.batch_shape:
         raise ValueError(f"solve_pomdp: model has batch shape {model.batch_shape}; use solve_pomdp_batch")
-    _check_solvable(model)
+    check_solvable(model)
     key = jax.random.PRNGKey(0) if key is None else key
+    inp = solver_inputs(model, config)
     if time_limit is not None:
         if not time_limit > 0:
             raise ValueError(f"solve_pomdp: time_limit={time_limit} (expected a positive number of seconds)")
-        pol, _ = _solve_timed(_leaves(model), config, key, float(time_limit))
+        pol, _ = solve_anytime(inp, config, key, float(time_limit))
     else:
-        pol, _ = _single(config)(*_leaves(model), key)
+        pol = _single(plan_inputs(config, inp, 1).config)(inp, key)
     return pol.replace(action_names=tuple(model.actions))
 
 
@@ -546,14 +971,9 @@ def solve_pomdp_batch(models: POMDP, config: PBVIConfig | None = None, key=None)
     ``solve_pomdp(model_i, config, that key)`` up to float rounding.
     """
     config = config or PBVIConfig()
-    if not isinstance(models, POMDP) or len(models.batch_shape) != 1:
-        raise ValueError(f"solve_pomdp_batch: expected a POMDP batch with one leading axis, "
-                         f"got batch shape {getattr(models, 'batch_shape', None)}")
+    check_batch(models)
     n = models.batch_shape[0]
-    for i in range(n):
-        m = jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), models)
-        _check_solvable(m, source=f"{models.name or 'model'} (batch index {i})")
     key = jax.random.PRNGKey(0) if key is None else key
-    keys = jax.random.split(key, n)
-    pol, _ = _batched(config)(*_leaves(models), keys)
+    inp = solver_inputs(models, config)
+    pol = batch_solver(plan_inputs(config, inp, n).config)(inp, jax.random.split(key, n))
     return pol.replace(action_names=tuple(models.actions))

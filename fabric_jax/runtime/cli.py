@@ -24,7 +24,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 __all__ = ["main", "build_parser"]
@@ -101,6 +103,10 @@ def main(argv=None) -> int:
         if record and path and _same_file(record, path):
             _say(f"{'--out' if args.replay else '--record'} {record} is the {flag} file; refusing to overwrite it")
             return 2
+    export_dir = Path(args.export_dir)
+    if record and export_dir.is_dir() and any(_same_file(record, f) for f in export_dir.iterdir()):
+        _say(f"{'--out' if args.replay else '--record'} {record} is a file of the export; refusing to overwrite it")
+        return 2
     if args.replay:
         try:
             next(iter(read_messages(args.replay)), None)  # a missing, empty, garbage or truncated file fails here
@@ -115,6 +121,12 @@ def main(argv=None) -> int:
         _say(str(e))
         return 2
     status = 0
+
+    def stop(signum, frame):  # SIGTERM (e.g. a service stop) ends like Ctrl-C: the recording is finished
+        raise KeyboardInterrupt
+
+    in_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, stop) if in_main else None
     try:
         if args.replay:
             for out in iter_replay(rt, args.replay):
@@ -144,6 +156,8 @@ def main(argv=None) -> int:
         _say(f"runtime failure: {type(e).__name__}: {e}")
         status = 3
     finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term)
         try:
             rt.close()
         except RecordingError as e:

@@ -1,0 +1,222 @@
+"""Fidelity machinery: the shipped reference, the histogram/ranking metrics and the paired short-term tests."""
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from fabric_jax.fidelity import metrics as fm
+from fabric_jax.fidelity.reference import (ReferenceError, convert_mat, load_reference_json, reference_models)
+from fabric_jax.fidelity.short_term import paired_tests, stack_controllers, unit_means, user_study_targets
+from fabric_jax.sim import controllers as ctl
+from tests.cheap_policy import controller_library
+
+
+# ----------------------------------------------------------------------------- reference
+
+
+def test_shipped_reference_equals_the_mat_file(reference_dir, tmp_path):
+    mat = reference_dir / "abps" / "sim_exp4_7000t.mat"
+    d = convert_mat(mat, tmp_path / "ref.json")
+    ref = reference_models()
+    assert np.array_equal(ref.mu, np.asarray(d["mu_model"]))
+    assert np.array_equal(ref.std, np.asarray(d["std_model"]))
+    assert np.array_equal(ref.raw_histograms, np.asarray(d["observation_model"]))
+    assert ref.mu.shape == (10, 14) and ref.histograms.shape == (14, 10, 64)
+    assert ref.policy_names[0] == "base" and ref.policy_names[-1] == "reactive"
+    assert ref.type_names[0] == "distracted_collaborative"
+    np.testing.assert_allclose(ref.histograms.sum(-1), 1.0, atol=1e-12)
+    # the six short rows of the file: the reactive policy against types 4..9
+    assert [(p, t) for p, t, _ in ref.renormalised] == [(13, t) for t in range(4, 10)]
+    assert load_reference_json(tmp_path / "ref.json").type_names == ref.type_names
+
+
+def test_reference_facts_the_targets_rest_on():
+    ref = reference_models()
+    best = fm.best_policies(ref.mu)
+    assert ref.policy_index("reactive") not in set(best.tolist())  # reactive best for no type
+    b, r = fm.base_vs_random(ref.mu)
+    assert b > r  # 3.77 vs 3.61
+    assert 0.35 < fm.type_separation(ref.histograms) < 0.43  # 0.39
+    # experts: "detected + grasped successfully" (code 5) in about 2/3 of steps
+    assert ref.histograms[:, ref.type_index("expert_nontired_collaborative"), 5].mean() > 0.6
+
+
+def test_bad_reference_file_is_refused_naming_the_field(tmp_path):
+    ref = reference_models()
+    d = dict(schema="fabric_jax.fidelity_reference/1", type_names=list(ref.type_names),
+             policy_names=list(ref.policy_names), mu_model=ref.mu.tolist(), std_model=ref.std.tolist(),
+             observation_model=ref.raw_histograms[:, :, :32].tolist())
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(ReferenceError, match="observation_model has shape"):
+        load_reference_json(p)
+    d["observation_model"] = ref.raw_histograms.tolist()
+    d["mu_model"][3][2] = float("nan")
+    p.write_text(json.dumps(d).replace("NaN", "NaN"))
+    with pytest.raises(ReferenceError, match=r"mu_model\(3, 2\) is not finite"):
+        load_reference_json(p)
+    with pytest.raises(ReferenceError, match="unknown type"):
+        ref.type_index("nobody")
+
+
+# ----------------------------------------------------------------------------- metrics
+
+
+def test_code_histograms_count_valid_steps_only():
+    codes = np.array([[[5, 5, 33, 63]]])
+    mask = np.array([[[True, True, True, False]]])
+    h = fm.code_histograms(codes, mask)
+    assert h.shape == (1, 1, 64)
+    np.testing.assert_allclose(h[0, 0, [5, 33, 63]], [2 / 3, 1 / 3, 0.0])
+    with pytest.raises(ValueError, match=r"codes\(0, 0, 3\) = 64 outside"):
+        fm.code_histograms(np.array([[[1, 2, 3, 64]]]))
+    with pytest.raises(ValueError, match="no valid step for \\(policy=0, type=0\\)"):
+        fm.code_histograms(codes, np.zeros_like(mask))
+
+
+def test_tv_distance_bounds_and_value():
+    p = np.eye(4)[0]
+    q = np.eye(4)[1]
+    assert fm.tv_distance(p, p) == 0.0
+    assert fm.tv_distance(p, q) == 1.0
+    assert fm.tv_distance(p, np.full(4, 0.25)) == pytest.approx(0.75)
+
+
+def test_cell_split_halves_every_policy_and_type():
+    fit = fm.cell_split(14, 10)
+    assert fit.sum() == 70
+    assert np.all(fit.sum(0) == 7) and np.all(fit.sum(1) == 5)
+
+
+def test_type_separation_orders_separable_above_identical():
+    rng = np.random.default_rng(0)
+    same = np.broadcast_to(rng.dirichlet(np.ones(64)), (3, 4, 64))
+    apart = np.zeros((3, 4, 64))
+    for t in range(4):
+        apart[:, t, t] = 1.0
+    assert fm.type_separation(same) == pytest.approx(0.0, abs=1e-12)
+    assert fm.type_separation(apart) == pytest.approx(1.0)
+
+
+def test_simulation_fidelity_of_the_reference_itself_meets_every_target():
+    ref = reference_models()
+    f = fm.simulation_fidelity(ref.histograms, ref.mu, ref, ref.policy_names, ref.type_names)
+    assert f["tv_heldout"] == 0.0 and f["spearman"] == pytest.approx(1.0)
+    assert f["reactive_best_types"] == 0 and f["best_policy_agreement"] == 1.0
+    assert all(t["met"] for t in f["targets"].values())
+
+
+def test_simulation_fidelity_detects_a_worse_world():
+    """Uniform code histograms and a ranking that favours reactive fail the targets they should."""
+    ref = reference_models()
+    h = np.full((14, 10, 64), 1 / 64)
+    mu = -ref.mu.copy()
+    mu[:, ref.policy_index("reactive")] = 10.0
+    f = fm.simulation_fidelity(h, mu, ref, ref.policy_names, ref.type_names)
+    t = f["targets"]
+    assert not t["tv_heldout"]["met"] and f["tv_heldout"] > 0.5
+    assert not t["spearman"]["met"] and f["spearman"] < 0
+    assert not t["reactive_best_types"]["met"] and f["reactive_best_types"] == 10
+    assert not t["type_separation"]["met"] and f["type_separation"] == 0.0
+
+
+def test_simulation_fidelity_matches_cells_by_name():
+    ref = reference_models()
+    pols = ("reactive", "base")
+    typs = ("expert_nontired_collaborative", "distracted_collaborative")
+    pi = [ref.policy_index(p) for p in pols]
+    ti = [ref.type_index(t) for t in typs]
+    h = ref.histograms[np.ix_(pi, ti)]
+    mu = ref.mu[np.ix_(ti, pi)]
+    f = fm.simulation_fidelity(h, mu, ref, pols, typs)
+    assert f["tv_all"] == 0.0
+    with pytest.raises(ValueError, match="mu has shape"):
+        fm.simulation_fidelity(h, mu.T[:1], ref, pols, typs)
+
+
+# ----------------------------------------------------------------------------- paired short-term tests
+
+
+def _table(effect=0.2, n_types=4, n_seeds=5, n_tasks=3, seed=0):
+    """A short-term table where proactive beats reactive by ``effect`` on contribution, same type/seed noise."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for t in range(n_types):
+        for s in range(n_seeds):
+            base = rng.uniform(0.2, 0.6, n_tasks)
+            for c, shift in (("proactive", effect), ("reactive", 0.0), ("alone", -0.1)):
+                for k in range(n_tasks):
+                    noise = rng.normal(0, 0.02)
+                    rows.append(dict(controller=c, type_id=t, type=str(t), seed=s, task=k,
+                                     task_success=float(base[k] + shift > 0.4), success_rate=base[k] + shift,
+                                     human_success_rate=0.9, human_contribution=base[k] + shift + noise,
+                                     efficiency=base[k] + shift + noise, warnings={"proactive": 1.0, "reactive": 3.0,
+                                                                                   "alone": 0.0}[c],
+                                     utility={"proactive": 4.0, "reactive": 1.5, "alone": 0.5}[c] + noise,
+                                     duration=10.0, robot_placements=0.0 if c == "alone" else 2.0,
+                                     robot_placements_ok=0.0 if c == "alone" else 2.0))
+    return pd.DataFrame(rows)
+
+
+def test_paired_tests_find_a_real_paired_difference_and_not_a_null_one():
+    pt = paired_tests(_table(effect=0.2)).set_index("metric")
+    c = pt.loc["human_contribution"]
+    assert c.n_pairs == 20 and c.mean_diff == pytest.approx(0.2, abs=0.02)
+    assert c.wilcoxon_p < 1e-3 and c.ttest_p < 1e-3
+    assert c.cohen_dz > 2 and c.rank_biserial == pytest.approx(1.0)
+    null = paired_tests(_table(effect=0.0)).set_index("metric").loc["human_contribution"]
+    assert null.wilcoxon_p > 0.05 and abs(null.cohen_dz) < 1
+    same = paired_tests(_table()).set_index("metric").loc["human_success_rate"]  # identical values
+    assert same.wilcoxon_p == 1.0 and same.cohen_dz == 0.0
+
+
+def test_paired_tests_pair_by_type_and_seed():
+    """The per-unit noise is shared by both controllers: pairing removes it, an unpaired view would not."""
+    tb = _table(effect=0.05)
+    pt = paired_tests(tb).set_index("metric").loc["human_contribution"]
+    u = unit_means(tb)
+    x = u[u.controller == "proactive"].human_contribution.to_numpy()
+    y = u[u.controller == "reactive"].human_contribution.to_numpy()
+    import scipy.stats
+
+    assert pt.ttest_p < scipy.stats.ttest_ind(x, y).pvalue / 100
+
+
+def test_paired_tests_refuse_missing_controllers_and_columns():
+    tb = _table()
+    with pytest.raises(ValueError, match="no rows for controller 'robot'"):
+        paired_tests(tb, "robot", "alone")
+    with pytest.raises(ValueError, match="lacks columns"):
+        paired_tests(tb.drop(columns=["warnings"]))
+
+
+def test_user_study_targets_met_and_not_met():
+    t = user_study_targets(_table(effect=0.2))
+    assert t["contribution_proactive_gt_reactive"]["met"]
+    assert t["warnings_reactive_ge_2.5x_proactive"]["met"] and t["warnings_reactive_ge_2.5x_proactive"]["value"] == 3.0
+    assert t["reward_proactive_ge_2x_reactive"]["met"]
+    assert t["takeovers_ge_95pct_ok"]["met"] and t["takeovers_ge_95pct_ok"]["value"] == 1.0
+    tb = _table(effect=0.2)
+    tb.loc[tb.controller == "proactive", "warnings"] = 2.0
+    tb.loc[tb.controller == "reactive", "robot_placements_ok"] = 1.0
+    t2 = user_study_targets(tb)
+    assert not t2["warnings_reactive_ge_2.5x_proactive"]["met"]
+    assert not t2["takeovers_ge_95pct_ok"]["met"] and t2["takeovers_ge_95pct_ok"]["value"] == pytest.approx(0.75)
+    n = user_study_targets(_table(effect=0.0))
+    assert not n["contribution_proactive_gt_reactive"]["met"]
+
+
+def test_stack_controllers_kinds():
+    lib = controller_library((ctl.APOMDP,))
+    one = type(lib)(**{f: getattr(lib, f) for f in ("kind", "model", "policy", "reactive_time_limit")})
+    import jax
+
+    single = jax.tree_util.tree_map(lambda x: x[0], one)
+    st = stack_controllers(single)
+    assert np.asarray(st.kind).tolist() == [ctl.APOMDP, ctl.REACTIVE, ctl.NONE]
+    with pytest.raises(ValueError, match="must be an A-POMDP"):
+        stack_controllers(jax.tree_util.tree_map(lambda x: x[1], stack_controllers(single)))
+    assert math.isfinite(float(np.asarray(st.reactive_time_limit)[1]))

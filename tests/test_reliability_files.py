@@ -181,3 +181,18 @@ def test_an_npy_header_declaring_more_than_its_member_holds_is_refused(copy):
     with pytest.raises(ArtifactError, match=r"header declares shape \(1000000000000,\)") as e:
         load_artifacts(copy)
     assert (e.value.file, e.value.field) == ("abps.npz", "mu")
+
+
+def test_a_huge_pomdpx_count_is_refused_before_its_names_are_made(tmp_path, bench_dir):
+    text = (bench_dir / "Tiger.pomdpx").read_text(encoding="iso-8859-1")
+    text = text.replace("<ValueEnum>tiger-left tiger-right</ValueEnum>", "<NumValues>10000000</NumValues>")
+    p = _write(tmp_path, text, "big.pomdpx")
+    tracemalloc.start()
+    try:
+        with pytest.raises(ModelFormatError, match="declares 10000000 states") as e:
+            load_model(p)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert e.value.line is not None and "allowed" in str(e.value)
+    assert peak < 16 << 20, f"{peak} bytes allocated before refusing"

@@ -35,6 +35,7 @@ from pathlib import Path
 from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, check, float32_problems, normalise_rows, validate
 
 __all__ = ["ModelFormatError", "load_model", "save_model", "finish", "format_of", "check_declared_sizes",
+           "check_declared_count",
            "model_memory_limit", "MAX_MODEL_BYTES_ENV"]
 
 MAX_MODEL_BYTES_ENV = "FABRIC_JAX_MAX_MODEL_BYTES"  # bytes a model file's dense tables may take (default 4 GiB)
@@ -79,6 +80,18 @@ def fmt_bytes(n: float) -> str:
             return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
         n /= 1024
     return f"{n:.1f} PiB"  # pragma: no cover
+
+
+def check_declared_count(source, kind: str, n: int, *, line: int | None = None) -> None:
+    """Refuse a declared count of states/actions/observations (``kind``) whose names and smallest dense
+    tables (the other sizes 1) already exceed ``model_memory_limit`` (``ModelFormatError``)."""
+    dims = {"states": (n, 1, 1), "actions": (1, n, 1), "observations": (1, 1, n)}[kind]
+    try:
+        check_declared_sizes(source, *dims, generated_names=n, line=line)
+    except ModelFormatError as e:
+        need = e.what.split("need about ", 1)[1]
+        raise ModelFormatError(f"declares {n} {kind}: its names and tables need at least {need}", path=source,
+                               line=line) from None
 
 
 def check_declared_sizes(source, n_states: int, n_actions: int, n_obs: int, *, file_bytes: int | None = None,

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import ModelFormatError, _num, _write_text, finish
+from .io import ModelFormatError, _num, _write_text, check_declared_count, finish
 from .pomdp import DEFAULT_ATOL, MDP, POMDP
 
 __all__ = ["parse_pomdpx", "read_pomdpx", "write_pomdpx"]
@@ -159,6 +159,8 @@ def _values(node: _Node, kind: str, source) -> _Var:
             raise ModelFormatError(f"bad count {tok!r}", path=source, line=toks[0][1] if toks else num.line,
                                    element="NumValues", token=tok, expected="a positive integer")
         n = int(toks[0][0])
+        check_declared_count(  # before the names and tables are allocated
+            source, {"state": "states", "action": "actions", "obs": "observations"}[kind], n, line=toks[0][1])
         return _Var(kind, [f"{_PREFIX[kind]}{i}" for i in range(n)], True)
     raise ModelFormatError("no values", path=source, line=node.line, element=node.tag,
                            expected="<ValueEnum> or <NumValues>")

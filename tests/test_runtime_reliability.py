@@ -27,6 +27,7 @@ from fabric_jax.runtime.synthetic import OBSERVABLES, write_random_export
 N = len(OBSERVABLES)
 DETECTED = [True] + [False] * (N - 1)
 LOOKING = [True, True] + [False] * (N - 2)
+GRASP = [True, False, True] + [False] * (N - 3)
 CLI = [sys.executable, "-m", "fabric_jax.runtime"]
 
 
@@ -229,6 +230,33 @@ def test_cli_exits_nonzero_after_a_runtime_failure(export, monkeypatch, capsys):
     assert cli.main([str(export)]) == 3
     cap = capsys.readouterr()
     assert json.loads(cap.out.splitlines()[-1])["fatal"] is True and "runtime failure" in cap.err
+
+
+def test_a_failing_socket_session_gets_a_fatal_line_and_the_others_keep_deciding(export, monkeypatch):
+    from fabric_jax.runtime.core import FabricAgent
+
+    real = FabricAgent.decide
+
+    def sometimes_broken(self, obs, *a, **kw):
+        if obs[OBSERVABLES.index("grasp_attempt")]:
+            raise ZeroDivisionError("boom")
+        return real(self, obs, *a, **kw)
+
+    monkeypatch.setattr(FabricAgent, "decide", sometimes_broken)
+    rt = Runtime.open(export)
+    logged = []
+    th, port = start_server(rt, max_connections=2, log=logged.append)
+    a, b = Client(port), Client(port)
+    a.send(line(0.0, GRASP))
+    fatal = a.read()
+    assert fatal["fatal"] is True and "boom" in fatal["error"] and a.f.readline() == b""
+    assert first_decision(b)["reason"] == "first_observation"
+    b.send(line(1.0, LOOKING))
+    assert b.read()["reason"] == "action_change"
+    a.close()
+    b.close()
+    th.join(10)
+    assert not th.is_alive() and any("client 1" in m and "boom" in m for m in logged)
 
 
 def test_state_path_is_checked_at_start(export, tmp_path):

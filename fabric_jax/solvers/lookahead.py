@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import online
 from fabric_jax.models.pomdp import POMDP
 from fabric_jax.solvers.policy import Policy
 
@@ -325,7 +326,7 @@ def simulate_controller(key, model: POMDP, decide: Callable, n_episodes: int, ho
     """Discounted returns (n_episodes,) of a pure-JAX controller ``decide(belief (S,)) -> action`` in ``model``.
 
     Each episode draws s_0 ~ b0, then per step a = decide(b), s' ~ T[a,s], z ~ O[a,s'],
-    reward R[a,s,s'] discounted by gamma^t, and the exact Bayes update of b. Episode i
+    reward R[a,s,s'] discounted by gamma^t, and the belief update of ``fabric_jax.online``. Episode i
     uses ``fold_in(key, i)``, so two controllers run with the same key share their
     random streams (common random numbers).
     """
@@ -343,10 +344,7 @@ def simulate_controller(key, model: POMDP, decide: Callable, n_episodes: int, ho
             s2 = jax.random.categorical(k1, logT[a, s])
             z = jax.random.categorical(k2, logO[a, s2])
             ret = ret + disc * m.R[a, s, s2]
-            pred = b @ m.T[a]
-            post = pred * m.O[a, :, z]
-            tot = jnp.sum(post)
-            b2 = jnp.where(tot > 0, post / jnp.where(tot > 0, tot, 1.0), pred)
+            b2 = online.belief_update(m.T, m.O, m.b0, b, a, z, xp=jnp).belief
             return (s2, b2, disc * m.gamma, ret), None
 
         init = (s0, m.b0, jnp.asarray(1.0, m.b0.dtype), jnp.asarray(0.0, m.b0.dtype))

@@ -3,7 +3,8 @@
 A policy is a fixed-capacity set of K alpha vectors over S states, each with the
 action it recommends; ``valid`` masks the unused slots. Its value at a belief b
 is max_k alpha_k · b over the valid slots, and its action is the action of the
-maximising vector: one matrix product for a whole batch of beliefs.
+maximising vector: one matrix product for a whole batch of beliefs (``fabric_jax.online``'s
+lookup, shared with the numpy runtime).
 """
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Policy", "policy_values", "policy_action", "policy_value"]
+from fabric_jax import online
 
-_NEG = -1e30
+__all__ = ["Policy", "policy_values", "policy_action", "policy_value"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -55,8 +56,7 @@ jax.tree_util.register_dataclass(
 
 def policy_values(policy: Policy, beliefs):
     """Per-vector values, (..., K): alpha_k · b, invalid slots at -1e30. beliefs: (..., S)."""
-    v = jnp.einsum("...ks,...s->...k", policy.alphas, beliefs)
-    return jnp.where(policy.valid, v, _NEG)
+    return online.policy_values(policy.alphas, policy.valid, beliefs, xp=jnp)
 
 
 def policy_value(policy: Policy, beliefs):
@@ -66,10 +66,8 @@ def policy_value(policy: Policy, beliefs):
 
 def policy_action(policy: Policy, beliefs):
     """Action index of the maximising alpha vector, (...,) int32."""
-    vals = policy_values(policy, beliefs)
-    k = jnp.argmax(vals, axis=-1)
-    acts = jnp.broadcast_to(policy.actions, vals.shape)  # an unbatched policy serves a batch of beliefs
-    return jnp.take_along_axis(acts, k[..., None], axis=-1)[..., 0].astype(jnp.int32)
+    a, _, _ = online.policy_lookup(policy.alphas, policy.actions, policy.valid, beliefs, xp=jnp)
+    return a.astype(jnp.int32)
 
 
 def as_numpy(policy: Policy) -> Policy:

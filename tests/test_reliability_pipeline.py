@@ -268,3 +268,31 @@ def test_fit_cli_error_exits_2_with_the_message_and_no_traceback(tmp_path):
     assert f"{bad}: row 1: observation 2.7" in r.stderr
     assert "Traceback" not in r.stderr + r.stdout
     assert not list((tmp_path / "run").glob(".*partial-*")), "the failed attempt is cleaned"
+
+
+def _raw_decisions_mcap(path, payloads: list[bytes]):
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        ch = w.register_channel(topic="/fabric/decisions", message_encoding="json", schema_id=0)
+        for i, data in enumerate(payloads):
+            w.add_message(ch, log_time=i, data=data, publish_time=i, sequence=i)
+        w.finish()
+
+
+@pytest.mark.parametrize("payload, needle", [
+    (b'{"task": 0, "step": 1, "action": "idle", "obs_class": 0, "t": ' + b"9" * 5000 + b"}", "not a JSON object"),
+    (b'{"task": 0, "step": 1, "action": "idle", "obs_class": 0, "t": "noon"}', "t 'noon' is not a number"),
+    (b'{"task": 0, "step": 1, "action": "idle", "obs_class": 0, "t": 1' + b"0" * 400 + b"}", "out of range"),
+    (b"[" * 100000 + b"]" * 100000, "not a JSON object"),
+])
+def test_a_hostile_runtime_recording_is_refused_naming_file_and_message(tmp_path, payload, needle):
+    from fabric_jax.learning.mcap_input import table_from_mcap
+
+    p = tmp_path / "rec.mcap"
+    _raw_decisions_mcap(p, [payload])
+    with pytest.raises(ValueError) as e:
+        table_from_mcap(p)
+    assert str(e.value).startswith(f"{p}: /fabric/decisions message 0: ") and needle in str(e.value)

@@ -79,8 +79,8 @@ def runtime_table(path) -> pd.DataFrame:
         where = f"{path}: {DECISIONS_TOPIC} message {i}"
         try:
             d = json.loads(msg.data.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"{where}: not a JSON object ({e})") from None
+        except (UnicodeDecodeError, ValueError, RecursionError) as e:  # ValueError: also integers of 4300+ digits
+            raise ValueError(f"{where}: not a JSON object ({type(e).__name__}: {str(e)[:200]})") from None
         if not isinstance(d, dict):
             raise ValueError(f"{where}: not a JSON object")
         missing = [k for k in ("task", "step", "action", "obs_class") if k not in d]
@@ -98,7 +98,14 @@ def runtime_table(path) -> pd.DataFrame:
                 n = len(obs) if isinstance(obs, list) else type(obs).__name__
                 raise ValueError(f"{where}: obs has {n} values (expected {N_OBSERVABLES} observables)")
             code = int(sum(int(bool(b)) << k for k, b in enumerate(obs)))
-        recs.append((i, d["task"], d["step"], d["action"], d["obs_class"], code, float(d.get("t", np.nan))))
+        t = d.get("t")
+        if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float))):
+            raise ValueError(f"{where}: t {t!r:.60} is not a number of seconds")
+        try:
+            t = np.nan if t is None else float(t)
+        except OverflowError:  # an integer beyond float range
+            raise ValueError(f"{where}: t {str(t)[:40]}... is out of range") from None
+        recs.append((i, d["task"], d["step"], d["action"], d["obs_class"], code, t))
     if not recs:
         raise ValueError(f"{path}: no decision messages on {DECISIONS_TOPIC} (empty recording)")
     rows = []

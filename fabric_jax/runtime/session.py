@@ -428,7 +428,8 @@ class RealtimeLoop:
                     req = self._next()
                     if req is None:
                         return
-                    out = self.rt.event(req.reason, req.t, reset_trigger=False) if req.reason in ("task_start", "task_end") else None
+                    is_event = req.reason in ("task_start", "task_end")
+                    out = self.rt.event(req.reason, req.t, reset_trigger=False) if is_event else None
                 # decisions run outside the lock so input keeps being validated and queued meanwhile
                 if out is None:
                     d, queue_ms = self.rt.decide(req)

@@ -267,6 +267,18 @@ def config_problems(cfg, experiment: str | None = None, conf_dir: str | Path | N
             problems.append("abps.methods: empty (expected some of " + ", ".join(_METHODS) + ")")
         elif len(set(methods)) != len(methods):
             problems.append(f"abps.methods: duplicate methods in {list(methods)}")
+    lib = _get(cfg, "library")
+    if lib is not None and not lib.get("policy_files") and isinstance(lib.get("k"), int) and lib.get("k") >= 1:
+        named = ["base"] + (["reactive"] if lib.get("include_reactive", True) else [])
+        k, n = lib.get("k"), lib.get("n_candidates")
+        if k <= len(named):
+            problems.append(f"library.k={k}: leaves no room beside the named entries {', '.join(named)} "
+                            f"(expected >= {len(named) + 1})")
+        elif isinstance(n, int) and n >= 1 and n < k - len(named):
+            problems.append(f"library.n_candidates={n}: cannot fill library.k={k} entries "
+                            f"(expected >= {k - len(named)} beside {', '.join(named)})")
+        if methods is not None and "reactive" in methods and "reactive" not in named:
+            problems.append("abps.methods names 'reactive' but library.include_reactive=false")
     if _get(cfg, "scenario.order") == "given" and not _get(cfg, "scenario.types"):
         problems.append("scenario.order='given' needs scenario.types (a list of type names)")
     n, pid = _get(cfg, "distributed.num_processes"), _get(cfg, "distributed.process_id")

@@ -104,13 +104,26 @@ def _quiet(xp):
     return contextlib.nullcontext()
 
 
+def _lse(x, xp, axis=-1, keepdims=False):
+    m = x.max(axis=axis, keepdims=True)
+    m = xp.where(xp.isfinite(m), m, 0.0)
+    out = xp.log(xp.exp(x - m).sum(axis=axis, keepdims=True)) + m
+    return out if keepdims else xp.squeeze(out, axis=axis)
+
+
+def _clamp(i, n, xp):
+    """Index clamped to [0, n) (traced indices cannot be checked; the callers check concrete ones)."""
+    return xp.minimum(xp.maximum(xp.asarray(i), 0), n - 1)
+
+
+def _broadcast(x, y, xp):
+    return (x, y) if x.shape == y.shape else xp.broadcast_arrays(x, y)
+
+
 def logsumexp(x, *, xp, axis=-1, keepdims=False):
     """log sum exp over ``axis``, -inf for an all -inf slice (no NaN, no warning)."""
     with _quiet(xp):
-        m = xp.max(x, axis=axis, keepdims=True)
-        m = xp.where(xp.isfinite(m), m, 0.0)
-        out = xp.log(xp.sum(xp.exp(x - m), axis=axis, keepdims=True)) + m
-    return out if keepdims else xp.squeeze(out, axis=axis)
+        return _lse(x, xp, axis, keepdims)
 
 
 # --------------------------------------------------------------------------- state belief
@@ -119,23 +132,21 @@ def logsumexp(x, *, xp, axis=-1, keepdims=False):
 def usable_belief(belief, b0, *, xp):
     """(normalised belief (..., S), replaced (...,) bool): rows without positive finite mass -> b0."""
     b = xp.where(xp.isfinite(belief), xp.maximum(belief, 0.0), 0.0)
-    total = xp.sum(b, axis=-1, keepdims=True)
-    bad = ~(total > 0) | ~xp.all(xp.isfinite(belief), axis=-1, keepdims=True)
+    total = b.sum(axis=-1, keepdims=True)
+    bad = ~(total > 0) | ~xp.isfinite(belief).all(axis=-1, keepdims=True)
     b = xp.where(bad, b0, b / xp.where(bad, 1.0, total))
     return b, bad[..., 0]
 
 
 def predict(T, belief, action, *, xp):
     """sum_s b(s) T[a, s, :], (..., S). T (A, S, S); belief (..., S); action (...) int (clamped)."""
-    Ta = T[xp.clip(xp.asarray(action), 0, T.shape[0] - 1)]  # (..., S, S)
-    return xp.einsum("...s,...st->...t", belief.astype(T.dtype), Ta)
+    Ta = T[_clamp(action, T.shape[0], xp)]  # (..., S, S)
+    return xp.matmul(belief.astype(T.dtype)[..., None, :], Ta)[..., 0, :]
 
 
 def obs_column(O, action, obs, *, xp):
     """O[a, :, z], (..., S). O (A, S, Z); action, obs (...) int, broadcast (clamped)."""
-    a = xp.clip(xp.asarray(action), 0, O.shape[0] - 1)
-    z = xp.clip(xp.asarray(obs), 0, O.shape[2] - 1)
-    a, z = xp.broadcast_arrays(a, z)
+    a, z = _broadcast(_clamp(action, O.shape[0], xp), _clamp(obs, O.shape[2], xp), xp)
     return O[a, :, z]
 
 
@@ -144,19 +155,23 @@ def posterior_from_prediction(pred, lik, floor, *, xp):
 
     Returns (posterior (..., S), log P(z|b,a) (...,) (-inf when a recovery fired), recovered (...,)).
     """
-    S = pred.shape[-1]
     with _quiet(xp):
-        log_joint = xp.log(pred) + xp.log(lik)  # -inf where either is 0; no NaN (both >= 0)
-        lse = logsumexp(log_joint, xp=xp, keepdims=True)
-        ok = xp.isfinite(lse)
-        post = xp.exp(log_joint - xp.where(ok, lse, 0.0))
-        post = post / xp.maximum(xp.sum(post, axis=-1, keepdims=True), xp.finfo(pred.dtype).tiny)
-        smoothed = lik * ((1.0 - floor) * pred + floor / S)  # recovery 2
-        s_tot = xp.sum(smoothed, axis=-1, keepdims=True)
-        can_emit = s_tot > 0
-        rec = xp.where(can_emit, smoothed / xp.where(can_emit, s_tot, 1.0), pred)  # recovery 3
-        post = xp.where(ok, post, rec)
-        log_p = xp.where(ok, lse, -xp.inf)[..., 0]
+        return _posterior(pred, lik, floor, xp)
+
+
+def _posterior(pred, lik, floor, xp):
+    S = pred.shape[-1]
+    log_joint = xp.log(pred) + xp.log(lik)  # -inf where either is 0; no NaN (both >= 0)
+    lse = _lse(log_joint, xp, keepdims=True)
+    ok = xp.isfinite(lse)
+    post = xp.exp(log_joint - xp.where(ok, lse, 0.0))
+    post = post / xp.maximum(post.sum(axis=-1, keepdims=True), xp.finfo(pred.dtype).tiny)
+    smoothed = lik * ((1.0 - floor) * pred + floor / S)  # recovery 2
+    s_tot = smoothed.sum(axis=-1, keepdims=True)
+    can_emit = s_tot > 0
+    rec = xp.where(can_emit, smoothed / xp.where(can_emit, s_tot, 1.0), pred)  # recovery 3
+    post = xp.where(ok, post, rec)
+    log_p = xp.where(ok, lse, -xp.inf)[..., 0]
     return post, log_p, ~ok[..., 0]
 
 
@@ -166,14 +181,14 @@ def belief_update(T, O, b0, belief, action, obs, *, floor=DEFAULT_FLOOR, xp) -> 
     T (A, S, S), O (A, S, Z), b0 (S,) float; belief (..., S); action, obs (...) int.
     """
     dtype = T.dtype
-    b, replaced = usable_belief(belief.astype(dtype), b0.astype(dtype), xp=xp)
-    pred = predict(T, b, action, xp=xp)
-    pred = pred / xp.maximum(xp.sum(pred, axis=-1, keepdims=True), xp.finfo(dtype).tiny)
-    lik = obs_column(O, action, obs, xp=xp).astype(dtype)
-    pred, lik = xp.broadcast_arrays(pred, lik)
-    post, log_p, rec = posterior_from_prediction(pred, lik, floor, xp=xp)
-    recovered = rec | xp.broadcast_to(replaced, rec.shape)
     with _quiet(xp):
+        b, replaced = usable_belief(belief.astype(dtype), b0.astype(dtype), xp=xp)
+        pred = predict(T, b, action, xp=xp)
+        pred = pred / xp.maximum(pred.sum(axis=-1, keepdims=True), xp.finfo(dtype).tiny)
+        lik = obs_column(O, action, obs, xp=xp).astype(dtype)
+        pred, lik = _broadcast(pred, lik, xp)
+        post, log_p, rec = _posterior(pred, lik, floor, xp)
+        recovered = rec | (replaced if replaced.shape == rec.shape else xp.broadcast_to(replaced, rec.shape))
         prob = xp.exp(log_p)
     return BeliefStep(belief=post, prob_obs=prob, recovered=recovered)
 
@@ -188,22 +203,21 @@ def log_belief_update(T, O, b0, log_belief, action, obs, *, floor=DEFAULT_FLOOR,
     with _quiet(xp):
         lb = log_belief.astype(dtype)
         lb = xp.where(xp.isnan(lb), -xp.inf, lb)
-        norm = logsumexp(lb, xp=xp, keepdims=True)
+        norm = _lse(lb, xp, keepdims=True)
         bad = ~xp.isfinite(norm)
         lb = xp.where(bad, xp.log(b0.astype(dtype)), lb - xp.where(bad, 0.0, norm))
-        a = xp.clip(xp.asarray(action), 0, T.shape[0] - 1)
-        log_pred = logsumexp(lb[..., :, None] + xp.log(T[a]), xp=xp, axis=-2)  # (..., S)
+        log_pred = _lse(lb[..., :, None] + xp.log(T[_clamp(action, T.shape[0], xp)]), xp, axis=-2)  # (..., S)
         log_lik = xp.log(obs_column(O, action, obs, xp=xp).astype(dtype))
         log_pred, log_lik = xp.broadcast_arrays(log_pred, log_lik)
         log_joint = log_pred + log_lik
-        lse = logsumexp(log_joint, xp=xp, keepdims=True)
+        lse = _lse(log_joint, xp, keepdims=True)
         ok = xp.isfinite(lse)
         log_post = log_joint - xp.where(ok, lse, 0.0)
         # recoveries in linear space (the prediction is normalised there; exp is safe after max-shift)
-        pm = xp.max(log_pred, axis=-1, keepdims=True)
+        pm = log_pred.max(axis=-1, keepdims=True)
         pred = xp.exp(log_pred - xp.where(xp.isfinite(pm), pm, 0.0))
-        pred = pred / xp.maximum(xp.sum(pred, axis=-1, keepdims=True), xp.finfo(dtype).tiny)
-        rec_post, _, _ = posterior_from_prediction(pred, xp.exp(log_lik), floor, xp=xp)
+        pred = pred / xp.maximum(pred.sum(axis=-1, keepdims=True), xp.finfo(dtype).tiny)
+        rec_post, _, _ = _posterior(pred, xp.exp(log_lik), floor, xp)
         log_post = xp.where(ok, log_post, xp.log(rec_post))
     recovered = ~ok[..., 0] | xp.broadcast_to(bad[..., 0], ok.shape[:-1])
     return log_post, xp.where(ok, lse, -xp.inf)[..., 0], recovered
@@ -214,7 +228,7 @@ def log_belief_update(T, O, b0, log_belief, action, obs, *, floor=DEFAULT_FLOOR,
 
 def policy_values(alphas, valid, belief, *, xp):
     """alpha_k . b per vector, (..., K); invalid slots at -1e30. alphas (..., K, S); belief (..., S)."""
-    v = xp.einsum("...ks,...s->...k", alphas, belief)
+    v = xp.matmul(alphas, belief[..., None])[..., 0]
     return xp.where(valid, v, _NEG)
 
 
@@ -292,10 +306,13 @@ def selection_scores(method, belief, mu, sigma, *, ucb_c=1.0, pi_margin=0.25, ta
 
 def apply_hazard(log_belief, hazard, *, xp):
     """log((1 - h) beta + h / n) over the last axis; h in [0, 1]; h = 0 returns beta unchanged."""
-    h = xp.asarray(hazard, dtype=log_belief.dtype)
-    n = log_belief.shape[-1]
     with _quiet(xp):
-        mixed = xp.logaddexp(xp.log1p(-h) + log_belief, xp.log(h) - math.log(n))
+        return _hazard(log_belief, hazard, xp)
+
+
+def _hazard(log_belief, hazard, xp):
+    h = xp.asarray(hazard, dtype=log_belief.dtype)
+    mixed = xp.logaddexp(xp.log1p(-h) + log_belief, xp.log(h) - math.log(log_belief.shape[-1]))
     return xp.where(h > 0, mixed, log_belief)
 
 
@@ -308,7 +325,7 @@ def step_log_likelihoods(log_probs, policy, codes, mask, *, xp):
     n_p, _, n_c = log_probs.shape
     pol = xp.broadcast_to(policy, codes.shape)
     in_range = (codes >= 0) & (codes < n_c) & (pol >= 0) & (pol < n_p)
-    lp = log_probs[xp.clip(pol, 0, n_p - 1), :, xp.clip(codes, 0, n_c - 1)]  # [L, n_types]
+    lp = log_probs[_clamp(pol, n_p, xp), :, _clamp(codes, n_c, xp)]  # [L, n_types]
     use = mask & in_range
     return xp.where(use[:, None], lp, 0.0), use, mask & ~in_range
 
@@ -319,22 +336,22 @@ def type_belief_update(log_probs, log_belief, policy, codes, mask, hazard, *, xp
     n_t = log_probs.shape[-2]
     lp, use, bad = step_log_likelihoods(log_probs, policy, codes, mask, xp=xp)
     with _quiet(xp):
-        step_max = xp.max(lp, axis=-1)  # [L]
+        step_max = lp.max(axis=-1)  # [L]
         impossible = use & ~xp.isfinite(step_max)
         use = use & ~impossible
         centred = xp.where(use[:, None], lp - xp.where(use, step_max, 0.0)[:, None], 0.0)
-        ll_c = xp.sum(centred, axis=0)  # [n_types] <= 0; -inf where a used step is impossible for that type
+        ll_c = centred.sum(axis=0)  # [n_types] <= 0; -inf where a used step is impossible for that type
         loglik = ll_c + xp.sum(xp.where(use, step_max, 0.0))
 
-        prior = apply_hazard(log_belief, hazard, xp=xp)
-        prior = prior - logsumexp(prior, xp=xp)
+        prior = _hazard(log_belief, hazard, xp)
+        prior = prior - _lse(prior, xp)
         post = prior + ll_c
-        lse = logsumexp(post, xp=xp)
+        lse = _lse(post, xp)
         ok = xp.isfinite(lse) & ~xp.any(xp.isnan(post))
 
         uni = xp.full((n_t,), -math.log(n_t), dtype=log_belief.dtype)
         post1 = uni + ll_c
-        lse1 = logsumexp(post1, xp=xp)
+        lse1 = _lse(post1, xp)
         ok1 = xp.isfinite(lse1)
 
         out = xp.where(ok, post - lse, xp.where(ok1, post1 - lse1, uni))

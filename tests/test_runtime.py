@@ -278,3 +278,76 @@ def test_bad_state_file_is_refused_naming_the_field(art, tmp_path, edit, field):
     sf.write_text("{trunc")
     with pytest.raises(ArtifactError, match="unreadable"):
         FabricAgent(art, state_file=sf)
+
+
+# --------------------------------------------------------------------------- the deployed robot is the evaluated one
+
+
+def _with_impossible_observations(art):
+    """The export's models edited so a task meets both zero-probability cases: no state can reach
+    the last state s*, which alone emits class 0 (P(z=0 | b, a) = 0: the smoothed posterior moves to
+    s*), and no state emits class 1 under action 1 (the observation is ignored)."""
+    models = []
+    for m in art.models:
+        T, O = m.T.copy(), m.O.copy()
+        T[:, :, -1] = 0.0
+        T /= T.sum(-1, keepdims=True)
+        O[:, :, 0] = 0.0
+        O[:, -1, 0] = 0.5
+        O[1, :, 1] = 0.0
+        O /= O.sum(-1, keepdims=True)
+        models.append(dataclasses.replace(m, T=T, O=O))
+    return dataclasses.replace(art, models=tuple(models))
+
+
+def test_agent_equals_the_offline_code_step_by_step_including_recoveries(art):
+    """FabricAgent (numpy) against solvers.belief / solvers.policy / abps (jax) on the same export:
+    selected policy, state belief and action at every decision, type belief after every task."""
+    jax = pytest.importorskip("jax")
+    jnp = jax.numpy
+    from fabric_jax.abps.observation_model import ObservationModel
+    from fabric_jax.abps.performance import gaussian_model
+    from fabric_jax.abps.selection import policy_scores
+    from fabric_jax.abps.type_belief import type_belief_update as offline_tbu
+    from fabric_jax.models.pomdp import POMDP
+    from fabric_jax.solvers.belief import belief_update as offline_bu
+    from fabric_jax.solvers.policy import Policy, policy_action
+
+    art = _with_impossible_observations(art)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    pomdps = [POMDP(f32(m.T), f32(m.O), f32(m.R), f32(m.gamma), f32(m.b0)) for m in art.models]
+    pols = [Policy(f32(p.alphas), jnp.asarray(p.actions, jnp.int32), jnp.asarray(p.valid), 0.0, 0.0, 0, True)
+            for p in art.policies]
+    pm = gaussian_model(art.abps["mu"], art.abps["sigma"], sigma_floor=1e-6)
+    om = ObservationModel(f32(art.abps["obs_log_probs"]))
+    agent = FabricAgent(art, method="ei")
+    rng = np.random.default_rng(11)
+    lb_off = jnp.full((len(art.type_names),), -math.log(len(art.type_names)), jnp.float32)
+    n_rec = n_checked = 0
+    for task in range(3):
+        start = agent.start_task()
+        scores = np.asarray(policy_scores("ei", None, jnp.exp(lb_off), pm))
+        top2 = np.sort(scores)[-2:]
+        if top2[1] - top2[0] > 1e-4:
+            assert start["policy_index"] == int(np.argmax(scores)), f"task {task}"
+        i = start["policy_index"]
+        m, p, b_off, last = art.models[i], art.policies[i], pomdps[i].b0, art.models[i].actions.index("idle")
+        codes = []
+        for step in range(15):
+            obs = rng.random(9) < 0.3
+            d = agent.decide(obs, float(step), "timeout")
+            off = offline_bu(pomdps[i], b_off, last, d.obs_class)
+            assert d.recovered == bool(off.recovered), f"task {task} step {step}"
+            np.testing.assert_allclose(d.belief, np.asarray(off.belief), atol=1e-4, err_msg=f"task {task} step {step}")
+            vals = np.sort(np.where(p.valid, p.alphas @ np.asarray(d.belief), -np.inf))[-2:]
+            if vals[1] - vals[0] > 1e-3:
+                assert d.action_index == int(policy_action(pols[i], off.belief)), f"task {task} step {step}"
+                n_checked += 1
+            n_rec += d.recovered
+            b_off, last = off.belief, d.action_index
+            codes.append(d.abps_code)
+        end = agent.end_task()
+        lb_off, info = offline_tbu(om, lb_off, i, jnp.asarray(codes, jnp.int32), hazard=agent.hazard)
+        assert end["recovery"] == int(info.recovery)
+        np.testing.assert_allclose(end["type_belief"], np.exp(np.asarray(lb_off)), atol=1e-4)
+    assert n_rec >= 3 and n_checked >= 30, (n_rec, n_checked)

@@ -55,7 +55,7 @@ __all__ = [
     "Rules", "HumanConfig", "HumanType", "TableType", "HumanParams", "HumanState",
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
-    "action_probs", "robot_tables", "TASK_STATES",
+    "action_probs", "robot_tables", "TASK_STATES", "traits_from_name",
 ]
 
 _s = spec.state
@@ -125,8 +125,11 @@ _reg(HumanType, ["traits"], ["names"])
 class TableType:
     """A type given by explicit tables (e.g. a reference POMDPX file).
 
-    T: (..., A, S, S) human-action transitions; R: (..., A, S, S); gamma: (...,); b0: (..., S).
-    Responsive dynamics do not apply (there are no traits to shift).
+    T: (..., A, S, S) human-action transitions; R: (..., A, S, S); gamma: (...,); b0: (..., S);
+    traits: (..., 4) the type's traits in ``spec.TRAITS`` order (-1: unknown, an average human),
+    e.g. from the file name (``traits_from_name``). The tables stay as given (no trait blending),
+    but the traits drive the physical skills in the simulator (speed, placement accuracy,
+    fatigue growing with the tasks handled, as for trait types).
     """
 
     T: Any
@@ -134,9 +137,42 @@ class TableType:
     gamma: Any
     b0: Any
     name: str = ""
+    traits: Any = None
 
 
-_reg(TableType, ["T", "R", "gamma", "b0"], ["name"])
+_reg(TableType, ["T", "R", "gamma", "b0", "traits"], ["name"])
+
+
+# words of a type's name -> (trait index, value); unmentioned traits are average (0.5)
+_NAME_WORDS = {
+    "expert": (0, 1.0), "beginner": (0, 0.0), "novice": (0, 0.0),
+    "nontired": (1, 1.0), "non_tired": (1, 1.0), "tired": (1, 0.0),
+    "attentive": (2, 1.0), "distracted": (2, 0.0),
+    "collaborative": (3, 1.0), "noncollaborative": (3, 0.0), "non_collaborative": (3, 0.0),
+}
+
+
+def traits_from_name(name: str):
+    """(4,) float32 traits read from a type's name (e.g. ``expert_tired_noncollaborative``).
+
+    Words (separated by ``_``, ``-``, ``/``, space): expert / beginner (expertise 1 / 0), nontired
+    / tired (stamina 1 / 0), attentive / distracted (attention 1 / 0), collaborative /
+    noncollaborative (1 / 0); a trait not named is average (0.5). A name without any trait word
+    gives -1 everywhere (unknown: the simulator treats it as an average human without fatigue).
+    """
+    import re
+
+    low = str(name).lower()
+    low = low.replace("non_tired", "nontired").replace("non_collaborative", "noncollaborative")
+    words = [w for w in re.split(r"[_\-/\s.]+", low) if w]
+    t = np.full(len(TRAITS), 0.5, np.float32)
+    found = False
+    for w in words:
+        if w in _NAME_WORDS:
+            i, v = _NAME_WORDS[w]
+            t[i] = v
+            found = True
+    return t if found else np.full(len(TRAITS), -1.0, np.float32)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -225,8 +261,11 @@ def sample_types(key, n: int, distribution: str = "beta", a: float = 2.0, b: flo
     return HumanType(traits=low + (high - low) * u, names=tuple(f"sampled/{i}" for i in range(n)))
 
 
-def load_reference_type(path) -> TableType:
-    """A human type straight from a POMDPX human MDP (fullyObs), via ``fabric_jax.models.io.load_model``."""
+def load_reference_type(path, traits=None) -> TableType:
+    """A human type straight from a POMDPX human MDP (fullyObs), via ``fabric_jax.models.io.load_model``.
+
+    traits: (4,) given beside the file; default ``traits_from_name`` of the file's stem.
+    """
     from fabric_jax.models.io import load_model
 
     m = load_model(path)
@@ -237,8 +276,15 @@ def load_reference_type(path) -> TableType:
     if tuple(m.actions) != HUMAN_ACTIONS:
         raise ValueError(f"{path}: actions {list(m.actions)} (expected {list(HUMAN_ACTIONS)})")
     name = m.name or str(path)
+    from pathlib import Path as _P
+
+    tr = traits_from_name(_P(str(path)).stem) if traits is None else np.asarray(traits, np.float32)
+    if tr.shape != (len(TRAITS),) or not np.all(np.isfinite(tr)) or not (
+            np.all(tr == -1) or np.all((tr >= 0) & (tr <= 1))):
+        raise ValueError(f"{path}: traits {tr!r} (expected {len(TRAITS)} values in [0, 1], or all -1)")
     return TableType(T=jnp.asarray(m.T, jnp.float32), R=jnp.asarray(m.R, jnp.float32),
-                     gamma=jnp.asarray(m.gamma, jnp.float32), b0=jnp.asarray(m.b0, jnp.float32), name=name)
+                     gamma=jnp.asarray(m.gamma, jnp.float32), b0=jnp.asarray(m.b0, jnp.float32), name=name,
+                     traits=jnp.asarray(tr))
 
 
 def initial_state(k_t=0, n_r=0) -> HumanState:
@@ -346,8 +392,13 @@ def make_params(human, history: HumanState | None = None, config: HumanConfig = 
     """
     if isinstance(human, TableType):
         T = jnp.asarray(human.T, jnp.float32)
-        none = jnp.full((len(TRAITS),), -1.0, jnp.float32)
-        return _params(none, none, T, jnp.asarray(human.R, jnp.float32), human.gamma, config)
+        if human.traits is None:
+            tr = eff = jnp.full((len(TRAITS),), -1.0, jnp.float32)
+        else:
+            tr = jnp.asarray(human.traits, jnp.float32)
+            k_t, n_r = (0, 0) if history is None else (history.k_t, history.n_r)
+            eff = jnp.where(tr[0] >= 0, effective_traits(jnp.clip(tr, 0.0, 1.0), k_t, n_r, config), tr)
+        return _params(tr, eff, T, jnp.asarray(human.R, jnp.float32), human.gamma, config)
     traits = jnp.asarray(human.traits if isinstance(human, HumanType) else human, jnp.float32)
     if traits.shape != (len(TRAITS),):
         raise ValueError(f"make_params: traits of shape {traits.shape} (expected ({len(TRAITS)},); vmap for batches)")

@@ -90,6 +90,11 @@ flag, so here the outcome comes from the failure bits of the same step:
 - grasp failed         = ``grasp_attempt and (subtask_fail or task_fail)``
 
 so at most one of bits 2 and 3 is set, as in the original.
+
+The simulator knows the grasp's outcome itself (the human's MDP moving to FailedToGrasp, or
+the physics' failed grip), as the original's human simulator did: ``abps_code6_sensed(obs,
+grasp_failed)`` uses that flag for bits 2 and 3 (grasped successfully = sensed grasp attempt
+and not failed; grasp failed = sensed grasp attempt and failed). The rollouts log this code.
 """
 
 from __future__ import annotations
@@ -122,6 +127,7 @@ __all__ = [
     "n_classes",
     "model_for_n_obs",
     "abps_code6",
+    "abps_code6_sensed",
     "abps_decode6",
 ]
 
@@ -318,6 +324,21 @@ def abps_code6(x):
     else:
         _check_codes(x, N_CODES, "abps_code6")
     return _lookup(CODE9_TO_CODE6, x)
+
+
+def abps_code6_sensed(obs_bool, grasp_failed):
+    """ABPS 6-bit code from the sensed observables (..., 9) and the grasp's true outcome (...,).
+
+    Bits in ``ABPS_BITS`` order: human detected, looking around, grasp attempt and not
+    ``grasp_failed``, grasp attempt and ``grasp_failed``, warning, idle. numpy or jax.
+    """
+    _check_bool_vec(obs_bool, N_OBSERVABLES, "abps_code6_sensed")
+    xp = jnp if (_is_jax(obs_bool) or _is_jax(grasp_failed)) else np
+    o = xp.asarray(obs_bool).astype(bool)
+    gf = xp.asarray(grasp_failed).astype(bool)
+    grasp = o[..., 2]
+    bits = (o[..., 0], o[..., 1], grasp & ~gf, grasp & gf, o[..., 3], o[..., 4])
+    return sum(b.astype(np.int32) << i for i, b in enumerate(bits)).astype(np.int32)
 
 
 def abps_decode6(code6):

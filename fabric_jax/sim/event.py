@@ -164,7 +164,7 @@ def calibration_table(steps, tasks):
     })
 
 
-def calibrate(steps, base: EventParams | None = None) -> EventParams:
+def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 0.5) -> EventParams:
     """Fit durations and outcome rates from a step table of (MJX) rollouts.
 
     Needs the columns ``human_action`` (index), ``action_duration`` (s, the completed action's
@@ -173,6 +173,8 @@ def calibrate(steps, base: EventParams | None = None) -> EventParams:
     Log-durations are regressed on log(ref_speed / hand speed) per action (median and robust
     spread: 1.4826 x the median absolute deviation);
     accuracies by least squares on expertise and fatigue. Missing actions keep ``base``'s values.
+    fatigue_slowdown: the ``EnvParams.fatigue_slowdown`` the runs used (hand speed divided by
+    ``1 + fatigue_slowdown * fatigue``); with a ``fatigue`` column it is taken out of the durations.
     """
     import pandas as pd
 
@@ -193,6 +195,8 @@ def calibrate(steps, base: EventParams | None = None) -> EventParams:
             continue
         speed = float(base.hand_speed_lo) + (float(base.hand_speed_hi) - float(base.hand_speed_lo)) * g["expertise"].to_numpy()
         y = np.log(g["action_duration"].to_numpy()) - exps[a] * np.log(ref / speed)
+        if "fatigue" in g.columns:
+            y = y - exps[a] * np.log1p(fatigue_slowdown * g["fatigue"].to_numpy(np.float64))
         log_med[a] = float(np.median(y))
         # robust spread (1.4826 x median absolute deviation = sigma for a log-normal): physics
         # durations are multi-modal (an action already at its pose ends within a tick), and a

@@ -64,14 +64,32 @@ def scene_params(scene: SceneConfig, task: TaskConfig):
     return load_scene(scene, task)
 
 
-def backend_params(scenario: Scenario) -> dict:
-    """Traced parameters of the mjx backend: the loaded scene and the sensing parameters."""
-    return dict(scene=scene_params(scenario.scene, scenario.task_config),
-                sensing=sens.sensing_params(accuracy=float(scenario.recognition_accuracy)))
+def backend_params(scenario: Scenario, env=None) -> dict:
+    """Traced parameters of the mjx backend: the loaded scene and the world's ``EnvParams``
+    (default: the scenario's, ``default_env_params``)."""
+    from fabric_jax.sim.params import as_env_params
+
+    return dict(scene=scene_params(scenario.scene, scenario.task_config), env=as_env_params(scenario, env))
 
 
-def step_ticks(scenario: Scenario) -> tuple[int, int]:
-    """(timeout ticks, latency ticks) of one decision step; a step lasts at most their sum."""
+def _sensing(env) -> sens.SensingParams:
+    """The sensing thresholds of ``env`` (the confusion matrix is unused by the backend)."""
+    n = len(sens.GESTURES)
+    return sens.SensingParams(confusion=jnp.eye(n, dtype=jnp.float32), look_threshold=env.look_threshold,
+                              warn_height=env.warn_height, approach_speed=env.approach_speed,
+                              idle_speed=env.idle_speed)
+
+
+def step_ticks(scenario: Scenario, env=None):
+    """(timeout ticks, latency ticks) of one decision step; a step lasts at most their sum.
+
+    From ``env`` (``EnvParams``, traced: int32 arrays) when given, else from the scenario's task
+    config (Python ints)."""
+    if env is not None:
+        dt = scenario.scene.control_dt
+        n_to = jnp.maximum(1, jnp.ceil(env.same_action_timeout / dt - 1e-6)).astype(jnp.int32)
+        n_lat = jnp.maximum(0, jnp.ceil(env.decision_latency / dt - 1e-6)).astype(jnp.int32)
+        return n_to, n_lat
     dt = scenario.scene.control_dt
     n_to = max(1, math.ceil(scenario.task_config.same_action_timeout / dt - 1e-6))
     n_lat = max(0, math.ceil(scenario.task_config.decision_latency / dt - 1e-6))
@@ -93,13 +111,30 @@ class MjxBackend:
     @staticmethod
     def task_context(bparams, scenario, expertise, fatigue):
         # fatigue already includes the history (1 - effective stamina): pass stamina 0 so that
-        # the physical skills degrade with it directly
+        # the physical skills degrade with it directly; hand speed, placement accuracy and the
+        # robot's skills follow the EnvParams (the same numbers as the event backend's)
+        from fabric_jax.sim.event import hand_speed, human_accuracy
+
+        env = bparams["env"]
+        ev = env.event
         actors = P.actor_params_traced(expertise, 0.0, fatigue)
-        return dict(scene=bparams["scene"], sensing=bparams["sensing"], actors=actors)
+        slow = 1.0 + env.fatigue_slowdown * fatigue
+        actors = dataclasses.replace(
+            actors, human_hand_speed=(hand_speed(ev, expertise) / slow).astype(jnp.float32),
+            human_p_correct=human_accuracy(ev, expertise, fatigue).astype(jnp.float32),
+            robot_p_grasp=jnp.asarray(env.robot_grasp_success, jnp.float32),
+            robot_p_correct=jnp.asarray(ev.robot_accuracy, jnp.float32))
+        return dict(scene=bparams["scene"], sensing=_sensing(env), actors=actors, env=env)
 
     @staticmethod
     def init(key, ctx, scenario, task_index):
-        return P.env_reset(key, ctx["scene"], task_index)
+        s = P.env_reset(key, ctx["scene"], task_index)
+        return dataclasses.replace(s, wait_limit=jnp.asarray(ctx["env"].event.wait_time, jnp.float32))
+
+    @staticmethod
+    def human_busy(env: P.PhysState):
+        """The human holds the cube (carrying it to a tray; its MDP waits for the placement)."""
+        return env.holder == P.HOLDER_HUMAN
 
     @staticmethod
     def resolve(keys, ctx, env: P.PhysState, r, h, hs_prev, hs, scenario, live):
@@ -107,7 +142,7 @@ class MjxBackend:
         scene, sp = ctx["scene"], ctx["sensing"]
         cfg = scene.cfg
         dt = cfg.control_dt
-        n_to, n_lat = step_ticks(scenario)
+        n_to, n_lat = step_ticks(scenario, ctx["env"])
         max_ticks = n_to + n_lat
 
         # --- commands ----------------------------------------------------------------------
@@ -158,26 +193,27 @@ class MjxBackend:
                 gest=c["gest"] | true[1:5],
                 sub_success=c["sub_success"] | ev.subtask_success, sub_fail=c["sub_fail"] | ev.subtask_fail,
                 placed_by=jnp.where(outcome, ev.placed_by, c["placed_by"]),
+                grasp_failed=c["grasp_failed"] | ev.human_grasp_failed,
             )
 
         f = jnp.asarray(False)
         c0 = dict(tick=jnp.int32(0), end=jnp.where(live, max_ticks, 0).astype(jnp.int32), key=k_tick, env=env,
                   warn_prev=warn0, cancel=f, cancel_sent=f, triggered=f, adur=jnp.float32(0.0),
-                  gest=jnp.zeros(4, bool), sub_success=f, sub_fail=f, placed_by=jnp.int32(P.HOLDER_NONE))
+                  gest=jnp.zeros(4, bool), sub_success=f, sub_fail=f, placed_by=jnp.int32(P.HOLDER_NONE),
+                  grasp_failed=f)
         c = jax.lax.while_loop(cond, body, c0)
         s = c["env"]
 
         # --- sensing at the decision -----------------------------------------------------------
+        from fabric_jax.sim.rollout import sense_flip
+
         detected = sens.true_observables(scene, s, sp)[0]
-        look, grasp, warn, idle = (c["gest"][i] for i in range(4))
-        label = jnp.where(idle, 4, 0)
-        label = jnp.where(look, 1, label)
-        label = jnp.where(grasp, 2, label)
-        label = jnp.where(warn, 3, label).astype(jnp.int32)
-        gest = sens.recognise(k_conf, label, detected, sp)
-        obs5 = jnp.concatenate([detected[None], gest])
+        true5 = jnp.concatenate([detected[None], c["gest"]])
+        env_p = ctx["env"]
+        obs5 = sense_flip(k_conf, true5, env_p.p_miss, env_p.p_false)
         placed_by = jnp.where(c["sub_success"] | c["sub_fail"], c["placed_by"], P.HOLDER_NONE).astype(jnp.int32)
         return Resolution(
             env=s, duration=c["tick"].astype(jnp.float32) * dt, obs5=obs5, sub_success=c["sub_success"],
             sub_fail=c["sub_fail"], placed_by=placed_by, placed_ok=c["sub_success"], action_duration=c["adur"],
-            poses=_poses(s) if scenario.log_poses and scenario.log_steps else None)
+            poses=_poses(s) if scenario.log_poses and scenario.log_steps else None,
+            grasp_failed=c["grasp_failed"])

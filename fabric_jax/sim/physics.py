@@ -34,8 +34,8 @@ Subtask outcomes come from the physical state: a free cube resting inside a
 tray's footprint is a tray update (success when it is the rule's tray); a
 cube run past the belt's end is in the uninspected bin, and a cube resting on
 the table outside the trays and the belt was dropped; both are subtask fails.
-The belt stops when the cube reaches the stop sensor, waits ``wait_time``, then
-runs on. The task ends at ``global_success`` successes, ``global_fail`` fails
+The belt stops when the cube reaches the stop sensor, waits ``PhysState.wait_limit``
+(the scene's ``wait_time`` unless a rollout's ``EnvParams`` set it), then runs on. The task ends at ``global_success`` successes, ``global_fail`` fails
 or after ``n_subtasks`` cubes; afterwards the state is frozen.
 """
 
@@ -281,6 +281,7 @@ class PhysState:
     done: jax.Array
     task_success: jax.Array
     events: Events
+    wait_limit: jax.Array = None  # s the belt stops at the sensor (``env_reset``: the scene's wait_time)
 
 
 _register(PhysState)
@@ -343,7 +344,7 @@ def env_reset(key: jax.Array, params: SceneParams, task_id=0) -> PhysState:
         r_action=i32(R_IDLE), r_phase=i32(_P_POSE), r_timer=f32(0.0), r_done=b(False),
         n_success=i32(0), n_fail=i32(0), n_success_human=i32(0), n_success_robot=i32(0),
         tray_load=jnp.zeros(cfg.n_trays, jnp.int32), bin_load=i32(0),
-        done=b(False), task_success=b(False), events=_no_events(cfg.n_trays),
+        done=b(False), task_success=b(False), events=_no_events(cfg.n_trays), wait_limit=f32(cfg.wait_time),
     )
 
 
@@ -510,7 +511,7 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
     belt_on = s.belt_on & ~arrive
     waited = s.waited | arrive
     wait_timer = jnp.where(~belt_on & waited, s.wait_timer + dt, 0.0)
-    restart = ~belt_on & (wait_timer >= cfg.wait_time)
+    restart = ~belt_on & (wait_timer >= s.wait_limit)
     belt_on = belt_on | restart
     belt_v = jnp.where(belt_on, cfg.belt_speed, 0.0)
     qvel = jnp.where(on_belt_now, jnp.stack([belt_v, 0.0 * belt_v, qvel[2]]), qvel)

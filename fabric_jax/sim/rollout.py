@@ -1,6 +1,6 @@
 """Batched rollouts of (robot policy × human type × seed) pairs over sequential tasks.
 
-``rollout(key, robot_policies, human_types, scenario)`` runs every pair through
+``rollout(key, robot_policies, human_types, scenario, env_params=p)`` runs every pair through
 ``scenario.n_tasks`` tasks as one jitted program: ``vmap`` over pairs, ``lax.scan``
 over tasks (the human's history k_t, n_r carried across them, the human's MDP
 re-blended and re-solved at each task boundary) and over decision steps inside a task.
@@ -22,16 +22,29 @@ One decision step:
    (``fabric_jax.sim.mjx_backend``, imported on first use): the conveyor scene's physics runs
    tick by tick until the trigger and decides durations and outcomes, sensing reads the
    observables off the physical state;
-4. sensing: the 9 observables from what happened, with the recognised human action
-   passed through the gesture-recognition confusion (``recognition_accuracy``), then
-   the 9-bit code, the A-POMDP observation class and the 6-bit ABPS code;
+4. sensing: the 9 observables from what happened. The event backend reads the human's
+   action as the original's simulated sensing did: graspAttempt -> detected + grasp attempt,
+   lookAround -> detected + looking around + idle (the hands rest), idle -> detected + idle,
+   warnRobot -> detected + warning, walkAway (or a human in Recovery) -> not detected (a
+   look-around while away still sets looking around). Every sensed observable is then flipped
+   independently (``EnvParams.p_miss`` / ``p_false``); gestures of an undetected human are not
+   reported. Then the 9-bit code, the A-POMDP observation class and the 6-bit ABPS code (the
+   grasp's true outcome, the human MDP moving to FailedToGrasp, gives "grasp failed");
 5. the team reward (+6 subtask success, -6 failure, -3 per warning), discounted per
-   decision step inside the task: U = sum_t gamma^t r_t;
+   decision step inside the task: U = sum_t gamma^t r_t (``EnvParams.gamma``);
 6. the robot updates its belief (reset to b0 when a new cube arrives).
 
 A task ends at ``global_success`` successes, ``global_fail`` failures, after
 ``n_subtasks`` subtasks, or after ``max_steps`` decision steps (then it counts as
 failed and ``truncated`` is set).
+
+Static and traced parameters: ``Scenario`` fixes shapes and programs (one compile per
+scenario); ``EnvParams`` (``fabric_jax.sim.params``) carries the world's numbers (discount,
+sensing noise per observable, trigger timeout and latency, durations and their dependence on
+expertise and fatigue, placement accuracies, robot success, belt wait, MJX sensing thresholds)
+as a traced pytree: pass ``env_params=`` to ``rollout`` / ``rollout_pairs`` / ``run_task``, or
+vmap over a batch of them (``fabric_jax.sim.study``). ``Scenario.gamma`` and
+``Scenario.recognition_accuracy`` only set the defaults (``default_env_params(scenario)``).
 """
 
 from __future__ import annotations
@@ -49,13 +62,15 @@ from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_
                                      make_params, next_task)
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
-from fabric_jax.sim.event import EventParams, default_event_params, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.event import EventParams, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.params import EnvParams, as_env_params
 from fabric_jax.sim.scene import SceneConfig
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
 __all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs", "make_scenario",
            "pair_grid", "run_task", "n_humans", "index_humans", "backend_params", "get_backend", "Resolution",
-          "EventBackend", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING"]
+           "EventBackend", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING", "sense_flip", "task_traits",
+           "rollout_traced", "check_batch"]
 
 TEAM_SUCCESS, TEAM_FAIL, TEAM_WARNING = 6.0, -6.0, -3.0
 
@@ -65,6 +80,7 @@ _FAIL = hspec.state("GlobalFail")
 _RECOVERY = hspec.state("Recovery")
 _TASKHUMAN = hspec.state("TaskHuman")
 _TIRED = hspec.state("Tired")
+_FAILED = hspec.state("FailedToGrasp")
 
 
 class ScenarioError(ValueError):
@@ -76,6 +92,8 @@ class Scenario:
     """Static description of a rollout (hashable: one compile per scenario).
 
     n_tasks: tasks per pair; max_steps: decision steps per task (static array size);
+    gamma, recognition_accuracy: only the defaults of the traced ``EnvParams``
+    (``default_env_params(scenario)``); a rollout given ``env_params`` uses those instead;
     task_ids: which task rules (index into ``task_config``) each task uses, cycled;
     obs_model: "user_study" | "simulation" (the A-POMDP's observation alphabet);
     backend: "event" | "mjx"; log_steps: keep the per-step log (else only codes and masks);
@@ -150,7 +168,7 @@ class StepLog(NamedTuple):
     code9: Any  # int32
     code6: Any  # int32
     obs_class: Any  # int32
-    robot_action: Any
+    robot_action: Any  # kept also when log_steps=False
     human_action: Any
     human_state: Any  # true human state after the step
     true_state: Any  # ground-truth A-POMDP state after the step
@@ -207,6 +225,7 @@ class Resolution(NamedTuple):
     placed_ok: Any
     action_duration: Any
     poses: Any = None
+    grasp_failed: Any = None  # bool: the human's grasp attempt of this step failed (None: unknown)
 
 
 class _Step(NamedTuple):
@@ -229,55 +248,87 @@ class _Step(NamedTuple):
     n_steps: Any
 
 
-def _confuse(key, action, accuracy):
-    """Recognised human action: the true one with prob. ``accuracy``, else another at random."""
-    k1, k2 = jax.random.split(key)
-    other = (action + 1 + jax.random.randint(k2, (), 0, len(hspec.HUMAN_ACTIONS) - 1)) % len(hspec.HUMAN_ACTIONS)
-    return jnp.where(jax.random.uniform(k1) < accuracy, action, other).astype(jnp.int32)
+def sense_flip(key, true5, p_miss, p_false):
+    """bool (5,): the sensed detected / looking / grasp / warning / idle observables.
+
+    Each true observable is missed with ``p_miss[i]``, each false one reported with
+    ``p_false[i]``, independently; grasp, warning and idle of an undetected human are not
+    reported (looking around may be: the head is seen turning while the body is away).
+    """
+    u = jax.random.uniform(key, (5,))
+    true5 = jnp.asarray(true5, bool)
+    out = jnp.where(true5, u >= p_miss, u < p_false)
+    det = out[0]
+    return out.at[2:].set(out[2:] & det)
 
 
 class EventBackend:
     """Durations and outcomes drawn from ``EventParams`` (see ``fabric_jax.sim.event``).
 
-    bparams: ``EventParams``. State: the time (s) the current cube has waited.
+    bparams: ``EnvParams``. State: dict(wait = s the current cube has waited, carry = s the human
+    still needs to finish a placement in progress, 0 when not carrying). A human grasp that
+    reaches GlobalSuccess takes the cube; the placement completes when the grasp action's
+    duration is over: a placement longer than the same-action timeout spans several decision
+    steps, during which the human goes on carrying (sensed: detected + grasp; the robot cannot
+    take a held cube and the belt cannot run it off).
     """
 
     name = "event"
 
     @staticmethod
-    def task_context(bparams: EventParams, scenario, expertise, fatigue):
-        return dict(ev=bparams, expertise=expertise, p_correct=human_accuracy(bparams, expertise, fatigue))
+    def task_context(bparams: EnvParams, scenario, expertise, fatigue):
+        ev = bparams.event
+        return dict(env=bparams, ev=ev, expertise=expertise, fatigue=fatigue,
+                    p_correct=human_accuracy(ev, expertise, fatigue))
 
     @staticmethod
     def init(key, ctx, scenario, task_index):
-        return jnp.float32(0)
+        return dict(wait=jnp.float32(0), carry=jnp.float32(0))
+
+    @staticmethod
+    def human_busy(env):
+        """The human is carrying the cube to a tray (its MDP waits for the placement)."""
+        return env["carry"] > 0
 
     @staticmethod
     def resolve(keys, ctx, env, r, h, hs_prev, hs, scenario, live):
         k_d, k_r, k_place, k_conf = keys
-        ev, expertise = ctx["ev"], ctx["expertise"]
-        cfg = scenario.task_config
+        envp, ev, expertise = ctx["env"], ctx["ev"], ctx["expertise"]
+        k_place, k_rg = jax.random.split(k_place)
         warned = h == _WARN
-        d_raw = sample_duration(k_d, ev, h, expertise)
-        d_h = jnp.minimum(d_raw, cfg.same_action_timeout)
-        robot_takes = (r == ctl.GRASP) & ~warned
+        # fatigue slows the hand (like the MJX hand speed): durations scale by slow ** speed_exponent
+        slow = (1.0 + envp.fatigue_slowdown * ctx["fatigue"]) ** ev.speed_exponent[h]
+        carrying = env["carry"] > 0
+        d_raw = sample_duration(k_d, ev, h, expertise) * slow
+        d_need = jnp.where(carrying, env["carry"], d_raw)
+        d_h = jnp.minimum(d_need, envp.same_action_timeout)
+        robot_tries = (r == ctl.GRASP) & ~warned & ~carrying
+        robot_takes = robot_tries & (jax.random.uniform(k_rg) < envp.robot_grasp_success)
         d_r = sample_robot_duration(k_r, ev)
-        human_places = (h == _GA) & (hs.s == _SUCCESS) & ~robot_takes
-        dur = jnp.where(robot_takes, jnp.maximum(d_h, d_r), d_h) + cfg.decision_latency
+        holds = (carrying | ((h == _GA) & (hs.s == _SUCCESS))) & ~robot_takes
+        finishes = d_need <= envp.same_action_timeout
+        human_places = holds & finishes
+        carry_next = jnp.where(holds & ~finishes, d_need - envp.same_action_timeout, 0.0)
+        dur = jnp.where(robot_tries, jnp.maximum(d_h, d_r), d_h) + envp.decision_latency
         ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, ctx["p_correct"])
         placed = robot_takes | human_places
-        elapsed = env + dur
-        lost = ~placed & (elapsed > ev.wait_time)
+        elapsed = env["wait"] + dur
+        lost = ~placed & ~holds & (elapsed > ev.wait_time)
         human_fail = (hs.s == _FAIL) & ~placed
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
-        rec = _confuse(k_conf, h, scenario.recognition_accuracy)
-        detected = (hs.s != _RECOVERY) & (rec != _WALK)
-        obs5 = jnp.stack([detected, detected & (rec == _LOOK), detected & (rec == _GA), rec == _WARN, rec == _IDLE])
+        detected = (hs.s != _RECOVERY) & (h != _WALK)
+        true5 = jnp.stack([detected, h == _LOOK, detected & (h == _GA), detected & warned,
+                           detected & ((h == _IDLE) | (h == _LOOK))])
+        obs5 = sense_flip(k_conf, true5, envp.p_miss, envp.p_false)
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
-        return Resolution(env=jnp.where(sub_success | sub_fail, 0.0, elapsed), duration=dur, obs5=obs5,
+        grasp_failed = (h == _GA) & (hs.s == _FAILED)
+        end = sub_success | sub_fail
+        return Resolution(env=dict(wait=jnp.where(end, 0.0, elapsed), carry=jnp.where(end, 0.0, carry_next)),
+                          duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
-                          action_duration=jnp.where(d_raw < cfg.same_action_timeout, d_raw, 0.0))
+                          action_duration=jnp.where((d_raw < envp.same_action_timeout) & ~carrying, d_raw, 0.0),
+                          grasp_failed=grasp_failed)
 
 
 def get_backend(name: str):
@@ -299,10 +350,9 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
     """
     backend = get_backend(scenario.backend)
     cfg = scenario.task_config
+    envp = bparams if isinstance(bparams, EnvParams) else bparams["env"]
     hp = make_params(traits, hs0, scenario.human_config)
-    has_traits = hp.traits[0] >= 0  # a TableType (reference MDP) has no traits: average expertise
-    expertise = jnp.clip(jnp.where(has_traits, hp.eff_traits[0], 0.5), 0.0, 1.0)
-    fatigue = jnp.where(has_traits, jnp.clip(1.0 - hp.eff_traits[1], 0.0, 1.0), 0.0)
+    expertise, fatigue = task_traits(hp)
     ctx = backend.task_context(bparams, scenario, expertise, fatigue)
     apomdp_states = rp.model.states if rp.model.states else hspec.APOMDP_STATES
 
@@ -319,6 +369,10 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
         live = ~c.done
         r = ctl.robot_act(rp, c.rs, c.last_warn, c.last_detected)
         hs, h = human_step(k_h, hp, c.hs, r)
+        # a human busy placing the cube (carrying it) goes on with the grasp; its MDP waits
+        busy = backend.human_busy(c.env)
+        hs = jax.tree_util.tree_map(lambda a, b: jnp.where(busy, a, b), c.hs, hs)
+        h = jnp.where(busy, jnp.int32(_GA), h).astype(jnp.int32)
         warned = h == _WARN
         res = backend.resolve((k_d, k_r, k_place, k_conf), ctx, c.env, r, h, c.hs, hs, scenario, live)
         dur = res.duration
@@ -335,7 +389,8 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
         obs = jnp.concatenate([res.obs5, jnp.stack([task_success, task_fail, sub_success, sub_fail])])
         code9 = obsmod.encode(obs)
         cls = obsmod.code_to_class(code9, scenario.obs_model)
-        code6 = obsmod.abps_code6(obs)
+        code6 = (obsmod.abps_code6(obs) if res.grasp_failed is None
+                 else obsmod.abps_code6_sensed(obs, res.grasp_failed))
         reward = TEAM_SUCCESS * sub_success + TEAM_FAIL * sub_fail + TEAM_WARNING * warned
         # robot belief; a new cube resets it to b0
         rs = ctl.robot_observe(rp, c.rs, r, cls, dur, placed, sub_fail)
@@ -351,7 +406,7 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
                     h_attempts=c.h_attempts + human_places + (h == _GA) * (hs.s == _FAIL),
                     h_succ=c.h_succ + (human_places & ok), warnings=c.warnings + warned,
                     t_total=c.t_total + dur,
-                    utility=c.utility + c.disc * reward, disc=c.disc * scenario.gamma,
+                    utility=c.utility + c.disc * reward, disc=c.disc * envp.gamma,
                     done=task_success | task_fail, last_warn=obs[3], last_detected=obs[0],
                     est_hits=c.est_hits + hit, n_steps=c.n_steps + 1)
         new = jax.tree_util.tree_map(lambda a, b: jnp.where(live, a, b), new, c)
@@ -377,6 +432,19 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
     return hist, steps, tl
 
 
+def task_traits(hp):
+    """(expertise, fatigue) in [0, 1] of a type in the current task, from ``HumanParams``.
+
+    A trait type (or a ``TableType`` given traits) uses its effective traits (fatigue = 1 -
+    effective stamina); a ``TableType`` without traits counts as average (expertise 0.5, no
+    fatigue).
+    """
+    has_traits = hp.traits[0] >= 0
+    expertise = jnp.clip(jnp.where(has_traits, hp.eff_traits[0], 0.5), 0.0, 1.0)
+    fatigue = jnp.where(has_traits, jnp.clip(1.0 - hp.eff_traits[1], 0.0, 1.0), 0.0)
+    return expertise, fatigue
+
+
 def run_task(key, rp: ctl.RobotPolicy, human, human_history: HumanState, event_params, scenario: Scenario,
              task_index):
     """One task of one (robot policy, human) pair: the public form of the per-task step scan.
@@ -384,14 +452,12 @@ def run_task(key, rp: ctl.RobotPolicy, human, human_history: HumanState, event_p
     rp: one (unstacked) ``RobotPolicy``; human: traits (4,) or one ``TableType``;
     human_history: the human's ``HumanState`` at the task start (``initial_state()`` for a new
     person); task_index: index into ``scenario.task_config`` (may be traced); event_params: the
-    backend's parameters (``backend_params(scenario)``; ``EventParams`` or None for the event
-    backend, None or the loaded scene for mjx).
+    world's parameters: ``EnvParams`` (or an ``EventParams`` / None: the scenario's defaults
+    around it), or what ``backend_params`` returned.
     Returns (history after the task, StepLog (max_steps, ...), TaskLog of scalars). Jittable.
     """
-    if scenario.backend == "mjx" and (event_params is None or isinstance(event_params, EventParams)):
-        event_params = backend_params(scenario)
-    elif event_params is None:
-        event_params = backend_params(scenario)
+    if not (isinstance(event_params, dict) and "env" in event_params):
+        event_params = backend_params(scenario, event_params)
     return _task(key, rp, human, human_history, event_params, scenario, task_index)
 
 
@@ -417,7 +483,8 @@ def _pair(key, rp, traits, ev, scenario: Scenario):
         hs, steps, tl = _task(k, rp, traits, hs, ev, scenario, task_ids[i % task_ids.shape[0]])
         if not scenario.log_steps:
             steps = StepLog(valid=steps.valid, obs=None, code9=steps.code9, code6=steps.code6,
-                            obs_class=steps.obs_class, robot_action=None, human_action=None, human_state=None,
+                            obs_class=steps.obs_class, robot_action=steps.robot_action, human_action=None,
+                            human_state=None,
                             true_state=None, belief=None, reward=None, duration=None, subtask=None,
                             placed_by=None, placed_ok=None, action_duration=None, poses=None)
         return hs, (steps, tl)
@@ -448,31 +515,32 @@ def _check_batch(robot_policies, traits, policy_ids, type_ids):
 
 
 def rollout_pairs(key, robot_policies: ctl.RobotPolicy, traits, policy_ids, type_ids, scenario: Scenario,
-                  event_params: EventParams | None = None):
+                  event_params: EventParams | EnvParams | None = None, env_params: EnvParams | None = None):
     """Roll out the pairs (robot_policies[policy_ids[i]], traits[type_ids[i]]), one key each.
 
     robot_policies: a stacked ``RobotPolicy`` (leading axis n_policies); traits: (n_types, 4), or a
     ``TableType`` with a leading axis n_types (reference human MDPs as types).
+    env_params: the world (``EnvParams``; default ``default_env_params(scenario)``);
+    event_params: the older form (an ``EventParams`` inside the defaults), used when env_params is None.
     Returns (StepLog, TaskLog) with leading axes (n_pairs, n_tasks[, max_steps]).
     """
     _check_batch(robot_policies, traits, policy_ids, type_ids)
-    bparams = backend_params(scenario, event_params)
+    bparams = backend_params(scenario, env_params if env_params is not None else event_params)
     keys = jax.random.split(key, int(np.shape(policy_ids)[0]))
     humans = traits if isinstance(traits, TableType) else jnp.asarray(traits, jnp.float32)
     return _rollout_jit(keys, robot_policies, humans, jnp.asarray(policy_ids),
                         jnp.asarray(type_ids), bparams, scenario)
 
 
-def backend_params(scenario: Scenario, event_params: EventParams | None = None):
-    """The traced parameters of ``scenario.backend``: ``EventParams`` (event) or the loaded scene and
-    sensing parameters (mjx; ``event_params`` is then unused)."""
+def backend_params(scenario: Scenario, params: EnvParams | EventParams | None = None):
+    """The traced parameters of ``scenario.backend``: the ``EnvParams`` (event; ``as_env_params``)
+    or a dict of the loaded scene and the ``EnvParams`` (mjx)."""
+    env = as_env_params(scenario, params)
     if scenario.backend == "mjx":
         from fabric_jax.sim import mjx_backend
 
-        return mjx_backend.backend_params(scenario)
-    if event_params is None:
-        return default_event_params(timeout=scenario.task_config.same_action_timeout)
-    return event_params
+        return mjx_backend.backend_params(scenario, env)
+    return env
 
 
 @jax.jit
@@ -494,10 +562,22 @@ def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenar
 _rollout_jit = jax.jit(_rollout_impl, static_argnames=("scenario",))
 
 
+def rollout_traced(keys, robot_policies, humans, policy_ids, type_ids, bparams, scenario: Scenario):
+    """The un-jitted body of ``rollout_pairs`` for callers that jit/vmap it themselves (e.g. over a
+    batch of ``EnvParams``): keys (n_pairs,), ids (n_pairs,) int32 arrays, bparams from
+    ``backend_params`` (or its traced equivalent). Returns (StepLog, TaskLog)."""
+    return _rollout_impl(keys, robot_policies, humans, policy_ids, type_ids, bparams, scenario)
+
+
+def check_batch(robot_policies, humans, policy_ids, type_ids) -> None:
+    """Host-side checks of a pair batch (shapes, id ranges); raises ``ScenarioError``."""
+    _check_batch(robot_policies, humans, policy_ids, type_ids)
+
+
 def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenario, n_seeds: int = 1,
-            event_params: EventParams | None = None):
+            event_params: EventParams | EnvParams | None = None, env_params: EnvParams | None = None):
     """Every (policy, type, seed) of the grid. Returns (StepLog, TaskLog, (policy_ids, type_ids, seeds))."""
     n_pol = int(np.shape(robot_policies.kind)[0])
     pid, tid, seed = pair_grid(n_pol, n_humans(human_traits), n_seeds)
-    steps, tasks = rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params)
+    steps, tasks = rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params, env_params)
     return steps, tasks, (pid, tid, seed)

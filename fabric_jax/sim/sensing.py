@@ -12,7 +12,9 @@ From the state (``true_observables``):
 - warning: detected and the hand raised above ``warn_height`` (the stop gesture).
 - grasp attempt: detected, not warning, and the hand moves toward the cube
   (speed component toward it > ``approach_speed``) or holds it.
-- idle: detected, hand speed < ``idle_speed``, and none of the other gestures.
+- idle: detected, hand speed < ``idle_speed``, not warning and not grasping (looking around
+  with resting hands is idle too: the original's sensing reports detected + looking around +
+  idle for a look-around).
 - task success / fail: the task counters reached a terminal condition.
 - subtask success / fail: the tray sensors (and the bin) reported during the
   last tick.
@@ -22,7 +24,10 @@ attempt, warning, idle) come from one recognised gesture label. The true label
 (none / lookAround / graspAttempt / warning / idle, by priority warning >
 grasp > looking > idle) is passed through a confusion matrix
 ``C[true, recognised]`` (default: ``accuracy`` on the diagonal, the rest
-spread evenly); detection, task and tray sensing are exact.
+spread evenly); detection, task and tray sensing are exact. The rollouts' MJX backend instead
+flips each observable independently (``fabric_jax.sim.rollout.sense_flip`` with the
+``EnvParams`` miss / false-report rates), so co-occurring observables survive recognition.
+The thresholds are pytree leaves (traced: ``EnvParams`` sets them per rollout).
 """
 
 from __future__ import annotations
@@ -64,7 +69,7 @@ class SensingConfigError(ValueError):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class SensingParams:
-    """Thresholds (static; m, m/s, rad) and the confusion matrix (leaf, (5, 5))."""
+    """Thresholds (m, m/s, rad; scalar leaves, may be traced) and the confusion matrix ((5, 5))."""
 
     confusion: jax.Array
     look_threshold: float = 0.35
@@ -74,8 +79,8 @@ class SensingParams:
 
 
 jax.tree_util.register_dataclass(
-    SensingParams, data_fields=["confusion"],
-    meta_fields=["look_threshold", "warn_height", "approach_speed", "idle_speed"])
+    SensingParams, data_fields=["confusion", "look_threshold", "warn_height", "approach_speed", "idle_speed"],
+    meta_fields=[])
 
 
 def sensing_params(accuracy: float = 0.9, confusion=None, **thresholds) -> SensingParams:
@@ -126,7 +131,7 @@ def true_observables(params: SceneParams, state: PhysState, sensing: SensingPara
     holding = state.holder == HOLDER_HUMAN
     grasp = detected & ~warning & ((approach > sp.approach_speed) | holding)
     speed = jnp.sqrt(jnp.sum(state.hand_vel ** 2))
-    idle = detected & (speed < sp.idle_speed) & ~looking & ~warning & ~grasp
+    idle = detected & (speed < sp.idle_speed) & ~warning & ~grasp
     task_success = state.done & state.task_success
     task_fail = state.done & ~state.task_success
     ev = state.events

@@ -1,0 +1,234 @@
+"""The two study settings of FABRIC, and rollouts of a batch of ``EnvParams`` in one jitted call.
+
+Settings (``experiment=simulation_study`` and the default run select them in the pipeline):
+
+- **Simulation study** (``simulation_study``): the 11-state simulation A-POMDP and its library
+  of 14 published policies (``base``, ``policy1..12``, ``reactive``) against the 10 published
+  human types (POMDPX MDPs), both shipped with the package (``fabric_jax/models/data/sim_library``,
+  ``fabric_jax/humans/data/sim_types``; GPL-3.0, see the README there). One package per task:
+  the task succeeds when either partner inspects and stores it, fails when the human gives up
+  (GlobalFail) or the belt runs it into the uninspected container after the belt wait.
+  The types' traits come from their names (``humans.model.traits_from_name``).
+- **User study** (``user_study_scenario``): the 12-state user-study A-POMDP, 10 cubes per task
+  under the colour rules of the physical setup (success at 7, fail at 3); the known types are
+  the 16 trait corners.
+
+``run_study(key, robot_policies, humans, scenario, env_params, n_seeds)`` rolls every (policy,
+type, seed) out under every setting of a batch of ``EnvParams`` (leading axis on every leaf,
+``params.stack_env_params``): ``vmap`` over the settings inside one ``jit`` (the scenario is
+static), in chunks of ``chunk`` settings so memory stays bounded. It returns a
+``StudySummary`` of per-pair statistics (the 6-bit code histogram, task utilities and
+outcomes), which is what the calibration compares with the original's models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from importlib import resources
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from fabric_jax.sim import rollout as ro
+from fabric_jax.sim.params import EnvParams, check_env_params
+from fabric_jax.sim.tasks import TaskConfig, default_task_config
+
+__all__ = ["SIM_POLICIES", "SIM_TYPES", "simulation_files", "simulation_task_config", "simulation_scenario",
+           "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
+           "n_settings"]
+
+#: The simulation study's library, in the order of the original's trained models (``policies``).
+SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
+#: The simulation study's human types, in the order of the original's trained models (``humtypes``).
+SIM_TYPES: tuple[str, ...] = (
+    "distracted_collaborative", "distracted_noncollaborative",
+    "expert_nontired_collaborative", "expert_nontired_noncollaborative",
+    "expert_tired_collaborative", "expert_tired_noncollaborative",
+    "beginner_nontired_collaborative", "beginner_nontired_noncollaborative",
+    "beginner_tired_collaborative", "beginner_tired_noncollaborative",
+)
+
+
+def simulation_files() -> tuple[list[Path], list[Path]]:
+    """(policy files, type files) of the simulation study, shipped with the package, in
+    ``SIM_POLICIES`` / ``SIM_TYPES`` order."""
+    lib = resources.files("fabric_jax.models").joinpath("data", "sim_library")
+    typ = resources.files("fabric_jax.humans").joinpath("data", "sim_types")
+    pol = [Path(str(lib.joinpath(f"{p}.pomdpx"))) for p in SIM_POLICIES]
+    types = [Path(str(typ.joinpath(f"{t}.POMDPx"))) for t in SIM_TYPES]
+    for f in pol + types:
+        if not f.is_file():
+            raise FileNotFoundError(f"simulation study: packaged file {f} is missing (reinstall fabric_jax)")
+    return pol, types
+
+
+def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: float = 0.2) -> TaskConfig:
+    """One package per task: a single subtask whose success or failure ends the task."""
+    return TaskConfig(n_subtasks=1, global_success=1, global_fail=1, same_action_timeout=same_action_timeout,
+                      decision_latency=decision_latency, task_max=1, colours=("package",), trays=("storage",),
+                      colour_order=(0,), task_names=("package",), task_types=("inspect_and_store",),
+                      rules=(((0,),),))
+
+
+def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", log_steps: bool = True,
+                        human_config=None, **kw) -> ro.Scenario:
+    """The simulation study's ``Scenario``: one package per task, the 12-class observation
+    alphabet; for MJX a scene with one storage tray."""
+    from fabric_jax.humans.model import HumanConfig
+    from fabric_jax.sim.scene import SceneConfig
+
+    tc = simulation_task_config()
+    scene = kw.pop("scene", None) or SceneConfig(tray_x=(0.0,))
+    return ro.Scenario(n_tasks=n_tasks, max_steps=max_steps, task_config=tc, obs_model="simulation", backend=backend,
+                       human_config=human_config or HumanConfig(), log_steps=log_steps, scene=scene, **kw)
+
+
+def user_study_scenario(n_tasks: int = 10, max_steps: int = 64, backend: str = "event", log_steps: bool = True,
+                        human_config=None, **kw) -> ro.Scenario:
+    """The user study's ``Scenario``: 10 cubes per task under the physical setup's colour rules."""
+    from fabric_jax.humans.model import HumanConfig
+
+    tc = kw.pop("task_config", None) or default_task_config()
+    return ro.Scenario(n_tasks=n_tasks, max_steps=max_steps, task_config=tc, obs_model="user_study", backend=backend,
+                       human_config=human_config or HumanConfig(), log_steps=log_steps, **kw)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Study:
+    """A study setting ready to roll out: the library's controllers, the humans and their names."""
+
+    name: str
+    robot_policies: Any  # stacked RobotPolicy (leading axis n_policies)
+    policy_names: tuple[str, ...]
+    humans: Any  # traits (n_types, 4) or a stacked TableType
+    type_names: tuple[str, ...]
+    scenario: ro.Scenario
+    library: Any = None  # the fabric_jax.abps.library.Library, when built from one
+
+
+def simulation_study(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", pbvi_config=None,
+                     solve_fn=None, human_config=None, log_steps: bool = False) -> Study:
+    """The simulation study: the 14 packaged policies (the 13 POMDPs solved in one batch) and the
+    10 packaged types."""
+    from fabric_jax.abps.library import library_from_files, types_from_files
+
+    pol, typ = simulation_files()
+    lib = library_from_files(pol, pbvi_config=pbvi_config, solve_fn=solve_fn)
+    humans, names = types_from_files(typ)
+    sc = simulation_scenario(n_tasks=n_tasks, max_steps=max_steps, backend=backend, log_steps=log_steps,
+                             human_config=human_config)
+    return Study(name="simulation_study", robot_policies=lib.robot_policies, policy_names=tuple(lib.names),
+                 humans=humans, type_names=tuple(names), scenario=sc, library=lib)
+
+
+class StudySummary(NamedTuple):
+    """Per (setting, pair) statistics of ``run_study`` (numpy).
+
+    code6_counts: (n_settings, n_pairs, 64) valid decision steps per 6-bit code (summed over the
+    pair's tasks); robot_grasps: (n_settings, n_pairs) decision steps in which the robot chose
+    grasp; n_steps: (n_settings, n_pairs) valid decision steps; utility, task_success, warnings,
+    human_contribution, efficiency, success_rate: (n_settings, n_pairs, n_tasks) per task;
+    policy_id, type_id, seed: (n_pairs,) the grid.
+    """
+
+    code6_counts: Any
+    robot_grasps: Any
+    n_steps: Any
+    utility: Any
+    task_success: Any
+    warnings: Any
+    human_contribution: Any
+    efficiency: Any
+    success_rate: Any
+    policy_id: Any
+    type_id: Any
+    seed: Any
+
+
+def summarise(steps: ro.StepLog, tasks: ro.TaskLog):
+    """Reduce one rollout's logs (leading axis n_pairs) to the ``StudySummary`` fields (jax)."""
+    valid = steps.valid
+    code = jnp.where(valid, steps.code6, 64)
+    counts = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=65)[:64])(code)
+    grasps = jnp.sum((steps.robot_action == 1) & valid, axis=(1, 2)) if steps.robot_action is not None else \
+        jnp.zeros(valid.shape[0], jnp.int32)
+    return dict(code6_counts=counts.astype(jnp.int32), robot_grasps=grasps.astype(jnp.int32),
+                n_steps=valid.sum((1, 2)).astype(jnp.int32), utility=tasks.utility, task_success=tasks.task_success,
+                warnings=tasks.warnings, human_contribution=tasks.human_contribution, efficiency=tasks.efficiency,
+                success_rate=tasks.success_rate)
+
+
+@functools.partial(jax.jit, static_argnames=("scenario",))
+def _study_chunk(keys, robot_policies, humans, policy_ids, type_ids, env_batch, scenario):
+    def one(env):
+        steps, tasks = ro.rollout_traced(keys, robot_policies, humans, policy_ids, type_ids, env, scenario)
+        return summarise(steps, tasks)
+
+    return jax.vmap(one)(env_batch)
+
+
+def n_settings(env_params: EnvParams) -> int:
+    """Number of settings in a batch (1 for an unbatched EnvParams)."""
+    g = np.shape(env_params.gamma)
+    return int(g[0]) if g else 1
+
+
+def run_study(key, robot_policies, humans, scenario: ro.Scenario, env_params: EnvParams, n_seeds: int = 1,
+              chunk: int = 64, policy_ids=None, type_ids=None) -> StudySummary:
+    """Every (policy, type, seed) under every setting of ``env_params``; one compile per chunk size.
+
+    env_params: a batch (leading axis n_settings on every leaf) or one setting. The same keys
+    (common random numbers) are used under every setting, so settings differ only by their
+    parameters. policy_ids / type_ids: a subset of the grid (default: the full grid x n_seeds).
+    The backend is ``scenario.backend`` (event or mjx); steps need not be logged
+    (``log_steps=False`` keeps only the codes).
+    """
+    if not isinstance(env_params, EnvParams):
+        raise TypeError(f"run_study: env_params must be EnvParams, got {type(env_params).__name__}")
+    batched = np.ndim(env_params.gamma) == 1
+    if not batched:
+        env_params = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], env_params)
+    check_env_params(env_params, "run_study: env_params")
+    n_pol = int(np.shape(robot_policies.kind)[0])
+    if policy_ids is None:
+        pid, tid, seed = ro.pair_grid(n_pol, ro.n_humans(humans), n_seeds)
+    else:
+        pid, tid = np.asarray(policy_ids, np.int32), np.asarray(type_ids, np.int32)
+        seed = np.zeros_like(pid)
+    ro.check_batch(robot_policies, humans, pid, tid)
+    keys = jax.random.split(key, len(pid))
+    hum = humans if isinstance(humans, ro.TableType) else jnp.asarray(humans, jnp.float32)
+    n = n_settings(env_params)
+    chunk = max(1, min(int(chunk), n))
+    out = []
+    for start in range(0, n, chunk):
+        idx = np.arange(start, start + chunk)
+        idx = np.minimum(idx, n - 1)  # pad the last chunk with its last setting (same compile)
+        sub = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], env_params)
+        if scenario.backend == "mjx":
+            from fabric_jax.sim import mjx_backend
+
+            sub = dict(scene=mjx_backend.scene_params(scenario.scene, scenario.task_config), env=sub)
+            res = _study_chunk_mjx(keys, robot_policies, hum, jnp.asarray(pid), jnp.asarray(tid), sub, scenario)
+        else:
+            res = _study_chunk(keys, robot_policies, hum, jnp.asarray(pid), jnp.asarray(tid), sub, scenario)
+        keep = min(chunk, n - start)
+        out.append({k: np.asarray(v)[:keep] for k, v in res.items()})
+    cat = {k: np.concatenate([o[k] for o in out]) for k in out[0]}
+    return StudySummary(**cat, policy_id=pid, type_id=tid, seed=seed)
+
+
+@functools.partial(jax.jit, static_argnames=("scenario",))
+def _study_chunk_mjx(keys, robot_policies, humans, policy_ids, type_ids, bparams, scenario):
+    scene = bparams["scene"]
+
+    def one(env):
+        steps, tasks = ro.rollout_traced(keys, robot_policies, humans, policy_ids, type_ids,
+                                        dict(scene=scene, env=env), scenario)
+        return summarise(steps, tasks)
+
+    return jax.vmap(one)(bparams["env"])

@@ -1,0 +1,111 @@
+"""EnvParams as traced data (one jitted call over a batch of settings), the two study settings,
+the original's sensing (co-occurring observables, the 6-bit code) and traits of file-loaded types."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fabric_jax.humans.model import known_types, load_reference_type, make_params, traits_from_name
+from fabric_jax.models import observations as obsmod
+from fabric_jax.sim import controllers as ctl
+from fabric_jax.sim import study as st
+from fabric_jax.sim.params import (EnvParamsError, default_env_params, env_params_from_dict, load_env_params,
+                                   save_env_params, stack_env_params)
+from fabric_jax.sim.rollout import Scenario, rollout_pairs, sense_flip, task_traits
+from tests.cheap_policy import controller_library
+
+SC = Scenario(n_tasks=2, max_steps=24, log_steps=False)
+TYPES = np.array([0, 6, 9, 15], np.int32)
+
+
+@pytest.fixture(scope="module")
+def library():
+    return controller_library()
+
+
+def test_a_batch_of_settings_runs_in_one_call_and_matches_single_rollouts(library):
+    """run_study's vmapped settings give exactly what rollout_pairs gives for each setting alone."""
+    base = default_env_params(SC)
+    settings = [base, base.replace(event_wait_time=jnp.float32(2.0), gamma=jnp.float32(0.9))]
+    batch = stack_env_params(settings)
+    pid = np.repeat(np.arange(3, dtype=np.int32), len(TYPES))
+    tid = np.tile(TYPES, 3)
+    key = jax.random.key(3)
+    summ = st.run_study(key, library, known_types().traits, SC, batch, policy_ids=pid, type_ids=tid)
+    assert summ.code6_counts.shape == (2, len(pid), 64) and summ.utility.shape == (2, len(pid), SC.n_tasks)
+    for i, p in enumerate(settings):
+        # rollout_pairs splits its key the same way: pass the parent key
+        steps, tasks = rollout_pairs(key, library, known_types().traits, pid, tid, SC, env_params=p)
+        np.testing.assert_allclose(summ.utility[i], np.asarray(tasks.utility), rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(summ.n_steps[i], np.asarray(steps.valid).sum((1, 2)))
+    # the settings are different worlds: a 2 s belt wait loses cubes the 10 s wait does not
+    assert summ.success_rate[1].mean() < summ.success_rate[0].mean() - 0.05
+
+
+def test_env_params_round_trip_and_bad_values_name_the_field(tmp_path):
+    p = default_env_params(SC).replace(p_miss=jnp.asarray([0.0, 0.1, 0.2, 0.0, 0.05], jnp.float32))
+    path = save_env_params(p, tmp_path / "p.json", meta={"by": "test"})
+    q = load_env_params(path)
+    np.testing.assert_allclose(np.asarray(q.p_miss), np.asarray(p.p_miss))
+    np.testing.assert_allclose(np.asarray(q.event.log_median), np.asarray(p.event.log_median))
+    with pytest.raises(EnvParamsError, match="p_false"):
+        env_params_from_dict({"p_false": [0.0, 0.0, 1.5, 0.0, 0.0]})
+    with pytest.raises(EnvParamsError, match="event.wait_time"):
+        env_params_from_dict({"event": {"wait_time": -1.0}})
+    with pytest.raises(EnvParamsError, match="bogus"):
+        env_params_from_dict({"bogus": 1.0})
+    with pytest.raises(EnvParamsError, match="p_miss"):
+        env_params_from_dict({"p_miss": [0.1, 0.1]})
+
+
+def test_sensing_keeps_co_occurring_observables_and_flips_each_one():
+    """detected + looking + idle survive together without noise; flips follow p_miss/p_false."""
+    true5 = jnp.asarray([True, True, False, False, True])
+    z = jnp.zeros(5)
+    out = sense_flip(jax.random.key(0), true5, z, z)
+    np.testing.assert_array_equal(np.asarray(out), np.asarray(true5))
+    keys = jax.random.split(jax.random.key(1), 4000)
+    miss = jnp.asarray([0.0, 0.3, 0.0, 0.0, 0.0])
+    false = jnp.asarray([0.0, 0.0, 0.0, 0.2, 0.0])
+    outs = np.asarray(jax.vmap(lambda k: sense_flip(k, true5, miss, false))(keys))
+    assert abs(outs[:, 1].mean() - 0.7) < 0.03 and abs(outs[:, 3].mean() - 0.2) < 0.03
+    assert outs[:, 0].all() and outs[:, 4].all() and not outs[:, 2].any()
+    # an undetected human's gestures are not reported
+    hidden = jax.vmap(lambda k: sense_flip(k, jnp.asarray([False, False, True, True, True]), z, jnp.full(5, 0.5)))(keys)
+    hidden = np.asarray(hidden)
+    assert not hidden[~hidden[:, 0]][:, 2:].any()
+
+
+def test_code6_follows_the_reference_bit_order():
+    """bit i: detected, looking around, grasped successfully, grasp failed, warning, idle."""
+    obs = np.zeros((4, 9), bool)
+    obs[0, [0, 1, 4]] = True  # look around: detected + looking + idle
+    obs[1, [0, 2]] = True  # grasp
+    obs[2, [0, 2]] = True  # grasp that failed
+    obs[3, [0, 3]] = True  # warning
+    codes = obsmod.abps_code6_sensed(obs, np.array([False, False, True, False]))
+    np.testing.assert_array_equal(codes, [1 + 2 + 32, 1 + 4, 1 + 8, 1 + 16])
+
+
+def test_simulation_setting_is_one_package_per_task_with_the_packaged_files():
+    pol, typ = st.simulation_files()
+    assert [p.stem for p in pol] == list(st.SIM_POLICIES) and [t.stem for t in typ] == list(st.SIM_TYPES)
+    sc = st.simulation_scenario(n_tasks=1)
+    assert sc.task_config.n_subtasks == 1 and sc.task_config.global_success == 1 and sc.obs_model == "simulation"
+    us = st.user_study_scenario(n_tasks=1)
+    assert us.task_config.n_subtasks == 10 and us.task_config.global_success == 7 and us.obs_model == "user_study"
+
+
+def test_file_loaded_types_keep_their_traits(library):
+    """A POMDPX type's name gives its traits; expertise and stamina then drive its skills."""
+    np.testing.assert_array_equal(traits_from_name("expert_tired_noncollaborative"), [1.0, 0.0, 0.5, 0.0])
+    np.testing.assert_array_equal(traits_from_name("distracted_collaborative"), [0.5, 0.5, 0.0, 1.0])
+    np.testing.assert_array_equal(traits_from_name("default"), [-1.0] * 4)
+    _, typ = st.simulation_files()
+    by = {t.stem: t for t in typ}
+    exp = make_params(load_reference_type(by["expert_nontired_collaborative"]))
+    beg = make_params(load_reference_type(by["beginner_tired_collaborative"]))
+    e_x, f_x = (float(v) for v in task_traits(exp))
+    e_b, f_b = (float(v) for v in task_traits(beg))
+    assert e_x == 1.0 and f_x == 0.0 and e_b == 0.0 and f_b == 1.0

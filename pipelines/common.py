@@ -84,10 +84,10 @@ def read_types(humans_dir: Path, kind: str | None = None):
 
 
 def progress(ctx, total: int, desc: str):
-    """A tqdm bar (disabled with ``progress=false``)."""
-    from tqdm.auto import tqdm
+    """A tqdm bar on a terminal, whole log lines otherwise (``pipelines.progress``; off with ``progress=false``)."""
+    from pipelines.progress import Progress
 
-    return tqdm(total=total, desc=desc, disable=not ctx.progress, leave=False)
+    return Progress(total, desc, enabled=ctx.progress)
 
 
 # --------------------------------------------------------------------------- devices

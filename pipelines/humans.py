@@ -44,9 +44,24 @@ def build_types(cfg):
 
 @engine.register("humans", sections=("humans", "sim", "seed"))
 def compute(ctx: engine.StageContext) -> dict:
-    import jax
-
     from fabric_jax.humans.model import make_params_batch
+
+    cfg = ctx.cfg
+    traits, names, kinds = build_types(cfg)
+    with common.progress(ctx, 3, "humans: types solved, behaviour, likelihood") as bar:
+        bar.set_postfix_str(f"solving {len(names)} types")
+        params = make_params_batch(traits, config=common.human_config(cfg))
+        bar.update(1)
+        lik = _behaviour_and_likelihood(ctx, params, traits, names, kinds, bar)
+    conv = np.asarray(params.vi_converged)
+    own = lik[lik.true_type == lik.model_type]
+    log.info("humans: %d types (%d known), VI converged for %d", len(names), kinds.count("known"), int(conv.sum()))
+    return {"types": len(names), "known": kinds.count("known"), "unknown": kinds.count("unknown"),
+            "vi_converged": int(conv.sum()), "likelihood_own_type_first": float((own["rank"] == 1).mean())}
+
+
+def _behaviour_and_likelihood(ctx, params, traits, names, kinds, bar) -> pd.DataFrame:
+    """Write types.parquet, humans.npz, behaviour.parquet and likelihood.parquet; returns the likelihood table."""
     from fabric_jax.models.library import base_apomdp
     from fabric_jax.models.pomdp import stack
     from fabric_jax.sim import controllers as ctl
@@ -54,8 +69,6 @@ def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.abps.tables import task_table
 
     cfg = ctx.cfg
-    traits, names, kinds = build_types(cfg)
-    params = make_params_batch(traits, config=common.human_config(cfg))
     conv = np.asarray(params.vi_converged)
     types = pd.DataFrame({"type_id": np.arange(len(names)), "name": names, "kind": kinds,
                           "expertise": traits[:, 0], "stamina": traits[:, 1], "attention": traits[:, 2],
@@ -71,6 +84,7 @@ def compute(ctx: engine.StageContext) -> dict:
                    lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(True))
     alone = stack([ctl.make_robot_policy(ctl.NONE, base, dummy)])
     sc = common.scenario(cfg, n_tasks=2)
+    bar.set_postfix_str("behaviour rollouts")
     steps, tasks, ids = rollout(common.stage_key(cfg, "humans/behaviour"), alone, traits, sc, n_seeds=4,
                                 event_params=common.event_params(cfg))
     tt = task_table(tasks, {"policy_id": ids[0], "type_id": ids[1], "seed": ids[2]})
@@ -85,12 +99,12 @@ def compute(ctx: engine.StageContext) -> dict:
         beh[f"frac_{nm}"] = pd.Series(frac).groupby(tid).mean()
     beh = beh.reset_index().merge(types[["type_id", "name", "kind"]], on="type_id")
     beh.to_parquet(ctx.out / "behaviour.parquet")
+    bar.update(1)
+    bar.set_postfix_str("likelihood matrix")
     lik = likelihood_table(cfg, params, names)
     lik.to_parquet(ctx.out / "likelihood.parquet")
-    own = lik[lik.true_type == lik.model_type]
-    log.info("humans: %d types (%d known), VI converged for %d", len(names), kinds.count("known"), int(conv.sum()))
-    return {"types": len(names), "known": kinds.count("known"), "unknown": kinds.count("unknown"),
-            "vi_converged": int(conv.sum()), "likelihood_own_type_first": float((own["rank"] == 1).mean())}
+    bar.update(1)
+    return lik
 
 
 def likelihood_table(cfg, params, names) -> pd.DataFrame:

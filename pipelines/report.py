@@ -14,7 +14,7 @@ import logging
 import time
 from pathlib import Path
 
-from pipelines import engine
+from pipelines import common, engine
 from pipelines.app import entry
 
 log = logging.getLogger("fabric_jax.pipeline")
@@ -45,20 +45,29 @@ def _img_tag(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
 
 
-def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int = 110) -> dict:
+def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int = 110, progress=None) -> dict:
     """Figures (PNG), tables (CSV) and ``report.html`` of a ``RunTables`` into ``out``.
 
-    Returns {"figures": n, "files": [...]} (the figure and table file names).
+    ``progress``: an optional ``pipelines.progress.Progress`` advanced per step (drawing, each
+    PNG, the tables and HTML). Returns {"figures": n, "files": [...]} (the figure and table file names).
     """
     from fabric_jax.analysis import figures as F
 
+    from pipelines.progress import Progress
+
+    bar = progress if progress is not None else Progress(1, "report", enabled=False)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    bar.set_postfix_str("drawing figures")
     figs, tables = F.all_figures(run)
+    bar.set_total(len(figs) + 2)
+    bar.update(1)
     sections, files = [], []
     for name, fig in figs.items():
         path = out / f"{name}.png"
+        bar.set_postfix_str(path.name)
         fig.savefig(path, dpi=dpi)
+        bar.update(1)
         png = path.read_bytes()
         files.append(path.name)
         sections.append(f'<section id="{name}"><h2>{html.escape(name.replace("_", " "))}</h2>'
@@ -93,6 +102,8 @@ All numbers are read from the run's parquet tables.</p>
 """
     (out / "report.html").write_text(doc, encoding="utf-8")
     files.append("report.html")
+    bar.set_postfix_str("report.html")
+    bar.update(1)
     return {"figures": len(figs), "files": files}
 
 
@@ -101,7 +112,9 @@ def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.analysis import load_run
 
     run = load_run(ctx.run_dir, stage_dirs={s: ctx.inputs[s] for s in UPSTREAM})
-    res = write_report(run, ctx.out, title=f"fabric_jax run report: {ctx.cfg.get('run_name', ctx.run_dir.name)}")
+    with common.progress(ctx, 2, "report: figures and HTML") as bar:
+        res = write_report(run, ctx.out, title=f"fabric_jax run report: {ctx.cfg.get('run_name', ctx.run_dir.name)}",
+                           progress=bar)
     log.info("report: %d figures, %s", res["figures"], ctx.run_dir / "report" / "report.html")
     return {"figures": res["figures"], "html": "report.html"}
 

@@ -13,14 +13,34 @@ def print_summary(run_dir: Path, stages: list[str]) -> None:
     for name in stages:
         s = stage_summary(run_dir, name)
         table = s.pop("table", None) if isinstance(s, dict) else None
-        print(f"  {name:<12} " + ", ".join(f"{k}={_fmt(v)}" for k, v in s.items()))
+        print(f"  {name:<12} " + ", ".join(f"{k}={format_value(v)}" for k, v in s.items()))
         if table:
             print(table)
 
 
-def _fmt(v):
+#: width (characters) of one list or dict value on a summary line; longer ones end in "... +N more"
+VALUE_WIDTH = 100
+
+
+def format_value(v, width: int = VALUE_WIDTH) -> str:
+    """One summary value as text; lists and dicts are cut between items, never inside one
+    (the full values are in the stage's ``stage.json``)."""
+    if isinstance(v, bool) or v is None:
+        return json.dumps(v)
     if isinstance(v, float):
         return f"{v:.4g}"
-    if isinstance(v, (list, dict)):
-        return json.dumps(v)[:80]
+    if isinstance(v, (list, tuple)):
+        return _items([format_value(x, width) for x in v], "[", "]", width)
+    if isinstance(v, dict):
+        return _items([f"{k}: {format_value(x, width)}" for k, x in v.items()], "{", "}", width)
     return str(v)
+
+
+def _items(items: list[str], open_: str, close: str, width: int) -> str:
+    shown, used = [], len(open_) + len(close)
+    for it in items:
+        if shown and used + len(it) + 2 > width:
+            return f"{open_}{', '.join(shown)}, ... +{len(items) - len(shown)} more{close}"
+        shown.append(it)
+        used += len(it) + 2
+    return f"{open_}{', '.join(shown)}{close}"

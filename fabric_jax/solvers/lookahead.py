@@ -49,8 +49,6 @@ __all__ = [
     "simulate_controller",
 ]
 
-_NEG = -1e30
-
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class LookaheadTables:
@@ -159,8 +157,7 @@ def make_tables(model: POMDP, policy: Policy, eps: float = 1e-6, capacity: int |
 
 def _leaf_values(tab: LookaheadTables, beta):
     """V_0 of unnormalised beliefs beta (N, S) -> (N,), and the maximising slot (N,)."""
-    v = beta @ tab.alphas.T
-    v = jnp.where(tab.valid[None, :], v, _NEG)
+    v = online.policy_values(tab.alphas, tab.valid, beta, xp=jnp)  # (N, K), the runtime's lookup
     return jnp.max(v, axis=-1), jnp.argmax(v, axis=-1)
 
 

@@ -177,7 +177,8 @@ def _discard(path: Path) -> None:
 
 
 def run_stage(name: str, cfg: DictConfig, run_dir: Path, _keys: dict[str, str] | None = None) -> dict[str, str]:
-    """Ensure ``name`` and everything upstream is finished and current; return stage keys."""
+    """Ensure ``name`` and everything upstream is finished and current; return {stage: identity}
+    (a hash of the stage's key and its output checksums: what downstream keys depend on)."""
     keys = {} if _keys is None else _keys
     if name in keys:
         return keys

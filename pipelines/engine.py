@@ -242,5 +242,5 @@ def user_errors(prog: str = "fabric-train"):
             raise
         msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
         log.error("%s", msg)
-        print(f"{prog}: error: {msg}", file=sys.stderr, flush=True)
+        print(f"{prog}: error: {msg}\n(set HYDRA_FULL_ERROR=1 for the traceback)", file=sys.stderr, flush=True)
         raise SystemExit(2) from None

@@ -10,7 +10,8 @@ reference files and the design (changing one changes every artefact's meaning).
 - ``GESTURES`` / ``Gesture``: the labels of gesture recognition (``none`` = no gesture).
 - ``ROBOT_ACTIONS`` / ``RobotAction``: the A-POMDP's actions, in its file order.
 - ``HUMAN_ACTIONS`` / ``HumanAction``: the simulated human MDP's actions.
-- ``HUMAN_STATES`` / ``HumanState``: the simulated human MDP's 12 states.
+- ``HUMAN_STATES`` / ``HumanMdpState``: the simulated human MDP's 12 states (not
+  ``fabric_jax.humans.model.HumanState``, the human's dynamic state).
 - ``APOMDP_STATES`` / ``ApomdpState``: the user-study A-POMDP's 12 states (DESIGN.md order;
   a loaded model's own ``states`` are authoritative for that model).
 - ``REACTIVE_ACTIONS``: the actions of a reactive (MDP) library entry.
@@ -26,7 +27,7 @@ __all__ = [
     "GESTURES", "Gesture",
     "ROBOT_ACTIONS", "RobotAction", "REACTIVE_ACTIONS",
     "HUMAN_ACTIONS", "HumanAction",
-    "HUMAN_STATES", "HumanState",
+    "HUMAN_STATES", "HumanMdpState",
     "APOMDP_STATES", "ApomdpState",
 ]
 
@@ -70,7 +71,7 @@ HUMAN_STATES: tuple[str, ...] = (
     "TaskHuman", "GlobalSuccess", "GlobalFail", "FailedToGrasp", "NoAttention", "Evaluating",
     "Tired", "Recovery", "RobotInterfered", "WarningTheRobot", "RobotIsWarned", "TaskRobot",
 )
-HumanState = _enum("HumanState", HUMAN_STATES)
+HumanMdpState = _enum("HumanMdpState", HUMAN_STATES)
 
 #: The user-study A-POMDP's states (DESIGN.md order).
 APOMDP_STATES: tuple[str, ...] = (

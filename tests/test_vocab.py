@@ -11,7 +11,7 @@ from fabric_jax import vocab
 def test_enums_index_their_name_tuples():
     pairs = [(vocab.OBSERVABLES, vocab.Observable), (vocab.ABPS_BITS, vocab.AbpsBit),
              (vocab.GESTURES, vocab.Gesture), (vocab.ROBOT_ACTIONS, vocab.RobotAction),
-             (vocab.HUMAN_ACTIONS, vocab.HumanAction), (vocab.HUMAN_STATES, vocab.HumanState),
+             (vocab.HUMAN_ACTIONS, vocab.HumanAction), (vocab.HUMAN_STATES, vocab.HumanMdpState),
              (vocab.APOMDP_STATES, vocab.ApomdpState)]
     for names, enum in pairs:
         assert len(set(names)) == len(names)

@@ -71,6 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
+from fabric_jax import vocab
 from fabric_jax.abps.library import Library, _key_seed, check_library
 from fabric_jax.abps.observation_model import ObservationModel, check_models
 from fabric_jax.abps.performance import PerformanceModel
@@ -82,7 +83,6 @@ from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_st
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
-from fabric_jax.vocab import HumanAction, HumanState
 
 __all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]
@@ -91,9 +91,9 @@ EVAL_METHODS = METHODS + ("reactive",)
 SWITCHING_METHODS = ("ei", "pi", "greedy", "ucb")  # re-select within a task (deterministic, belief-driven)
 KINDS = ("known", "unknown", "drift")
 
-_GA = int(HumanAction.graspAttempt)
-_SUCCESS = int(HumanState.GlobalSuccess)
-_FAIL = int(HumanState.GlobalFail)
+_GA = int(vocab.HumanAction.graspAttempt)
+_SUCCESS = int(vocab.HumanMdpState.GlobalSuccess)
+_FAIL = int(vocab.HumanMdpState.GlobalFail)
 
 
 class EvalError(ValueError):

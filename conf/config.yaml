@@ -9,6 +9,8 @@ defaults:
   - abps: default
   - scenario: switching
   - fit: default
+  - calibrate: default
+  - fidelity: default
   - _self_
   - optional experiment: null
   - override hydra/help: fabric   # fabric-train --help (conf/hydra/help/fabric.yaml)

@@ -17,8 +17,8 @@ log = logging.getLogger("fabric_jax.pipeline")
 
 CONF_DIR = str(Path(__file__).resolve().parent.parent / "conf")  # absolute: works for -m, scripts and tests
 
-STAGE_MODULES = ("humans", "library", "abps_models", "evaluate", "export", "report", "fit")
-PIPELINE = ("humans", "library", "abps_models", "evaluate", "export", "report")
+STAGE_MODULES = ("humans", "library", "abps_models", "evaluate", "fidelity", "export", "report", "fit", "calibrate")
+PIPELINE = ("humans", "library", "abps_models", "evaluate", "fidelity", "export", "report")
 
 
 def load_stages() -> None:

@@ -15,6 +15,8 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING
 
+from pipelines.fidelity_conf import CalibrateConf, FidelityConf
+
 
 @dataclass
 class ModelConf:
@@ -145,6 +147,8 @@ class Config:
     scenario: ScenarioConf = field(default_factory=ScenarioConf)
     fit: FitConf = field(default_factory=FitConf)
     distributed: DistributedConf = field(default_factory=DistributedConf)
+    calibrate: CalibrateConf = field(default_factory=CalibrateConf)
+    fidelity: FidelityConf = field(default_factory=FidelityConf)
     seed: int = 0
     run_name: str = "default"
     export_dir: Optional[str] = None  # default: <run dir>/export
@@ -313,6 +317,7 @@ def register() -> None:
     for group, node in (
         ("model", ModelConf), ("humans", HumansConf), ("solver", SolverConf), ("library", LibraryConf),
         ("sim", SimConf), ("abps", AbpsConf), ("scenario", ScenarioConf), ("fit", FitConf),
+        ("calibrate", CalibrateConf), ("fidelity", FidelityConf),
     ):
         cs.store(group=group, name=f"base_{group}", node=node)
 

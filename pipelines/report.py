@@ -19,7 +19,7 @@ from pipelines.app import entry
 
 log = logging.getLogger("fabric_jax.pipeline")
 
-UPSTREAM = ("humans", "library", "abps_models", "evaluate")
+UPSTREAM = ("humans", "library", "abps_models", "evaluate", "fidelity")
 
 CAPTIONS = {
     "regret_curves": "ABPS performance: moving-average regret (oracle utility − utility, direct rollouts) and "
@@ -36,16 +36,21 @@ CAPTIONS = {
     "behaviour": "Human types working alone: success, warnings, durations and the mix of human actions.",
     "short_term": "Short-term adaptation: proactive A-POMDP vs reactive vs the human alone, with a one-way ANOVA "
                   "per metric across the three controllers.",
+    "fidelity": "Fidelity to the original (issue 14): per simulated type the distance of the 6-bit code histograms "
+                "to the original's trained models on held-out cells, and the user study's controllers; the table "
+                "lists every target, ours vs the original, met or not (fidelity stage).",
 }
 
-TABLE_TITLES = {"regret_by_method": "Regret by method", "anova": "One-way ANOVA across controllers (short term)"}
+TABLE_TITLES = {"regret_by_method": "Regret by method", "anova": "One-way ANOVA across controllers (short term)",
+                "fidelity": "Fidelity targets: ours vs the original"}
 
 
 def _img_tag(png: bytes, alt: str) -> str:
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(png).decode()}">'
 
 
-def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int = 110, progress=None) -> dict:
+def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int = 110, progress=None,
+                 fidelity_dir: Path | None = None) -> dict:
     """Figures (PNG), tables (CSV) and ``report.html`` of a ``RunTables`` into ``out``.
 
     ``progress``: an optional ``pipelines.progress.Progress`` advanced per step (drawing, each
@@ -60,6 +65,13 @@ def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int 
     out.mkdir(parents=True, exist_ok=True)
     bar.set_postfix_str("drawing figures")
     figs, tables = F.all_figures(run)
+    if fidelity_dir is not None and (Path(fidelity_dir) / "fidelity.parquet").is_file():
+        import pandas as pd
+
+        fd = Path(fidelity_dir)
+        opt = lambda f: pd.read_parquet(fd / f) if (fd / f).is_file() else None  # noqa: E731
+        tables["fidelity"] = pd.read_parquet(fd / "fidelity.parquet")
+        figs["fidelity"] = F.fidelity(tables["fidelity"], opt("per_type.parquet"), opt("short_term.parquet"))
     bar.set_total(len(figs) + 2)
     bar.update(1)
     sections, files = [], []
@@ -114,7 +126,7 @@ def compute(ctx: engine.StageContext) -> dict:
     run = load_run(ctx.run_dir, stage_dirs={s: ctx.inputs[s] for s in UPSTREAM})
     with common.progress(ctx, 2, "report: figures and HTML") as bar:
         res = write_report(run, ctx.out, title=f"fabric_jax run report: {ctx.cfg.get('run_name', ctx.run_dir.name)}",
-                           progress=bar)
+                           progress=bar, fidelity_dir=ctx.inputs["fidelity"])
     log.info("report: %d figures, %s", res["figures"], ctx.run_dir / "report" / "report.html")
     return {"figures": res["figures"], "html": "report.html"}
 

@@ -47,11 +47,11 @@ def test_report_html_embeds_every_figure_and_the_tables(report_dir):
     doc = (report_dir / "report.html").read_text(encoding="utf-8")
     embedded = re.findall(r'<img alt="([^"]+)" src="data:image/png;base64,([A-Za-z0-9+/=]+)"', doc)
     by_name = dict(embedded)
-    assert set(by_name) == set(F.FIGURES)
+    assert set(by_name) == set(F.FIGURES) | {"fidelity"}  # the fidelity stage's figure (pipelines.report)
     for name, b64 in by_name.items():
         assert base64.b64decode(b64) == (report_dir / f"{name}.png").read_bytes(), f"{name}: HTML image != PNG file"
     assert "src=\"http" not in doc and "<script" not in doc, "report.html must be self-contained"
-    assert "One-way ANOVA" in doc and "Regret by method" in doc
+    assert "One-way ANOVA" in doc and "Regret by method" in doc and "Fidelity targets" in doc
     for metric, _ in F.SHORT_TERM_METRICS:
         assert f"<td>{metric}</td>" in doc, f"ANOVA row for {metric} missing from the HTML"
 

@@ -17,3 +17,7 @@ solver:
   n_alphas: 64
   max_iter: 60
 run_name: tiny
+fidelity:
+  simulation: false
+  short_term_tasks: 2
+  short_term_seeds: 2

@@ -16,6 +16,7 @@ matplotlib and scipy are imported inside the functions (``import fabric_jax`` st
 - ``short_term(short_term)``: proactive vs reactive vs alone box plots with a one-way ANOVA
   per metric; returns ``(Figure, anova DataFrame)``.
 - ``regret_summary(evaluation)``, ``anova_table(short_term)``: the tables behind them.
+- ``fidelity(targets, per_type, short_term)``: ours vs the original (issue 14's targets; the fidelity stage).
 - ``all_figures(run)``: every figure of a ``RunTables``, by name.
 """
 
@@ -29,7 +30,7 @@ import pandas as pd
 
 __all__ = ["regret_curves", "long_term", "library_heatmap", "library_pruning", "likelihood_matrix",
            "behaviour", "short_term", "regret_summary", "anova_table", "all_figures", "moving_average",
-           "default_window", "SHORT_TERM_METRICS", "LONG_TERM_METRICS", "CONTROLLERS"]
+           "default_window", "SHORT_TERM_METRICS", "LONG_TERM_METRICS", "CONTROLLERS", "fidelity"]
 
 SCENARIO_ORDER = ("known", "unknown", "drift")
 CONTROLLERS = ("proactive", "reactive", "alone")
@@ -496,3 +497,51 @@ def all_figures(run, window: int | None = None) -> tuple[dict, dict]:
     }
     figs["short_term"], anova = short_term(run.short_term)
     return figs, {"regret_by_method": regret_summary(run.evaluation), "anova": anova}
+
+
+def fidelity(targets: pd.DataFrame, per_type: pd.DataFrame | None = None, short_term: pd.DataFrame | None = None):
+    """The fidelity stage's figure: per simulated type the code-histogram TV distance to the original (held-out
+    cells, target line 0.10) with the best policy ours / original; the user-study controllers' means of task
+    success, human contribution and efficiency; every target's met / not met in the title.
+
+    targets: ``fidelity/fidelity.parquet``; per_type: ``fidelity/per_type.parquet`` (None without the
+    simulation study); short_term: ``fidelity/short_term.parquet``.
+    """
+    _need(targets, ("setting", "target", "ours", "met"), "fidelity targets")
+    panels = (per_type is not None) + (short_term is not None)
+    fig, axes = _figure(1, max(panels, 1), 6.5 * max(panels, 1), 4.2)
+    i = 0
+    if per_type is not None:
+        _need(per_type, ("type", "tv_heldout", "best_policy", "ref_best_policy"), "fidelity per_type")
+        ax = axes[0, i]
+        i += 1
+        y = np.arange(len(per_type))
+        ax.barh(y, per_type.tv_heldout.to_numpy(float), color="tab:blue", alpha=0.7)
+        ax.axvline(0.10, color="black", ls="--", lw=1, label="target 0.10")
+        labels = [f"{short_type_name(t)}  ({b} / {r})" for t, b, r in
+                  zip(per_type.type, per_type.best_policy, per_type.ref_best_policy)]
+        ax.set_yticks(y, labels, fontsize="small")
+        ax.invert_yaxis()
+        ax.set_xlabel("TV distance of the 6-bit code histograms (held-out cells)")
+        ax.set_title("simulation study per type (best policy ours / original)", fontsize="medium")
+        ax.legend(fontsize="small")
+        ax.grid(alpha=0.3, axis="x")
+    if short_term is not None:
+        ms = (("task_success", "task success"), ("human_contribution", "contribution"), ("efficiency", "efficiency"))
+        _need(short_term, ("controller",) + tuple(m for m, _ in ms), "fidelity short_term")
+        ax = axes[0, i]
+        ctrls = _ordered(short_term.controller, CONTROLLERS)
+        col = _colours(ctrls)
+        means = short_term.groupby("controller")[[m for m, _ in ms]].mean()
+        w = 0.8 / len(ctrls)
+        for j, c in enumerate(ctrls):
+            ax.bar(np.arange(len(ms)) + (j - (len(ctrls) - 1) / 2) * w, means.loc[c].to_numpy(float), w,
+                   color=col[c], alpha=0.75, label=c)
+        ax.set_xticks(np.arange(len(ms)), [lbl for _, lbl in ms])
+        ax.set_ylim(0, 1)
+        ax.set_title("user study: means per controller (16 known types)", fontsize="medium")
+        ax.legend(fontsize="small")
+        ax.grid(alpha=0.3, axis="y")
+    met = int(targets.met.sum())
+    fig.suptitle(f"Fidelity to the original: {met} of {len(targets)} targets met")
+    return fig

@@ -64,12 +64,13 @@ def stack_controllers(proactive: ctl.RobotPolicy, reactive: ctl.RobotPolicy | No
 
 
 def short_term_rollouts(key, proactive: ctl.RobotPolicy, reactive: ctl.RobotPolicy | None, types, scenario: Scenario,
-                        n_seeds: int = 4, type_names=None, event_params=None) -> pd.DataFrame:
+                        n_seeds: int = 4, type_names=None, env_params=None) -> pd.DataFrame:
     """Every (controller, type, seed) for ``scenario.n_tasks`` tasks, common random numbers across controllers.
 
     types: traits (n, 4) or a stacked ``TableType``. Returns one row per (controller, type, seed, task): columns
     controller, type_id, type, seed, task and ``METRICS`` (robot_placements / robot_placements_ok: cubes the
-    robot placed in the task / of them in the right tray).
+    robot placed in the task / of them in the right tray). env_params: the world (``EnvParams``; default the
+    scenario's defaults).
     """
     if not isinstance(n_seeds, (int, np.integer)) or isinstance(n_seeds, bool) or n_seeds < 1:
         raise ValueError(f"short_term_rollouts: n_seeds must be a positive integer, got {n_seeds!r}")
@@ -84,7 +85,7 @@ def short_term_rollouts(key, proactive: ctl.RobotPolicy, reactive: ctl.RobotPoli
     frames = []
     for c, name in enumerate(CONTROLLERS):
         # the same key for every controller: pair i = (type t[i], seed s[i]) sees the same random numbers
-        steps, tl = rollout_pairs(key, rps, types, np.full_like(t, c), t, sc, event_params)
+        steps, tl = rollout_pairs(key, rps, types, np.full_like(t, c), t, sc, env_params=env_params)
         pb = np.asarray(steps.placed_by)
         ok = np.asarray(steps.placed_ok)
         f = lambda x, dt=np.float64: np.asarray(x).reshape(-1).astype(dt)  # noqa: E731

@@ -24,6 +24,7 @@ template: |
     library      library.npz, report.parquet                            (perturbed A-POMDPs, solved and pruned)
     abps_models  models.npz, tasks.parquet, performance.parquet, steps.parquet, rollouts.mcap
     evaluate     evaluation.parquet, short_term.parquet, regret.parquet (ABPS against the baselines)
+    fidelity     fidelity.parquet, fidelity.json, short_term.parquet    (ours vs the original; issue-14 targets met or not)
     export       artifacts/ (manifest.json + .npz) for fabric-runtime
     report       PNG figures and report.html
     fit          (python -m pipelines.fit) an A-POMDP and human types learned from logged steps

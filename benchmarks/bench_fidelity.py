@@ -1,0 +1,158 @@
+"""Fidelity benchmark: issue 14's targets at full size, and the calibration's throughput.
+
+Measures
+- the simulation study (14 published policies x 10 published types, one package per task, ``--sim-tasks`` x
+  ``--sim-seeds`` per cell) against the original's trained models: held-out TV distance of the 6-bit code
+  histograms, Spearman of the 10 x 14 performance means with mu_model, reactive-best types, base vs random
+  selection, type separation (``fabric_jax.fidelity.report.simulation_study_fidelity``);
+- the user study (the user-study A-POMDP solved by PBVI as the proactive robot, the reactive baseline, the human
+  alone; the 16 known types; ``--short-tasks`` x ``--short-seeds``, common random numbers) with paired tests and
+  the user-study targets (``fabric_jax.fidelity.short_term``);
+- ``--settings N``: the calibration's batched rollout of N EnvParams settings of the simulation study in one
+  jitted, vmapped call per chunk (settings per second, compile apart).
+
+The world: ``--env default`` (``default_env_params``), ``calibrated`` (the package's shipped calibration) or an
+EnvParams JSON. Writes one JSON (``--out``, default ``benchmarks/results/fidelity_<device>_<date>.json``).
+Example (CPU, small): ``python benchmarks/bench_fidelity.py --sim-tasks 10 --short-tasks 2 --short-seeds 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def _env(spec, scenario):
+    from fabric_jax import fidelity
+    from fabric_jax.sim.params import default_env_params, load_env_params
+
+    base = default_env_params(scenario)
+    if spec == "default":
+        return base
+    if spec == "calibrated":
+        return fidelity.calibrated_env_params(base)
+    return load_env_params(spec, base=base)
+
+
+def _clean(o):
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    return o
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sim-tasks", type=int, default=100, help="packages per (policy, type, seed)")
+    ap.add_argument("--sim-seeds", type=int, default=4)
+    ap.add_argument("--max-steps", type=int, default=24, help="decision steps per package")
+    ap.add_argument("--short-tasks", type=int, default=6, help="user study: tasks per (controller, type, seed)")
+    ap.add_argument("--short-seeds", type=int, default=8)
+    ap.add_argument("--env", default="calibrated", help="default | calibrated | an EnvParams JSON")
+    ap.add_argument("--settings", type=int, default=0, help="also time a batch of N settings (calibration)")
+    ap.add_argument("--settings-tasks", type=int, default=20)
+    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--n-beliefs", type=int, default=64)
+    ap.add_argument("--n-alphas", type=int, default=128)
+    ap.add_argument("--max-iter", type=int, default=200)
+    ap.add_argument("--backend", default="event")
+    ap.add_argument("--no-user", action="store_true")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+
+    from fabric_jax import fidelity
+    from fabric_jax.fidelity.report import simulation_study_fidelity, target_table
+    from fabric_jax.fidelity.short_term import paired_tests, short_term_rollouts, user_study_targets
+    from fabric_jax.humans.model import HumanConfig, known_types
+    from fabric_jax.models.library import user_study_apomdp
+    from fabric_jax.models.pomdp import stack
+    from fabric_jax.sim import controllers as ctl
+    from fabric_jax.sim import study as st
+    from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp_batch
+
+    dev = jax.devices()[0]
+    res = dict(date=datetime.date.today().isoformat(), device=str(dev.device_kind), platform=dev.platform,
+               host=platform.node(), cpu_count=__import__("os").cpu_count(), jax=jax.__version__, args=vars(a),
+               env=a.env if a.env != "calibrated" or fidelity.has_calibration() else "default (no calibration)")
+    if a.env == "calibrated" and not fidelity.has_calibration():
+        a.env = "default"
+    pbvi = PBVIConfig(n_beliefs=a.n_beliefs, n_alphas=a.n_alphas, max_iter=a.max_iter, tol=0.01)
+    hc = HumanConfig(temperature=0.5, epsilon=0.0)  # the pipeline's humans defaults
+    t = time.perf_counter()
+    S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
+                            human_config=hc)
+    res["solve_simulation_library_s"] = time.perf_counter() - t
+    env = _env(a.env, S.scenario)
+    t = time.perf_counter()
+    sim = simulation_study_fidelity(jax.random.PRNGKey(0), S, env, n_seeds=a.sim_seeds)
+    res["simulation_study_s"] = time.perf_counter() - t
+    res["simulation_study"] = {k: v for k, v in sim.items() if k not in ("histograms", "mu", "tv_cells", "fit_mask")}
+    user = None
+    if not a.no_user:
+        sc = st.user_study_scenario(n_tasks=a.short_tasks, max_steps=64, backend=a.backend, human_config=hc)
+        m = user_study_apomdp()
+        t = time.perf_counter()
+        pol = jax.tree_util.tree_map(lambda x: x[0], solve_pomdp_batch(stack([m]), pbvi, jax.random.PRNGKey(0)))
+        res["solve_user_study_s"] = time.perf_counter() - t
+        rp = ctl.make_robot_policy(ctl.APOMDP, m, pol)
+        kt = known_types()
+        t = time.perf_counter()
+        table = short_term_rollouts(jax.random.PRNGKey(1), rp, None, np.asarray(kt.traits), sc,
+                                    n_seeds=a.short_seeds, type_names=kt.names, env_params=_env(a.env, sc))
+        res["short_term_s"] = time.perf_counter() - t
+        user = user_study_targets(table)
+        res["user_study"] = dict(
+            targets=user, means=table.drop(columns=["type", "type_id", "seed", "task"]).groupby("controller")
+            .mean().to_dict(orient="index"),
+            paired=paired_tests(table).to_dict(orient="records"))
+    tt = target_table(sim, user)
+    res["targets"] = tt.to_dict(orient="records")
+    if a.settings:
+        from fabric_jax.fidelity.calibration import ParamSpace, sobol_points
+        from pipelines.fidelity_conf import DEFAULT_BOUNDS
+
+        space = ParamSpace.from_bounds(DEFAULT_BOUNDS)
+        import dataclasses
+
+        sc_s = dataclasses.replace(S.scenario, n_tasks=a.settings_tasks)
+        batch = space.batch(env, sobol_points(a.settings, space.dim, seed=0))
+        one = space.batch(env, sobol_points(a.chunk, space.dim, seed=1))
+        t = time.perf_counter()
+        st.run_study(jax.random.PRNGKey(2), S.robot_policies, S.humans, sc_s, one, n_seeds=1, chunk=a.chunk)
+        first = time.perf_counter() - t
+        t = time.perf_counter()
+        st.run_study(jax.random.PRNGKey(2), S.robot_policies, S.humans, sc_s, batch, n_seeds=1, chunk=a.chunk)
+        dt = time.perf_counter() - t
+        res["settings_batch"] = dict(n_settings=a.settings, chunk=a.chunk, tasks=a.settings_tasks,
+                                     pairs=len(S.policy_names) * len(S.type_names), first_chunk_s=first,
+                                     run_s=dt, settings_per_s=a.settings / dt)
+    out = a.out or f"benchmarks/results/fidelity_{dev.platform}_{res['date']}.json"
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(_clean(res), indent=1, default=str))
+    print(tt[["setting", "target", "ours", "original", "met"]].to_string(index=False))
+    for k in ("solve_simulation_library_s", "simulation_study_s", "short_term_s"):
+        if k in res:
+            print(f"{k}: {res[k]:.1f}")
+    if "settings_batch" in res:
+        print("settings batch:", res["settings_batch"])
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+# python -m pipelines.calibrate: fit EnvParams so the simulation study (14 published policies x 10 published
+# types) matches the original's trained models (fabric_jax/fidelity/data/sim_exp4_7000t.json) on the fit half
+# of the (policy, type) cells; the other half is reported held out. calibrate.write_package=true also writes the
+# result as the package's shipped default (fabric_jax/fidelity/data/calibrated_env_params.json).
+n_samples: 256
+n_rounds: 3
+shrink: 0.5
+surrogate: true
+n_tasks: 20
+n_seeds: 2
+final_tasks: 60
+final_seeds: 4
+max_steps: 24
+chunk: 64
+w_rank: 0.5
+w_mu: 0.1
+start: default
+write_package: false
+bounds:
+  event.wait_time: [5.0, 60.0]
+  same_action_timeout: [1.0, 6.0]
+  event.robot_grasp_median: [1.0, 8.0]
+  robot_grasp_success: [0.5, 1.0]
+  p_miss[0]: [0.0, 0.2]
+  p_miss[1]: [0.0, 0.5]
+  p_miss[2]: [0.0, 0.5]
+  p_miss[3]: [0.0, 0.5]
+  p_miss[4]: [0.0, 0.5]
+  p_false[1]: [0.0, 0.2]
+  p_false[3]: [0.0, 0.1]
+  p_false[4]: [0.0, 0.3]
+  event.acc_lo: [0.5, 1.0]
+  event.acc_hi: [0.8, 1.0]

@@ -1,0 +1,137 @@
+"""``python -m pipelines.calibrate``: fit ``EnvParams`` so the simulation study matches the original's models.
+
+The simulation study (the 14 published policies solved with ``solver``, the 10 published types, one package per
+task, ``sim.backend``) is rolled out under every setting of a batch of ``EnvParams`` in one jitted, vmapped call
+per chunk (``fabric_jax.sim.study.run_study``, common random numbers). Each setting is scored on the *fit* half
+of the (policy, type) cells (a checkerboard, ``fabric_jax.fidelity.metrics.cell_split``) against the original's
+``sim_exp4_7000t.mat`` models: mean TV distance of the 6-bit code histograms + ``w_rank`` (1 - Spearman of the
+performance means) / 2 + ``w_mu`` |mu - mu_ref| / sd(mu_ref). The search (``calibration.calibrate``): rounds of
+``n_samples`` Sobol points in a box shrinking around the best point, plus each round the minimiser of a
+quadratic surrogate (optax). The best and the base settings are then re-measured with ``final_tasks`` x
+``final_seeds`` and reported on the held-out half.
+
+Writes into ``<run dir>/calibrate/``: ``calibration.parquet`` (every setting tried: its point, parameter
+values, round, loss and metrics), ``calibration.json`` (bounds, best values, fit and held-out metrics of the
+best and of the base setting) and ``env_params.json`` (the best setting, ``load_env_params``). With
+``calibrate.write_package=true`` the best setting is also written as the package's shipped default
+(``fabric_jax/fidelity/data/calibrated_env_params.json``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+
+import numpy as np
+
+from pipelines import common, engine
+from pipelines.app import entry
+
+log = logging.getLogger("fabric_jax.pipeline")
+
+
+def _check(cfg) -> None:
+    from pipelines.fidelity_conf import check
+
+    problems = check(cfg)
+    if problems:
+        raise ValueError("invalid config: " + "; ".join(problems))
+
+
+def base_params(cfg, scenario):
+    """The setting the search starts from: the defaults, or the shipped calibration (``calibrate.start``)."""
+    from fabric_jax.fidelity import calibrated_env_params, has_calibration
+    from fabric_jax.sim.params import default_env_params
+
+    base = default_env_params(scenario)
+    if cfg.calibrate.start == "calibrated":
+        if not has_calibration():
+            raise ValueError("calibrate.start=calibrated: the package ships no calibration yet")
+        base = calibrated_env_params(base)
+    return base
+
+
+def run_calibration(cfg, key, log_fn=None) -> dict:
+    """The calibration of ``cfg.calibrate`` (see the module doc). Returns dict(result, final, best, base, study)."""
+    import jax
+
+    from fabric_jax.fidelity.calibration import ParamSpace, calibrate, study_evaluator
+    from fabric_jax.fidelity.reference import reference_models
+    from fabric_jax.sim import study as st
+
+    c = cfg.calibrate
+    t0 = time.perf_counter()
+    S = st.simulation_study(n_tasks=int(c.n_tasks), max_steps=int(c.max_steps), backend=str(cfg.sim.backend),
+                            pbvi_config=common.pbvi_config(cfg), human_config=common.human_config(cfg))
+    t_solve = time.perf_counter() - t0
+    ref = reference_models()
+    base = base_params(cfg, S.scenario)
+    from omegaconf import OmegaConf
+
+    space = ParamSpace.from_bounds(OmegaConf.to_container(c.bounds, resolve=True) if OmegaConf.is_config(c.bounds)
+                                   else dict(c.bounds))
+    space.check(base)
+    k_search, k_final = jax.random.split(key)
+    ev = study_evaluator(k_search, S, ref, space, base, n_seeds=int(c.n_seeds), chunk=int(c.chunk),
+                         w_rank=float(c.w_rank), w_mu=float(c.w_mu))
+    t0 = time.perf_counter()
+    res = calibrate(ev, space, base, n_samples=int(c.n_samples), n_rounds=int(c.n_rounds), shrink=float(c.shrink),
+                    surrogate=bool(c.surrogate), seed=int(cfg.seed), log=log_fn)
+    t_search = time.perf_counter() - t0
+    # re-measure the best and the base settings with more packages and fresh keys
+    import dataclasses
+
+    S_final = dataclasses.replace(S, scenario=dataclasses.replace(S.scenario, n_tasks=int(c.final_tasks)))
+    fin = study_evaluator(k_final, S_final, ref, space, base, n_seeds=int(c.final_seeds), chunk=2,
+                          w_rank=float(c.w_rank), w_mu=float(c.w_mu))
+    final = fin(np.stack([res.best_u, space.to_unit(base)]))
+    final.index = ["best", "base"]
+    best = space.apply(base, res.best_u)
+    return dict(result=res, final=final, best=best, base=base, study=S, space=space,
+                seconds=dict(solve=t_solve, search=t_search), n_settings=int(len(res.history)))
+
+
+@engine.register("calibrate", sections=("seed", "calibrate", "solver", "humans", "sim"))
+def compute(ctx: engine.StageContext) -> dict:
+    import jax
+
+    from fabric_jax import fidelity
+    from fabric_jax.sim.params import env_params_to_dict, save_env_params
+
+    cfg = ctx.cfg
+    _check(cfg)
+    out = run_calibration(cfg, jax.random.PRNGKey(int(cfg.seed)), log_fn=log.info)
+    res, final, space = out["result"], out["final"], out["space"]
+    res.history.to_parquet(ctx.out / "calibration.parquet")
+    fin = {k: {c: (float(v) if np.isscalar(v) else v) for c, v in row.items()} for k, row in
+           final.to_dict(orient="index").items()}
+    meta = dict(fit="python -m pipelines.calibrate", reference="sim_exp4_7000t (cangorur/human_robot_collaboration, "
+                "GPL-3.0)", fit_cells="checkerboard (p + t even)", loss=f"tv_fit + {cfg.calibrate.w_rank} (1 - "
+                f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
+                backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"), best_final=fin["best"],
+                base_final=fin["base"], bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
+    save_env_params(out["best"], ctx.out / "env_params.json", meta)
+    doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
+               base_values={n: float(v) for n, v in zip(space.names, space.values(space.to_unit(out["base"])))},
+               seconds=out["seconds"], env_params=env_params_to_dict(out["best"]))
+    (ctx.out / "calibration.json").write_text(json.dumps(doc, indent=1, default=float))
+    if bool(cfg.calibrate.write_package):
+        from pathlib import Path
+
+        target = Path(str(fidelity.calibrated_file()))
+        save_env_params(out["best"], target, meta)
+        log.info("calibrate: wrote the package's calibration %s", target)
+    b, z = fin["best"], fin["base"]
+    log.info("calibrate: %d settings; held-out TV %.3f (base %.3f), Spearman all %.2f (base %.2f)",
+             out["n_settings"], b["tv_heldout"], z["tv_heldout"], b["spearman_all"], z["spearman_all"])
+    return {"settings": out["n_settings"], "tv_heldout": round(b["tv_heldout"], 4),
+            "tv_heldout_base": round(z["tv_heldout"], 4), "spearman": round(b["spearman_all"], 3),
+            "spearman_base": round(z["spearman_all"], 3), "loss": round(b["loss"], 4),
+            "search_s": round(out["seconds"]["search"], 1), "package": bool(cfg.calibrate.write_package)}
+
+
+main = entry(("calibrate",))
+
+if __name__ == "__main__":
+    main()

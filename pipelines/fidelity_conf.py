@@ -1,0 +1,87 @@
+"""Config schemas of the calibration (``calibrate``) and fidelity (``fidelity``) sections.
+
+Kept apart from ``pipelines.config`` (which adds them to ``Config``); ``check`` names every bad key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+__all__ = ["CalibrateConf", "FidelityConf", "check", "DEFAULT_BOUNDS"]
+
+#: Free parameters of the default calibration: EnvParams paths (``fabric_jax.fidelity.calibration.ParamSpace``)
+DEFAULT_BOUNDS = {
+    "event.wait_time": [5.0, 60.0],
+    "same_action_timeout": [1.0, 6.0],
+    "event.robot_grasp_median": [1.0, 8.0],
+    "robot_grasp_success": [0.5, 1.0],
+    "p_miss[0]": [0.0, 0.2],
+    "p_miss[1]": [0.0, 0.5],
+    "p_miss[2]": [0.0, 0.5],
+    "p_miss[3]": [0.0, 0.5],
+    "p_miss[4]": [0.0, 0.5],
+    "p_false[1]": [0.0, 0.2],
+    "p_false[3]": [0.0, 0.1],
+    "p_false[4]": [0.0, 0.3],
+    "event.acc_lo": [0.5, 1.0],
+    "event.acc_hi": [0.8, 1.0],
+}
+
+
+@dataclass
+class CalibrateConf:
+    """``python -m pipelines.calibrate``: fit EnvParams so the simulation study matches the original's models."""
+
+    n_samples: int = 256  # settings per search round (one batched call)
+    n_rounds: int = 3  # rounds; the box shrinks around the best point by ``shrink`` per round
+    shrink: float = 0.5
+    surrogate: bool = True  # also try the minimiser of a quadratic surrogate (optax) each round
+    n_tasks: int = 20  # packages per (policy, type, seed) during the search
+    n_seeds: int = 2
+    final_tasks: int = 60  # packages per (policy, type, seed) when the best and the base settings are re-measured
+    final_seeds: int = 4
+    max_steps: int = 24  # decision steps per package
+    chunk: int = 64  # settings per jitted call
+    w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
+    w_mu: float = 0.1
+    start: str = "default"  # default | calibrated (the shipped calibration as the base setting)
+    write_package: bool = False  # also write the result as the package's shipped calibration
+    bounds: dict = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
+
+
+@dataclass
+class FidelityConf:
+    """Stage ``fidelity``: ours vs the original side by side, every issue-14 target marked met or not."""
+
+    simulation: bool = True  # measure the simulation study (solves its 13 POMDPs)
+    sim_tasks: int = 50  # packages per (policy, type, seed)
+    sim_seeds: int = 2
+    max_steps: int = 24
+    short_term_tasks: int = 6  # user study: tasks per (controller, type, seed)
+    short_term_seeds: int = 4
+    env_params: Optional[str] = None  # an EnvParams JSON; default: the shipped calibration if any, else defaults
+
+
+def check(cfg) -> list[str]:
+    """Problems of the ``calibrate`` / ``fidelity`` sections, each naming its key."""
+    out = []
+    c, f = cfg.get("calibrate"), cfg.get("fidelity")
+    if c is not None:
+        for k in ("n_samples", "n_rounds", "n_tasks", "n_seeds", "final_tasks", "final_seeds", "max_steps", "chunk"):
+            if int(c[k]) < 1:
+                out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 1)")
+        if not 0 < float(c.shrink) <= 1:
+            out.append(f"calibrate.shrink={c.shrink!r}: out of range (expected in (0, 1])")
+        for k in ("w_rank", "w_mu"):
+            if float(c[k]) < 0:
+                out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 0)")
+        if c.start not in ("default", "calibrated"):
+            out.append(f"calibrate.start={c.start!r}: unknown (expected one of default, calibrated)")
+        if not c.bounds:
+            out.append("calibrate.bounds: empty (expected {path: [lo, hi]})")
+    if f is not None:
+        for k in ("sim_tasks", "sim_seeds", "max_steps", "short_term_tasks", "short_term_seeds"):
+            if int(f[k]) < 1:
+                out.append(f"fidelity.{k}={f[k]!r}: out of range (expected >= 1)")
+    return out

@@ -11,7 +11,13 @@ in ``Rules``). "Task states" are all states but GlobalSuccess, GlobalFail, Recov
 TaskRobot.
 
 1. ``robot_effects``: before the human acts, a robot *grasp* puts a human in a task state
-   into RobotInterfered, a robot *point* puts it into Evaluating (``pre[r, s]``).
+   into RobotInterfered, a robot *point* puts it into Evaluating (``pre[r, s]``), and a robot
+   *graspPlanning* (the robot visibly preparing to take over, which the A-POMDP uses to find
+   out whether the human needs help) prompts it into Evaluating too (applied in ``human_step``,
+   not in ``pre``: off by default, so ``pre`` is what the likelihood assumes). Each effect happens with
+   the probability ``effect_prob[r]`` passed to ``human_step`` (default ``DEFAULT_EFFECT_PROB``:
+   grasp and point always, graspPlanning never, i.e. the effect off; the simulator's
+   ``EnvParams.robot_effect_prob`` sets them).
 2. ``warn_received``: a warnRobot while the robot idles or cancels lands in RobotIsWarned.
 3. ``recovery_absorbing``: Recovery (reached by walkAway, mostly from Tired) is absorbing
    for every action: a human who walked away does not come back within the task.
@@ -55,7 +61,7 @@ __all__ = [
     "Rules", "HumanConfig", "HumanType", "TableType", "HumanParams", "HumanState",
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
-    "action_probs", "robot_tables", "TASK_STATES", "traits_from_name",
+    "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
 ]
 
 _s = spec.state
@@ -458,13 +464,18 @@ def _batch_tables(types, config):
 # --------------------------------------------------------------------------- dynamics
 
 
-def human_step(key, params: HumanParams, state: HumanState, robot_action):
+#: Probability that each robot action (``spec.ROBOT_ACTIONS`` order) has its rule-1 effect.
+DEFAULT_EFFECT_PROB = (0.0, 1.0, 0.0, 1.0, 0.0)
+
+
+def human_step(key, params: HumanParams, state: HumanState, robot_action, effect_prob=None):
     """One decision step: ``(state', human_action)``. Pure; vmap over keys/params/states/actions.
 
-    The robot's action acts first (rule 1), the human then picks an action from ``pi`` in the
+    The robot's action acts first (rule 1, with probability ``effect_prob[robot_action]``,
+    (R_A,), default ``DEFAULT_EFFECT_PROB``), the human then picks an action from ``pi`` in the
     resulting state and moves by the robot-conditioned table.
     """
-    k_a, k_s = jax.random.split(key)
+    k_a, k_s, k_e = jax.random.split(key, 3)
     r = jnp.asarray(robot_action, jnp.int32)
     s = jnp.asarray(state.s, jnp.int32)
     n_fail = state.n_fail
@@ -472,7 +483,11 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action):
         term = (s == _TERMINAL[0]) | (s == _TERMINAL[1])
         s = jnp.where(term, _s("TaskHuman"), s)
         n_fail = jnp.where(term, 0, n_fail)
-    s_eff = params.pre[r, s]
+    ep = jnp.asarray(DEFAULT_EFFECT_PROB if effect_prob is None else effect_prob, jnp.float32)
+    fires = jax.random.uniform(k_e) < ep[r]
+    plan = jnp.where(jnp.asarray(_TASK_MASK)[s] & params.rules.robot_effects, _s("Evaluating"), s)
+    target = jnp.where(r == _r("graspPlanning"), plan, params.pre[r, s])
+    s_eff = jnp.where(fires, target, s)
     a = jax.random.categorical(k_a, jnp.log(params.pi[s_eff])).astype(jnp.int32)
     s_next = jax.random.categorical(k_s, jnp.log(params.T_r[r, a, s_eff])).astype(jnp.int32)
     failed = (a == _a("graspAttempt")) & (s_next == _s("FailedToGrasp"))

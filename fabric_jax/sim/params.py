@@ -18,6 +18,9 @@ Fields (float32; SI units):
   co-occur (detected + looking around + idle) stay co-occurring unless a flip breaks them.
 - ``fatigue_slowdown`` (): a human action lasts ``1 + fatigue_slowdown * fatigue`` times longer
   at fatigue ``1 - effective stamina``.
+- ``robot_effect_prob`` (5,): per robot action (idle, grasp, cancel, point, graspPlanning) the
+  probability that it has its effect on a human in a task state (``humans.model`` rule 1: grasp
+  -> RobotInterfered, point and graspPlanning -> Evaluating; idle and cancel have none).
 - ``robot_grasp_success`` (): probability that a robot take-over picks the cube up (event
   backend: else the step passes without a placement; MJX: the effector's grasp closes).
 - ``look_threshold`` (rad), ``warn_height`` (m), ``approach_speed`` (m/s), ``idle_speed`` (m/s):
@@ -46,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax.humans.model import DEFAULT_EFFECT_PROB
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.vocab import OBSERVABLES
 
@@ -72,6 +76,7 @@ class EnvParams:
     p_miss: Any
     p_false: Any
     fatigue_slowdown: Any
+    robot_effect_prob: Any
     robot_grasp_success: Any
     look_threshold: Any
     warn_height: Any
@@ -119,7 +124,8 @@ def default_env_params(scenario=None, *, gamma=None, recognition_accuracy=None, 
     miss = np.array([0.0] + [(1.0 - a) / 2] * 4, np.float32)
     false = np.array([0.0] + [(1.0 - a) / 8] * 4, np.float32)
     p = EnvParams(gamma=_f32(g), same_action_timeout=_f32(to), decision_latency=_f32(lat), p_miss=_f32(miss),
-                  p_false=_f32(false), fatigue_slowdown=_f32(0.5), robot_grasp_success=_f32(0.99),
+                  p_false=_f32(false), fatigue_slowdown=_f32(0.5),
+                  robot_effect_prob=_f32(np.asarray(DEFAULT_EFFECT_PROB)), robot_grasp_success=_f32(0.99),
                   look_threshold=_f32(0.35), warn_height=_f32(0.35), approach_speed=_f32(0.05),
                   idle_speed=_f32(0.02), event=event)
     check_env_params(p)
@@ -138,7 +144,7 @@ def as_env_params(scenario, params=None) -> EnvParams:
     raise EnvParamsError(f"EnvParams: expected EnvParams, EventParams or None, got {type(params).__name__}")
 
 
-_PROB = ("p_miss", "p_false", "robot_grasp_success")
+_PROB = ("p_miss", "p_false", "robot_grasp_success", "robot_effect_prob")
 _POS = ("gamma", "same_action_timeout", "look_threshold", "warn_height", "approach_speed", "idle_speed")
 _NONNEG = ("decision_latency", "fatigue_slowdown")
 

@@ -311,6 +311,8 @@ class EventBackend:
         carry_next = jnp.where(holds & ~finishes, d_need - envp.same_action_timeout, 0.0)
         dur = jnp.where(robot_tries, jnp.maximum(d_h, d_r), d_h) + envp.decision_latency
         ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, ctx["p_correct"])
+        if scenario.task_config.n_trays == 1:  # one tray (the simulation study's storage): no wrong tray
+            ok = jnp.bool_(True)
         placed = robot_takes | human_places
         elapsed = env["wait"] + dur
         lost = ~placed & ~holds & (elapsed > ev.wait_time)
@@ -368,7 +370,7 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
         k_h, k_d, k_r, k_place, k_conf = jax.random.split(k, 5)
         live = ~c.done
         r = ctl.robot_act(rp, c.rs, c.last_warn, c.last_detected)
-        hs, h = human_step(k_h, hp, c.hs, r)
+        hs, h = human_step(k_h, hp, c.hs, r, envp.robot_effect_prob)
         # a human busy placing the cube (carrying it) goes on with the grasp; its MDP waits
         busy = backend.human_busy(c.env)
         hs = jax.tree_util.tree_map(lambda a, b: jnp.where(busy, a, b), c.hs, hs)

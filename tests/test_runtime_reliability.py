@@ -423,6 +423,20 @@ def test_record_to_a_full_or_unwritable_target_fails_at_start(export, tmp_path):
         assert r.returncode == 2 and f"cannot record to {target}" in r.stderr and r.stdout == ""
 
 
+def test_recording_that_fails_mid_run_ends_the_run_with_a_fatal_line_and_exit_3(export, tmp_path):
+    # a disk filling up mid-run, as a file-size limit: nothing is recorded silently wrong, the run stops
+    runner = ("import resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+              "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000)); "
+              "from fabric_jax.runtime.cli import main; sys.exit(main(sys.argv[1:]))")
+    rec = tmp_path / "r.mcap"
+    lines = "".join(line(0.1 * i, [True, bool(i % 2)] + [False] * (N - 2)) + "\n" for i in range(5000))
+    r = subprocess.run([sys.executable, "-c", runner, str(export), "--sync", "--record", str(rec)], input=lines,
+                       capture_output=True, text=True, timeout=120)
+    outs = [json.loads(x) for x in r.stdout.splitlines()]
+    assert r.returncode == 3 and f"cannot write the recording {rec}" in r.stderr and "Traceback" not in r.stderr
+    assert outs[-1]["fatal"] is True and 0 < len(outs) - 1 < 5000
+
+
 @pytest.mark.parametrize("port, words", [("99999", "99999 is not a TCP port"), ("-1", "not a TCP port"),
                                          ("http", "not a port number")])
 def test_bad_socket_port_is_a_clear_error(export, port, words):

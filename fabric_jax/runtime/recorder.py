@@ -19,6 +19,7 @@ that is missing, empty, not MCAP or truncated fails when read.
 from __future__ import annotations
 
 import json
+import queue
 import threading
 from pathlib import Path
 
@@ -65,13 +66,22 @@ class RecordingError(Exception):
 
 
 _MAX_NS = 2**64 - 1  # MCAP log times are unsigned 64-bit nanoseconds
+# Bytes of messages per compressed chunk: a busy session's records reach the file within about a
+# second (less is lost if the process is killed) and the compression buffers stay small.
+CHUNK_BYTES = 64 * 1024
+_QUEUE = 10_000  # records waiting for the writer thread; a full queue makes write() wait (nothing dropped)
+_STOP = object()
 
 
 class McapRecorder:
     """Append JSON records to an MCAP file; thread-safe; ``close()`` (or ``with``) finishes it.
 
-    ``RecordingError`` at once if the file cannot be created or written (the header is flushed
-    here), or later if a write fails (e.g. the disk fills up).
+    ``write`` serialises the record and queues it; one writer thread appends, compresses and
+    writes chunks, so the callers (decision threads) never wait on compression or the disk, and
+    the MCAP buffers live in one thread's heap (with writes from 20 threads, the glibc per-thread
+    heaps otherwise grew the process by ~30 MB). ``RecordingError`` naming the file: at once if
+    the file cannot be created or written (the header is flushed here); from the next ``write``
+    or from ``close`` if a write failed later (e.g. the disk filled up).
     """
 
     def __init__(self, path: str | Path, metadata: dict | None = None):
@@ -82,7 +92,7 @@ class McapRecorder:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._f = open(self.path, "wb")
-            self._w = Writer(self._f)
+            self._w = Writer(self._f, chunk_size=CHUNK_BYTES)
             self._w.start(profile="", library="fabric_jax.runtime")
             if metadata:
                 self._w.add_metadata("fabric", {str(k): str(v) for k, v in metadata.items()})
@@ -99,32 +109,58 @@ class McapRecorder:
                 except OSError:
                     pass
             raise RecordingError(f"cannot record to {self.path}: {e.strerror or e}") from None
-        self._seq = 0
         self._lock = threading.Lock()
         self._closed = False
+        self._error: str | None = None
+        self._q: queue.Queue = queue.Queue(_QUEUE)
+        self._thread = threading.Thread(target=self._run, name="fabric-record", daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        seq = 0
+        while True:
+            item = self._q.get()
+            if item is _STOP:
+                break
+            if self._error is not None:
+                continue  # the file is broken: drain, the callers are told
+            kind, ns, data = item
+            seq += 1
+            try:
+                self._w.add_message(self._ch[kind], log_time=ns, data=data, publish_time=ns, sequence=seq)
+            except OSError as e:
+                self._error = f"cannot write the recording {self.path}: {e.strerror or e}"
+        try:
+            if self._error is None:
+                self._w.finish()
+        except OSError as e:
+            self._error = f"cannot finish the recording {self.path}: {e.strerror or e}"
+        finally:
+            try:
+                self._f.close()
+            except OSError as e:
+                self._error = self._error or f"cannot finish the recording {self.path}: {e.strerror or e}"
 
     def write(self, kind: str, record: dict, t: float | None = None) -> None:
+        if self._error is not None:
+            raise RecordingError(self._error)
         ns = min(_MAX_NS, max(0, int(round((t if t is not None else 0.0) * 1e9))))
-        data = json.dumps(record, allow_nan=False).encode()
+        item = (kind, ns, json.dumps(record, allow_nan=False).encode())
         with self._lock:
             if self._closed:
                 return
-            self._seq += 1
-            try:
-                self._w.add_message(self._ch[kind], log_time=ns, data=data, publish_time=ns, sequence=self._seq)
-            except OSError as e:
-                raise RecordingError(f"cannot write the recording {self.path}: {e.strerror or e}") from None
+            self._q.put(item)  # under the lock: arrival order, and nothing queued after the stop
 
     def close(self) -> None:
+        """Write what is queued, finish the file; ``RecordingError`` if any write failed."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            try:
-                self._w.finish()
-                self._f.close()
-            except OSError as e:
-                raise RecordingError(f"cannot finish the recording {self.path}: {e.strerror or e}") from None
+            self._q.put(_STOP)
+        self._thread.join()
+        if self._error is not None:
+            raise RecordingError(self._error)
 
     def __enter__(self):
         return self

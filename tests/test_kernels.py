@@ -103,6 +103,28 @@ def test_unusable_belief_falls_back_to_b0_like_the_offline_filter(bad):
     np.testing.assert_allclose(nb, np.asarray(off.belief), atol=2e-5)
 
 
+def test_log_belief_update_is_the_same_on_numpy_and_jax_including_recoveries():
+    from fabric_jax.solvers.belief import log_belief_update
+
+    tables, pomdp = _models(8)
+    rng = np.random.default_rng(8)
+    aa, zz = (x.ravel() for x in np.meshgrid(np.arange(A), np.arange(Z), indexing="ij"))  # every (a, z)
+    offline = jax.jit(jax.vmap(lambda lb, a, z: log_belief_update(pomdp, lb, a, z), in_axes=(None, 0, 0)))
+    n_rec = 0
+    for trial in range(6):
+        with np.errstate(divide="ignore"):
+            lb = np.log(rng.dirichlet(np.ones(S)) * (rng.random(S) > 0.5))  # some states ruled out
+        if trial == 0:
+            lb[:] = -np.inf  # unusable: log b0
+        lp_np, lz_np, rec_np = online.log_belief_update(tables.T, tables.O, tables.b0, lb, aa, zz, xp=np)
+        off = offline(jnp.asarray(lb, jnp.float32), jnp.asarray(aa), jnp.asarray(zz))
+        np.testing.assert_array_equal(rec_np, np.asarray(off.recovered), err_msg=f"trial {trial}")
+        np.testing.assert_allclose(np.exp(lp_np), np.exp(np.asarray(off.log_belief)), atol=2e-5)
+        np.testing.assert_array_equal(np.isfinite(lz_np), np.isfinite(np.asarray(off.log_prob_obs)))
+        n_rec += int(rec_np.sum())
+    assert n_rec > A * Z  # the unusable trial alone recovers A*Z times; impossible observations add more
+
+
 def test_runtime_policy_lookup_equals_offline_policy_action():
     rng = np.random.default_rng(4)
     K = 30

@@ -108,3 +108,22 @@ def test_module_entry_point_with_time_limit(bench_dir, tmp_path):
     assert not rec["converged"] and rec["iterations"] == 1 and rec["policy_verified"]
     assert rec["compile_seconds"] is not None and 0 < rec["compile_seconds"] <= rec["seconds"]
     assert read_policy(out).alphas.shape[0] == rec["n_alpha"]
+
+
+def test_memory_limit_too_small_exits_2_before_solving(bench_dir, tmp_path, capsys):
+    out = tmp_path / "h.policy"
+    assert main([str(bench_dir / "Hallway.pomdp"), "--memory-limit", "1MB", "--out", str(out)]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "Hallway.pomdp" in cap.err and "memory limit" in cap.err and "--belief-points" in cap.err
+    assert not out.exists()
+    assert main([str(bench_dir / "Tiger.pomdp"), "--memory-limit", "lots"]) == 2
+    assert "--memory-limit" in capsys.readouterr().err
+
+
+def test_memory_estimate_is_printed_before_the_solve(bench_dir, tmp_path, capsys):
+    out = tmp_path / "t.policy"
+    assert main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "16", "--memory-limit", "512MiB",
+                 "--out", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "estimated peak" in cap.err and "of 512 MiB allowed" in cap.err
+    assert json.loads(cap.out)["policy_verified"]

@@ -50,12 +50,49 @@ def _parser() -> argparse.ArgumentParser:
                    help="wall-clock limit for the solve, seconds (default: none, run --max-iter iterations)")
     p.add_argument("--belief-points", type=int, default=256, metavar="N", help="belief-set capacity (default 256)")
     p.add_argument("--out", default=None, metavar="POLICY", help="output policy file (default: <model stem>.policy)")
-    p.add_argument("--max-iter", type=int, default=300, metavar="N", help="iteration cap (default 300)")
+    p.add_argument("--max-iter", type=int, default=None, metavar="N",
+                   help="iteration cap (default 300; none under --time-limit)")
     p.add_argument("--precision", type=float, default=1e-3, metavar="P",
                    help="stop when upper - lower <= P * max(|lower|, |upper|) at b0 (default 1e-3)")
     p.add_argument("--alphas", type=int, default=None, metavar="K", help="cap on alpha vectors kept (default: all)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of belief expansion (default 0)")
+    p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
+                   help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
+                        "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
     return p
+
+
+_UNITS = {"": 1, "b": 1, "kb": 10**3, "mb": 10**6, "gb": 10**9, "tb": 10**12, "k": 2**10, "m": 2**20, "g": 2**30,
+          "kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40}
+
+
+def _bytes(text: str) -> int:
+    """'2GB', '512MiB', '1.5e9' -> bytes (argparse type)."""
+    import re
+
+    m = re.fullmatch(r"\s*([0-9.]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", text)
+    unit = m.group(2).lower() if m else None
+    if not m or unit not in _UNITS:
+        raise argparse.ArgumentTypeError(f"{text!r} (expected bytes such as 2GB, 512MiB or 1.5e9)")
+    value = float(m.group(1)) * _UNITS[unit]
+    if not value >= 1:
+        raise argparse.ArgumentTypeError(f"{text!r} (expected a positive amount of memory)")
+    return int(value)
+
+
+def enable_compilation_cache() -> str | None:
+    """Persist XLA compilations across runs in ``$FABRIC_JAX_CACHE`` (default ~/.cache/fabric_jax/jax, the
+    pipelines' cache; empty: off), so a rerun of the same model shape skips its compiles. Returns the path."""
+    import os
+
+    path = os.environ.get("FABRIC_JAX_CACHE", str(Path.home() / ".cache" / "fabric_jax" / "jax"))
+    if not path:
+        return None
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
 
 
 def _finite(x: float):
@@ -63,35 +100,46 @@ def _finite(x: float):
     return x if math.isfinite(x) else None
 
 
-def solve_file(path, *, time_limit=None, belief_points=256, max_iter=300, precision=1e-3, alphas=None, seed=0):
+def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, precision=1e-3, alphas=None, seed=0,
+               memory_limit=None, log=None):
     """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
-    under ``time_limit`` compilation is timed apart and not counted against the limit."""
+    under ``time_limit`` compilation is timed apart and not counted against the limit, and the solve
+    is anytime (``pbvi.solve_anytime``: no stall stop, the belief set grows when full, no iteration
+    cap unless ``max_iter``). ``log`` (a callable) gets the memory estimate before the solve.
+    Raises ``pbvi.MemoryLimitError`` when the model cannot fit ``memory_limit`` bytes."""
     import jax
 
     from fabric_jax.models.io import load_model
-    from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp
-
     from fabric_jax.models.pomdp import POMDP
+    from fabric_jax.solvers.pbvi import (PBVIConfig, batch_solver, check_solvable, plan_inputs, solve_anytime,
+                                         solver_inputs)
 
     model = load_model(path)
     if not isinstance(model, POMDP):
         raise ValueError(f"{path}: the file defines an {type(model).__name__} (no observations); "
                          "fabric-solve solves POMDPs")
+    check_solvable(model)
     key = jax.random.PRNGKey(seed)
-    base = dict(n_beliefs=belief_points, n_alphas=alphas, max_iter=max_iter, tol=precision)
-    cfg = PBVIConfig(**base)
+    if max_iter is None:
+        max_iter = 300 if time_limit is None else 2**31 - 1
+    cfg = PBVIConfig(n_beliefs=belief_points, n_alphas=alphas, max_iter=max_iter, tol=precision,
+                     memory_limit=memory_limit)
+    inp = solver_inputs(model, cfg)
+    plan = plan_inputs(cfg, inp)  # MemoryLimitError here, before any compile
+    if log:
+        A, S, Z = model.n_actions, model.n_states, model.n_obs
+        log(f"memory: estimated peak {plan.estimate / 2**20:.0f} MiB of {plan.limit / 2**20:.0f} MiB allowed "
+            f"(A={A} S={S} Z={Z}, {belief_points} beliefs, T {'sparse' if inp.sparse else 'dense'}; chunks: "
+            f"{plan.config.chunk} beliefs, {plan.config.upper_chunk} sawtooth successors)")
     t0 = time.perf_counter()
     if time_limit is None:
-        policy = jax.block_until_ready(solve_pomdp(model, cfg, key))
+        policy = jax.block_until_ready(batch_solver(plan.config, None)(inp, key))
         compile_s = None
     else:
-        from fabric_jax.solvers.pbvi import check_solvable, solve_anytime, solver_inputs
-
-        check_solvable(model)
-        policy, info = solve_anytime(solver_inputs(model, cfg), cfg, key, float(time_limit))
-        policy = jax.block_until_ready(policy).replace(action_names=tuple(model.actions))
+        policy, info = solve_anytime(inp, cfg, key, float(time_limit), log=log)
+        policy = jax.block_until_ready(policy)
         compile_s = info.compile_s
-    return model, policy, time.perf_counter() - t0, compile_s
+    return model, policy.replace(action_names=tuple(model.actions)), time.perf_counter() - t0, compile_s
 
 
 def main(argv=None) -> int:
@@ -105,7 +153,7 @@ def main(argv=None) -> int:
         errors.append(f"--time-limit {args.time_limit} (expected a positive number of seconds)")
     if args.belief_points < 1:
         errors.append(f"--belief-points {args.belief_points} (expected >= 1)")
-    if args.max_iter < 0:
+    if args.max_iter is not None and args.max_iter < 0:
         errors.append(f"--max-iter {args.max_iter} (expected >= 0)")
     if not args.precision >= 0:
         errors.append(f"--precision {args.precision} (expected >= 0)")
@@ -117,6 +165,7 @@ def main(argv=None) -> int:
         return 2
 
     from fabric_jax.models.pomdp import ModelError
+    from fabric_jax.solvers.pbvi import MemoryLimitError
 
     try:
         from fabric_jax.models.io import ModelFormatError
@@ -124,6 +173,7 @@ def main(argv=None) -> int:
         ModelFormatError = ValueError
     from fabric_jax.solvers.policy_io import PolicyFileError, read_policy, write_policy
 
+    enable_compilation_cache()
     path = Path(args.path)
     out = Path(args.out) if args.out else Path(path.stem + ".policy")
     try:
@@ -131,11 +181,21 @@ def main(argv=None) -> int:
             raise FileNotFoundError(f"{path}: no such model file")
         model, policy, seconds, compile_s = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
-            precision=args.precision, alphas=args.alphas, seed=args.seed,
+            precision=args.precision, alphas=args.alphas, seed=args.seed, memory_limit=args.memory_limit,
+            log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
         )
+    except MemoryLimitError as e:
+        print(f"fabric-solve: error: {path}: {e}", file=sys.stderr)
+        return 2
     except (ModelFormatError, ModelError, FileNotFoundError, IsADirectoryError, PermissionError, UnicodeDecodeError) as e:
         print(f"fabric-solve: error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # XLA out of memory despite the plan: say so instead of a traceback
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        print(f"fabric-solve: error: {path}: out of memory during the solve (the estimate was too low): "
+              f"lower --belief-points or --memory-limit. XLA: {str(e).splitlines()[0][:300]}", file=sys.stderr)
+        return 1
     except ValueError as e:  # e.g. unknown suffix, unsolvable model (gamma = 1)
         print(f"fabric-solve: error: {path}: {e}" if str(path) not in str(e) else f"fabric-solve: error: {e}",
               file=sys.stderr)

@@ -81,7 +81,7 @@ class PBVIConfig:
     tol, atol: stop when upper - lower <= atol + tol * max(|lower|, |upper|) at b0.
     upper: "sawtooth" (FIB + point-set sawtooth updates) or "fib" (FIB only; cheaper).
     corners: with the sawtooth, also back up the corner (one-state) upper values; costs
-        O(S·A·Z·B·S) per iteration, so large models may turn it off.
+        O(S·A·Z·B·S) per iteration; "auto": when S <= 256.
     n_walkers, horizon: expansion trajectories and their length before restarting at b0.
     explore: probability of a random action in expansion; ub_greedy: probability of the
         upper-bound-greedy action (else lower-bound-greedy).
@@ -97,6 +97,10 @@ class PBVIConfig:
         ``MemoryLimitError`` before any compilation.
     sparse: "auto" (sparse successor/predecessor lists for T when its rows have at most S/4
         non-zeros), True or False.
+    anchor_support: sawtooth anchors as their ``anchor_support`` largest entries (an anchor with a
+        larger support is skipped: still a valid bound, just not used), so a ratio costs
+        O(anchor_support) instead of O(S); None: every entry (O(S)); "auto": None when S <= 256,
+        else 64.
     sweeps: policy-graph evaluation sweeps per iteration, for both bounds (0: plain PBVI).
     stall_iter, stall_tol: stop (unconverged) when neither bound at b0 moved by more than
         stall_tol * max(1, |bound|) for stall_iter iterations (not under ``solve_anytime``).
@@ -109,7 +113,7 @@ class PBVIConfig:
     tol: float = 1e-3
     atol: float = 1e-6
     upper: str = "sawtooth"
-    corners: bool = True
+    corners: Any = "auto"
     n_walkers: int = 16
     horizon: int = 60
     explore: float = 0.1
@@ -121,6 +125,7 @@ class PBVIConfig:
     sweep_chunk: int | None = None
     memory_limit: float | None = None
     sparse: Any = "auto"
+    anchor_support: Any = "auto"
     sweeps: int = 30
     stall_iter: int = 25
     stall_tol: float = 1e-4
@@ -149,6 +154,11 @@ class PBVIConfig:
                 errs.append(f"{f}={v} (expected >= 1 or None)")
         if self.memory_limit is not None and not self.memory_limit > 0:
             errs.append(f"memory_limit={self.memory_limit} (expected a positive number of bytes or None)")
+        if self.corners not in ("auto", True, False):
+            errs.append(f"corners={self.corners!r} (expected 'auto', True or False)")
+        if self.anchor_support not in ("auto", None) and not (isinstance(self.anchor_support, int)
+                                                              and self.anchor_support >= 1):
+            errs.append(f"anchor_support={self.anchor_support} (expected >= 1 or None)")
         if self.sparse not in ("auto", True, False):
             errs.append(f"sparse={self.sparse!r} (expected 'auto', True or False)")
         if self.stall_iter < 1 or self.stall_tol < 0:
@@ -162,6 +172,13 @@ class PBVIConfig:
 
     def replace(self, **kw) -> "PBVIConfig":
         return dataclasses.replace(self, **kw)
+
+    def resolved(self, n_states: int) -> "PBVIConfig":
+        """The config with its "auto" choices made for a model of ``n_states`` states."""
+        big = n_states > 256
+        return self.replace(corners=(not big) if self.corners == "auto" else self.corners,
+                            anchor_support=(64 if big else None) if self.anchor_support == "auto"
+                            else self.anchor_support)
 
 
 # --------------------------------------------------------------------------- inputs, tables, state
@@ -268,8 +285,11 @@ def solver_inputs(models: POMDP, config: PBVIConfig | None = None) -> SolverInpu
 
 def _pred(inp: SolverInputs, bel):
     """Predicted beliefs bel @ T[a] for every action: (..., S) -> (..., A, S')."""
-    if inp.sparse:
-        return jnp.sum(bel[..., inp.pred_idx] * inp.pred_val, axis=-1)
+    if inp.sparse:  # gather whole rows of bel^T (S, ...) by predecessor: contiguous blocks
+        bt = jnp.moveaxis(bel, -1, 0)
+        g = bt[inp.pred_idx]  # (A, S', kP, ...)
+        val = inp.pred_val.reshape(inp.pred_val.shape + (1,) * (bel.ndim - 1))
+        return jnp.moveaxis(jnp.sum(g * val, axis=2), (0, 1), (-2, -1))
     return jnp.einsum("...s,ast->...at", bel, inp.T)
 
 
@@ -277,9 +297,10 @@ def _back(inp: SolverInputs, v):
     """T[a] @ v[a] for every action: (..., A, S') -> (..., A, S)."""
     if inp.sparse:
         A, S, k = inp.succ_idx.shape
-        idx = jnp.broadcast_to(inp.succ_idx.reshape(A, S * k), v.shape[:-1] + (S * k,))
-        g = jnp.take_along_axis(v, idx, axis=-1).reshape(v.shape[:-1] + (S, k))
-        return jnp.sum(g * inp.succ_val, axis=-1)
+        vt = jnp.moveaxis(v, (-2, -1), (0, 1))  # (A, S', ...)
+        g = vt[jnp.arange(A)[:, None, None], inp.succ_idx]  # (A, S, k, ...)
+        val = inp.succ_val.reshape(inp.succ_val.shape + (1,) * (v.ndim - 2))
+        return jnp.moveaxis(jnp.sum(g * val, axis=2), (0, 1), (-2, -1))
     return jnp.einsum("ast,...at->...as", inp.T, v)
 
 
@@ -317,7 +338,7 @@ def _fib(inp: SolverInputs, r, gamma, max_iter, tol):
     def body(c):
         Q, _, it = c
         OQ = inp.O[:, :, :, None] * Q.T[None, :, None, :]  # (A, S', Z, A')
-        nxt = _back(inp, jnp.transpose(OQ, (2, 3, 0, 1)))  # (Z, A', A, S)
+        nxt = _back(inp, jnp.moveaxis(OQ, (0, 1), (-2, -1)))  # (Z, A', A, S)
         Qn = r + gamma * jnp.sum(jnp.max(nxt, axis=1), axis=0)
         Qn = jnp.minimum(Qn, Q)  # monotone from above; min keeps float noise from rising
         return Qn, jnp.max(jnp.abs(Qn - Q)), it + 1
@@ -367,19 +388,28 @@ class _Anchors(NamedTuple):
     """The sawtooth's point set for one iteration: beliefs (NB, S) with their upper values."""
 
     B: Any
-    inv: Any  # (NB, S) 1 / B where B > 0 else 0
-    pos: Any  # (NB, S) B > 0
-    valid: Any  # (NB,)
+    inv: Any  # (NB, S) 1 / B where B > 0 else 0; with anchor_support k: (NB, k) at idx
+    pos: Any  # (NB, S) B > 0; with anchor_support: (NB, k)
+    idx: Any  # None, or (NB, k) int32 the anchor's largest entries
+    valid: Any  # (NB,) usable anchors
     ub: Any  # (NB,)
     vc: Any  # (S,) corner values
     bq: Any  # (NB, A) B @ Qf.T
     coef: Any  # (NB,) ub - B @ vc on valid slots
 
 
-def _anchors(tb: Tables, B, valid, ub, vc) -> _Anchors:
-    pos = B > 0
-    inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)
-    return _Anchors(B, inv, pos, valid, ub, vc, B @ tb.Qf.T, jnp.where(valid, ub - B @ vc, 0.0))
+def _anchors(tb: Tables, B, valid, ub, vc, config: PBVIConfig) -> _Anchors:
+    bq, coef = B @ tb.Qf.T, jnp.where(valid, ub - B @ vc, 0.0)
+    k = config.resolved(B.shape[-1]).anchor_support
+    if k is None or k >= B.shape[-1]:
+        pos = B > 0
+        inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)
+        return _Anchors(B, inv, pos, None, valid, ub, vc, bq, coef)
+    val, idx = jax.lax.top_k(B, k)  # (NB, k)
+    pos = val > 0
+    inv = jnp.where(pos, 1.0 / jnp.where(pos, val, 1.0), 0.0)
+    fits = jnp.sum(B > 0, axis=-1) <= k  # otherwise skipped: rho = 0 is always valid
+    return _Anchors(B, inv, pos, idx.astype(jnp.int32), valid & fits, ub, vc, bq, coef)
 
 
 def _saw_terms(tb: Tables, tau, an: _Anchors):
@@ -394,7 +424,11 @@ def _saw_terms(tb: Tables, tau, an: _Anchors):
     tq = tau @ tb.Qf.T  # (N, A)
     fib = jnp.max(tq, axis=-1)
     corner = tau @ an.vc
-    ratio = jnp.min(jnp.where(an.pos, tau[:, None, :] * an.inv, jnp.inf), axis=-1)  # (N, NB)
+    if an.idx is None:
+        ratio = jnp.min(jnp.where(an.pos, tau[:, None, :] * an.inv, jnp.inf), axis=-1)  # (N, NB)
+    else:
+        g = tau.T[an.idx]  # (NB, k, N): tau at each anchor's support
+        ratio = jnp.min(jnp.where(an.pos[..., None], g * an.inv[..., None], jnp.inf), axis=1).T
     ratio = jnp.where(an.valid & jnp.isfinite(ratio), ratio, 0.0)
     rem = ratio * an.ub + jnp.max(tq[:, None, :] - ratio[..., None] * an.bq, axis=-1)  # (N, NB)
     rem = jnp.minimum(rem, corner[:, None] + jnp.minimum(0.0, ratio * an.coef))
@@ -523,7 +557,7 @@ def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
     reusing those anchors, then (``corners``) a backup of the corner values. Returns (ub, vc)."""
     A, S, Z, NB = _dims(tb, st)
     B, bvalid, vc = st.beliefs, st.belief_valid, st.upper_corners
-    an = _anchors(tb, B, bvalid, st.upper_points, vc)
+    an = _anchors(tb, B, bvalid, st.upper_points, vc, config)
     fib, cor, tq, j, rj = _saw_structure(tb, B, an, config)
     rb, gamma = B @ tb.r.T, tb.inp.gamma
 
@@ -533,9 +567,9 @@ def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
         return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
 
     ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, st.upper_points)
-    if not config.corners:
+    if not config.resolved(S).corners:
         return ub, vc
-    an = _anchors(tb, B, bvalid, ub, vc)
+    an = _anchors(tb, B, bvalid, ub, vc, config)
     eye = jnp.eye(S, dtype=B.dtype)
     cterms = _saw_structure(tb, eye, an, config)  # the corners are beliefs too
     qc = tb.r.T + gamma * jnp.sum(_saw_value(*cterms, ub, an.coef, an.bq), axis=-1)
@@ -549,7 +583,7 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
     sawtooth = config.upper == "sawtooth"
     k_u, k_a, k_z = jax.random.split(key, 3)
     al, ac, av, sc = _all_alphas(tb, st)
-    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners)
+    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config)
     wb = st.walkers
     a_lb = ac[_best_index(wb, al, av)[0]]
     a_ub = jnp.argmax(_upper_q(tb, wb, an, config), axis=-1).astype(jnp.int32)
@@ -696,15 +730,11 @@ def _compact(al, ac, av, B, bvalid, b0, n_alphas):
 
 
 @functools.lru_cache(maxsize=None)
-def batch_solver(config: PBVIConfig, map_fn: Callable = jax.vmap):
+def batch_solver(config: PBVIConfig, map_fn: Callable | None = jax.vmap):
     """Jitted ``fn(inputs, keys) -> Policy`` solving a stacked batch with ``map_fn`` (``jax.vmap``; or e.g.
-    a ``lax.map`` to trade speed for memory) over ``solve_kernel``."""
-    return jax.jit(map_fn(functools.partial(solve_kernel, config=config)))
-
-
-@functools.lru_cache(maxsize=None)
-def _single(config: PBVIConfig):
-    return jax.jit(functools.partial(solve_kernel, config=config))
+    a ``lax.map`` to trade speed for memory) over ``solve_kernel``; ``map_fn=None``: one model, one key."""
+    kernel = functools.partial(solve_kernel, config=config)
+    return jax.jit(kernel if map_fn is None else map_fn(kernel))
 
 
 # --------------------------------------------------------------------------- memory
@@ -744,7 +774,9 @@ def _fmt(b: float) -> str:
 
 
 def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W):
+    config = config.resolved(S)
     NB, NW = config.n_beliefs, config.n_walkers
+    kA = min(S, config.anchor_support or S)
     K = NB + A
     saw = config.upper == "sawtooth"
     sparse = k_s > 0
@@ -759,8 +791,8 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W):
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
         "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
-        "sawtooth chunk": f * R * (2 * NB * S + 4 * NB + 2 * A + 2 * S) if saw else 0,
-        "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * S + 4 * NB) if saw else 0),
+        "sawtooth chunk": f * R * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) if saw else 0,
+        "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * kA + 4 * NB) if saw else 0),
     }
     return t, trans
 
@@ -796,8 +828,10 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
     C = int(min(NB, config.chunk or NB, (avail - f * K * S) // per_b))
     W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
-    rows_max = max(NB, S if config.corners else 0) * A * Z
-    per_r = f * (2 * NB * S + 4 * NB + 2 * A + 2 * S)
+    rc = config.resolved(S)
+    kA = min(S, rc.anchor_support or S)
+    rows_max = max(NB, S if rc.corners else 0) * A * Z
+    per_r = f * (2 * NB * kA + 4 * NB + 2 * A + 2 * S)
     R = int(min(rows_max, config.upper_chunk or rows_max, (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
     if C < 1:
         raise need(f"one belief's lower backup needs {_fmt(per_b)}, {_fmt(max(0, avail))} left")
@@ -960,7 +994,7 @@ def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None, time_l
             raise ValueError(f"solve_pomdp: time_limit={time_limit} (expected a positive number of seconds)")
         pol, _ = solve_anytime(inp, config, key, float(time_limit))
     else:
-        pol = _single(plan_inputs(config, inp, 1).config)(inp, key)
+        pol = batch_solver(plan_inputs(config, inp, 1).config, None)(inp, key)
     return pol.replace(action_names=tuple(model.actions))
 
 

@@ -1,0 +1,168 @@
+"""PBVI at scale: the public kernels over PBVIState, sparse T, the memory plan, growth, the generators."""
+
+import functools
+
+import jax
+import numpy as np
+import pytest
+
+from fabric_jax.models.generators import TAG_CELLS, random_sparse, rock_sample, tag
+from fabric_jax.models.pomdp import check
+from fabric_jax.solvers import pbvi
+from fabric_jax.solvers.pbvi import (MemoryLimitError, PBVIConfig, PBVIState, finish, grow_state, init, is_finished, plan_inputs,
+                                     plan_memory, prepare, solve_kernel, solve_pomdp, solver_inputs, step)
+
+SMALL = PBVIConfig(n_beliefs=16, max_iter=6, n_walkers=4, sweeps=5, stall_iter=100)
+
+
+@pytest.fixture(scope="module")
+def rs21():
+    return rock_sample(2, 1)
+
+
+def _jit(fn, cfg):
+    return jax.jit(functools.partial(fn, config=cfg))
+
+
+def test_init_step_finish_equal_the_whole_solve(rs21):
+    inp = solver_inputs(rs21, SMALL)
+    key = jax.random.PRNGKey(4)
+    whole = jax.jit(functools.partial(solve_kernel, config=SMALL))(inp, key)
+    tb = _jit(prepare, SMALL)(inp)
+    st = _jit(init, SMALL)(tb, key)
+    assert isinstance(st, PBVIState) and int(st.iteration) == 0 and int(st.n_filled) == 1
+    stepper = _jit(step, SMALL)
+    i = 0
+    while i < SMALL.max_iter and not bool(is_finished(st, SMALL)):  # what run's while_loop does
+        st = stepper(tb, st)
+        i += 1
+        assert int(st.iteration) == i
+        assert float(st.lower) <= float(st.upper) + 1e-5
+    pol = _jit(finish, SMALL)(tb, st)
+    for f in ("lower", "upper", "iterations"):
+        np.testing.assert_allclose(np.asarray(getattr(pol, f)), np.asarray(getattr(whole, f)), rtol=1e-5)
+    assert int(st.n_filled) > 1  # expansion added beliefs
+
+
+def test_grown_state_keeps_its_policy_and_continues(rs21):
+    inp = solver_inputs(rs21, SMALL)
+    tb = _jit(prepare, SMALL)(inp)
+    st = _jit(init, SMALL)(tb, jax.random.PRNGKey(0))
+    for _ in range(3):
+        st = _jit(step, SMALL)(tb, st)
+    big_cfg = SMALL.replace(n_beliefs=32)
+    big = grow_state(st, 32)
+    assert big.beliefs.shape == (32, rs21.n_states) and int(big.n_filled) == int(st.n_filled)
+    # blind-vector successors moved past the new slots
+    succ, new = np.asarray(st.successors), np.asarray(big.successors)[:16]
+    np.testing.assert_array_equal(new, np.where(succ >= 16, succ + 16, succ))
+    p_small, p_big = _jit(finish, SMALL)(tb, st), _jit(finish, big_cfg)(tb, big)
+    assert float(p_big.lower) == pytest.approx(float(p_small.lower), abs=1e-5)
+    nxt = _jit(step, big_cfg)(tb, big)
+    assert float(nxt.lower) >= float(big.lower) - 1e-5 and float(nxt.upper) <= float(big.upper) + 1e-5
+    with pytest.raises(ValueError, match="capacity"):
+        grow_state(st, 8)
+
+
+def test_sparse_transitions_give_the_dense_tables_and_bounds():
+    m = random_sparse(40, 3, 4, nnz_t=3, nnz_o=2, seed=1)
+    cfg = PBVIConfig(n_beliefs=16, max_iter=10, n_walkers=4, sweeps=5)
+    ins = solver_inputs(m, cfg.replace(sparse=True))
+    ind = solver_inputs(m, cfg.replace(sparse=False))
+    assert ins.sparse and not ind.sparse and ins.succ_idx.shape == (3, 40, 3)
+    ts, td = _jit(prepare, cfg)(ins), _jit(prepare, cfg)(ind)
+    np.testing.assert_allclose(np.asarray(ts.Qf), np.asarray(td.Qf), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(ts.blind), np.asarray(td.blind), rtol=1e-5)
+    ss, sd = _jit(init, cfg)(ts, jax.random.PRNGKey(0)), _jit(init, cfg)(td, jax.random.PRNGKey(0))
+    ss, sd = _jit(step, cfg)(ts, ss), _jit(step, cfg)(td, sd)
+    for f in ("alphas", "upper_points", "beliefs"):
+        np.testing.assert_allclose(np.asarray(getattr(ss, f)), np.asarray(getattr(sd, f)), rtol=1e-5, atol=1e-5)
+    # whole solves: argmax ties between equal vectors may pick other successors, so the policy graphs (and
+    # the lower bounds after sweeps) can differ a little; both are bounds, so each brackets the other
+    ps = solve_pomdp(m, cfg.replace(sparse=True))
+    pd = solve_pomdp(m, cfg.replace(sparse=False))
+    assert float(ps.lower) <= float(pd.upper) + 1e-4 and float(pd.lower) <= float(ps.upper) + 1e-4
+    assert float(ps.lower) == pytest.approx(float(pd.lower), rel=0.05)
+
+
+def test_sparse_anchors_keep_valid_bounds(rs21):
+    """Sawtooth anchors cut to their largest entries skip the wider ones: bounds stay bounds."""
+    exact = solve_pomdp(rs21, SMALL.replace(anchor_support=None, max_iter=15))
+    cut = solve_pomdp(rs21, SMALL.replace(anchor_support=1, max_iter=15))
+    assert float(cut.upper) >= float(exact.lower) - 1e-4
+    assert float(exact.upper) >= float(cut.lower) - 1e-4
+    assert float(cut.upper) >= float(exact.upper) - 1e-3  # fewer anchors: never tighter
+
+
+def test_memory_plan_fits_tag_under_2_gb_and_refuses_clearly():
+    m = tag()
+    cfg = PBVIConfig(n_beliefs=256)
+    inp = solver_inputs(m, cfg)
+    assert inp.sparse  # Tag's rows have at most 5 successors
+    plan = plan_inputs(cfg.replace(memory_limit=2e9), inp)
+    assert plan.estimate <= 2e9 and plan.limit == int(2e9)
+    assert 1 <= plan.config.chunk <= 256 and plan.config.upper_chunk >= 1
+    tight = plan_inputs(cfg.replace(memory_limit=3e8), inp)
+    assert tight.config.chunk < plan.config.chunk and tight.estimate <= 3e8
+    with pytest.raises(MemoryLimitError, match=r"memory limit 48 MiB.*S=870.*belief-points"):
+        plan_inputs(cfg.replace(memory_limit=48 * 2**20), inp)
+    # dense, the sweeps gather whole (S, S) transition matrices per vector
+    dense = plan_memory(cfg, (5, 870, 30), 1, (0, 0), limit=int(2e9))
+    assert dense.terms["policy-graph sweeps"] > 5 * plan.terms["policy-graph sweeps"]
+    with pytest.raises(MemoryLimitError, match="per model for 1000 models"):
+        plan_memory(cfg, (5, 870, 30), 1000, (5, 30), limit=int(2e9))
+
+
+def test_chunked_backups_give_the_unchunked_solve(rs21):
+    whole = solve_pomdp(rs21, SMALL)
+    chunked = solve_pomdp(rs21, SMALL.replace(chunk=3, upper_chunk=7, sweep_chunk=5))
+    assert float(chunked.lower) == pytest.approx(float(whole.lower), rel=1e-5, abs=1e-5)
+    assert float(chunked.upper) == pytest.approx(float(whole.upper), rel=1e-5, abs=1e-5)
+
+
+def test_gap_sampling_keeps_bounds_ordered(rs21):
+    p = solve_pomdp(rs21, SMALL.replace(obs_sampling="gap", max_iter=20))
+    assert float(p.lower) <= float(p.upper) + 1e-5
+    with pytest.raises(ValueError, match="obs_sampling"):
+        PBVIConfig(obs_sampling="max")
+
+
+def test_tag_generator_is_the_870_state_problem():
+    m = tag()
+    check(m)
+    assert (m.n_states, m.n_actions, m.n_obs) == (870, 5, 30) and len(TAG_CELLS) == 29
+    T, O, R = np.asarray(m.T), np.asarray(m.O), np.asarray(m.R)
+    s = m.states.index("r3_o3")  # tag on the opponent's cell: +10, tagged
+    assert R[4, s, 0] == 10.0 and T[4, s, m.states.index("r3_tagged")] == 1.0
+    s = m.states.index("r0_o9")  # opponent at the right end of row 0, robot at the left end
+    # it moves away along x (blocked: stays) or along y (level: 0.2 up, 0.2 would-be down stays)
+    nxt = {m.states[j]: p for j, p in enumerate(T[2, s]) if p > 0}  # robot moves east to cell 1
+    assert nxt == pytest.approx({"r1_o9": 0.8, "r1_o19": 0.2})
+    assert O[0, m.states.index("r5_o5"), 29] == 1.0 and O[0, m.states.index("r5_o6"), 5] == 1.0
+    assert float(np.asarray(m.b0).sum()) == pytest.approx(1.0) and np.asarray(m.b0)[m.states.index("r2_tagged")] == 0
+
+
+def test_rock_sample_generator_rewards_and_sensor():
+    m = rock_sample(2, 1, rocks=[(1, 0)])
+    check(m)
+    assert (m.n_states, m.n_actions, m.n_obs) == ((4 + 1) * 2, 6, 3)
+    T, O, R = np.asarray(m.T), np.asarray(m.O), np.asarray(m.R)
+    st = m.states
+    good, bad = st.index("x1y0_G"), st.index("x1y0_B")
+    assert R[4, good, 0] == 10.0 and R[4, bad, 0] == -10.0 and T[4, good, bad] == 1.0  # sampling spoils it
+    assert R[4, st.index("x0y0_G"), 0] == -100.0
+    assert T[2, good, st.index("exit_G")] == 1.0 and R[2, good, 0] == 10.0  # east from the last column exits
+    assert O[5, good, 1] == pytest.approx(1.0) and O[5, st.index("x0y1_G"), 1] < O[5, st.index("x0y0_G"), 1]
+    assert np.asarray(m.b0)[st.index("x0y1_G")] == 0.5  # robot at (0, n // 2)
+    p = solve_pomdp(m, PBVIConfig(n_beliefs=16, max_iter=60))
+    # check (cost 0), walk to the rock, sample if good, exit: about 0.5 * (10 * .95^2) + 10 * .95^3 ...
+    assert 8.0 < float(p.lower) <= float(p.upper) + 1e-4 and float(p.upper) < 20.0
+
+
+def test_random_sparse_generator_has_the_asked_sparsity():
+    m = random_sparse(30, 2, 5, nnz_t=4, nnz_o=2, seed=3)
+    check(m)
+    assert ((np.asarray(m.T) > 0).sum(-1) == 4).all() and ((np.asarray(m.O) > 0).sum(-1) == 2).all()
+    assert np.array_equal(np.asarray(random_sparse(30, 2, 5, 4, 2, seed=3).T), np.asarray(m.T))
+    with pytest.raises(ValueError, match="nnz_t"):
+        random_sparse(3, 1, 1, nnz_t=5)

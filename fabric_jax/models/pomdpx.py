@@ -1,4 +1,4 @@
-"""POMDPX (APPL / DESPOT XML) import and export, for flat (one-state-variable) models.
+"""POMDPX (APPL / DESPOT XML) import and export: flat models, and factored ones read flat.
 
 Supported subset (what the reference files and SARSOP's examples use):
 
@@ -14,6 +14,9 @@ Supported subset (what the reference files and SARSOP's examples use):
   size) or ``uniform``. Later entries overwrite earlier ones; cells no entry
   mentions are 0.
 - ``fullyObs="true"`` without an ``<ObsVar>`` gives an ``MDP``.
+- Factored models (several ``<StateVar>`` and/or ``<ObsVar>``, one CPT per variable) are read
+  into the flat model over the product of the variables (``_parse_factored`` says the order);
+  refused when the flat T would exceed ``MAX_FLAT_ENTRIES``. Export writes flat models only.
 - Rewards: ``<Func>`` parents among action, ``vnamePrev``, ``vnameCurr``; the
   result is ``R[a, s, s']`` broadcast over the missing ones (the reference
   files give (action, next state)). Several ``<Func>`` add up.
@@ -308,10 +311,12 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
         raise ModelFormatError("missing <Variable>", path=source, line=root.line, element="pomdpx",
                                expected="a <Variable> section")
     svs, ovs, avs = variable.findall("StateVar"), variable.findall("ObsVar"), variable.findall("ActionVar")
+    if len(svs) > 1 or len(ovs) > 1:
+        return _parse_factored(root, variable, gamma, source)
     for lst, tag, most in ((svs, "StateVar", 1), (ovs, "ObsVar", 1), (avs, "ActionVar", 1)):
         if len(lst) > most:
-            raise ModelFormatError(f"{len(lst)} <{tag}> elements (factored models are not supported)",
-                                   path=source, line=lst[1].line, element=tag, expected=f"at most {most}")
+            raise ModelFormatError(f"{len(lst)} <{tag}> elements", path=source, line=lst[1].line, element=tag,
+                                   expected=f"at most {most}")
         if tag != "ObsVar" and not lst:
             raise ModelFormatError(f"missing <{tag}>", path=source, line=variable.line, element="Variable",
                                    expected=f"one <{tag}>")
@@ -373,6 +378,111 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
         return MDP(T=T, R=R, gamma=g, b0=b0, states=tuple(states.names), actions=tuple(actions.names), name=name)
     return POMDP(T=T, O=O, R=R, gamma=g, b0=b0, states=tuple(states.names), actions=tuple(actions.names),
                  observations=tuple(obs.names), name=name)
+
+
+MAX_FLAT_ENTRIES = 2**28  # A * S * S of a factored model read flat (2 GiB of float64)
+
+
+def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP | MDP:
+    """Several ``<StateVar>``/``<ObsVar>``: the flat model over the product of the variables.
+
+    Flat state: the product of the state variables, the fully observed ones (``fullyObs="true"``)
+    first, each group in declaration order, row-major (the last variable fastest), so a SARSOP
+    MOMDP ``.policy`` (``obsValue`` = the fully observed part) maps onto it. Names join the values
+    with ``_``. Flat observation: the product of the ``<ObsVar>``s, then of the fully observed
+    variables' next values (what a MOMDP observes). T multiplies one CPT per state variable
+    (parents: the action, previous-slice variables, and current-slice ones), O one per observation
+    variable (parents: the action, current-slice variables); rewards add their ``<Func>``s over
+    the action, previous- and current-slice variables; b0 multiplies the initial CPTs.
+    """
+    svs, ovs, avs = variable.findall("StateVar"), variable.findall("ObsVar"), variable.findall("ActionVar")
+    if len(avs) != 1:
+        raise ModelFormatError(f"{len(avs)} <ActionVar> elements", path=source, line=variable.line,
+                               element="Variable", expected="exactly one <ActionVar>")
+    svars = []
+    for sv in svs:
+        prev, curr = sv.attrs.get("vnamePrev"), sv.attrs.get("vnameCurr")
+        if not prev or not curr:
+            raise ModelFormatError("StateVar without vnamePrev/vnameCurr", path=source, line=sv.line,
+                                   element="StateVar", expected='vnamePrev="..." and vnameCurr="..."')
+        fully = sv.attrs.get("fullyObs", "false").strip().lower() == "true"
+        svars.append((prev, curr, _values(sv, "state", source), fully))
+    svars = [v for v in svars if v[3]] + [v for v in svars if not v[3]]  # fully observed first
+    av = avs[0]
+    actions = _values(av, "action", source)
+    aname = av.attrs.get("vname", "action_agent")
+    varmap = {aname: (aname, actions)}
+    for prev, curr, vals, _ in svars:
+        varmap[prev] = (prev, vals)
+        varmap[curr] = (curr, vals)
+    ovars = [(o.attrs.get("vname", f"obs{i}"), _values(o, "obs", source)) for i, o in enumerate(ovs)]
+    for name, vals in ovars:
+        varmap[name] = (name, vals)
+    rnames = [r.attrs.get("vname", "") for r in variable.findall("RewardVar")]
+    for rn in rnames:
+        varmap[rn] = ("r", None)
+    prevs, currs = [v[0] for v in svars], [v[1] for v in svars]
+    ssz = [v[2].size for v in svars]
+    S, A = int(np.prod(ssz)), actions.size
+    if A * S * S > MAX_FLAT_ENTRIES:
+        raise ModelFormatError(f"factored model with {S} states: the flat T would hold {A * S * S:.3g} numbers",
+                               path=source, line=variable.line, element="Variable",
+                               expected=f"at most {MAX_FLAT_ENTRIES:.3g} (A * S * S) to read it flat")
+    sizes = {k: v[1].size for k, v in varmap.items() if v[1] is not None}
+
+    def section(tag, required=True):
+        node = root.find(tag)
+        if node is None and required:
+            raise ModelFormatError(f"missing <{tag}>", path=source, line=root.line, element="pomdpx",
+                                   expected=f"a <{tag}> section")
+        return node
+
+    def product(section_node, targets, allowed, canon):
+        out, seen = np.ones([sizes[d] for d in canon]), set()
+        for arr, dims in _condprob(section_node, "CondProb", tuple(targets), set(allowed), varmap, source):
+            seen.add(dims[-1])
+            out = out * _to_canonical(arr, dims, canon, sizes)
+        missing = [t for t in targets if t not in seen]
+        if missing:
+            raise ModelFormatError(f"no <CondProb> for {' '.join(missing)}", path=source, line=section_node.line,
+                                   element=section_node.tag, expected="one <CondProb> per variable")
+        return out
+
+    ib = section("InitialStateBelief", required=False)
+    b0 = (product(ib, prevs, prevs, prevs).reshape(S) if ib is not None else np.full(S, 1.0 / S))
+    T = product(section("StateTransitionFunction"), currs, [aname] + prevs + currs,
+                [aname] + prevs + currs).reshape(A, S, S)
+    fully = [v for v in svars if v[3]]
+    zsz = [vals.size for _, vals in ovars] + [v[2].size for v in fully]
+    if ovars:
+        onames = [n for n, _ in ovars]
+        O = product(section("ObsFunction"), onames, [aname] + currs, [aname] + currs + onames)
+    else:
+        O = np.ones([A] + ssz)
+    ns = len(svars)
+    for i in range(len(fully)):  # a MOMDP observes its fully observed variables: one more axis each
+        shape = [1] + [ssz[j] if j == i else 1 for j in range(ns)] + [1] * (O.ndim - 1 - ns) + [ssz[i]]
+        O = O[..., None] * np.eye(ssz[i]).reshape(shape)
+    Z = int(np.prod(zsz)) if zsz else 0
+    R = np.zeros((A, S, S))
+    rf = section("RewardFunction", required=False)
+    if rf is not None:
+        if not rnames:
+            raise ModelFormatError("<RewardFunction> but no <RewardVar>", path=source, line=rf.line,
+                                   element="Variable", expected="a <RewardVar vname=...>")
+        canon = [aname] + prevs + currs
+        for arr, dims in _condprob(rf, "Func", tuple(rnames), set(canon), varmap, source, prob=False):
+            R = R + _to_canonical(arr, dims, canon, sizes).reshape(A, S, S)
+    import itertools
+
+    states = tuple("_".join(c) for c in itertools.product(*[v[2].names for v in svars]))
+    name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
+    if not ovars and all(v[3] for v in svars):
+        return MDP(T=T, R=R, gamma=np.float64(gamma), b0=b0, states=states, actions=tuple(actions.names), name=name)
+    observations = tuple("_".join(c) for c in itertools.product(*([vals.names for _, vals in ovars]
+                                                                  + [v[2].names for v in fully])))
+    return POMDP(T=T, O=O.reshape(A, S, Z), R=R, gamma=np.float64(gamma), b0=b0, states=states,
+                 actions=tuple(actions.names), observations=observations, name=name)
 
 
 def read_pomdpx(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:

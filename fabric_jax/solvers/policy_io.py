@@ -12,8 +12,11 @@ The format (what ``pomdpsol`` writes and ``pomdpsim``/``pomdpeval`` read)::
 ``action`` is the 0-based action index in the model file's order, ``obsValue``
 the value of the fully observed state variable (always 0 for a flat POMDP:
 ``numObsValue="1"``). Sparse vectors (``<SparseVector>`` with ``<Entry>i v</Entry>``
-children) are read as well. Policies with ``numObsValue > 1`` (MOMDPs) are refused:
-fabric_jax models have no factored observed state.
+children) are read as well. Policies with ``numObsValue = X > 1`` (SARSOP's MOMDP form for
+factored models with fully observed variables) need the model: vector entries are the hidden
+part at observed value ``obsValue``; the flat vector is that block, and min R / (1 - gamma) (a
+value no policy goes below, so still a lower bound) at the other observed values.
+``write_policy(..., observed_values=X)`` writes that form.
 
 A policy file carries no bounds. ``read_policy`` therefore sets ``upper = +inf``
 (no upper bound known) and ``lower`` to the value of the vectors at the model's
@@ -73,10 +76,19 @@ def _valid_vectors(policy: Policy, source: str):
     return alphas, actions.astype(np.int64)
 
 
-def policy_to_xml(policy: Policy, model_name: str = "", source: str = "<policy>") -> str:
-    """The ``.policy`` XML text of an unbatched policy (valid vectors only, in slot order)."""
+def policy_to_xml(policy: Policy, model_name: str = "", source: str = "<policy>", observed_values: int = 1) -> str:
+    """The ``.policy`` XML text of an unbatched policy (valid vectors only, in slot order).
+
+    observed_values: X > 1 writes SARSOP's MOMDP form for a factored model whose flat states are
+    X fully observed values (major) times the hidden part (``models.pomdpx`` reads them so):
+    each vector once per observed value x, restricted to its states, ``obsValue=x``."""
     alphas, actions = _valid_vectors(policy, source)
     k, s = alphas.shape
+    if observed_values > 1:
+        if s % observed_values:
+            raise PolicyFileError(f"{source}: {s} states are not {observed_values} observed values x a hidden part")
+        y = s // observed_values
+        return _momdp_xml(alphas, actions, model_name, observed_values, y)
     name = escape(model_name, {'"': "&quot;"})
     lines = [
         '<?xml version="1.0" encoding="ISO-8859-1"?>',
@@ -93,10 +105,25 @@ def policy_to_xml(policy: Policy, model_name: str = "", source: str = "<policy>"
     return "\n".join(lines) + "\n"
 
 
-def write_policy(policy: Policy, path, model_name: str = "") -> Path:
-    """Write ``policy`` to ``path`` in SARSOP's ``.policy`` format, atomically. Returns the path."""
+def _momdp_xml(alphas, actions, model_name, n_x, y):
+    name = escape(model_name, {'"': "&quot;"})
+    lines = ['<?xml version="1.0" encoding="ISO-8859-1"?>',
+             f'<Policy version="0.1" type="value" model="{name}" xmlns:xsi="{_XSI}" '
+             'xsi:noNamespaceSchemaLocation="policyx.xsd">',
+             f'<AlphaVector vectorLength="{y}" numObsValue="{n_x}" numVectors="{len(alphas) * n_x}">']
+    for x in range(n_x):
+        for a, vec in zip(actions, alphas):
+            body = "".join(f"{float(v)!r} " for v in vec[x * y:(x + 1) * y])
+            lines.append(f'<Vector action="{int(a)}" obsValue="{x}">{body}</Vector>')
+    lines.append("</AlphaVector> </Policy>")
+    return "\n".join(lines) + "\n"
+
+
+def write_policy(policy: Policy, path, model_name: str = "", observed_values: int = 1) -> Path:
+    """Write ``policy`` to ``path`` in SARSOP's ``.policy`` format, atomically (``observed_values``: see
+    ``policy_to_xml``). Returns the path."""
     path = Path(path)
-    text = policy_to_xml(policy, model_name, source=str(path))
+    text = policy_to_xml(policy, model_name, source=str(path), observed_values=observed_values)
     data = text.encode("iso-8859-1", errors="xmlcharrefreplace")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -199,14 +226,19 @@ def parse_policy(data: bytes | str, source: str = "<policy>", model=None) -> Pol
     length = _int_attr(av, "vectorLength", source)
     if length is None or length <= 0:
         raise PolicyFileError(f"{source}:{av.line}: <AlphaVector> vectorLength={length} (expected > 0)")
-    n_obs_value = _int_attr(av, "numObsValue", source, required=False)
-    if n_obs_value not in (None, 1):
-        raise PolicyFileError(
-            f"{source}:{av.line}: <AlphaVector> numObsValue={n_obs_value}: policies of factored (MOMDP) models "
-            "with a fully observed state variable are not supported (expected 1)"
-        )
+    n_obs_value = _int_attr(av, "numObsValue", source, required=False) or 1
+    if n_obs_value < 1:
+        raise PolicyFileError(f"{source}:{av.line}: <AlphaVector> numObsValue={n_obs_value} (expected >= 1)")
+    if n_obs_value > 1:  # MOMDP: vectors over the hidden part, per value of the fully observed part
+        if model is None:
+            raise PolicyFileError(f"{source}:{av.line}: <AlphaVector> numObsValue={n_obs_value} (a factored MOMDP "
+                                  "policy): pass the model to map its vectors onto the flat states")
+        if n_obs_value * length != model.n_states:
+            raise PolicyFileError(
+                f"{source}:{av.line}: <AlphaVector> numObsValue={n_obs_value} x vectorLength={length} = "
+                f"{n_obs_value * length} but model {model.name!r} has {model.n_states} states")
     n_vectors = _int_attr(av, "numVectors", source, required=False)
-    if model is not None and length != model.n_states:
+    if model is not None and n_obs_value == 1 and length != model.n_states:
         raise PolicyFileError(
             f"{source}:{av.line}: <AlphaVector> vectorLength={length} but model {model.name!r} has {model.n_states} states"
         )
@@ -220,8 +252,9 @@ def parse_policy(data: bytes | str, source: str = "<policy>", model=None) -> Pol
         if a < 0 or (model is not None and a >= model.n_actions):
             limit = f" (model has {model.n_actions} actions)" if model is not None else ""
             raise PolicyFileError(f"{source}:{el.line}: <{el.tag}> action={a} is out of range{limit}")
-        if ov != 0:
-            raise PolicyFileError(f"{source}:{el.line}: <{el.tag}> obsValue={ov} (expected 0: numObsValue is 1)")
+        if not 0 <= ov < n_obs_value:
+            raise PolicyFileError(f"{source}:{el.line}: <{el.tag}> obsValue={ov} (expected 0..{n_obs_value - 1}: "
+                                  f"numObsValue is {n_obs_value})")
         vec = np.zeros(length, dtype=np.float64)
         if el.tag == "Vector":
             toks = "".join(el.text).split()
@@ -245,6 +278,10 @@ def parse_policy(data: bytes | str, source: str = "<policy>", model=None) -> Pol
                 if not 0 <= i < length:
                     raise PolicyFileError(f"{source}:{ent.line}: <Entry> index {i} out of range 0..{length - 1}")
                 vec[i] = _float(toks[1], ent, "value", source)
+        if n_obs_value > 1:  # flat vector: the hidden part at its observed value, a lower bound elsewhere
+            flat = np.full(n_obs_value * length, _worst_value(model))
+            flat[ov * length:(ov + 1) * length] = vec
+            vec = flat
         alphas.append(vec)
         actions.append(a)
     if not alphas:
@@ -270,6 +307,12 @@ def parse_policy(data: bytes | str, source: str = "<policy>", model=None) -> Pol
         converged=np.bool_(False),
         action_names=names,
     )
+
+
+def _worst_value(model) -> float:
+    """min R / (1 - gamma): no policy's value is lower, so it completes a MOMDP vector as a lower bound."""
+    g = float(np.asarray(model.gamma))
+    return float(np.min(np.asarray(model.R, np.float64))) / (1.0 - g) if g < 1 else -1e30
 
 
 def read_policy(path, model=None) -> Policy:

@@ -26,6 +26,9 @@ DEFAULT_BOUNDS = {
     "p_false[4]": [0.0, 0.3],
     "event.acc_lo": [0.5, 1.0],
     "event.acc_hi": [0.8, 1.0],
+    "event.log_median[0]": [0.0, 2.5],  # graspAttempt: log of the median duration (s) at the reference speed
+    "event.log_median[1]": [-0.5, 2.0],  # lookAround
+    "event.log_median[3]": [-0.5, 2.5],  # walkAway
 }
 
 

@@ -220,3 +220,23 @@ def test_stack_controllers_kinds():
     with pytest.raises(ValueError, match="must be an A-POMDP"):
         stack_controllers(jax.tree_util.tree_map(lambda x: x[1], stack_controllers(single)))
     assert math.isfinite(float(np.asarray(st.reactive_time_limit)[1]))
+
+
+def test_grid_stats_reduce_a_policy_major_grid():
+    from types import SimpleNamespace
+
+    from fabric_jax.fidelity.measure import grid_stats
+
+    # 2 policies x 1 type x 2 seeds = 4 pairs, 1 task of 3 steps each
+    code = np.array([[[5, 33, 0]], [[5, 5, 5]], [[33, 33, 0]], [[33, 0, 0]]])
+    valid = np.array([[[True, True, False]]] * 4)
+    ra = np.array([[[ctl.GRASP, 0, 0]], [[0, 0, 0]], [[ctl.GRASP, ctl.GRASP, 0]], [[0, 0, 0]]])
+    steps = SimpleNamespace(code6=code, valid=valid, robot_action=ra)
+    tasks = SimpleNamespace(utility=np.array([[1.0], [3.0], [-1.0], [-3.0]]), task_success=np.array([[1], [1], [0], [0]]),
+                            n_steps=np.array([[2], [2], [2], [2]]), human_success_rate=np.ones((4, 1)))
+    g = grid_stats(steps, tasks, n_policies=2, n_types=1, n_seeds=2)
+    np.testing.assert_allclose(g.hist[0, 0, [5, 33]], [0.75, 0.25])
+    np.testing.assert_allclose(g.hist[1, 0, [33, 0]], [0.75, 0.25])
+    assert g.mu.shape == (1, 2) and g.mu[0, 0] == 2.0 and g.mu[0, 1] == -2.0
+    np.testing.assert_allclose(g.grasp_rate[:, 0], [0.25, 0.5])
+    np.testing.assert_allclose(g.success[:, 0], [1.0, 0.0])

@@ -1,13 +1,13 @@
 """Measuring a simulated study: the grid of (policy, type) rollouts reduced to the fidelity quantities.
 
-``simulate_grid(key, library, types, scenario, n_seeds, event_params)`` rolls out every
+``simulate_grid(key, library, types, scenario, n_seeds, env_params)`` rolls out every
 (library policy, type, seed) for ``scenario.n_tasks`` tasks and returns ``GridStats``:
 code-6 histograms [P, T, 64] over every valid decision step, mean discounted task utility
 mu [T, P] (the original's ``mu_model`` layout), its std, the task success rate [P, T] and the
 robot's grasp share of decision steps [P, T].
 
 ``simulation_task_config()`` is the simulation study's task: one package per task (success when
-it is inspected and stored, failure when it is lost).
+it is inspected and stored, failure when it is lost); ``fabric_jax.sim.study`` has the packaged study itself.
 """
 
 from __future__ import annotations
@@ -66,9 +66,10 @@ def grid_stats(steps, tasks, n_policies: int, n_types: int, n_seeds: int = 1) ->
                      human_success=hsr)
 
 
-def simulate_grid(key, library, types, scenario: Scenario, n_seeds: int = 1, event_params=None) -> GridStats:
-    """Every (policy, type, seed) of ``library`` x ``types`` for ``scenario.n_tasks`` tasks -> ``GridStats``."""
+def simulate_grid(key, library, types, scenario: Scenario, n_seeds: int = 1, env_params=None) -> GridStats:
+    """Every (policy, type, seed) of ``library`` x ``types`` for ``scenario.n_tasks`` tasks -> ``GridStats``
+    (env_params: the world, an ``EnvParams``; default the scenario's defaults)."""
     sc = dataclasses.replace(scenario, obs_model=library.obs_model, log_steps=True)
-    steps, tasks, _ = rollout(key, library.robot_policies, types, sc, n_seeds=n_seeds, event_params=event_params)
+    steps, tasks, _ = rollout(key, library.robot_policies, types, sc, n_seeds=n_seeds, env_params=env_params)
     steps = jax.device_get(steps)
     return grid_stats(steps, tasks, library.n_policies, n_humans(types), n_seeds)

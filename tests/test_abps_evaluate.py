@@ -60,7 +60,7 @@ def test_contract_columns_and_one_row_per_method_seed_task(known):
 
 def test_regret_is_against_the_oracles_run_on_the_same_seed_and_task(known):
     o = known[known.method == "oracle"].set_index(["seed", "task"])
-    assert (o.regret == 0).all() and (o.regret_model == 0).all()
+    assert (o.regret == 0).all()
     for m, d in known.groupby("method"):
         d = d.set_index(["seed", "task"])
         np.testing.assert_allclose(d.oracle_utility, o.utility.loc[d.index])
@@ -69,9 +69,34 @@ def test_regret_is_against_the_oracles_run_on_the_same_seed_and_task(known):
         np.testing.assert_allclose(d.regret_model, best - MU[d.true_type, d.policy_id], atol=1e-5)
 
 
-def test_baselines_pick_what_they_claim(known):
-    o = known[known.method == "oracle"]
-    np.testing.assert_array_equal(o.policy_id, MU[o.true_type].argmax(1))
+def test_realised_oracle_is_the_best_fixed_policy_per_human_under_common_random_numbers(setup, known):
+    # the oracle keeps one policy per human (segment), and no single-policy method beats it on a segment
+    seg = known.assign(segment=known.task // CFG.switch_every)
+    o = seg[seg.method == "oracle"]
+    assert (o.groupby(["seed", "segment"]).policy_id.nunique() == 1).all()
+    np.testing.assert_array_equal(o.oracle_policy_id, o.policy_id)
+    for m in ("fixed", "reactive"):
+        r = seg[seg.method == m].groupby(["seed", "segment"]).regret.mean()
+        assert (r >= -1e-5).all(), (m, r)
+    # it is the argmax of every policy's realised segment mean on the evaluated seeds' own keys
+    lib, perf, obs, traits, names = setup
+    log, info = evaluate_log(jax.random.key(0), lib, perf, obs, traits, names, CFG, ("oracle", "fixed"), N_SEEDS, SIM)
+    tab = info["realised_table"]  # (seeds, tasks, K): realised segment means
+    np.testing.assert_array_equal(log.policy[info["methods"].index("oracle")], tab.argmax(-1))
+    f = info["fixed_policy"]
+    np.testing.assert_allclose(tab[..., f].reshape(N_SEEDS, -1, CFG.switch_every).mean(-1),
+                               log.utility[info["methods"].index("fixed")].reshape(N_SEEDS, -1, CFG.switch_every)
+                               .mean(-1), rtol=1e-5, atol=1e-5)
+    assert log.scores.shape == log.policy.shape + (lib.n_policies,)
+    np.testing.assert_array_equal(log.scores.argmax(-1), log.policy)
+    row = known.iloc[0]
+    assert len(row.type_belief) == len(names) and len(row.scores) == lib.n_policies
+
+
+def test_baselines_pick_what_they_claim(setup, known):
+    mo = _eval(setup, CFG.replace(oracle="model"), methods=("oracle",))
+    np.testing.assert_array_equal(mo.policy_id, MU[mo.true_type].argmax(1))
+    assert (mo.regret == 0).all() and (mo.regret_model == 0).all()
     assert (known[known.method == "fixed"].policy_id == MU.mean(0).argmax()).all()
     assert (known[known.method == "reactive"].policy == "reactive").all()
     # common random numbers: two methods that choose the same policies get the same outcomes
@@ -108,7 +133,7 @@ def test_unknown_and_drifting_humans(setup):
         df = _eval(setup, CFG.replace(kind=kind), methods=("ei", "oracle", "random"))
         assert list(df.columns) == list(EVALUATION_COLUMNS) and (df.scenario == kind).all()
         assert (df.true_type == -1).all() and df.belief_true.isna().all()
-        assert (df.regret_model >= -1e-9).all() and (df[df.method == "oracle"].regret_model.abs() < 1e-9).all()
+        assert (df.regret_model >= -1e-9).all()
         assert (df[df.method == "oracle"].regret == 0).all()
     assert set(df.type_name) == {"drift"}
 

@@ -40,10 +40,22 @@ keys (so the human's history under that policy is included and the oracle does n
 the evaluated seed's outcomes), averaged over the human's segment (a fixed human) or over a
 window of ``+-drift_window`` tasks of the segment (drift).
 
+With ``oracle="realised"`` (the default) the oracle is the *realised best library policy per
+human*: every library policy is run as a fixed-policy session on the evaluated seed's own keys
+(common random numbers), and the oracle picks, for each human (segment of ``switch_every``
+tasks; a drifting human's whole segment), the policy whose realised mean utility over that
+segment was highest. Its realised utility on a task is that fixed session's, so a method that
+picks the same policy gets the same outcome and regret 0.
+
 Regret: ``regret`` = the oracle method's realised utility on the same (seed, task) minus
-the utility obtained (direct rollouts, common random numbers); ``regret_model`` = the
-expected regret max_pi m[pi] - m[chosen] with m = the performance model's row of the true
-type (known types), or the oracle table row (humans outside the model).
+the utility obtained (direct rollouts, common random numbers); with the realised oracle its
+mean over a human's segment is >= 0 for every method that keeps one policy per segment (and
+in expectation for the others). ``regret_model`` = the expected regret max_pi m[pi] - m[chosen]
+with m = the performance model's row of the true type (known types), or the independent-key
+oracle table row (humans outside the model): the regret the model believes in.
+
+The log also keeps, per task, the selection's score of every library policy (``scores``,
+the heuristic's value that the pick is the argmax of) and the type belief after the task.
 
 Within-task switching (item 4, ``within_task=True``): a task is run subtask by subtask
 (``run_task`` with a one-subtask task config, the human's history and the discount carried
@@ -84,12 +96,13 @@ from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
 
-__all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "evaluate", "evaluate_log", "short_term",
+__all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "ORACLES", "segment_means", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]
 
 EVAL_METHODS = METHODS + ("reactive",)
 SWITCHING_METHODS = ("ei", "pi", "greedy", "ucb")  # re-select within a task (deterministic, belief-driven)
 KINDS = ("known", "unknown", "drift")
+ORACLES = ("realised", "model", "rollouts")
 
 _GA = int(vocab.HumanAction.graspAttempt)
 _SUCCESS = int(vocab.HumanMdpState.GlobalSuccess)
@@ -113,7 +126,8 @@ class EvalScenario:
     subtask_max_steps: step cap of one subtask in the segmented engine;
     unknown_distribution, unknown_a, unknown_b: trait sampling of unknown humans
     (``sample_types``); drift_start, drift_end: traits (4,) at a drifting segment's first / last
-    task; oracle: "model" | "rollouts" (how the oracle ranks policies for known types);
+    task; oracle: "realised" (the realised best library policy per human under common random
+    numbers, every kind) | "model" | "rollouts" (how the oracle ranks policies for known types);
     oracle_reps: fixed-policy sessions per (seed, policy) for the oracle table;
     drift_window: half-width (tasks) of the oracle table's smoothing under drift.
     """
@@ -134,7 +148,7 @@ class EvalScenario:
     unknown_b: float = 2.0
     drift_start: tuple = (0.1, 0.9, 0.5, 0.5)
     drift_end: tuple = (0.9, 0.1, 0.5, 0.5)
-    oracle: str = "model"
+    oracle: str = "realised"
     oracle_reps: int = 4
     drift_window: int = 2
 
@@ -167,8 +181,8 @@ class EvalScenario:
                 bad(f, f"must be finite, got {getattr(self, f)!r}")
         if not (0.0 <= self.pi_margin <= 1.0):
             bad("pi_margin", f"must be in [0, 1], got {self.pi_margin!r}")
-        if self.oracle not in ("model", "rollouts"):
-            bad("oracle", f"unknown {self.oracle!r} (expected 'model' or 'rollouts')")
+        if self.oracle not in ORACLES:
+            bad("oracle", f"unknown {self.oracle!r} (expected one of {ORACLES})")
         if isinstance(self.order, str):
             if self.order != "random":
                 bad("order", f"must be 'random' or a tuple of type ids/names, got {self.order!r}")
@@ -204,6 +218,7 @@ class EvalLog(NamedTuple):
     n_steps: Any
     belief: Any  # (n_types,) type belief after the task's update
     belief_recovered: Any  # bool: the belief update had to recover from a collapse
+    scores: Any  # (n_policies,) float32: the selection's score of every library policy at the task start
 
 
 class _Static(NamedTuple):
@@ -396,7 +411,8 @@ def _session(method_idx, seed_key, humans, switch, orow_all, rps, pm, obs, ev, d
         k_sel = jax.random.fold_in(k_sel, method_idx)
         hist = jax.tree_util.tree_map(lambda a, b: jnp.where(sw, a, b), fresh, hist)
         lb = apply_hazard(lb, dyn.hazard)
-        pol = jnp.argmax(_all_scores(method_idx, st.methods, k_sel, jnp.exp(lb), pm, orow, dyn)).astype(jnp.int32)
+        scores = _all_scores(method_idx, st.methods, k_sel, jnp.exp(lb), pm, orow, dyn)
+        pol = jnp.argmax(scores).astype(jnp.int32)
         if st.segmented:
             hist, lb, last, n_sw, rec, m = _segmented_task(k_run, rps, pol, human, hist, ev, st, obs, lb, pm,
                                                            method_idx, jax.random.fold_in(k_seg, method_idx),
@@ -404,7 +420,7 @@ def _session(method_idx, seed_key, humans, switch, orow_all, rps, pm, obs, ev, d
         else:
             hist, lb, last, n_sw, rec, m = _whole_task(k_run, rps, pol, human, hist, ev, st, obs, lb)
         out = dict(policy=pol, policy_changed=((pol != prev) & (t > 0)) | (n_sw > 0), n_within_switches=n_sw,
-                   belief=jnp.exp(lb), belief_recovered=rec, **m)
+                   belief=jnp.exp(lb), belief_recovered=rec, scores=scores.astype(jnp.float32), **m)
         return (lb, hist, last), out
 
     xs = (jnp.arange(n_tasks), humans, switch, orow_all)
@@ -426,6 +442,20 @@ def _rows_impl(method_ids, fixed_pols, seed_idx, keys, humans, switch, orow, rps
 
 
 _rows = jax.jit(_rows_impl, static_argnames=("st",))
+
+
+def segment_means(u, segment_length: int) -> np.ndarray:
+    """Realised oracle table (n_seeds, n_tasks, K) from fixed-policy session utilities u (K, n_seeds, n_tasks)
+    on the evaluated seeds' keys: each task gets every policy's mean utility over its human's segment."""
+    u = np.asarray(u, np.float64)
+    if u.ndim != 3:
+        raise EvalError(f"segment_means: utilities must be (K, n_seeds, n_tasks), got shape {u.shape}")
+    tab = u.transpose(1, 2, 0)
+    seg = np.arange(tab.shape[1]) // int(segment_length)
+    out = np.empty_like(tab)
+    for j in np.unique(seg):
+        out[:, seg == j] = tab[:, seg == j].mean(1, keepdims=True)
+    return out
 
 
 def _oracle_from_sessions(u, cfg: EvalScenario):
@@ -539,20 +569,29 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
                     humans, sw, jnp.asarray(tab, jnp.float32), library.robot_policies, pm, obs, ev, dyn, st)
         return {k: np.asarray(v)[:n] for k, v in out.items()}
 
-    if cfg.kind == "known" and cfg.oracle == "model":
+    fixed_id = EVAL_METHODS.index("fixed")
+    no_tab = np.zeros((S, cfg.n_tasks, K))
+    if cfg.kind == "known" and cfg.oracle in ("model", "realised"):
         tab = mu.T[:, tt].transpose(1, 2, 0)  # (n_seeds, n_tasks, K): mu[true_type]
     else:  # fixed-policy sessions against the same humans, independent keys
         p, sd, r = (x.ravel() for x in np.meshgrid(np.arange(K), np.arange(S), np.arange(reps), indexing="ij"))
         keys = jax.vmap(lambda k, i: jax.random.fold_in(k, 10_000 + i))(seed_keys[sd], jnp.asarray(r))
-        fix = run(np.full(p.size, EVAL_METHODS.index("fixed")), p, sd, keys, np.zeros((S, cfg.n_tasks, K)))
+        fix = run(np.full(p.size, fixed_id), p, sd, keys, no_tab)
         tab = _oracle_from_sessions(fix["utility"].astype(np.float64).reshape(K, S, reps, -1), cfg)
+    realised = None
+    if cfg.oracle == "realised":  # every policy on the evaluated seeds' own keys (common random numbers)
+        p, sd = (x.ravel() for x in np.meshgrid(np.arange(K), np.arange(S), indexing="ij"))
+        crn = run(np.full(p.size, fixed_id), p, sd, seed_keys[sd], no_tab)
+        realised = segment_means(crn["utility"].astype(np.float64).reshape(K, S, -1), cfg.segment_length)
     mids = np.repeat([EVAL_METHODS.index(m) for m in run_methods], S)
     sids = np.tile(np.arange(S), len(run_methods))
-    log = run(mids, np.full(mids.size, fixed), sids, seed_keys[sids], tab)
+    # only the oracle method reads the table: with the realised oracle it ranks by the realised segment means
+    log = run(mids, np.full(mids.size, fixed), sids, seed_keys[sids], tab if realised is None else realised)
     log = {k: v.reshape((len(run_methods), S) + v.shape[1:]) for k, v in log.items()}
     log = EvalLog(**{k: np.asarray(v) for k, v in log.items()})
     info = dict(methods=run_methods, requested=methods, true_type=tt, switch=switch, position=pos,
-                type_name=names, oracle_table=tab, fixed_policy=fixed, reactive_policy=react)
+                type_name=names, oracle_table=tab, realised_table=realised, fixed_policy=fixed,
+                reactive_policy=react)
     return log, info
 
 
@@ -574,7 +613,9 @@ def evaluate(key, library: Library, perf: PerformanceModel, obs: ObservationMode
     type_name, policy_id, policy, policy_changed, switch, utility, oracle_utility, regret,
     regret_model, success_rate, task_success, human_success_rate, human_contribution,
     efficiency, warnings, belief_true (the belief on the true type after the task's update;
-    NaN when the true type is not in the model).
+    NaN when the true type is not in the model), oracle_policy_id (the oracle's pick on that
+    (seed, task)), type_belief (n_types,) float32 (the type belief after the task's update) and
+    scores (K,) float32 (the selection's score of every library policy; the pick is its argmax).
     """
     log, info = evaluate_log(key, library, perf, obs, types, type_names, scenario_cfg, methods, n_seeds,
                              sim_scenario, event_params)
@@ -612,6 +653,9 @@ def _frame(log: EvalLog, info, library, perf, cfg: EvalScenario) -> pd.DataFrame
             efficiency=log.efficiency[i].ravel().astype(np.float64),
             warnings=log.warnings[i].ravel().astype(np.int64),
             belief_true=np.where(known, bt, np.nan).ravel().astype(np.float64),
+            oracle_policy_id=log.policy[o].astype(np.int64).ravel(),
+            type_belief=list(log.belief[i].reshape(n_s * n_t, -1).astype(np.float32)),
+            scores=list(log.scores[i].reshape(n_s * n_t, -1).astype(np.float32)),
         )
         frames.append(pd.DataFrame(cols))
     df = pd.concat(frames, ignore_index=True)

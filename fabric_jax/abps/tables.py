@@ -29,7 +29,7 @@ PERFORMANCE_COLUMNS = ("policy_id", "policy", "type_id", "type", "mu", "sigma")
 EVALUATION_COLUMNS = ("scenario", "method", "seed", "task", "true_type", "type_name", "policy_id", "policy",
                       "policy_changed", "switch", "utility", "oracle_utility", "regret", "regret_model",
                       "success_rate", "task_success", "human_success_rate", "human_contribution", "efficiency",
-                      "warnings", "belief_true")
+                      "warnings", "belief_true", "oracle_policy_id", "type_belief", "scores")
 SHORT_TERM_COLUMNS = ("controller", "type_id", "type", "seed", "task", "task_success", "success_rate",
                       "human_success_rate", "human_contribution", "efficiency", "warnings", "utility", "duration")
 

@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from pipelines import config as pconfig
 from pipelines import engine
 from pipelines.app import CONF_DIR
+from tests.fixtures_tiny_run import tiny_run  # noqa: F401  (shared session fixture)
 
 REPO = Path(__file__).resolve().parents[1]
 CALLS: list[str] = []
@@ -298,3 +299,29 @@ def test_a_hostile_runtime_recording_is_refused_naming_file_and_message(tmp_path
     with pytest.raises(ValueError) as e:
         table_from_mcap(p)
     assert str(e.value).startswith(f"{p}: /fabric/decisions message 0: ") and needle in str(e.value)
+
+
+# --------------------------------------------------------------------------- item 7 on a real run
+
+
+def test_a_real_run_is_reused_whole_and_a_damaged_output_is_named(tiny_run, tmp_path):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    stages = [p.parent.name for p in sorted(run.glob("*/stage.json"))]
+    assert {"humans", "library", "abps_models", "evaluate", "export", "report"} <= set(stages)
+    for name in stages:  # every stage recorded checksums of what it wrote, and they match
+        rec = json.loads((run / name / "stage.json").read_text())
+        assert rec["outputs"] and engine.verify_outputs(run / name, rec) is None, name
+    r = _cli("pipelines.train", "experiment=tiny", "progress=false", tmp_path=run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    log = r.stdout + r.stderr
+    assert all(f"stage {n:<12} reused" in log for n in stages) and "computing" not in log
+    lib = run / "library" / "library.npz"
+    lib.write_text("overwritten with text")
+    steps = run / "abps_models" / "steps.parquet"
+    steps.write_bytes(steps.read_bytes()[:100])
+    for f, stage in ((lib, "library"), (steps, "abps_models")):
+        why = engine.verify_outputs(run / stage, json.loads((run / stage / "stage.json").read_text()))
+        assert why is not None and str(f) in why

@@ -196,3 +196,14 @@ def test_a_huge_pomdpx_count_is_refused_before_its_names_are_made(tmp_path, benc
         tracemalloc.stop()
     assert e.value.line is not None and "allowed" in str(e.value)
     assert peak < 16 << 20, f"{peak} bytes allocated before refusing"
+
+
+def test_float64_solvers_accept_what_float32_cannot_hold(tmp_path):
+    import jax
+
+    from fabric_jax.models.pomdp import float32_problems
+
+    model = parse_pomdp(SMALL.replace("* 1\n", "* 1e308\n"))
+    assert float32_problems(model)
+    with jax.enable_x64(True):
+        assert float32_problems(model) == []

@@ -283,8 +283,10 @@ _F32_MAX = float(np.finfo(np.float32).max)
 def float32_problems(model: POMDP | MDP, margin: float = 16.0) -> list[Problem]:
     """Problems of a valid float64 model that the float32 solvers cannot represent: rewards beyond
     float32's range, a discount below 1 that rounds to 1.0, or values (max |R| / (1 - gamma)) within
-    ``margin`` of float32's largest number."""
+    ``margin`` of float32's largest number. None with ``jax_enable_x64`` (the solvers then run in float64)."""
     problems: list[Problem] = []
+    if jax.config.jax_enable_x64:
+        return problems
     R = np.asarray(model.R, np.float64)
     rmax = float(np.max(np.abs(R))) if R.size else 0.0
     if rmax > _F32_MAX:

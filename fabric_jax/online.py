@@ -48,6 +48,7 @@ import numpy as np
 __all__ = [
     "DEFAULT_FLOOR",
     "SCORE_METHODS",
+    "INVALID_VALUE",
     "BeliefStep",
     "TypeUpdate",
     "logsumexp",
@@ -72,6 +73,7 @@ __all__ = [
 DEFAULT_FLOOR = 1e-6
 SCORE_METHODS = ("ei", "pi", "greedy", "ucb", "thompson")
 _NEG = -1e30  # value of an invalid alpha-vector slot
+INVALID_VALUE = _NEG  # public: the lookahead search (fabric_jax.online_search) masks with it too
 
 
 class BeliefStep(NamedTuple):

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fabric_jax import online
+from fabric_jax import online, online_search
 from fabric_jax.artifacts.export import ArtifactError, Artifacts, atomic_write_bytes, load_artifacts, pack_bits
 
 __all__ = [
@@ -87,60 +87,41 @@ def _rows_matmul(X, W, chunk: int = 256):
 class Lookahead:
     """Depth-limited expectimax over (action, observation) with policy-valued leaves, within a budget.
 
-    Q_d(b, a) = b·r_a + γ Σ_z P(z | b, a) V_{d-1}(b'_{a,z}), V_0(b) = max_k α_k · b. Iterative
+    Q_d(b, a) = b·r_a + γ Σ_z P(z | b, a) V_{d-1}(b'_{a,z}), V_0(b) = max_k α_k · b: the formulas
+    of ``fabric_jax.online_search`` (the offline ``solvers.lookahead``'s), with ``xp=numpy``,
+    only the kept branches expanded (``compact``) and row-blocked products. Iterative
     deepening from depth 1 to ``max_depth``; a deeper pass starts only if its predicted cost
     (1.5 × the last pass × A·Z) fits the remaining ``budget_s``, and is dropped if the budget
-    runs out before all its root actions are done. Vectorised over the frontier below each
-    root action; branches of probability < 1e-12 are not expanded.
+    runs out before all its root actions are done. Branches with P(z | parent, a) <= ``eps``
+    (1e-12) are not expanded.
     """
 
-    def __init__(self, model, policy, budget_s: float = 0.03, max_depth: int = 3):
-        self.T = np.asarray(model.T, np.float64)
-        self.O = np.asarray(model.O, np.float64)
-        self.r = np.sum(self.T * np.asarray(model.R, np.float64), axis=-1)  # (A, S)
-        self.gamma = float(model.gamma)
-        self.alphas = np.asarray(policy.alphas, np.float64)[np.asarray(policy.valid, bool)]
+    def __init__(self, model, policy, budget_s: float = 0.03, max_depth: int = 3, eps: float = 1e-12):
+        valid = np.asarray(policy.valid, bool)
+        self.tables = online_search.search_tables(
+            model.T, model.O, model.R, model.gamma, np.asarray(policy.alphas, np.float64)[valid],
+            np.ones(int(valid.sum()), bool), eps)
+        self.gamma = self.tables.gamma
         self.budget_s = float(budget_s)
         self.max_depth = int(max_depth)
-        self.A, self.S, self.Z = self.O.shape
-        self.T_flat = np.ascontiguousarray(self.T.transpose(1, 0, 2).reshape(self.S, self.A * self.S))  # [s, a*s']
-        self.O_azs = np.ascontiguousarray(self.O.transpose(0, 2, 1))  # (A, Z, S')
-        self.alphas_T = np.ascontiguousarray(self.alphas.T)
+        self.A, self.Z, self.S = self.tables.O_azs.shape
 
-    def _value(self, B, depth):
-        if depth == 0:
-            return _rows_matmul(B, self.alphas_T).max(-1), None
-        N = B.shape[0]
-        pred = _rows_matmul(B, self.T_flat).reshape(N, self.A, 1, self.S)  # (N, A, 1, S')
-        joint = pred * self.O_azs[None]  # (N, A, Z, S')
-        pz = joint.sum(-1)  # (N, A, Z)
-        flat, pf = joint.reshape(-1, self.S), pz.reshape(-1)
-        live = pf > 1e-12  # impossible observations contribute nothing: not expanded
-        v = np.zeros(pf.shape)
-        if live.any():
-            v[live], _ = self._value(flat[live] / pf[live, None], depth - 1)
-        q = _rows_matmul(B, self.r.T) + self.gamma * (pz * v.reshape(pz.shape)).sum(-1)  # (N, A)
-        return q.max(-1), q
-
-    def _q_root(self, b, a, depth):
-        """Q_depth(b, a) for one root action (b: (S,))."""
-        pred = b @ self.T[a]  # (S',)
-        joint = pred[None, :] * self.O_azs[a]  # (Z, S')
-        pz = joint.sum(-1)
-        live = pz > 1e-12
-        v = np.zeros(self.Z)
-        if live.any():
-            v[live], _ = self._value(joint[live] / pz[live, None], depth - 1)
-        return float(b @ self.r[a] + self.gamma * (pz * v).sum())
+    def _q_root(self, child, keep, b, a, depth):
+        """Q_depth(b, a) for one root action (b: (S,); child (1, A, Z, S), keep (1, A, Z): b's children)."""
+        v = online_search.child_values(self.tables, child[:, a], keep[:, a], depth - 1, xp=np,
+                                       matmul=_rows_matmul, compact=True)  # (1, Z)
+        return float(online_search.backup(self.tables, b[None], v[:, None], r=self.tables.r[a:a + 1], xp=np,
+                                          matmul=_rows_matmul)[0, 0])
 
     def decide(self, belief):
-        """(action, value, stats{depth, elapsed_s, aborted}) for one belief (S,).
+        """(action, value, stats{depth, elapsed_s, aborted, q (A,)}) for one belief (S,).
 
         Depth 1 always completes; a deeper pass is computed one root action at a time and
         dropped (the previous depth answers) if the budget runs out before it completes.
         """
         t0 = time.perf_counter()
         b = np.asarray(belief, np.float64)
+        child, keep = online_search.children(self.tables, b[None], xp=np)
         best, depth, last, aborted = None, 0, 0.0, False
         for d in range(1, self.max_depth + 1):
             elapsed = time.perf_counter() - t0
@@ -149,7 +130,7 @@ class Lookahead:
             s = time.perf_counter()
             q = np.empty(self.A)
             for a in range(self.A):
-                q[a] = self._q_root(b, a, d)
+                q[a] = self._q_root(child, keep, b, a, d)
                 if d > 1 and time.perf_counter() - t0 > self.budget_s and a < self.A - 1:
                     aborted = True
                     break
@@ -158,7 +139,8 @@ class Lookahead:
             last = time.perf_counter() - s
             best, depth = q, d
         a = int(np.argmax(best))
-        return a, float(best[a]), {"depth": depth, "elapsed_s": time.perf_counter() - t0, "aborted": aborted}
+        return a, float(best[a]), {"depth": depth, "elapsed_s": time.perf_counter() - t0, "aborted": aborted,
+                                   "q": best}
 
 
 # --------------------------------------------------------------------------- ABPS

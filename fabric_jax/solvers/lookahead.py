@@ -1,20 +1,15 @@
 """Online lookahead: depth-limited exact expectimax over the belief tree, alpha vectors at the leaves.
 
-The runtime's decision function. From a belief b, depth d:
+The formulas (expansion over unnormalised beliefs, eps cut-off, backup, policy-valued leaves)
+are ``fabric_jax.online_search``, the very code the numpy runtime runs; here they run with
+``xp=jax.numpy`` as fixed-shape batched programs, one per depth (dropped branches are zero
+rows). From a belief b, depth d:
 
     V_0(b)    = max_k alpha_k . b                       (the offline policy's value)
     Q_d(b, a) = r_a . b + gamma * sum_z P(z|b,a) V_{d-1}(b'_{a,z})
     V_d(b)    = max_a Q_d(b, a)
 
-Every V_d is positively homogeneous (V(c b) = c V(b), c >= 0), so the tree is
-expanded with *unnormalised* beliefs: the child of (a, z) is
-tau[s'] = sum_s b[s] T[a,s,s'] O[a,s',z], whose mass is P(z|b,a), and
-P(z|b,a) V(b'_{a,z}) = V(tau). No division, and impossible observations
-contribute exactly 0. Branches with P(z | parent, a) <= eps are dropped (as
-APPL's lookahead does with OBS_IS_ZERO_EPS).
-
-The tree has (A Z)^d leaves, computed as one fixed-shape batched JAX program per
-depth (A=5, Z=14: 70 at depth 1, 4,900 at depth 2, 343,000 at depth 3).
+The tree has (A Z)^d leaves (A=5, Z=14: 70 at depth 1, 4,900 at depth 2, 343,000 at depth 3).
 ``Lookahead`` compiles depths 0..max_depth at construction, times them, and
 at each decision deepens iteratively while the predicted cost of the next depth
 fits in the wall-clock budget; it returns the deepest completed depth's action.
@@ -24,7 +19,6 @@ This module imports only jax and numpy (the runtime must stay small).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from functools import partial
@@ -34,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fabric_jax import online
+from fabric_jax import online, online_search, struct
 from fabric_jax.models.pomdp import POMDP
 from fabric_jax.solvers.policy import Policy
 
@@ -50,39 +44,33 @@ __all__ = [
 ]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class LookaheadTables:
     """What the search needs, as arrays (a pytree: one compile serves every model/policy of equal shapes).
 
-    M: (A, Z, S, S) with M[a,z,s,s'] = T[a,s,s'] O[a,s',z]; r: (A, S) expected reward
-    sum_s' T R; gamma: () discount; alphas: (K, S) leaf vectors; actions: (K,) int32
-    their actions; valid: (K,) bool; eps: () observation-probability cut-off.
+    The fields of ``fabric_jax.online_search.SearchTables`` plus the leaf vectors' actions.
     """
 
-    M: Any
-    r: Any
-    gamma: Any
-    alphas: Any
-    actions: Any
-    valid: Any
-    eps: Any
+    T_flat: Any  # (S, A*S): T_flat[s, a*S + s'] = T[a, s, s']
+    O_azs: Any  # (A, Z, S): O_azs[a, z, s'] = O[a, s', z]
+    r: Any  # (A, S) expected reward sum_s' T R
+    gamma: Any  # () discount
+    alphas: Any  # (K, S) leaf vectors
+    actions: Any  # (K,) int32 their actions
+    valid: Any  # (K,) bool
+    eps: Any  # () observation-probability cut-off
 
     @property
     def n_actions(self) -> int:
-        return int(np.shape(self.M)[0])
+        return int(np.shape(self.O_azs)[0])
 
     @property
     def n_obs(self) -> int:
-        return int(np.shape(self.M)[1])
+        return int(np.shape(self.O_azs)[1])
 
     @property
     def n_states(self) -> int:
-        return int(np.shape(self.M)[-1])
-
-
-jax.tree_util.register_dataclass(
-    LookaheadTables, data_fields=["M", "r", "gamma", "alphas", "actions", "valid", "eps"], meta_fields=[]
-)
+        return int(np.shape(self.r)[-1])
 
 
 def prune_alphas(alphas: np.ndarray, actions: np.ndarray, valid: np.ndarray):
@@ -141,48 +129,17 @@ def make_tables(model: POMDP, policy: Policy, eps: float = 1e-6, capacity: int |
     a_pad = np.zeros((cap, S)); a_pad[:k] = a
     act_pad = np.zeros(cap, np.int32); act_pad[:k] = act
     valid = np.zeros(cap, bool); valid[:k] = True
-    M = np.einsum("ast,atz->azst", T, O)
-    r = np.sum(T * R, axis=-1)
+    T_flat, O_azs, r = online_search.search_arrays(T, O, R, xp=np)
     if not (0.0 <= eps < 1.0):
         raise ValueError(f"make_tables: eps={eps} (expected 0 <= eps < 1)")
     return LookaheadTables(
-        M=jnp.asarray(M, dtype), r=jnp.asarray(r, dtype), gamma=jnp.asarray(float(np.asarray(model.gamma)), dtype),
+        T_flat=jnp.asarray(T_flat, dtype), O_azs=jnp.asarray(O_azs, dtype), r=jnp.asarray(r, dtype), gamma=jnp.asarray(float(np.asarray(model.gamma)), dtype),
         alphas=jnp.asarray(a_pad, dtype), actions=jnp.asarray(act_pad), valid=jnp.asarray(valid),
         eps=jnp.asarray(eps, dtype),
     )
 
 
 # --------------------------------------------------------------------------- the search (pure JAX)
-
-
-def _leaf_values(tab: LookaheadTables, beta):
-    """V_0 of unnormalised beliefs beta (N, S) -> (N,), and the maximising slot (N,)."""
-    v = online.policy_values(tab.alphas, tab.valid, beta, xp=jnp)  # (N, K), the runtime's lookup
-    return jnp.max(v, axis=-1), jnp.argmax(v, axis=-1)
-
-
-def _children(tab: LookaheadTables, beta):
-    """Unnormalised children (N, A, Z, S) of beta (N, S), branches with P(z|.,a) <= eps zeroed."""
-    child = jnp.einsum("ns,azst->nazt", beta, tab.M)
-    mass = jnp.sum(child, axis=-1)
-    parent = jnp.sum(beta, axis=-1)[:, None, None]
-    keep = mass > tab.eps * parent
-    return jnp.where(keep[..., None], child, 0.0)
-
-
-def _value(tab: LookaheadTables, beta, depth: int):
-    """V_depth of unnormalised beliefs (N, S) -> (N,)."""
-    if depth == 0:
-        return _leaf_values(tab, beta)[0]
-    return jnp.max(_q(tab, beta, depth), axis=-1)
-
-
-def _q(tab: LookaheadTables, beta, depth: int):
-    """Q_depth(beta, a), (N, A), depth >= 1."""
-    n, s = beta.shape
-    ch = _children(tab, beta)  # (N, A, Z, S)
-    v = _value(tab, ch.reshape(-1, s), depth - 1).reshape(n, tab.n_actions, tab.n_obs)
-    return beta @ tab.r.T + tab.gamma * jnp.sum(v, axis=-1)
 
 
 def lookahead_q(tab: LookaheadTables, belief, depth: int):
@@ -192,13 +149,13 @@ def lookahead_q(tab: LookaheadTables, belief, depth: int):
     """
     b = belief[None, :]
     if depth <= 2:
-        return _q(tab, b, depth)[0]
-    ch = _children(tab, b)[0]  # (A, Z, S)
+        return online_search.q_values(tab, b, depth, xp=jnp)[0]
+    ch = online_search.children(tab, b, xp=jnp)[0][0]  # (A, Z, S)
 
     def per_action(xs):
         child_a, r_a = xs
-        v = _value(tab, child_a, depth - 1)  # (Z,)
-        return belief @ r_a + tab.gamma * jnp.sum(v)
+        v = online_search.values(tab, child_a, depth - 1, xp=jnp)  # (Z,)
+        return online_search.backup(tab, b, v[None, None, :], r=r_a[None, :], xp=jnp)[0, 0]
 
     return jax.lax.map(per_action, (ch, tab.r))
 
@@ -206,8 +163,8 @@ def lookahead_q(tab: LookaheadTables, belief, depth: int):
 def lookahead_value(tab: LookaheadTables, belief, depth: int):
     """(action, value) of the depth-``depth`` search at a normalised belief (S,). depth 0 = offline policy."""
     if depth == 0:
-        v, k = _leaf_values(tab, belief[None, :])
-        return tab.actions[k[0]].astype(jnp.int32), v[0]
+        a, v, _ = online.policy_lookup(tab.alphas, tab.actions, tab.valid, belief, xp=jnp)  # the runtime's lookup
+        return a.astype(jnp.int32), v
     q = lookahead_q(tab, belief, depth)
     a = jnp.argmax(q)
     return a.astype(jnp.int32), q[a]

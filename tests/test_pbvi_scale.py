@@ -166,3 +166,18 @@ def test_random_sparse_generator_has_the_asked_sparsity():
     assert np.array_equal(np.asarray(random_sparse(30, 2, 5, 4, 2, seed=3).T), np.asarray(m.T))
     with pytest.raises(ValueError, match="nnz_t"):
         random_sparse(3, 1, 1, nnz_t=5)
+
+
+def test_anytime_solve_grows_a_full_belief_set_and_converges(bench_dir):
+    """Under a time limit there is no stall stop: a full belief set doubles (recompiled) and the solve goes on
+    (here until the gap closes; the limit is far)."""
+    from fabric_jax.models.io import load_model
+    from fabric_jax.solvers.pbvi import solve_anytime
+
+    m = load_model(bench_dir / "Tiger.pomdp")
+    cfg = PBVIConfig(n_beliefs=4, max_iter=400, tol=1e-3, n_walkers=4, stall_iter=1)
+    pol, info = solve_anytime(solver_inputs(m, cfg), cfg, jax.random.PRNGKey(0), time_limit=600.0)
+    assert info.grown >= 1 and info.n_beliefs == 4 * 2 ** info.grown
+    assert int(pol.iterations) > cfg.stall_iter  # a stall stop would have ended it at once
+    assert bool(pol.converged)  # stopped by the gap, not by the clock or a stall
+    assert abs(float(pol.lower) - 19.3711) <= 0.01 * 19.3711

@@ -923,7 +923,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
             break
         NB = st.beliefs.shape[0]
         if grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs) \
-                and left > 3 * last_compile + 4 * dt_it:
+                and left > 1.5 * last_compile + 4 * dt_it:
             try:
                 new_plan = plan_inputs(cfg.replace(n_beliefs=2 * NB, chunk=config.chunk, upper_chunk=config.upper_chunk,
                                              sweep_chunk=config.sweep_chunk), inp, 1)

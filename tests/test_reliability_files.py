@@ -207,3 +207,16 @@ def test_float64_solvers_accept_what_float32_cannot_hold(tmp_path):
     assert float32_problems(model)
     with jax.enable_x64(True):
         assert float32_problems(model) == []
+
+
+@pytest.mark.parametrize("limit", ["12GiB", "2GB"])
+def test_fabric_solve_refuses_a_million_belief_points_with_a_memory_estimate(bench_dir, tmp_path, capsys, limit):
+    from fabric_jax.solvers.cli import main
+
+    out = tmp_path / "h.policy"
+    rc = main([str(bench_dir / "Hallway.pomdp"), "--belief-points", "1000000", "--memory-limit", limit,
+               "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert "Hallway.pomdp" in err and "MiB" in err and ("exceeds" in err or "needs more than" in err)
+    assert "RESOURCE_EXHAUSTED" not in err and not out.exists()

@@ -126,6 +126,12 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
                      memory_limit=memory_limit)
     inp = solver_inputs(model, cfg)
     plan = plan_inputs(cfg, inp)  # MemoryLimitError here, before any compile
+    if plan.estimate > plan.limit:  # even the chunked solve would not fit: refuse instead of asking XLA
+        from fabric_jax.solvers.pbvi import MemoryLimitError
+
+        raise MemoryLimitError(f"estimated peak {plan.estimate / 2**20:.0f} MiB exceeds the {plan.limit / 2**20:.0f} MiB "
+                               f"allowed ({belief_points} belief points, A={model.n_actions} S={model.n_states} "
+                               f"Z={model.n_obs}): lower --belief-points or raise --memory-limit")
     if log:
         A, S, Z = model.n_actions, model.n_states, model.n_obs
         log(f"memory: estimated peak {plan.estimate / 2**20:.0f} MiB of {plan.limit / 2**20:.0f} MiB allowed "

@@ -36,11 +36,20 @@ def compute(ctx: engine.StageContext) -> dict:
     traits, names, _ = common.read_types(ctx.inputs["humans"], kind="known")
     if len(names) == 0:
         traits, names, _ = common.read_types(ctx.inputs["humans"])
+    humans = traits
+    if str(cfg.sim.get("setting", "user_study")) == "simulation_study":  # the 10 published POMDPX types
+        from fabric_jax.abps.library import types_from_files
+        from fabric_jax.humans.model import traits_from_name
+        from fabric_jax.sim.study import simulation_files
+
+        humans, tnames = types_from_files(simulation_files()[1])
+        names = list(tnames)
+        traits = np.stack([traits_from_name(n) for n in names]).astype(np.float32)
     n_pairs = lib.n_policies * len(names)
     sc = common.scenario(cfg, n_tasks=int(ac.n_tasks))
     with common.progress(ctx, n_pairs * int(ac.n_tasks), "abps_models: tasks simulated") as bar:
         perf, obs, tt, (steps, _) = common.train_fn()(
-            common.stage_key(cfg, "abps_models"), lib, traits, scenario=sc, n_tasks=int(ac.n_tasks),
+            common.stage_key(cfg, "abps_models"), lib, humans, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
             return_logs=True, type_names=names)
         bar.update(n_pairs * int(ac.n_tasks))

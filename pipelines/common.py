@@ -49,21 +49,41 @@ def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):
     from fabric_jax.sim.rollout import Scenario
     from fabric_jax.sim.tasks import default_task_config
 
-    tc = default_task_config().replace(same_action_timeout=float(cfg.sim.same_action_timeout),
-                                      decision_latency=float(cfg.sim.decision_latency))
+    setting = str(cfg.sim.get("setting", "user_study"))
+    base = default_task_config()
+    if setting == "simulation_study":  # one package per task (fabric_jax.sim.study)
+        from fabric_jax.sim.study import simulation_task_config
+
+        base = simulation_task_config()
+    tc = base.replace(same_action_timeout=float(cfg.sim.same_action_timeout),
+                      decision_latency=float(cfg.sim.decision_latency))
     obs_model = "simulation" if cfg.model.name == "simulation" else "user_study"
+    extra = {}
+    if setting == "simulation_study":
+        from fabric_jax.sim.scene import SceneConfig
+
+        extra["scene"] = SceneConfig(tray_x=(0.0,))  # one storage tray
     return Scenario(n_tasks=int(n_tasks), max_steps=int(cfg.sim.max_steps_per_task),
                     recognition_accuracy=float(cfg.sim.recognition_accuracy), task_config=tc,
                     obs_model=obs_model, backend=str(cfg.sim.backend), human_config=human_config(cfg),
-                    log_steps=log_steps)
+                    log_steps=log_steps, setting=setting, **extra)
 
 
 def event_params(cfg: DictConfig):
-    from fabric_jax.sim.event import default_event_params, load_calibration
+    """The world's ``EnvParams``: ``sim.env_params`` (a JSON file), else the setting's default
+    (``fabric_jax.sim.study.setting_env_params``: the shipped calibration, else hand-set), with the
+    durations of ``sim.calibration`` (event-backend durations fitted to MJX runs) when given."""
+    from fabric_jax.sim.event import load_calibration
+    from fabric_jax.sim.params import load_env_params
+    from fabric_jax.sim.study import setting_env_params
 
+    sc = scenario(cfg, n_tasks=1)
+    env = setting_env_params(str(cfg.sim.get("setting", "user_study")), sc)
+    if cfg.sim.get("env_params"):
+        env = load_env_params(cfg.sim.env_params, base=env)
     if cfg.sim.get("calibration"):
-        return load_calibration(cfg.sim.calibration)
-    return default_event_params(timeout=float(cfg.sim.same_action_timeout))
+        env = env.replace(event=load_calibration(cfg.sim.calibration))
+    return env
 
 
 def save_npz(path: Path, **arrays) -> None:

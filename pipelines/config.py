@@ -79,6 +79,8 @@ class SimConf:
     max_steps_per_task: int = 64
     calibration: Optional[str] = None  # event-backend durations fitted to MJX runs
     record_pairs: int = 2  # (policy, type) pairs of the ABPS training grid recorded to MCAP (Foxglove)
+    setting: str = "user_study"  # user_study (10 cubes, colour rules) | simulation_study (one package per task)
+    env_params: Optional[str] = None  # an EnvParams JSON; default: the setting's (shipped calibration, else hand-set)
 
 
 @dataclass
@@ -163,7 +165,7 @@ class ConfigError(ValueError):
 
 
 SECTIONS = tuple(f.name for f in fields(Config))
-FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "library.policy_files",
+FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "sim.env_params", "library.policy_files",
              "humans.reference_types")  # config keys naming input files (a file or a list of files)
 
 _CHOICES = {
@@ -171,6 +173,7 @@ _CHOICES = {
     "humans.distribution": ("beta", "uniform"),
     "library.cluster": ("kmedoids", "agglomerative"),
     "sim.backend": ("event", "mjx"),
+    "sim.setting": ("user_study", "simulation_study"),
     "abps.performance": ("gaussian", "ecdf"),
     "abps.obs_code": ("code6", "code9"),
     "scenario.order": ("random", "given"),
@@ -310,8 +313,18 @@ def check_config(cfg, experiment: str | None = None, conf_dir: str | Path | None
                           + "\n".join(f"  - {p}" for p in problems))
 
 
+def package_data(rel: str) -> str:
+    """``${fabric_data:models/data/sim_library/base.pomdpx}``: a file shipped inside fabric_jax, as a path."""
+    from importlib import resources
+
+    return str(resources.files("fabric_jax").joinpath(*str(rel).split("/")))
+
+
 def register() -> None:
-    """Register the schemas (idempotent)."""
+    """Register the schemas and the ``fabric_data`` resolver (idempotent)."""
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("fabric_data", package_data, replace=True)
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
     for group, node in (

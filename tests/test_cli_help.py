@@ -26,7 +26,7 @@ def test_train_help_names_the_app_every_stage_and_the_main_keys():
     assert listed == [*PIPELINE, "fit"]
     for key in ("seed=", "run_name=", "library.k=", "scenario.n_tasks=", "experiment=tiny|paper"):
         assert key in out, key
-    assert "experiment: paper, tiny" in out  # Hydra's config-group listing is kept
+    assert "experiment: paper, simulation_study, tiny" in out  # Hydra's config-group listing is kept
 
 
 def test_train_version_is_fabric_jax_not_hydra():

@@ -109,3 +109,19 @@ def test_file_loaded_types_keep_their_traits(library):
     e_x, f_x = (float(v) for v in task_traits(exp))
     e_b, f_b = (float(v) for v in task_traits(beg))
     assert e_x == 1.0 and f_x == 0.0 and e_b == 0.0 and f_b == 1.0
+
+
+def test_simulation_study_runs_on_the_mjx_backend_with_one_storage_tray(library):
+    """One package per task under physics: each task ends after one package (or at the step cap)."""
+    from fabric_jax.sim.scene import SceneConfig
+
+    sc = st.simulation_scenario(n_tasks=1, max_steps=6, backend="mjx",
+                                scene=SceneConfig(tray_x=(0.0,), belt_start=-0.4, belt_end=0.3, wait_time=4.0))
+    pid = np.array([0, 1], np.int32)
+    tid = np.array([15, 0], np.int32)
+    steps, tasks = rollout_pairs(jax.random.key(0), library, known_types().traits, pid, tid, sc)
+    assert np.all(np.asarray(tasks.n_subtasks) <= 1)
+    valid = np.asarray(steps.valid)
+    codes = np.asarray(steps.code6)[valid]
+    assert valid.sum() > 0 and codes.min() >= 0 and codes.max() < 64
+    assert np.all(np.isfinite(np.asarray(tasks.utility)))

@@ -133,12 +133,15 @@ def default_env_params(scenario=None, *, gamma=None, recognition_accuracy=None, 
 
 
 def as_env_params(scenario, params=None) -> EnvParams:
-    """``params`` as EnvParams: None -> the scenario's defaults; an ``EventParams`` -> the defaults
-    with that event model (the form older callers pass); an ``EnvParams`` as it is."""
-    if params is None:
-        return default_env_params(scenario)
-    if isinstance(params, EventParams):
-        return default_env_params(scenario, event=params)
+    """``params`` as EnvParams: None -> the default world of the scenario's study setting
+    (``fabric_jax.sim.study.setting_env_params``: hand-set departures from ``default_env_params``
+    and the shipped calibration); an ``EventParams`` -> that world with this event model (the form
+    older callers pass); an ``EnvParams`` as it is."""
+    if params is None or isinstance(params, EventParams):
+        from fabric_jax.sim.study import setting_env_params
+
+        env = setting_env_params(getattr(scenario, "setting", "user_study"), scenario)
+        return env if params is None else env.replace(event=params)
     if isinstance(params, EnvParams):
         return params
     raise EnvParamsError(f"EnvParams: expected EnvParams, EventParams or None, got {type(params).__name__}")

@@ -98,7 +98,9 @@ class Scenario:
     obs_model: "user_study" | "simulation" (the A-POMDP's observation alphabet);
     backend: "event" | "mjx"; log_steps: keep the per-step log (else only codes and masks);
     scene: the conveyor scene (``SceneConfig``) the mjx backend simulates (its tray count must
-    match ``task_config``); log_poses: the mjx backend logs the bodies' poses at every decision.
+    match ``task_config``); log_poses: the mjx backend logs the bodies' poses at every decision;
+    setting: the study setting ("user_study" | "simulation_study") whose default world a rollout
+    uses when given no ``env_params`` (``fabric_jax.sim.study.setting_env_params``).
     """
 
     n_tasks: int = 10
@@ -113,6 +115,7 @@ class Scenario:
     log_steps: bool = True
     scene: SceneConfig = dataclasses.field(default_factory=SceneConfig)
     log_poses: bool = True
+    setting: str = "user_study"
 
     def __post_init__(self):
         self.validate()
@@ -136,6 +139,8 @@ class Scenario:
                 bad(f"task_ids[{i}]", f"unknown task index {t} (the task config has {self.task_config.n_tasks})")
         if self.obs_model not in obsmod.MODELS:
             bad("obs_model", f"unknown {self.obs_model!r} (expected one of {obsmod.MODELS})")
+        if self.setting not in ("user_study", "simulation_study"):
+            bad("setting", f"unknown {self.setting!r} (expected 'user_study' or 'simulation_study')")
         if self.backend not in ("event", "mjx"):
             bad("backend", f"unknown {self.backend!r} (expected 'event' or 'mjx')")
         if not isinstance(self.task_config, TaskConfig):
@@ -270,7 +275,10 @@ class EventBackend:
     reaches GlobalSuccess takes the cube; the placement completes when the grasp action's
     duration is over: a placement longer than the same-action timeout spans several decision
     steps, during which the human goes on carrying (sensed: detected + grasp; the robot cannot
-    take a held cube and the belt cannot run it off).
+    take a held cube and the belt cannot run it off). A robot grasp picks the cube up (with
+    ``robot_grasp_success``) and carries it for the take-over's duration (``rcarry`` s left),
+    possibly across decision steps while the human goes on acting; the human's warning or the
+    robot's cancel stops it (the cube stays), as in the MJX backend.
     """
 
     name = "event"
@@ -283,7 +291,7 @@ class EventBackend:
 
     @staticmethod
     def init(key, ctx, scenario, task_index):
-        return dict(wait=jnp.float32(0), carry=jnp.float32(0))
+        return dict(wait=jnp.float32(0), carry=jnp.float32(0), rcarry=jnp.float32(0))
 
     @staticmethod
     def human_busy(env):
@@ -296,27 +304,34 @@ class EventBackend:
         envp, ev, expertise = ctx["env"], ctx["ev"], ctx["expertise"]
         k_place, k_rg = jax.random.split(k_place)
         warned = h == _WARN
+        timeout = envp.same_action_timeout
         # fatigue slows the hand (like the MJX hand speed): durations scale by slow ** speed_exponent
         slow = (1.0 + envp.fatigue_slowdown * ctx["fatigue"]) ** ev.speed_exponent[h]
         carrying = env["carry"] > 0
         d_raw = sample_duration(k_d, ev, h, expertise) * slow
         d_need = jnp.where(carrying, env["carry"], d_raw)
-        d_h = jnp.minimum(d_need, envp.same_action_timeout)
-        robot_tries = (r == ctl.GRASP) & ~warned & ~carrying
-        robot_takes = robot_tries & (jax.random.uniform(k_rg) < envp.robot_grasp_success)
-        d_r = sample_robot_duration(k_r, ev)
-        holds = (carrying | ((h == _GA) & (hs.s == _SUCCESS))) & ~robot_takes
-        finishes = d_need <= envp.same_action_timeout
+        d_h = jnp.minimum(d_need, timeout)
+        # the robot's take-over: it picks the cube up (robot_grasp_success) and carries it for its
+        # duration; the human goes on acting meanwhile, and a warning (or the robot's cancel) stops it
+        r_going = env["rcarry"] > 0
+        r_start = (r == ctl.GRASP) & ~r_going & ~carrying & ~warned & (jax.random.uniform(k_rg) < envp.robot_grasp_success)
+        r_need = jnp.where(r_going, env["rcarry"], sample_robot_duration(k_r, ev))
+        r_active = (r_going | r_start) & ~warned & (r != ctl.CANCEL)
+        robot_takes = r_active & (r_need <= d_h)
+        r_next = jnp.where(r_active & ~robot_takes, r_need - d_h, 0.0)
+        holds = (carrying | ((h == _GA) & (hs.s == _SUCCESS) & ~r_active))
+        finishes = d_need <= timeout
         human_places = holds & finishes
-        carry_next = jnp.where(holds & ~finishes, d_need - envp.same_action_timeout, 0.0)
-        dur = jnp.where(robot_tries, jnp.maximum(d_h, d_r), d_h) + envp.decision_latency
+        carry_next = jnp.where(holds & ~finishes, d_need - timeout, 0.0)
+        dur = jnp.where(robot_takes, r_need, d_h) + envp.decision_latency
         ok = jax.random.uniform(k_place) < jnp.where(robot_takes, ev.robot_accuracy, ctx["p_correct"])
         if scenario.task_config.n_trays == 1:  # one tray (the simulation study's storage): no wrong tray
             ok = jnp.bool_(True)
         placed = robot_takes | human_places
         elapsed = env["wait"] + dur
-        lost = ~placed & ~holds & (elapsed > ev.wait_time)
-        human_fail = (hs.s == _FAIL) & ~placed
+        held = holds | r_active  # a held cube is neither lost to the belt nor given up
+        lost = ~placed & ~held & (elapsed > ev.wait_time)
+        human_fail = (hs.s == _FAIL) & ~placed & ~held
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
         detected = (hs.s != _RECOVERY) & (h != _WALK)
@@ -326,10 +341,12 @@ class EventBackend:
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
         grasp_failed = (h == _GA) & (hs.s == _FAILED)
         end = sub_success | sub_fail
-        return Resolution(env=dict(wait=jnp.where(end, 0.0, elapsed), carry=jnp.where(end, 0.0, carry_next)),
+        zero = jnp.float32(0.0)
+        return Resolution(env=dict(wait=jnp.where(end, zero, elapsed), carry=jnp.where(end, zero, carry_next),
+                                   rcarry=jnp.where(end, zero, r_next)),
                           duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
-                          action_duration=jnp.where((d_raw < envp.same_action_timeout) & ~carrying, d_raw, 0.0),
+                          action_duration=jnp.where((d_raw < timeout) & ~carrying, d_raw, 0.0),
                           grasp_failed=grasp_failed)
 
 

@@ -37,7 +37,8 @@ from fabric_jax.sim import rollout as ro
 from fabric_jax.sim.params import EnvParams, check_env_params
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
-__all__ = ["SIM_POLICIES", "SIM_TYPES", "simulation_files", "simulation_task_config", "simulation_scenario",
+__all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SIM_POLICIES", "SIM_TYPES",
+           "simulation_files", "simulation_task_config", "simulation_scenario",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
            "n_settings"]
 
@@ -84,7 +85,8 @@ def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "
     tc = simulation_task_config()
     scene = kw.pop("scene", None) or SceneConfig(tray_x=(0.0,))
     return ro.Scenario(n_tasks=n_tasks, max_steps=max_steps, task_config=tc, obs_model="simulation", backend=backend,
-                       human_config=human_config or HumanConfig(), log_steps=log_steps, scene=scene, **kw)
+                       human_config=human_config or HumanConfig(), log_steps=log_steps, scene=scene,
+                       setting="simulation_study", **kw)
 
 
 def user_study_scenario(n_tasks: int = 10, max_steps: int = 64, backend: str = "event", log_steps: bool = True,
@@ -95,6 +97,51 @@ def user_study_scenario(n_tasks: int = 10, max_steps: int = 64, backend: str = "
     tc = kw.pop("task_config", None) or default_task_config()
     return ro.Scenario(n_tasks=n_tasks, max_steps=max_steps, task_config=tc, obs_model="user_study", backend=backend,
                        human_config=human_config or HumanConfig(), log_steps=log_steps, **kw)
+
+
+#: The study settings (``sim.setting`` in the pipeline config).
+SETTINGS = ("user_study", "simulation_study")
+
+#: Hand-set departures from ``default_env_params`` per setting (the defaults until a calibration
+#: is shipped; a shipped calibration, ``fabric_jax.fidelity.calibrated_env_params``, overrides the
+#: fields it has). In both, graspPlanning prompts the human like point (its role in the A-POMDP's
+#: transition model: it reveals whether the human needs help). The belt waits longer than the
+#: scene's 10 s, which loses cubes while the A-POMDP gathers information (measured, 16 known
+#: types x 3 controllers x 4 seeds x 6 tasks: with 10 s the proactive robot's mean task utility is
+#: -3.7 against the reactive's -1.1; with 30 s +4.1 against -4.2, warnings 2.0 against 8.0; the
+#: simulation study's Spearman correlation with the original's performance means was best near
+#: 20 s among 10 / 20 / 30 s).
+HAND_SET: dict[str, dict] = {
+    "simulation_study": {"event": {"wait_time": 20.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0]},
+    "user_study": {"event": {"wait_time": 30.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0]},
+}
+
+
+def setting_scenario(setting: str, **kw) -> ro.Scenario:
+    """``simulation_scenario(**kw)`` or ``user_study_scenario(**kw)`` by name (``SETTINGS``)."""
+    if setting == "simulation_study":
+        return simulation_scenario(**kw)
+    if setting == "user_study":
+        return user_study_scenario(**kw)
+    raise ValueError(f"study setting {setting!r}: unknown (expected one of {SETTINGS})")
+
+
+@functools.lru_cache(maxsize=32)
+def setting_env_params(setting: str, scenario: ro.Scenario | None = None, calibrated: bool = True) -> EnvParams:
+    """The default world of a setting: ``default_env_params(scenario)`` with ``HAND_SET[setting]``,
+    then the shipped calibration's fields when the package has one (and ``calibrated``).
+    Cached per (setting, scenario) within a process."""
+    from fabric_jax.sim.params import default_env_params, env_params_from_dict
+
+    if setting not in HAND_SET:
+        raise ValueError(f"study setting {setting!r}: unknown (expected one of {SETTINGS})")
+    base = env_params_from_dict(HAND_SET[setting], base=default_env_params(scenario), source=f"HAND_SET[{setting}]")
+    if calibrated:
+        from fabric_jax import fidelity
+
+        if fidelity.has_calibration():
+            return fidelity.calibrated_env_params(base)
+    return base
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -1,0 +1,28 @@
+# @package _global_
+# The FABRIC simulation study: the 11-state simulation A-POMDP, the published library of 14 policies
+# (base, policy1..12, reactive) and the 10 published human types (shipped with the package, GPL-3.0:
+# fabric_jax/models/data/sim_library, fabric_jax/humans/data/sim_types), one package per task (success when
+# either partner inspects and stores it, fail when the belt runs it into the uninspected container).
+# The abps_models stage trains on the 10 POMDPX types; later stages see their traits (from the names).
+defaults:
+  - override /model: simulation
+sim:
+  setting: simulation_study
+  max_steps_per_task: 24
+library:
+  policy_files:
+    - ${fabric_data:models/data/sim_library/base.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy1.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy2.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy3.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy4.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy5.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy6.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy7.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy8.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy9.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy10.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy11.pomdpx}
+    - ${fabric_data:models/data/sim_library/policy12.pomdpx}
+    - ${fabric_data:models/data/sim_library/reactive.pomdpx}
+run_name: simulation_study

@@ -22,6 +22,7 @@ from pipelines.app import CONF_DIR
 from tests.fixtures_tiny_run import tiny_run  # noqa: F401  (shared session fixture)
 
 REPO = Path(__file__).resolve().parents[1]
+EXPERIMENTS = sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml"))  # paper, tiny, ...
 CALLS: list[str] = []
 
 
@@ -165,7 +166,7 @@ def test_the_fit_stage_key_follows_new_data_at_the_same_path(tmp_path):
 
 def test_an_unknown_experiment_is_refused_listing_the_valid_ones():
     msg = _check(["experiment=tinyy"])
-    assert "experiment=tinyy" in msg and "valid experiments: paper, tiny" in msg
+    assert "experiment=tinyy: no such experiment" in msg and f"valid experiments: {', '.join(EXPERIMENTS)})" in msg
 
 
 def test_an_unknown_top_level_section_is_refused_listing_the_valid_ones():
@@ -196,7 +197,8 @@ def test_an_out_of_range_value_is_refused_by_its_config_key(override, needle):
 def test_every_problem_is_listed_and_the_shipped_configs_are_valid():
     msg = _check(["abps.hazard=1.5", "library.k=0", "sim.backend=foo"])
     assert "3 problems" in msg and all(k in msg for k in ("abps.hazard", "library.k", "sim.backend"))
-    for exp in (None, "tiny", "paper"):
+    assert {"paper", "tiny"} <= set(EXPERIMENTS)
+    for exp in (None, *EXPERIMENTS):
         cfg = _compose([] if exp is None else [f"experiment={exp}"])
         assert pconfig.config_problems(cfg, exp, CONF_DIR) == []
 
@@ -211,7 +213,7 @@ def _cli(module, *args, tmp_path):
 def test_cli_bad_config_exits_2_with_the_message_and_no_traceback(tmp_path):
     r = _cli("pipelines.train", "experiment=tinyy", "abps.hazard=1.5", tmp_path=tmp_path)
     assert r.returncode == 2
-    assert "valid experiments: paper, tiny" in r.stderr and "abps.hazard=1.5" in r.stderr
+    assert f"valid experiments: {', '.join(EXPERIMENTS)}" in r.stderr and "abps.hazard=1.5" in r.stderr
     assert "Traceback" not in r.stderr + r.stdout
     assert not [p for p in tmp_path.iterdir() if p.name not in (".hydra",) and not p.name.endswith(".log")], \
         "no stage may start"

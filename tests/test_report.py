@@ -51,25 +51,44 @@ def test_report_html_embeds_every_figure_and_the_tables(report_dir):
     for name, b64 in by_name.items():
         assert base64.b64decode(b64) == (report_dir / f"{name}.png").read_bytes(), f"{name}: HTML image != PNG file"
     assert "src=\"http" not in doc and "<script" not in doc, "report.html must be self-contained"
-    assert "One-way ANOVA" in doc and "Regret by method" in doc and "Fidelity targets" in doc
+    assert "Friedman and Wilcoxon" in doc and "Regret by method" in doc and "Fidelity targets" in doc
     for metric, _ in F.SHORT_TERM_METRICS:
-        assert f"<td>{metric}</td>" in doc, f"ANOVA row for {metric} missing from the HTML"
+        assert f"<td>{metric}</td>" in doc, f"test row for {metric} missing from the HTML"
+    # run summary and sanity panel
+    import fabric_jax
+
+    assert 'id="summary"' in doc and f"fabric_jax {fabric_jax.__version__}" in doc and "git commit" in doc
+    assert 'id="sanity"' in doc and "mean regret &gt;= 0" in doc
+    assert "best library policy for the human" in doc, "the regret caption must define regret"
+    # the export drops 'reactive', which the tiny run's evaluation picks: the panel must say so
+    ev = pd.read_parquet(report_dir.parent / "evaluate" / "evaluation.parquet")
+    if "reactive" in set(ev[ev.method != "oracle"].policy):
+        import html
+
+        assert re.search(r"<b>CHECK</b> what was evaluated is exported: the export drops \['reactive'\]",
+                         html.unescape(doc))
 
 
-def test_report_anova_is_scipy_f_oneway_on_the_parquet_table(tiny_run, report_dir):  # noqa: F811
+def test_report_friedman_and_wilcoxon_are_scipy_on_the_parquet_units(tiny_run, report_dir):  # noqa: F811
     st = pd.read_parquet(tiny_run / "evaluate" / "short_term.parquet")
-    written = pd.read_csv(report_dir / "anova.csv").set_index("metric")
+    written = pd.read_csv(report_dir / "short_term_tests.csv").set_index("metric")
     for metric, _ in F.SHORT_TERM_METRICS:
         unit = st.assign(v=st[metric].astype(float)).groupby(["controller", "type_id", "seed"]).v.mean()
-        groups = [unit.xs(c, level="controller").to_numpy() for c in F.CONTROLLERS]
-        if np.ptp(np.concatenate(groups)) == 0:
-            assert np.isnan(written.loc[metric, "F"]) and "identical" in written.loc[metric, "note"]
+        wide = unit.unstack("controller")[list(F.CONTROLLERS)]
+        assert written.loc[metric, "n_units"] == len(wide) == st.groupby(["type_id", "seed"]).ngroups
+        for c in F.CONTROLLERS:
+            np.testing.assert_allclose(written.loc[metric, f"median_{c}"], wide[c].median(), rtol=1e-9)
+        if (wide.nunique(axis=1) == 1).all():
+            assert written.loc[metric, "friedman_p"] == 1.0
             continue
-        res = stats.f_oneway(*groups)
-        np.testing.assert_allclose(written.loc[metric, "F"], res.statistic, rtol=1e-6, err_msg=metric)
-        np.testing.assert_allclose(written.loc[metric, "p_value"], res.pvalue, rtol=1e-6, atol=1e-300)
-        for c, g in zip(F.CONTROLLERS, groups):
-            assert written.loc[metric, f"n_{c}"] == len(g)
+        res = stats.friedmanchisquare(*(wide[c].to_numpy() for c in F.CONTROLLERS))
+        np.testing.assert_allclose(written.loc[metric, "friedman_chi2"], res.statistic, rtol=1e-6, err_msg=metric)
+        np.testing.assert_allclose(written.loc[metric, "friedman_p"], res.pvalue, rtol=1e-6, atol=1e-300)
+        np.testing.assert_allclose(written.loc[metric, "kendall_w"], res.statistic / (len(wide) * 2), rtol=1e-6)
+        d = wide.proactive - wide.reactive
+        if (d != 0).any():
+            w = stats.wilcoxon(wide.proactive, wide.reactive, zero_method="wilcox")
+            np.testing.assert_allclose(written.loc[metric, "p_proactive_vs_reactive"], w.pvalue, rtol=1e-6)
 
 
 def test_regret_summary_matches_the_evaluation_table(run, report_dir):
@@ -82,6 +101,13 @@ def test_regret_summary_matches_the_evaluation_table(run, report_dir):
         np.testing.assert_allclose(row.cumulative_regret, d.groupby("seed").regret.sum().mean(), rtol=1e-9,
                                    atol=1e-9)
         np.testing.assert_allclose(row.policy_change_rate, d.policy_changed.mean(), rtol=1e-9)
+        per_seed = d.groupby("seed").regret.mean().to_numpy()
+        if len(per_seed) > 1:
+            h = stats.t.ppf(0.975, len(per_seed) - 1) * per_seed.std(ddof=1) / np.sqrt(len(per_seed))
+            np.testing.assert_allclose([row.regret_ci_low, row.regret_ci_high],
+                                       [per_seed.mean() - h, per_seed.mean() + h], rtol=1e-6, atol=1e-9)
+    # the realised oracle: never beaten on average, regret never negative on average
+    assert (written.mean_regret >= -1e-6).all(), written[["scenario", "method", "mean_regret"]]
 
 
 def test_regret_curve_lines_are_the_moving_average_of_the_table(run):
@@ -92,27 +118,39 @@ def test_regret_curve_lines_are_the_moving_average_of_the_table(run):
     ax = fig.axes[0]  # first metric (regret) of the first scenario
     lines = {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
     d0 = ev[ev.scenario == scenarios[0]]
-    for method in d0.method.unique():
+    shown = [m for m in d0.method.unique() if m in F.MAIN_METHODS]
+    twins = {m for g in F.identical_methods(d0[d0.method.isin(shown)]).get(scenarios[0], []) for m in g}
+    assert set(lines) - {"type switch"} == set(shown), "the main panel shows EI, the baselines and the oracle"
+    for method in shown:
         d = d0[d0.method == method].sort_values(["seed", "task"])
         ma = d.groupby("seed").regret.transform(lambda s: s.rolling(w, min_periods=1).mean())
         expected = ma.groupby(d.task).mean()
         x, y = lines[method].get_data()
-        np.testing.assert_allclose(x, expected.index.to_numpy())
+        if method in twins:  # identical methods are drawn offset, never on top of each other
+            assert 0 < np.max(np.abs(np.asarray(x) - expected.index.to_numpy())) <= 0.15
+        else:
+            np.testing.assert_allclose(x, expected.index.to_numpy())
         np.testing.assert_allclose(y, expected.to_numpy(), rtol=1e-6, atol=1e-9, err_msg=method)
+    styles = {(str(lines[m].get_linestyle()), lines[m].get_marker()) for m in shown}
+    assert len(styles) == len(shown), "every method needs its own line style (identical lines stay visible)"
+    tw = [m for m in shown if m in twins]
+    assert len({str(lines[m].get_linestyle()) for m in tw}) == len(tw), "identical methods need distinct dashes"
     switches = sorted(t for t in d0.loc[d0.switch, "task"].unique() if t > d0.task.min())
-    vlines = sorted(ln.get_xdata()[0] + 0.5 for ln in ax.get_lines() if ln.get_linestyle() == "--")
+    vlines = sorted(ln.get_xdata()[0] + 0.5 for ln in ax.get_lines() if ln.get_linestyle() == "--"
+                    and ln.get_label() not in shown and len(set(np.atleast_1d(ln.get_xdata()))) == 1)
     assert vlines == switches, "type switches must be marked where the table says switch"
 
 
 def test_figures_label_their_axes_and_have_legends(run):
     figs, tables = F.all_figures(run)
-    assert set(figs) == set(F.FIGURES) and set(tables) == {"regret_by_method", "anova"}
+    assert set(figs) == set(F.FIGURES) and set(tables) == {"regret_by_method", "short_term_tests"}
     for name, fig in figs.items():
         visible = [a for a in fig.axes if a.get_visible() and a.get_label() != "<colorbar>"]
         assert visible, name
         for ax in visible:
-            if ax.has_data():
-                assert ax.get_ylabel(), f"{name}: an axis without a y label"
+            if ax.has_data():  # an axis sharing its y axis with a labelled one needs no label of its own
+                group = ax.get_shared_y_axes().get_siblings(ax)
+                assert any(a.get_ylabel() for a in group), f"{name}: an axis without a y label"
         assert fig.legends or any(a.get_legend() is not None for a in fig.axes), f"{name}: no legend"
         assert any(a.get_xlabel() for a in visible), f"{name}: no x label"
 
@@ -145,3 +183,68 @@ def test_anova_of_constant_metric_is_flagged_not_silent_nan(run):
     row = table.set_index("metric").loc["warnings"]
     assert np.isnan(row.F) and "identical" in row.note
     assert np.isfinite(table.set_index("metric").loc["utility", "F"])
+
+
+def test_long_term_intervals_respect_each_metrics_range(run):
+    fig = F.long_term(run.evaluation, window=2)
+    for ax in fig.axes:
+        label = ax.get_ylabel()
+        polys = [c for c in ax.collections if hasattr(c, "get_paths") and c.get_paths()]
+        ys = np.concatenate([p.vertices[:, 1] for c in polys for p in c.get_paths()]) if polys else np.array([])
+        if not ys.size:
+            continue
+        if label.startswith(("success rate", "human contribution", "task efficiency")):
+            assert ys.min() >= -1e-9 and ys.max() <= 1 + 1e-9, label
+        if label.startswith("warnings"):
+            assert ys.min() >= -1e-9, label
+
+
+def test_short_term_medians_are_drawn_visibly(run):
+    fig, table = F.short_term(run.short_term)
+    ax = fig.axes[0]
+    meds = [ln for ln in ax.get_lines() if ln.get_linewidth() >= 2 and ln.get_color() == "black"]
+    assert len(meds) >= len(F.CONTROLLERS)
+    y = sorted(float(ln.get_ydata()[0]) for ln in meds[:len(F.CONTROLLERS)])
+    assert y == sorted(table.set_index("metric").loc["task_success", [f"median_{c}" for c in F.CONTROLLERS]])
+
+
+def test_belief_and_why_figures_show_the_logged_numbers(run):
+    ev = run.evaluation
+    fig = F.type_belief(ev)
+    img = np.asarray(fig.axes[0].get_images()[0].get_array())
+    d = ev[(ev.scenario == "known") & (ev.method == "ei") & (ev.seed == ev.seed.min())].sort_values("task")
+    np.testing.assert_allclose(img, np.stack(list(d.type_belief)).T, rtol=1e-6)
+    fig = F.why_policy(ev)
+    picks = fig.axes[0].collections[0].get_offsets()
+    np.testing.assert_array_equal(np.asarray(picks)[:, 1], d.policy_id.to_numpy())
+    np.testing.assert_array_equal(np.stack(list(d.scores)).argmax(1), d.policy_id.to_numpy())
+    fig = F.state_belief(run.steps)
+    assert fig.axes[0].get_yticklabels()[0].get_text() == "TaskHuman"
+
+
+def _toy_eval(**over):
+    rows = []
+    for m, u, p in (("ei", 5.0, 0), ("fixed", 4.0, 1), ("reactive", 4.0, 1), ("oracle", 6.0, 0)):
+        for seed in (0, 1):
+            for t in range(2):
+                rows.append(dict(scenario="known", method=m, seed=seed, task=t, policy_id=p,
+                                 policy="reactive" if p == 1 else "base", utility=u, regret=6.0 - u))
+    df = pd.DataFrame(rows)
+    for k, v in over.items():
+        df.loc[df.method == k, ["utility", "regret"]] = v
+    return df
+
+
+def test_sanity_checks_flag_what_looks_wrong():
+    from fabric_jax.analysis.summary import sanity_checks
+
+    ok = {c.name: c for c in sanity_checks(_toy_eval(), export_excluded=[])}
+    assert ok["mean regret >= 0"].ok and ok["the oracle is not beaten"].ok
+    assert ok["the proposed method (ei) beats the baselines"].ok
+    assert not ok["methods differ"].ok and "fixed = reactive" in ok["methods differ"].detail
+    assert ok["what was evaluated is exported"].ok
+    bad = {c.name: c for c in sanity_checks(_toy_eval(ei=(3.0, 7.0), fixed=(7.5, -1.5)), export_excluded=["reactive"])}
+    assert not bad["mean regret >= 0"].ok and "known/fixed -1.5" in bad["mean regret >= 0"].detail
+    assert not bad["the oracle is not beaten"].ok
+    assert not bad["the proposed method (ei) beats the baselines"].ok
+    assert not bad["what was evaluated is exported"].ok and "reactive" in bad["what was evaluated is exported"].detail

@@ -45,6 +45,8 @@ TABLES: dict[str, TableSpec] = {
                             ("scenario", "method", "seed", "task", "policy_changed", "switch", "utility",
                              "oracle_utility", "regret", "success_rate", "human_contribution", "efficiency",
                              "warnings")),
+    "steps": TableSpec("abps_models", "steps.parquet",
+                       ("pair", "task", "step", "policy_id", "type_id", "robot_action", "true_state")),
     "short_term": TableSpec("evaluate", "short_term.parquet",
                             ("controller", "type_id", "type", "seed", "task", "task_success",
                              "human_success_rate", "human_contribution", "efficiency", "warnings", "utility")),
@@ -64,6 +66,7 @@ class RunTables:
     performance: pd.DataFrame | None = None
     evaluation: pd.DataFrame | None = None
     short_term: pd.DataFrame | None = None
+    steps: pd.DataFrame | None = None
 
     def require(self, *names: str) -> None:
         """Refuse if any of ``names`` was not loaded."""

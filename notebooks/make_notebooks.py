@@ -58,23 +58,33 @@ def _load(tables) -> str:
 NOTEBOOKS = {
     "01_regret.ipynb": [
         new_markdown_cell("# ABPS: regret and long-term performance\n\n"
-                          "Moving-average regret (oracle utility − obtained utility, from direct rollouts) and "
-                          "utility over tasks per policy-selection method, with ±1 s.d. bands over seeds, the "
-                          "human-type switches (dashed) and the policy-change rate (points). Then the paper's "
-                          "long-term figures: success rate, human contribution, task efficiency and warnings."),
+                          "Moving-average regret and utility over tasks for the proposed method (EI) and the "
+                          "baselines, with 95% confidence intervals over seeds and the human-type switches "
+                          "(dashed). Regret = the realised utility of the best library policy for the human "
+                          "(every policy run on the same seeds and tasks, common random numbers) − the utility "
+                          "obtained; `regret_model` is the performance model's expected regret. Then the other "
+                          "heuristics, the long-term figures, and what ABPS believes and why it picks a policy."),
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
         new_code_cell(RESOLVE),
-        new_code_cell(_load(["evaluation"])),
+        new_code_cell(_load(["evaluation", "performance"])),
         new_markdown_cell("## Regret curves\n`WINDOW = None` picks the moving-average length from the "
                           "sequence length (`F.default_window`)."),
         new_code_cell("WINDOW = None\ndisplay(F.regret_curves(run.evaluation, window=WINDOW))"),
         new_markdown_cell("## Regret by method"),
         new_code_cell("F.regret_summary(run.evaluation)"),
+        new_markdown_cell("## The other selection heuristics (EI for reference)"),
+        new_code_cell("if set(run.evaluation.method) - set(F.MAIN_METHODS):\n"
+                      "    display(F.regret_heuristics(run.evaluation, window=WINDOW))"),
         new_markdown_cell("## Long-term figures"),
         new_code_cell("display(F.long_term(run.evaluation, window=WINDOW))"),
         new_markdown_cell("## Belief on the true type\n(scenarios whose true types are in the model's type list)"),
         new_code_cell("ev = run.evaluation\n"
+                      "if \"type_belief\" in ev.columns:\n"
+                      "    types = sorted(run.performance.drop_duplicates(\"type_id\").itertuples(), key=lambda r: r.type_id)\n"
+                      "    pols = sorted(run.performance.drop_duplicates(\"policy_id\").itertuples(), key=lambda r: r.policy_id)\n"
+                      "    display(F.type_belief(ev, [r.type for r in types]))\n"
+                      "    display(F.why_policy(ev, [r.policy for r in pols]))\n"
                       "if \"belief_true\" in ev.columns and ev.belief_true.notna().any():\n"
                       "    display(ev.dropna(subset=[\"belief_true\"]).groupby([\"scenario\", \"method\", \"task\"])"
                       "[\"belief_true\"].mean().unstack(\"task\").round(3))\n"
@@ -89,7 +99,7 @@ NOTEBOOKS = {
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
         new_code_cell(RESOLVE),
-        new_code_cell(_load(["tasks", "performance", "library_report", "likelihood", "behaviour", "types"])),
+        new_code_cell(_load(["tasks", "performance", "library_report", "likelihood", "behaviour", "types", "steps"])),
         new_markdown_cell("## Per-type mean utility (policies × types)"),
         new_code_cell("display(F.library_heatmap(run.tasks))"),
         new_markdown_cell("## Performance model P(U | type, policy): mean (rows: policies)"),
@@ -107,19 +117,22 @@ NOTEBOOKS = {
                       "run.behaviour.merge(run.types[[\"type_id\", \"expertise\", \"stamina\", \"attention\", "
                       "\"collaborativeness\"]], on=\"type_id\", how=\"left\") "
                       "if \"expertise\" in run.types.columns else run.behaviour"),
+        new_markdown_cell("## The robot's state belief within one task of the training grid"),
+        new_code_cell("display(F.state_belief(run.steps))"),
     ],
     "03_short_term.ipynb": [
         new_markdown_cell("# Short-term adaptation: proactive vs reactive vs alone\n\n"
                           "The proactive A-POMDP, the reactive baseline and the human working alone on task "
-                          "success, human success, human contribution, efficiency, warnings and rewards, with a "
-                          "one-way ANOVA across the three controllers per metric (`scipy.stats.f_oneway`)."),
+                          "success, human success, human contribution, efficiency, warnings and rewards on the "
+                          "same (type, seed) units: a Friedman test across the three controllers (Kendall's W) "
+                          "and Wilcoxon signed-rank tests per pair (rank-biserial r)."),
         new_code_cell(SETUP),
         new_code_cell(PARAMS, metadata={"tags": ["parameters"]}),
         new_code_cell(RESOLVE),
         new_code_cell(_load(["short_term"])),
-        new_markdown_cell("## Box plots and ANOVA\n`UNIT = \"episode\"`: one sample per (controller, type, "
-                          "seed), the mean over its tasks; `\"task\"`: one sample per task."),
-        new_code_cell("UNIT = \"episode\"\nfig, anova = F.short_term(run.short_term, unit=UNIT)\ndisplay(fig)\nanova"),
+        new_markdown_cell("## Box plots and repeated-measures tests\nOne unit per (type, seed): the mean over "
+                          "its tasks, the same units under every controller."),
+        new_code_cell("fig, tests = F.short_term(run.short_term)\ndisplay(fig)\ntests"),
         new_markdown_cell("## Per type: mean task success by controller"),
         new_code_cell("run.short_term.assign(task_success=run.short_term.task_success.astype(float))"
                       ".pivot_table(index=\"type\", columns=\"controller\", values=\"task_success\", "

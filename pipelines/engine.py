@@ -25,7 +25,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,10 +52,16 @@ class StageContext:
     out: Path
     inputs: dict[str, Path]
     run_dir: Path
+    external: list[Path] = field(default_factory=list)  # outputs written outside ``out`` (see add_output)
 
     @property
     def progress(self) -> bool:
         return bool(self.cfg.get("progress", True))
+
+    def add_output(self, path: Path) -> None:
+        """Record a file or directory the stage wrote outside its own directory (e.g. ``export_dir``):
+        its checksums go into ``stage.json`` and are verified before the stage is reused."""
+        self.external.append(Path(path).resolve())
 
 
 _REGISTRY: dict[str, Stage] = {}
@@ -129,12 +135,17 @@ def stage_key(cfg: DictConfig, stage: Stage, upstream_keys: dict[str, str]) -> t
     return hashlib.sha256(blob).hexdigest()[:16], record
 
 
-def output_checksums(out: Path) -> dict[str, dict]:
-    """{relative path: {bytes, sha256}} of every file a stage wrote (``stage.json`` excluded)."""
+def output_checksums(out: Path, external: list[Path] = ()) -> dict[str, dict]:
+    """{path: {bytes, sha256}} of every file a stage wrote (``stage.json`` excluded): relative to ``out``,
+    absolute for the files under ``external`` paths (``StageContext.add_output``)."""
     res = {}
     for f in sorted(out.rglob("*")):
         if f.is_file() and not f.is_symlink() and f.relative_to(out).as_posix() != STAGE_RECORD:
             res[f.relative_to(out).as_posix()] = {"bytes": f.stat().st_size, "sha256": file_sha256(f)}
+    for root in external:
+        for f in sorted([root] if root.is_file() else root.rglob("*")):
+            if f.is_file() and not f.is_symlink():
+                res[str(f)] = {"bytes": f.stat().st_size, "sha256": file_sha256(f)}
     return res
 
 
@@ -209,7 +220,7 @@ def run_stage(name: str, cfg: DictConfig, run_dir: Path, _keys: dict[str, str] |
     t0 = time.perf_counter()
     try:
         summary = stage.compute(ctx) or {}
-        outputs = output_checksums(tmp)
+        outputs = output_checksums(tmp, ctx.external)
         record.update(key=key, complete=True, seconds=round(time.perf_counter() - t0, 3),
                       finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), summary=summary, outputs=outputs)
         (tmp / STAGE_RECORD).write_text(json.dumps(record, indent=2, sort_keys=True, default=str))

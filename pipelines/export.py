@@ -60,6 +60,8 @@ def compute(ctx: engine.StageContext) -> dict:
     path = export_artifacts(target, library=entries, abps=abps, config=OmegaConf.to_container(cfg, resolve=True),
                             coding=coding(lib.obs_model, m.obs_code), overwrite=True)
     art = load_artifacts(path)
+    if cfg.get("export_dir"):
+        ctx.add_output(target)  # verified before reuse like the stage's own files
     final = target if cfg.get("export_dir") else ctx.run_dir / "export" / "artifacts"  # after the stage's rename
     log.info("export: %d policies, %d types -> %s", len(art.names), len(art.type_names), final)
     return {"path": str(final), "policies": len(art.names), "types": len(art.type_names),

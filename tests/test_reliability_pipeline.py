@@ -327,3 +327,31 @@ def test_a_real_run_is_reused_whole_and_a_damaged_output_is_named(tiny_run, tmp_
     for f, stage in ((lib, "library"), (steps, "abps_models")):
         why = engine.verify_outputs(run / stage, json.loads((run / stage / "stage.json").read_text()))
         assert why is not None and str(f) in why
+
+
+def test_an_output_written_outside_the_run_dir_is_verified_too(tmp_path):
+    saved = engine.stages()
+    calls = []
+
+    @engine.register("toy_ext", sections=("target",))
+    def _ext(ctx):
+        calls.append(1)
+        t = Path(ctx.cfg.target)
+        t.mkdir(parents=True, exist_ok=True)
+        (t / "model.bin").write_bytes(b"\x01" * 64)
+        ctx.add_output(t)
+        return {}
+
+    try:
+        cfg = OmegaConf.create({"target": str(tmp_path / "elsewhere")})
+        engine.run_stage("toy_ext", cfg, tmp_path / "run")
+        rec = json.loads((tmp_path / "run" / "toy_ext" / "stage.json").read_text())
+        assert str(tmp_path / "elsewhere" / "model.bin") in rec["outputs"]
+        engine.run_stage("toy_ext", cfg, tmp_path / "run")
+        assert calls == [1]
+        (tmp_path / "elsewhere" / "model.bin").write_bytes(b"\x02" * 64)
+        engine.run_stage("toy_ext", cfg, tmp_path / "run")
+        assert calls == [1, 1] and (tmp_path / "elsewhere" / "model.bin").read_bytes() == b"\x01" * 64
+    finally:
+        engine._REGISTRY.clear()
+        engine._REGISTRY.update(saved)

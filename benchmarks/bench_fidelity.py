@@ -29,15 +29,17 @@ import jax
 import numpy as np
 
 
-def _env(spec, scenario):
-    from fabric_jax import fidelity
-    from fabric_jax.sim.params import default_env_params, load_env_params
+def _env(spec, scenario, setting):
+    """default: the setting's world without a calibration; calibrated: with the shipped one; else a JSON file
+    on top of the uncalibrated world."""
+    from fabric_jax.sim import study as st
+    from fabric_jax.sim.params import load_env_params
 
-    base = default_env_params(scenario)
+    base = st.setting_env_params(setting, scenario, calibrated=False)
     if spec == "default":
         return base
     if spec == "calibrated":
-        return fidelity.calibrated_env_params(base)
+        return st.setting_env_params(setting, scenario)
     return load_env_params(spec, base=base)
 
 
@@ -98,7 +100,7 @@ def main(argv=None):
     S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                             human_config=hc)
     res["solve_simulation_library_s"] = time.perf_counter() - t
-    env = _env(a.env, S.scenario)
+    env = _env(a.env, S.scenario, "simulation_study")
     t = time.perf_counter()
     sim = simulation_study_fidelity(jax.random.PRNGKey(0), S, env, n_seeds=a.sim_seeds)
     res["simulation_study_s"] = time.perf_counter() - t
@@ -114,7 +116,7 @@ def main(argv=None):
         kt = known_types()
         t = time.perf_counter()
         table = short_term_rollouts(jax.random.PRNGKey(1), rp, None, np.asarray(kt.traits), sc,
-                                    n_seeds=a.short_seeds, type_names=kt.names, env_params=_env(a.env, sc))
+                                    n_seeds=a.short_seeds, type_names=kt.names, env_params=_env(a.env, sc, "user_study"))
         res["short_term_s"] = time.perf_counter() - t
         user = user_study_targets(table)
         res["user_study"] = dict(

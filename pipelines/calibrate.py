@@ -12,9 +12,11 @@ quadratic surrogate (optax). The best and the base settings are then re-measured
 
 Writes into ``<run dir>/calibrate/``: ``calibration.parquet`` (every setting tried: its point, parameter
 values, round, loss and metrics), ``calibration.json`` (bounds, best values, fit and held-out metrics of the
-best and of the base setting) and ``env_params.json`` (the best setting, ``load_env_params``). With
-``calibrate.write_package=true`` the best setting is also written as the package's shipped default
-(``fabric_jax/fidelity/data/calibrated_env_params.json``).
+best and of the base setting) and ``env_params.json`` (the fitted fields of the best setting, ``load_env_params``
+on top of a setting's world). With ``calibrate.write_package=true`` they are also written as the package's
+shipped calibration (``fabric_jax/fidelity/data/calibrated_env_params.json``), which both study settings load on
+top of their own world (``fabric_jax.sim.study.setting_env_params``). The search starts from the simulation
+study's world without a calibration (the defaults and its hand-set departures).
 """
 
 from __future__ import annotations
@@ -40,16 +42,48 @@ def _check(cfg) -> None:
 
 
 def base_params(cfg, scenario):
-    """The setting the search starts from: the defaults, or the shipped calibration (``calibrate.start``)."""
+    """The setting the search starts from: the simulation study's world without a calibration
+    (``setting_env_params(..., calibrated=False)``: the defaults and the setting's hand-set departures), or with
+    the shipped calibration on top (``calibrate.start=calibrated``)."""
     from fabric_jax.fidelity import calibrated_env_params, has_calibration
-    from fabric_jax.sim.params import default_env_params
+    from fabric_jax.sim import study as st
 
-    base = default_env_params(scenario)
+    base = st.setting_env_params("simulation_study", scenario, calibrated=False)
     if cfg.calibrate.start == "calibrated":
         if not has_calibration():
             raise ValueError("calibrate.start=calibrated: the package ships no calibration yet")
         base = calibrated_env_params(base)
     return base
+
+
+def fitted_fields(params, space) -> dict:
+    """The leaves of ``params`` that ``space`` sets, as a partial ``env_params_to_dict`` (a whole vector when one
+    element is free): what the package's calibration overrides, every other field keeps the setting's world."""
+    from fabric_jax.sim.params import env_params_to_dict
+
+    full = env_params_to_dict(params)
+    out: dict = {}
+    for n in space.names:
+        fields = n.split("[")[0].split(".")
+        src, dst = full, out
+        for f in fields[:-1]:
+            src = src[f]
+            dst = dst.setdefault(f, {})
+        dst[fields[-1]] = src[fields[-1]]
+    return out
+
+
+def write_calibration(path, params, space, meta) -> None:
+    """Write the fitted fields of ``params`` as an EnvParams JSON (schema of ``save_env_params``; partial)."""
+    from pathlib import Path
+
+    from fabric_jax.sim.params import SCHEMA
+
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps({"schema": SCHEMA, "meta": meta, "params": fitted_fields(params, space)}, indent=1,
+                              default=float) + "\n")
+    tmp.replace(path)
 
 
 def run_calibration(cfg, key, log_fn=None) -> dict:
@@ -97,7 +131,7 @@ def compute(ctx: engine.StageContext) -> dict:
     import jax
 
     from fabric_jax import fidelity
-    from fabric_jax.sim.params import env_params_to_dict, save_env_params
+    from fabric_jax.sim.params import env_params_to_dict
 
     cfg = ctx.cfg
     _check(cfg)
@@ -111,7 +145,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"), best_final=fin["best"],
                 base_final=fin["base"], bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
-    save_env_params(out["best"], ctx.out / "env_params.json", meta)
+    write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
                base_values={n: float(v) for n, v in zip(space.names, space.values(space.to_unit(out["base"])))},
                seconds=out["seconds"], env_params=env_params_to_dict(out["best"]))
@@ -120,7 +154,7 @@ def compute(ctx: engine.StageContext) -> dict:
         from pathlib import Path
 
         target = Path(str(fidelity.calibrated_file()))
-        save_env_params(out["best"], target, meta)
+        write_calibration(target, out["best"], space, meta)
         log.info("calibrate: wrote the package's calibration %s", target)
     b, z = fin["best"], fin["base"]
     log.info("calibrate: %d settings; held-out TV %.3f (base %.3f), Spearman all %.2f (base %.2f)",

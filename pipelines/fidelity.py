@@ -28,17 +28,19 @@ from pipelines.app import entry
 log = logging.getLogger("fabric_jax.pipeline")
 
 
-def env_params_for(cfg, scenario):
-    """(EnvParams, source text) of the world the fidelity stage measures."""
+def env_params_for(cfg, scenario, setting: str):
+    """(EnvParams, source text) of the world the fidelity stage measures in ``setting``: the setting's world
+    (``setting_env_params``: defaults, hand-set departures, the shipped calibration if any), or
+    ``fidelity.env_params`` on top of the uncalibrated setting's world."""
     from fabric_jax import fidelity
-    from fabric_jax.sim.params import default_env_params, load_env_params
+    from fabric_jax.sim import study as st
+    from fabric_jax.sim.params import load_env_params
 
-    base = default_env_params(scenario)
     if cfg.fidelity.get("env_params"):
+        base = st.setting_env_params(setting, scenario, calibrated=False)
         return load_env_params(cfg.fidelity.env_params, base=base), str(cfg.fidelity.env_params)
-    if fidelity.has_calibration():
-        return fidelity.calibrated_env_params(base), "shipped calibration"
-    return base, "defaults"
+    src = "shipped calibration" if fidelity.has_calibration() else "setting defaults (no calibration shipped)"
+    return st.setting_env_params(setting, scenario), src
 
 
 @engine.register("fidelity", sections=("seed", "fidelity", "solver", "humans", "sim", "model"),
@@ -64,7 +66,7 @@ def compute(ctx: engine.StageContext) -> dict:
     if bool(f.simulation):
         S = st.simulation_study(n_tasks=int(f.sim_tasks), max_steps=int(f.max_steps), backend=str(cfg.sim.backend),
                                 pbvi_config=common.pbvi_config(cfg), human_config=common.human_config(cfg))
-        env, src = env_params_for(cfg, S.scenario)
+        env, src = env_params_for(cfg, S.scenario, "simulation_study")
         sim = simulation_study_fidelity(k_sim, S, env, n_seeds=int(f.sim_seeds))
         per_type_table(sim).to_parquet(ctx.out / "per_type.parquet")
         doc["simulation_study"] = {k: v for k, v in sim.items() if k not in ("histograms", "mu")}
@@ -78,7 +80,7 @@ def compute(ctx: engine.StageContext) -> dict:
     if reactive is not None and int(np.asarray(reactive.kind)) != ctl.REACTIVE:
         reactive = None
     sc = common.scenario(cfg, n_tasks=int(f.short_term_tasks))
-    env_u, src_u = env_params_for(cfg, sc)
+    env_u, src_u = env_params_for(cfg, sc, getattr(sc, "setting", "user_study"))
     kt = known_types()
     table = short_term_rollouts(k_user, take(lib.index("base")), reactive, np.asarray(kt.traits), sc,
                                 n_seeds=int(f.short_term_seeds), type_names=kt.names, env_params=env_u)

@@ -24,8 +24,9 @@ DEFAULT_BOUNDS = {
     "p_false[1]": [0.0, 0.2],
     "p_false[3]": [0.0, 0.1],
     "p_false[4]": [0.0, 0.3],
-    "event.acc_lo": [0.5, 1.0],
-    "event.acc_hi": [0.8, 1.0],
+    "robot_effect_prob[4]": [0.0, 1.0],  # graspPlanning prompts the human (to Evaluating)
+    "event.hand_speed_lo": [0.15, 0.6],  # m/s at expertise 0
+    "event.hand_speed_hi": [0.4, 1.2],  # m/s at expertise 1
     "event.log_median[0]": [0.0, 2.5],  # graspAttempt: log of the median duration (s) at the reference speed
     "event.log_median[1]": [-0.5, 2.0],  # lookAround
     "event.log_median[3]": [-0.5, 2.5],  # walkAway
@@ -47,7 +48,7 @@ class CalibrateConf:
     max_steps: int = 24  # decision steps per package
     chunk: int = 64  # settings per jitted call
     w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
-    w_mu: float = 0.1
+    w_mu: float = 0.02  # the scale of the means is no target; a small weight keeps it from drifting
     start: str = "default"  # default | calibrated (the shipped calibration as the base setting)
     write_package: bool = False  # also write the result as the package's shipped calibration
     bounds: dict = field(default_factory=lambda: dict(DEFAULT_BOUNDS))

@@ -1,7 +1,9 @@
 # python -m pipelines.calibrate: fit EnvParams so the simulation study (14 published policies x 10 published
 # types) matches the original's trained models (fabric_jax/fidelity/data/sim_exp4_7000t.json) on the fit half
 # of the (policy, type) cells; the other half is reported held out. calibrate.write_package=true also writes the
-# result as the package's shipped default (fabric_jax/fidelity/data/calibrated_env_params.json).
+# result (its fitted fields) as the package's shipped calibration (fabric_jax/fidelity/data/calibrated_env_params.json),
+# which both study settings load on top of their own world. (One storage tray in the simulation study: the human's
+# placement accuracy is not identifiable there and is not fitted.)
 n_samples: 256
 n_rounds: 3
 shrink: 0.5
@@ -13,7 +15,7 @@ final_seeds: 4
 max_steps: 24
 chunk: 64
 w_rank: 0.5
-w_mu: 0.1
+w_mu: 0.02
 start: default
 write_package: false
 bounds:
@@ -29,8 +31,9 @@ bounds:
   p_false[1]: [0.0, 0.2]
   p_false[3]: [0.0, 0.1]
   p_false[4]: [0.0, 0.3]
-  event.acc_lo: [0.5, 1.0]
-  event.acc_hi: [0.8, 1.0]
+  robot_effect_prob[4]: [0.0, 1.0]   # graspPlanning prompts the human (to Evaluating)
+  event.hand_speed_lo: [0.15, 0.6]   # m/s at expertise 0
+  event.hand_speed_hi: [0.4, 1.2]    # m/s at expertise 1
   event.log_median[0]: [0.0, 2.5]   # graspAttempt: log of the median duration (s) at the reference speed
   event.log_median[1]: [-0.5, 2.0]  # lookAround
   event.log_median[3]: [-0.5, 2.5]  # walkAway

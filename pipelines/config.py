@@ -165,8 +165,8 @@ class ConfigError(ValueError):
 
 
 SECTIONS = tuple(f.name for f in fields(Config))
-FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "sim.env_params", "library.policy_files",
-             "humans.reference_types")  # config keys naming input files (a file or a list of files)
+FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "sim.env_params", "fidelity.env_params",
+             "library.policy_files", "humans.reference_types")  # config keys naming input files (a file or a list of files)
 
 _CHOICES = {
     "model.name": ("user_study", "simulation"),
@@ -293,6 +293,9 @@ def config_problems(cfg, experiment: str | None = None, conf_dir: str | Path | N
         problems.append(f"distributed.process_id={pid}: out of range (expected < distributed.num_processes={n})")
     if _get(cfg, "humans.known") is False and _get(cfg, "humans.n_unknown") == 0:
         problems.append("humans.known=false and humans.n_unknown=0: no human types")
+    from pipelines import fidelity_conf
+
+    problems += fidelity_conf.check(cfg)  # the calibrate / fidelity sections
     for key in FILE_KEYS:
         v = _get(cfg, key)
         paths = [] if v is None else [v] if isinstance(v, str) else list(v)

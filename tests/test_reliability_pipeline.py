@@ -185,6 +185,7 @@ def test_an_unknown_top_level_section_is_refused_listing_the_valid_ones():
     ("abps.methods=[ei,psychic]", "abps.methods: unknown method(s) 'psychic'"),
     ("model.path=/nonexistent/m.pomdp", "model.path='/nonexistent/m.pomdp': no such file"),
     ("fit.inputs=[/nonexistent/a.csv]", "fit.inputs[0]='/nonexistent/a.csv': no such file"),
+    ("calibrate.shrink=2", "calibrate.shrink=2.0: out of range"),
     ("library.k=2", "library.k=2: leaves no room beside the named entries base, reactive (expected >= 3)"),
     ("library.n_candidates=3", "library.n_candidates=3: cannot fill library.k=8"),
 ])

@@ -173,7 +173,7 @@ def test_collect_builds_one_row_per_job_with_overrides_and_summaries(tmp_path):
         pd.DataFrame({"method": ["ei", "ei", "random"], "regret": [1.0, 3.0, 5.0 + k]}).to_parquet(
             job / "evaluate" / "evaluation.parquet")
     t = collect(tmp_path)
-    assert list(t["library.k"]) == ["3", "5"]
+    assert list(t["library.k"]) == [3, 5]  # override values typed as YAML reads them
     assert list(t["library/entries"]) == [3, 5]
     assert list(t["regret/ei"]) == [2.0, 2.0] and list(t["regret/random"]) == [8.0, 10.0]
     assert "library/names" not in t, "non-scalar summaries are left out"

@@ -152,3 +152,32 @@ def test_calibrate_refuses_a_bad_evaluator():
     sp = cal.ParamSpace.from_bounds({"a": (0, 1)})
     with pytest.raises(ValueError, match="'loss' column"):
         cal.calibrate(lambda U: pd.DataFrame({"x": np.zeros(len(U))}), sp, BASE, n_samples=4, n_rounds=1)
+
+
+def test_the_written_calibration_holds_only_the_fitted_fields(tmp_path):
+    from fabric_jax.sim.params import default_env_params, load_env_params
+    from pipelines.calibrate import fitted_fields, write_calibration
+
+    base = default_env_params()
+    sp = cal.ParamSpace.from_bounds({"event.wait_time": (5, 40), "p_miss[2]": (0, 0.3)})
+    best = sp.apply(base, np.array([1.0, 0.5]))
+    d = fitted_fields(best, sp)
+    assert set(d) == {"event", "p_miss"} and set(d["event"]) == {"wait_time"}
+    assert d["event"]["wait_time"] == pytest.approx(40.0) and d["p_miss"][2] == pytest.approx(0.15)
+    write_calibration(tmp_path / "c.json", best, sp, {"fit": "test"})
+    other = base.replace(gamma=jnp.float32(0.9), event_wait_time=jnp.float32(7.0))
+    back = load_env_params(tmp_path / "c.json", base=other)
+    assert float(back.event.wait_time) == pytest.approx(40.0)  # fitted: from the file
+    assert float(back.gamma) == pytest.approx(0.9)  # not fitted: the base's world stays
+
+
+def test_calibrate_config_problems_name_the_key():
+    from omegaconf import OmegaConf
+
+    from pipelines.fidelity_conf import CalibrateConf, FidelityConf, check
+
+    cfg = OmegaConf.create({"calibrate": OmegaConf.structured(CalibrateConf(n_samples=0, shrink=1.5, start="x")),
+                            "fidelity": OmegaConf.structured(FidelityConf(sim_tasks=0))})
+    msg = " ".join(check(cfg))
+    for key in ("calibrate.n_samples=0", "calibrate.shrink=1.5", "calibrate.start='x'", "fidelity.sim_tasks=0"):
+        assert key in msg, key

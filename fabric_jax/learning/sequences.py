@@ -8,17 +8,19 @@ step t), ``obs[N, L]`` (the observation class received after it), optionally
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
-import jax
 import numpy as np
+
+from fabric_jax import struct
 
 __all__ = ["Sequences", "make_sequences", "concat_sequences", "take"]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class Sequences:
+    """A padded batch of N sequences of at most L steps (see the module docstring)."""
+
     actions: Any  # (N, L) int32
     obs: Any  # (N, L) int32
     mask: Any  # (N, L) bool
@@ -35,9 +37,6 @@ class Sequences:
     @property
     def n_steps(self) -> int:
         return int(np.asarray(self.mask).sum())
-
-
-jax.tree_util.register_dataclass(Sequences, data_fields=["actions", "obs", "mask", "states"], meta_fields=[])
 
 
 def make_sequences(

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
+
 __all__ = [
     "POMDP",
     "MDP",
@@ -72,27 +74,22 @@ class Problem:
         return f"{self.field}{loc}: {self.message}"
 
 
-def _register(cls, data_fields, meta_fields):
-    jax.tree_util.register_dataclass(cls, data_fields=data_fields, meta_fields=meta_fields)
-    return cls
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class POMDP:
     """A finite POMDP. Arrays may carry leading batch axes (see ``stack``).
 
     T: (..., A, S, S); O: (..., A, S, Z); R: (..., A, S, S); gamma: (...,); b0: (..., S).
     """
 
-    T: Any
-    O: Any
-    R: Any
-    gamma: Any
-    b0: Any
-    states: tuple[str, ...] = ()
-    actions: tuple[str, ...] = ()
-    observations: tuple[str, ...] = ()
-    name: str = ""
+    T: Any  # (..., A, S, S) P(s' | s, a)
+    O: Any  # (..., A, S, Z) P(z | s', a)
+    R: Any  # (..., A, S, S) reward of (a, s, s')
+    gamma: Any  # (...,) discount
+    b0: Any  # (..., S) initial belief
+    states: tuple[str, ...] = struct.static_field(default=())
+    actions: tuple[str, ...] = struct.static_field(default=())
+    observations: tuple[str, ...] = struct.static_field(default=())
+    name: str = struct.static_field(default="")
 
     @property
     def n_states(self) -> int:
@@ -109,9 +106,6 @@ class POMDP:
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(np.shape(self.T)[:-3])
-
-    def replace(self, **kw) -> "POMDP":
-        return dataclasses.replace(self, **kw)
 
     def state_index(self, name: str) -> int:
         return _index(self.states, name, "state")
@@ -135,20 +129,17 @@ class POMDP:
         )
 
 
-_register(POMDP, ["T", "O", "R", "gamma", "b0"], ["states", "actions", "observations", "name"])
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class MDP:
     """A finite MDP. T: (..., A, S, S); R: (..., A, S, S); gamma: (...,); b0: (..., S)."""
 
-    T: Any
-    R: Any
-    gamma: Any
-    b0: Any
-    states: tuple[str, ...] = ()
-    actions: tuple[str, ...] = ()
-    name: str = ""
+    T: Any  # (..., A, S, S) P(s' | s, a)
+    R: Any  # (..., A, S, S) reward of (a, s, s')
+    gamma: Any  # (...,) discount
+    b0: Any  # (..., S) initial state distribution
+    states: tuple[str, ...] = struct.static_field(default=())
+    actions: tuple[str, ...] = struct.static_field(default=())
+    name: str = struct.static_field(default="")
 
     @property
     def n_states(self) -> int:
@@ -161,9 +152,6 @@ class MDP:
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(np.shape(self.T)[:-3])
-
-    def replace(self, **kw) -> "MDP":
-        return dataclasses.replace(self, **kw)
 
     def state_index(self, name: str) -> int:
         return _index(self.states, name, "state")
@@ -182,9 +170,6 @@ class MDP:
             T=jnp.asarray(self.T, dtype), R=jnp.asarray(self.R, dtype),
             gamma=jnp.asarray(self.gamma, dtype), b0=jnp.asarray(self.b0, dtype),
         )
-
-
-_register(MDP, ["T", "R", "gamma", "b0"], ["states", "actions", "name"])
 
 
 def _index(names: Sequence[str], name: str, kind: str) -> int:

@@ -580,7 +580,6 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
     """One step of every walker; new beliefs farther than ``min_dist`` from the set fill free slots."""
     A, S, Z, NB = _dims(tb, st)
     NW = st.walkers.shape[0]
-    sawtooth = config.upper == "sawtooth"
     k_u, k_a, k_z = jax.random.split(key, 3)
     al, ac, av, sc = _all_alphas(tb, st)
     an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config)
@@ -601,8 +600,8 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
         w = jnp.where(tot > 0, gap / jnp.maximum(tot, 1e-30) + 0.1 * w, w)
     z = jax.random.categorical(k_z, jnp.log(w), axis=-1)
     nb = tau[jnp.arange(NW), z] / jnp.maximum(pz[jnp.arange(NW), z], 1e-30)[:, None]  # (NW, S)
-    nb_k, _ = _best_index(nb, al, av)
-    nb_ub = _u_hom(tb, nb, an, config) if sawtooth else jnp.zeros((NW,), nb.dtype)
+    nb_k, nb_lb = _best_index(nb, al, av)
+    nb_ub = _u_hom(tb, nb, an, config)  # FIB alone without the sawtooth
 
     def add(i, c):
         B, bvalid, nfill, alphas, acts, succ, ub = c
@@ -621,7 +620,9 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
     B, bvalid, nfill, alphas, acts, succ, ub = jax.lax.fori_loop(
         0, NW, add, (st.beliefs, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors, st.upper_points))
     wt = st.walker_steps + 1
-    restart = wt >= config.horizon
+    # restart after ``horizon`` steps, or where the bounds already agree (HSVI's trial end: nothing to learn
+    # below, e.g. an absorbing goal), so walkers keep reaching beliefs where the gap is
+    restart = (wt >= config.horizon) | _converged(nb_lb, nb_ub, config)
     return st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
                       upper_points=ub, walkers=jnp.where(restart[:, None], tb.inp.b0[None], nb),
                       walker_steps=jnp.where(restart, 0, wt))

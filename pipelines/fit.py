@@ -125,7 +125,7 @@ def compute(ctx: engine.StageContext) -> dict:
 
 def _fit_types(ctx, tables, paths) -> int:
     """types.parquet: one trait fit per logged human of the tables that carry code9 + robot_action."""
-    from fabric_jax.learning.types import fit_type, type_data_from_table
+    from fabric_jax.learning.types import fit_types, type_data_from_table
     from fabric_jax.humans.spec import TRAITS
 
     truth = {}
@@ -133,27 +133,38 @@ def _fit_types(ctx, tables, paths) -> int:
     if hz.exists():
         z = common.load_npz(hz)
         truth = {i: (str(n), np.asarray(t)) for i, (n, t) in enumerate(zip(z["names"], z["traits"]))}
-    rows = []
+    todo = []  # (file, human id, data) of every logged human, fitted together below
     for p, df in zip(paths, tables):
         if not {"code9", "robot_action"} <= set(df.columns) or (df["code9"] < 0).any():
             log.info("fit: %s has no raw observation codes; no type fit", p)
             continue
-        for hid, d in type_data_from_table(df, source=str(p)).items():
-            tf = fit_type(d["codes"], d["mask"], d["robot_actions"], k_t=d["k_t"], n_r=d["n_r"],
-                          config=common.human_config(ctx.cfg), grid_points=int(ctx.cfg.fit.type_grid_points),
-                          steps=int(ctx.cfg.fit.type_steps), source=f"{p} (human {hid})")
-            row = dict(file=str(p), human=str(hid), n_sequences=tf.n_sequences, n_steps=tf.n_steps,
-                       loglik=tf.loglik, loglik_per_step=tf.loglik / max(tf.n_steps, 1))
+        todo += [(p, df, hid, d) for hid, d in type_data_from_table(df, source=str(p)).items()]
+    if not todo:
+        return 0
+    log.info("fit: human types of %d logged human(s), %d sequences", len(todo), sum(len(d["codes"]) for *_, d in todo))
+    with common.progress(ctx, 1, "fit: human types") as bar:
+        def tick(done, total, phase):
+            bar.set_total(total)
+            bar.set_postfix_str(phase)
+            bar.update(done - bar.n)
+
+        fits = fit_types([d for *_, d in todo], config=common.human_config(ctx.cfg),
+                         grid_points=int(ctx.cfg.fit.type_grid_points), steps=int(ctx.cfg.fit.type_steps),
+                         sources=[f"{p} (human {hid})" for p, _, hid, _ in todo], progress=tick)
+    rows = []
+    for (p, df, hid, _), tf in zip(todo, fits):
+        row = dict(file=str(p), human=str(hid), n_sequences=tf.n_sequences, n_steps=tf.n_steps,
+                   loglik=tf.loglik, loglik_per_step=tf.loglik / max(tf.n_steps, 1))
+        for j, t in enumerate(TRAITS):
+            row[t] = float(tf.traits[j])
+            row[f"std_{t}"] = float(tf.std[j])
+            row[f"grid_std_{t}"] = float(tf.grid_std[j])
+        if "type_id" in df.columns and isinstance(hid, (int, np.integer)) and int(hid) in truth:
+            name, tr = truth[int(hid)]
+            row["name"] = name
             for j, t in enumerate(TRAITS):
-                row[t] = float(tf.traits[j])
-                row[f"std_{t}"] = float(tf.std[j])
-                row[f"grid_std_{t}"] = float(tf.grid_std[j])
-            if "type_id" in df.columns and isinstance(hid, (int, np.integer)) and int(hid) in truth:
-                name, tr = truth[int(hid)]
-                row["name"] = name
-                for j, t in enumerate(TRAITS):
-                    row[f"true_{t}"] = float(tr[j])
-            rows.append(row)
+                row[f"true_{t}"] = float(tr[j])
+        rows.append(row)
     if rows:
         pd.DataFrame(rows).to_parquet(ctx.out / "types.parquet")
     return len(rows)
@@ -177,6 +188,7 @@ def _main():
     def run(cfg: DictConfig) -> None:
         with engine.user_errors("pipelines.fit"):  # bad config or input: its message and exit 2, no traceback
             app.check_at_start(cfg)
+            app.enable_compilation_cache()  # a rerun skips the type fit's compiles
             app.load_stages()
             register(cfg)  # inputs given: no upstream stage needed
             keys = app.run_stages(cfg, ("fit",))

@@ -7,12 +7,16 @@ the human's trait-blended MDP, its solved noisy policy and the recognition model
 
 The fit is a coarse grid over the trait cube (one batched solve) followed by Adam on
 logit-parameterised traits, ``traits = sigmoid(theta)``. Gradients go through the blend
-and through the solved policy: value iteration (a ``while_loop``) runs on stopped
-gradients and only picks the greedy policy pi*; the returned Q is then the exact policy
-evaluation of pi* (a 12x12 linear solve), which equals the value-iteration fixed point
-and is differentiable in T and R (the greedy policy is piecewise constant in the traits).
-One jitted value-and-gradient function serves the refinement and the curvature (central
-differences of the exact gradient), so a fit compiles once per data-shape bucket.
+and through the solved policy: policy iteration (a ``while_loop`` of exact 12x12
+evaluations, a few iterations where value iteration needs hundreds) runs on stopped
+gradients and only picks the optimal policy pi*; the returned Q is then the exact policy
+evaluation of pi* (a 12x12 linear solve), which equals the value-iteration fixed point of
+``fabric_jax.humans.model.make_params`` and is differentiable in T and R (pi* is piecewise
+constant in the traits).
+One jitted value-and-gradient function of all logged humans together (``fit_types``) serves
+the refinement and the curvature (central differences of the exact gradient), and its
+forward part the grid start, so a fit compiles a few functions once per data layout and
+steps every human at once.
 
 Uncertainty: the Laplace standard deviation sqrt(diag(H^-1)), H the curvature of the total
 negative log-likelihood in trait space (where H is not positive definite, e.g. a trait the
@@ -39,17 +43,16 @@ import numpy as np
 import optax
 
 from fabric_jax.humans import spec
-from fabric_jax.humans.likelihood import EmissionConfig, _loglik_one, emission_table, sequence_loglik
+from fabric_jax.humans.likelihood import EmissionConfig, _loglik_one, emission_table
 from fabric_jax.humans.model import (
     HumanConfig, HumanParams, HumanState, _TERMINAL, _drop, action_probs, effective_traits,
-    make_params_batch, robot_tables,
+    robot_tables,
 )
 from fabric_jax.humans.tables import blend, trait_basis
 from fabric_jax.models.observations import N_CODES
-from fabric_jax.solvers.value_iteration import value_iteration
 
-__all__ = ["TypeFit", "differentiable_params", "type_loglik", "trait_grid", "fit_type", "check_type_data",
-           "type_data_from_table"]
+__all__ = ["TypeFit", "differentiable_params", "type_loglik", "trait_grid", "fit_type", "fit_types",
+           "check_type_data", "type_data_from_table"]
 
 _EDGE = 1e-3  # traits are kept in [_EDGE, 1 - _EDGE] (sigmoid never reaches 0 or 1)
 
@@ -79,21 +82,53 @@ class TypeFit:
     n_steps: int
 
 
+def _policy_iteration(T, R, gamma, max_iter: int = 100):
+    """Optimal deterministic policy (S,) of the MDP by policy iteration, and whether it converged.
+
+    Each iteration is one exact evaluation (an S x S linear solve) and a greedy improvement that
+    keeps the current action unless another is better by more than a relative 1e-6 (no cycling
+    on ties); on small MDPs it ends in a handful of iterations where value iteration at
+    gamma = 0.98 and tol 1e-5 needs several hundred. Works under vmap.
+    """
+    A, S = T.shape[0], T.shape[-1]
+    r = jnp.sum(T * R, axis=-1)  # (A, S)
+    s = jnp.arange(S)
+    eye = jnp.eye(S, dtype=T.dtype)
+
+    def evaluate(pi):
+        return jnp.linalg.solve(eye - gamma * T[pi, s], r[pi, s])
+
+    def improve(pi, V):
+        Q = r + gamma * jnp.einsum("ast,t->as", T, V)
+        best = Q.max(0)
+        keep = Q[pi, s] >= best - 1e-6 * (1.0 + jnp.abs(best))
+        return jnp.where(keep, pi, jnp.argmax(Q, 0).astype(pi.dtype)), ~keep.all()
+
+    def cond(c):
+        return c[2] & (c[3] < max_iter)
+
+    def body(c):
+        pi, _, _, it = c
+        pi2, changed = improve(pi, evaluate(pi))
+        return pi2, pi, changed, it + 1
+
+    pi0 = jnp.argmax(r, 0).astype(jnp.int32)
+    pi, _, changed, _ = jax.lax.while_loop(cond, body, (pi0, pi0, jnp.bool_(True), jnp.int32(0)))
+    return pi, ~changed
+
+
 def _solve_differentiable(T, R, gamma, config: HumanConfig):
-    """Q (A, S) of the MDP, exact and differentiable: greedy policy from VI, then policy evaluation."""
+    """Q (A, S) of the MDP, exact and differentiable: the optimal policy by policy iteration (on
+    stopped gradients), then its exact evaluation, which equals the value-iteration fixed point."""
     if config.episodic:
         R = R.at[:, jnp.asarray(_TERMINAL), :].set(0.0)
-    from fabric_jax.models.pomdp import MDP
-
     sg = jax.lax.stop_gradient
-    mdp = MDP(T=sg(T), R=sg(R), gamma=sg(gamma), b0=jnp.zeros(T.shape[-1], T.dtype).at[0].set(1.0))
-    sol = value_iteration(mdp, tol=config.vi_tol, max_iter=config.vi_max_iter, validate=False)
+    pi, conv = _policy_iteration(sg(T), sg(R), sg(gamma))
     r = jnp.sum(T * R, axis=-1)  # (A, S)
-    pi = sol.policy  # (S,)
     s = jnp.arange(T.shape[-1])
     P = T[pi, s]  # (S, S')
     V = jnp.linalg.solve(jnp.eye(T.shape[-1], dtype=T.dtype) - gamma * P, r[pi, s])
-    return r + gamma * jnp.einsum("ast,t->as", T, V), sol.converged
+    return r + gamma * jnp.einsum("ast,t->as", T, V), conv
 
 
 def differentiable_params(traits, history: HumanState | None = None, config: HumanConfig = HumanConfig(),
@@ -197,92 +232,244 @@ def trait_grid(points: int = 5) -> np.ndarray:
     return np.array(list(itertools.product(v, repeat=len(spec.TRAITS))), np.float32)
 
 
-@functools.partial(jax.jit, static_argnames=("config", "emission"))
-def _nll_and_grad(x, codes, mask, ra, hk, hr, hidx, basis, config, emission):
-    """Negative total log-likelihood at traits x (4,) and its gradient in x (one compile serves all)."""
-    f = lambda y: -_loglik_hist(y, codes, mask, ra, hk, hr, hidx, config, emission, basis)  # noqa: E731
-    return jax.value_and_grad(f)(x)
-
-
-def _refine(theta0, args, config, emission, steps, learning_rate):
-    """Adam on theta, traits = _EDGE + (1 - 2 _EDGE) sigmoid(theta); returns the best theta and the history."""
-    opt = optax.adam(learning_rate)
-    state = opt.init(theta0)
-    theta, best, best_val, hist = theta0, theta0, np.inf, []
-    for _ in range(steps + 1):
-        sig = jax.nn.sigmoid(theta)
-        val, gx = _nll_and_grad(_EDGE + (1 - 2 * _EDGE) * sig, *args, config, emission)
-        val = float(val)
-        hist.append(-val)
-        if val < best_val:
-            best, best_val = theta, val
-        g = jnp.nan_to_num(gx * (1 - 2 * _EDGE) * sig * (1 - sig))
-        upd, state = opt.update(g, state, theta)
-        theta = optax.apply_updates(theta, upd)
-    return best, np.asarray(hist[:-1] if steps else hist)
-
-
-def _hessian(x, args, config, emission, h: float = 1e-2):
-    """(4, 4) Hessian of the negative log-likelihood by central differences of the exact gradient.
-
-    Steps are kept inside [0, 1] (one-sided at the cube's faces). Symmetrised.
-    """
-    x = np.asarray(x, np.float64)
-    H = np.zeros((x.size, x.size))
-    for j in range(x.size):
-        lo, hi = x.copy(), x.copy()
-        lo[j], hi[j] = max(x[j] - h, 0.0), min(x[j] + h, 1.0)
-        g_hi = np.asarray(_nll_and_grad(jnp.asarray(hi, jnp.float32), *args, config, emission)[1], np.float64)
-        g_lo = np.asarray(_nll_and_grad(jnp.asarray(lo, jnp.float32), *args, config, emission)[1], np.float64)
-        H[:, j] = (g_hi - g_lo) / (hi[j] - lo[j])
-    return 0.5 * (H + H.T)
-
-
 def fit_type(codes, mask=None, robot_actions=None, *, k_t=None, n_r=None, config: HumanConfig = HumanConfig(),
              emission: EmissionConfig = EmissionConfig(), grid_points: int = 4, steps: int = 60,
-             learning_rate: float = 0.1, source: str = "type data") -> TypeFit:
-    """The trait vector of one human from its logged sequences.
+             learning_rate: float = 0.1, tol: float = 1e-3, patience: int = 5, source: str = "type data",
+             progress=None) -> TypeFit:
+    """The trait vector of one human from its logged sequences (``fit_types`` of one human).
 
     codes: (N, L) int 9-bit observation codes; mask: (N, L) bool (False = padding);
     robot_actions: (N, L) int robot action before each observation (default idle);
     k_t, n_r: (N,) history of the human at each sequence's start (default: a fresh human);
-    grid_points: per-trait grid resolution of the start; steps: Adam refinement steps.
+    grid_points: per-trait grid resolution of the start; steps: cap on Adam refinement steps
+    (stopped earlier, see ``fit_types``).
     """
-    c, m, r = check_type_data(codes, mask, robot_actions, source)
-    hk, hr, hidx = _history_index(k_t, n_r, c.shape[0])
-    n_seq, n_real = int(c.shape[0]), len(hk)
-    # pad to shape buckets so that many humans share a few compiled functions
-    N, L, H = _bucket(c.shape[0], 8), -(-c.shape[1] // 16) * 16, _bucket(len(hk), 1)
-    c, m, r = (np.pad(x, ((0, N - x.shape[0]), (0, L - x.shape[1]))) for x in (c, m, r))
-    hidx = np.pad(hidx, (0, N - len(hidx)))
-    hk, hr = np.pad(hk, (0, H - len(hk)), mode="edge"), np.pad(hr, (0, H - len(hr)), mode="edge")
-    basis = trait_basis()
+    human = dict(codes=codes, mask=mask, robot_actions=robot_actions, k_t=k_t, n_r=n_r)
+    return fit_types([human], config=config, emission=emission, grid_points=grid_points, steps=steps,
+                     learning_rate=learning_rate, tol=tol, patience=patience, sources=[source],
+                     progress=progress)[0]
+
+
+def fit_types(humans, *, config: HumanConfig = HumanConfig(), emission: EmissionConfig = EmissionConfig(),
+              grid_points: int = 4, steps: int = 60, learning_rate: float = 0.1, tol: float = 1e-3,
+              patience: int = 5, sources=None, progress=None) -> list[TypeFit]:
+    """Trait fits of several humans at once; each result is that human's own fit (``TypeFit``).
+
+    humans: a sequence of dicts with ``codes`` (N_b, L_b) and optionally ``mask``,
+    ``robot_actions``, ``k_t``, ``n_r`` (as for ``fit_type``); sources: one name per human for
+    error messages. The work is batched across humans:
+
+    - one jitted negative log-likelihood of all humans (B,) at traits (B, 4): the params of
+      every (human, history) pair by policy iteration, then every sequence of every human
+      under its own history, sequences grouped by length (little padding), sums per human;
+    - grid start: that function at each grid point for all humans at once (G calls);
+    - refinement: Adam on every human's logit traits with its jitted value and gradient; a
+      human stops (its traits frozen) once its best total log-likelihood gained less than
+      ``tol`` nats per logged step over ``patience`` steps; all stop after ``steps``;
+    - curvature: central differences of the same batched exact gradient (8 evaluations).
+
+    progress: optional ``callable(done, total, phase)`` called as the work advances (units:
+    grid points, refinement steps, curvature evaluations; total G + steps + 8).
+    """
+    humans = list(humans)
+    if not humans:
+        raise ValueError("fit_types: no humans to fit")
+    sources = [f"type data (human {i})" for i in range(len(humans))] if sources is None else list(sources)
+    prep = []
+    for d, src in zip(humans, sources):
+        c, m, r = check_type_data(d["codes"], d.get("mask"), d.get("robot_actions"), src)
+        hk, hr, hidx = _history_index(d.get("k_t"), d.get("n_r"), c.shape[0])
+        prep.append((c, m, r, hk, hr, hidx))
+    B = len(prep)
+    Bp, H = _bucket(B, 1), _bucket(max(len(p[3]) for p in prep), 1)
+    HK = np.zeros((Bp, H), np.int32)
+    HR = np.zeros((Bp, H), np.int32)
+    for b, (_c, _m, _r, hk, hr, _h) in enumerate(prep):
+        HK[b], HR[b] = np.pad(hk, (0, H - len(hk)), mode="edge"), np.pad(hr, (0, H - len(hr)), mode="edge")
+    seqs = _length_buckets(prep)
+    n_steps_b = np.array([p[1].sum() for p in prep] + [0] * (Bp - B))
     grid = trait_grid(grid_points)
-    C, Mk, Ra = jnp.asarray(c), jnp.asarray(m), jnp.asarray(r)
-    gll = np.zeros(len(grid))
-    for h in range(n_real):  # one batched solve of the grid per distinct history
-        hist = HumanState(s=jnp.int32(0), k_t=jnp.int32(hk[h]), n_r=jnp.int32(hr[h]), interfered=jnp.bool_(False),
-                          n_fail=jnp.int32(0), t=jnp.int32(0))
-        gp = make_params_batch(grid, history=hist, config=config)
-        Mh = Mk & jnp.asarray(hidx == h)[:, None]
-        gll += np.asarray(sequence_loglik(gp, C, Mh, Ra, emission), np.float64).sum(0)
+    n_hess = 2 * len(spec.TRAITS)
+    total = len(grid) + int(steps) + n_hess
+    tick = progress if progress is not None else (lambda done, total, phase: None)
+    basis = trait_basis()
+    args = (jnp.asarray(HK), jnp.asarray(HR), seqs, basis)
+
+    gll = np.zeros((Bp, len(grid)))
+    for g, point in enumerate(grid):  # every human at grid point g in one call
+        tick(g, total, f"grid start: point {g}/{len(grid)}")
+        X = jnp.asarray(np.broadcast_to(point, (Bp, point.size)), jnp.float32)
+        gll[:, g] = -np.asarray(_batch_nll(X, *args, config, emission), np.float64)
     gll = np.where(np.isfinite(gll), gll, -np.inf)
-    w = np.exp(gll - gll.max())
-    w /= w.sum()
-    g_mean = (w[:, None] * grid).sum(0)
-    g_std = np.sqrt(np.maximum((w[:, None] * (grid - g_mean) ** 2).sum(0), 0.0))
-    x0 = np.clip(grid[int(np.argmax(gll))], 0.05, 0.95)
+    w = np.exp(gll - gll.max(1, keepdims=True))
+    w /= w.sum(1, keepdims=True)
+    g_mean = np.einsum("bg,gt->bt", w, grid)
+    g_std = np.sqrt(np.maximum(np.einsum("bg,bgt->bt", w, (grid[None] - g_mean[:, None]) ** 2), 0.0))
+    best_g = np.argmax(gll, 1)
+    x0 = np.clip(grid[best_g], 0.05, 0.95)
     theta0 = jnp.asarray(np.log(x0 / (1 - x0)), jnp.float32)
-    args = (C, Mk, Ra, jnp.asarray(hk), jnp.asarray(hr), jnp.asarray(hidx), basis)
-    theta, hist = _refine(theta0, args, config, emission, int(steps), float(learning_rate))
+    theta, hist, done = _refine_batch(theta0, args, config, emission, int(steps), float(learning_rate),
+                                      float(tol) * np.maximum(n_steps_b, 1), int(patience),
+                                      lambda i: tick(len(grid) + i, total, f"refining: step {i}/{int(steps)}"))
     x = _EDGE + (1 - 2 * _EDGE) * jax.nn.sigmoid(theta)
-    ll = -float(_nll_and_grad(x, *args, config, emission)[0])
-    if not ll >= gll.max():  # the refinement must never end below its start
-        x, ll = jnp.asarray(grid[int(np.argmax(gll))]), float(gll.max())
-    H = _hessian(x, args, config, emission)
-    return TypeFit(traits=np.asarray(x, np.float64), std=_laplace_std(H), grid_traits=g_mean, grid_std=g_std,
-                   loglik=ll, grid=grid, grid_loglik=gll, history=np.asarray(hist, np.float64), hessian=H,
-                   n_sequences=n_seq, n_steps=int(m.sum()))
+    ll = -np.asarray(_batch_nll(x, *args, config, emission), np.float64)
+    worse = ~(ll >= gll.max(1))  # the refinement must never end below its start
+    x = np.where(worse[:, None], grid[best_g], np.asarray(x))
+    ll = np.where(worse, gll.max(1), ll)
+    Hs = _hessian_batch(x, args, config, emission,
+                        lambda j: tick(len(grid) + done + j, total, f"curvature {j}/{n_hess}"))
+    tick(total, total, "done")
+    out = []
+    for b, (c, m, *_rest) in enumerate(prep):
+        out.append(TypeFit(traits=np.asarray(x[b], np.float64), std=_laplace_std(Hs[b]), grid_traits=g_mean[b],
+                           grid_std=g_std[b], loglik=float(ll[b]), grid=grid, grid_loglik=gll[b],
+                           history=np.asarray(hist[b], np.float64), hessian=Hs[b], n_sequences=int(c.shape[0]),
+                           n_steps=int(m.sum())))
+    return out
+
+
+_LEN_STEP = 8  # sequences are grouped by length rounded up to a multiple of this (padding kept small)
+_SEQ_STEP = 32  # each group's sequence count is padded to a multiple of this (few compiled shapes)
+
+
+def _length_buckets(prep) -> tuple:
+    """All humans' sequences, flattened and grouped by length: a tuple of (human (S,), history
+    index (S,), codes (S, L), mask (S, L), robot actions (S, L)) per length group; padding
+    sequences are fully masked (log-likelihood 0) and belong to human 0."""
+    rows = []  # (human, history, codes, mask, robot actions, length) per sequence
+    for b, (c, m, r, _hk, _hr, hidx) in enumerate(prep):
+        last = np.where(m.any(1), m.shape[1] - np.argmax(m[:, ::-1], 1), 0)
+        for i in range(c.shape[0]):
+            rows.append((b, hidx[i], c[i], m[i], r[i], int(last[i])))
+    groups = {}
+    for row in rows:
+        groups.setdefault(max(-(-row[5] // _LEN_STEP), 1) * _LEN_STEP, []).append(row)
+    out = []
+    for L, g in sorted(groups.items()):
+        S = -(-len(g) // _SEQ_STEP) * _SEQ_STEP
+        hb, hh = np.zeros(S, np.int32), np.zeros(S, np.int32)
+        C, M, R = np.zeros((S, L), np.int32), np.zeros((S, L), bool), np.zeros((S, L), np.int32)
+        for i, (b, h, c, m, r, n) in enumerate(g):
+            hb[i], hh[i] = b, h
+            C[i, :n], M[i, :n], R[i, :n] = c[:n], m[:n], r[:n]
+        out.append(tuple(jnp.asarray(a) for a in (hb, hh, C, M, R)))
+    return tuple(out)
+
+
+def _nll_per_human(X, HK, HR, seqs, basis, config, emission):
+    """Negative total log-likelihood (B,) of each human at its traits X (B, 4): the params of every
+    (human, history) pair (B, H), then every sequence under its own human and history."""
+    def params(x, hk, hr):
+        def one(k, r):
+            h = HumanState(s=jnp.int32(0), k_t=k, n_r=r, interfered=jnp.bool_(False), n_fail=jnp.int32(0),
+                           t=jnp.int32(0))
+            return differentiable_params(x, h, config, basis)
+
+        return jax.vmap(one)(hk, hr)
+
+    P = jax.vmap(params)(X, HK, HR)  # leaves (B, H, ...)
+    E = emission_table(emission)
+    total = jnp.zeros(X.shape[0], jnp.float32)
+    for hb, hh, C, M, R in seqs:
+        def one_seq(b, h, c, m, r):
+            return _loglik_one(jax.tree_util.tree_map(lambda v: v[b, h], P), c, m, r, E)
+
+        ll = jax.vmap(one_seq)(hb, hh, C, M, R)
+        total = total + jax.ops.segment_sum(ll, hb, num_segments=X.shape[0])
+    return -total
+
+
+@functools.partial(jax.jit, static_argnames=("config", "emission"))
+def _batch_nll(X, HK, HR, seqs, basis, config, emission):
+    """``_nll_per_human`` jitted (B,)."""
+    return _nll_per_human(X, HK, HR, seqs, basis, config, emission)
+
+
+@functools.partial(jax.jit, static_argnames=("config", "emission"))
+def _batch_nll_and_grad(X, HK, HR, seqs, basis, config, emission):
+    """Negative total log-likelihoods (B,) at X (B, 4) and their gradients (B, 4) (each human's
+    value depends on its own row of X only, so the gradient of the sum is per human)."""
+    def f(y):
+        v = _nll_per_human(y, HK, HR, seqs, basis, config, emission)
+        return v.sum(), v
+
+    (_, v), g = jax.value_and_grad(f, has_aux=True)(X)
+    return v, g
+
+
+@functools.partial(jax.jit, static_argnames=("learning_rate",))
+def _adam_update(theta, state, gx, active, learning_rate):
+    """One Adam step on theta (B, 4) of the active humans, from the gradient gx in trait space."""
+    sig = jax.nn.sigmoid(theta)
+    g = jnp.nan_to_num(gx * (1 - 2 * _EDGE) * sig * (1 - sig)) * active[:, None]
+    upd, state = optax.adam(learning_rate).update(g, state, theta)
+    return optax.apply_updates(theta, upd), state
+
+
+def _adam_step(theta, state, active, args, config, emission, learning_rate):
+    """One Adam step of every active human on theta (B, 4), traits = _EDGE + (1 - 2 _EDGE) sigmoid(theta);
+    returns (new theta, new state, negative log-likelihood (B,) at the old theta). The value and
+    gradient are the jitted ``_batch_nll_and_grad`` the curvature uses too (compiled once)."""
+    val, gx = _batch_nll_and_grad(_EDGE + (1 - 2 * _EDGE) * jax.nn.sigmoid(theta), *args, config, emission)
+    theta, state = _adam_update(theta, state, gx, active, learning_rate)
+    return theta, state, val
+
+
+def _refine_batch(theta0, args, config, emission, steps, learning_rate, tol_b, patience, tick):
+    """Adam on all humans together; each keeps its best theta and stops (frozen) once its best value
+    improved by less than ``tol_b`` (B,) over ``patience`` steps. Returns (best theta (B, 4),
+    histories (list of (steps_b,) log-likelihoods), steps taken)."""
+    state = optax.adam(learning_rate).init(theta0)
+    B = theta0.shape[0]
+    theta, best = theta0, np.array(theta0)
+    best_val = np.full(B, np.inf)
+    active = np.ones(B, bool)
+    hist = [[] for _ in range(B)]
+    trail = []  # best values per step, for the stopping rule
+    i = 0
+    for i in range(steps):
+        tick(i)
+        th_old = np.asarray(theta)
+        theta, state, val = _adam_step(theta, state, jnp.asarray(active, jnp.float32), args, config, emission,
+                                       learning_rate)
+        val = np.asarray(val, np.float64)
+        for b in np.flatnonzero(active):
+            hist[b].append(-val[b])
+        better = active & (val < best_val)
+        best[better], best_val[better] = th_old[better], val[better]
+        trail.append(best_val.copy())
+        if len(trail) > patience:
+            stalled = (trail[-patience - 1] - trail[-1]) < tol_b
+            active &= ~stalled
+        if not active.any():
+            i += 1
+            break
+    else:
+        i = steps
+    if steps:
+        # the value at the last theta: counted like the original loop's final evaluation
+        val = np.asarray(_batch_nll(_EDGE + (1 - 2 * _EDGE) * jax.nn.sigmoid(theta), *args, config, emission),
+                         np.float64)
+        better = active & (val < best_val)
+        best[better] = np.asarray(theta)[better]
+    return jnp.asarray(best), [np.asarray(h) for h in hist], i
+
+
+def _hessian_batch(x, args, config, emission, tick, h: float = 1e-2) -> np.ndarray:
+    """(B, 4, 4) Hessians of the negative log-likelihoods at x (B, 4) by central differences of the
+    exact batched gradient; steps kept inside [0, 1] (one-sided at the cube's faces). Symmetrised."""
+    x = np.asarray(x, np.float64)
+    B, D = x.shape
+    Hs = np.zeros((B, D, D))
+    for j in range(D):
+        lo, hi = x.copy(), x.copy()
+        lo[:, j], hi[:, j] = np.maximum(x[:, j] - h, 0.0), np.minimum(x[:, j] + h, 1.0)
+        tick(2 * j)
+        g_hi = np.asarray(_batch_nll_and_grad(jnp.asarray(hi, jnp.float32), *args, config, emission)[1], np.float64)
+        tick(2 * j + 1)
+        g_lo = np.asarray(_batch_nll_and_grad(jnp.asarray(lo, jnp.float32), *args, config, emission)[1], np.float64)
+        Hs[:, :, j] = (g_hi - g_lo) / (hi[:, j] - lo[:, j])[:, None]
+    return 0.5 * (Hs + np.swapaxes(Hs, 1, 2))
 
 
 def _bucket(n: int, lo: int) -> int:

@@ -10,6 +10,7 @@ import pytest
 from fabric_jax.abps.tables import step_table
 from fabric_jax.humans.model import known_types
 from fabric_jax.sim import controllers as ctl
+from fabric_jax.foxglove import VIEW_TOPICS
 from fabric_jax.sim.recording import CHANNELS, RecordingError, read_recording, record_rollout
 from fabric_jax.sim.rollout import Scenario, rollout
 from tests.cheap_policy import controller_library
@@ -44,7 +45,9 @@ def test_channels_are_json_schema_and_utility_matches(run, tmp_path):
         summary = make_reader(f).get_summary()
     topics = {c.topic: c for c in summary.channels.values()}
     # no poses in an event-backend log: no tf channel
-    assert set(topics) == {f"/sim/pair0/{k}" for k in CHANNELS if k != "tf"}
+    assert {t for t in topics if t.startswith("/sim/")} == {f"/sim/pair0/{k}" for k in CHANNELS if k != "tf"}
+    # the shared view topics (the runtime writes the same); no type belief given, no type-belief channel
+    assert {t for t in topics if not t.startswith("/sim/")} == {v for k, v in VIEW_TOPICS.items() if k != "type_belief"}
     for c in topics.values():
         assert c.message_encoding == "json"
         sch = summary.schemas[c.schema_id]

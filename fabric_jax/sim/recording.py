@@ -92,15 +92,24 @@ def _gesture(obs):
 
 
 def record_rollout(path, steps, pairs=None, ids=None, gamma: float = 0.98, state_names=None,
-                   metadata: dict | None = None) -> Path:
+                   metadata: dict | None = None, start_time: float | None = None, type_belief=None,
+                   type_names=None, policy_names=None, geometry=None) -> Path:
     """Write the valid steps of the selected ``pairs`` of a full ``StepLog`` to an MCAP file.
 
     steps: ``StepLog`` with axes (n_pairs, n_tasks, max_steps, ...) (``log_steps=True``);
     pairs: indices to record (default all); ids: dict of per-pair arrays (length n_pairs);
     gamma: the scenario's discount (for the running utility); state_names: the A-POMDP's state
-    names (default the user-study model's). Returns the path.
+    names (default the user-study model's). start_time: the recording's start (s since the epoch,
+    default now): log times are start_time + t. The first recorded pair is also written on the
+    shared view topics of ``fabric_jax.foxglove`` (the runtime's ``--record`` writes the same), with
+    the layout beside the file (``<path>.layout.json``): type_belief (n_pairs, n_tasks, n_types),
+    optional, the type belief after each task; type_names / policy_names: names for ids' type_id /
+    policy_id; geometry: the scene's numbers (``fabric_jax.foxglove.DEFAULT_GEOMETRY`` keys).
+    Returns the path.
     """
     from mcap.writer import Writer
+
+    from fabric_jax import foxglove as fx
 
     if steps.robot_action is None:
         raise RecordingError("record_rollout: the step log was recorded with log_steps=False")
@@ -119,6 +128,12 @@ def record_rollout(path, steps, pairs=None, ids=None, gamma: float = 0.98, state
     ap_names = tuple(state_names) if state_names else ap_names
     a = {k: (None if v is None else np.asarray(v)) for k, v in steps._asdict().items()}
     has_poses = a.get("poses") is not None
+    start = fx.now() if start_time is None else float(start_time)
+    if type_belief is not None:
+        type_belief = np.asarray(type_belief, np.float64)
+        if type_belief.ndim != 3 or type_belief.shape[:2] != valid.shape[:2]:
+            raise RecordingError(f"record_rollout: field 'type_belief': shape {type_belief.shape}, expected "
+                                 f"({valid.shape[0]}, {valid.shape[1]}, n_types)")
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -129,14 +144,32 @@ def record_rollout(path, steps, pairs=None, ids=None, gamma: float = 0.98, state
         w.start(profile="", library="fabric_jax.sim.recording")
         meta = {"pairs": json.dumps([int(p) for p in pairs]), "ids": json.dumps(
             {k: {str(int(p)): v[p].item() for p in pairs} for k, v in ids.items()}), "id_dtypes": json.dumps({k: v.dtype.str for k, v in ids.items()}), "gamma": repr(float(gamma)),
-                "belief_size": str(a["belief"].shape[-1])}
+                "belief_size": str(a["belief"].shape[-1]), "start_time": repr(start)}
         meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
         w.add_metadata("fabric_sim", meta)
         sids = {k: w.register_schema(name=_SCHEMA_NAME[k], encoding="jsonschema", data=json.dumps(s).encode())
                 for k, s in SCHEMAS.items()}
+        vsid = {k: w.register_schema(name=fx.SCHEMA_NAMES[k], encoding="jsonschema", data=json.dumps(s).encode())
+                for k, s in fx.VIEW_SCHEMAS.items()}
+        vch = {k: w.register_channel(topic=fx.VIEW_TOPICS[k], message_encoding="json", schema_id=vsid[k])
+               for k in fx.VIEW_TOPICS if k != "type_belief" or type_belief is not None}
+
+        def view(kind, msg, t_s):
+            nonlocal seq
+            seq += 1
+            vns = fx.log_time_ns(start, t_s)
+            w.add_message(vch[kind], log_time=vns, publish_time=vns, sequence=seq,
+                          data=json.dumps(msg, allow_nan=False).encode())
+
+        def id_of(name, p):
+            return int(ids[name][p]) if name in ids else None
+
         for p in pairs:
             ch = {k: w.register_channel(topic=f"/sim/pair{int(p)}/{k}", message_encoding="json", schema_id=sids[k])
                   for k in CHANNELS if k != "tf" or has_poses}
+            twin = p == pairs[0]  # the pair shown on the shared view topics
+            if twin:
+                view("scene", fx.scene_message(0.0, start, geometry), 0.0)
             t = 0.0
             for task in range(valid.shape[1]):
                 util, disc = 0.0, 1.0
@@ -160,7 +193,7 @@ def record_rollout(path, steps, pairs=None, ids=None, gamma: float = 0.98, state
                                    "duration": float(a["duration"][i])},
                         "reward": {**key, "reward": rew, "utility": util},
                     }
-                    ns = int(round(t * 1e9))
+                    ns = fx.log_time_ns(start, t)
                     if has_poses:
                         stamp = {"sec": ns // 10**9, "nsec": ns % 10**9}
                         msgs["tf"] = {"transforms": [
@@ -173,9 +206,23 @@ def record_rollout(path, steps, pairs=None, ids=None, gamma: float = 0.98, state
                         seq += 1
                         w.add_message(ch[kind], log_time=ns, publish_time=ns, sequence=seq,
                                       data=json.dumps(msg, allow_nan=False).encode())
+                    if twin:
+                        view("state_belief", fx.state_belief_message(t, a["belief"][i], ap_names, ts, int(p), int(task),
+                                                                     int(k)), t)
+                        pid = id_of("policy_id", p)
+                        pname = (policy_names[pid] if policy_names is not None and pid is not None
+                                 and 0 <= pid < len(policy_names) else (None if pid is None else f"policy {pid}"))
+                        view("timeline", fx.timeline_message(t, r_names[ra], ra, pname, pid, int(p), int(task),
+                                                             int(k)), t)
+                        if has_poses:
+                            view("scene", fx.scene_message(t, start, geometry, a["poses"][i]), t)
                     t += float(a["duration"][i])
+                if twin and type_belief is not None:
+                    view("type_belief", fx.type_belief_message(t, type_belief[p, task], type_names,
+                                                               id_of("type_id", p), int(p), int(task)), t)
         w.finish()
     tmp.replace(path)
+    fx.write_layout(path)
     return path
 
 

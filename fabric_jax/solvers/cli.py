@@ -2,7 +2,7 @@
 
 Usage (like APPL's ``pomdpsol``)::
 
-    fabric-solve PATH [--time-limit S] [--belief-points N] [--out POLICY]
+    fabric-solve PATH [--time-limit S] [--belief-points N] [--out POLICY] [--memory-limit BYTES]
                       [--max-iter N] [--precision P] [--alphas K] [--seed N]
 
 Prints exactly one JSON line on stdout::
@@ -16,10 +16,19 @@ compilation part under ``--time-limit``, null otherwise); ``policy_verified`` sa
 written file was read back and gives the same value at ``b0``. The default output
 is ``<model stem>.policy`` in the current directory.
 
-Time limit: the solver iterates in chunks (one compile) and stops when the time
-is spent (counted after compilation, at least one iteration), when the gap at ``b0`` is
-within ``--precision``, when the bounds stall, or after ``--max-iter`` iterations;
-the JSON line says which through ``converged`` and ``iterations``.
+Time limit: the solver iterates in chunks and stops when the time is spent (counted
+after the first compilation, at least one iteration), when the gap at ``b0`` is within
+``--precision``, or after ``--max-iter`` iterations (default: no cap); it does not stop
+on a stall: when the belief set (``--belief-points``, the initial capacity) is full and
+the time left allows a compile, the set doubles. The JSON line says how it ended through
+``converged`` and ``iterations``. Compilations persist in ``$FABRIC_JAX_CACHE`` (default
+~/.cache/fabric_jax/jax, shared with the pipelines; empty: off), so a rerun on a model of
+the same shape skips them.
+
+Memory: the backups are chunked so the estimated peak stays under ``--memory-limit``
+(default half the device's memory); the estimate is printed on stderr before the solve,
+and a model that cannot fit exits 2 with the estimate's terms instead of an XLA
+out-of-memory crash (an out-of-memory error that still happens exits 1 with a message).
 
 Exit codes: 0 solved; 2 bad input (unreadable or malformed model file, bad
 option), the message on stderr names the file and line; 1 other failures.

@@ -33,15 +33,36 @@ that grows by reachable-belief expansion, and iterates:
 The loop stops when the gap at ``b0`` is within ``atol + tol * max(|lower|, |upper|)``,
 when neither bound at ``b0`` moved by more than ``stall_tol`` (relative) for
 ``stall_iter`` iterations, or after ``max_iter`` iterations; ``Policy.converged`` says
-whether the gap was reached, ``Policy.iterations`` how many iterations ran. Everything
-is jitted with static shapes; ``solve_pomdp_batch`` vmaps the solve over a stacked batch
-of models of equal shape inside one ``jit``. ``solve_pomdp(..., time_limit=S)`` runs the
-same iterations in chunks (one compile) and stops when S seconds of solving are spent.
+whether the gap was reached, ``Policy.iterations`` how many iterations ran. A walker
+restarts at ``b0`` early where the bounds at its belief already agree (HSVI's trial end).
 
-Cost per iteration and model: O(B·A·Z·K·S) for the lower backup (K = B + A) and,
-with the sawtooth, O(B·A·Z·B·S) for the upper backup; beliefs are processed in
-chunks of ``chunk`` to bound memory. Sweeps cost O(K·Z·S²) (lower) and O(B·A·Z)
-(upper) each.
+Kernels (pure, jit/vmap-able, one model; a batch is a ``map_fn`` over them)::
+
+    inp = solver_inputs(model, config)        # host arrays; sparse T lists where T is sparse
+    tb = prepare(inp, config)                 # Tables: rewards, blind lower bounds, FIB
+    st = init(tb, key, config)                # PBVIState (named fields, see its docstring)
+    st = step(tb, st, config)                 # one iteration; run() loops it in a while_loop
+    pol = finish(tb, st, config)              # Policy
+
+``solve_kernel`` chains them; ``batch_solver(config, map_fn)`` jits it under ``jax.vmap`` (or
+any map, e.g. the device-sharded map of ``fabric_jax.scale.sharding``); ``solve_pomdp_batch``
+is that with validation. ``solve_anytime`` runs ``run`` in chunks under a wall-clock limit
+(compile timed apart) with no stall stop: when the belief set is full and the time left allows
+a compile, ``grow_state`` doubles its capacity and the solve continues from its state.
+
+Memory: ``plan_memory`` sizes the chunks (lower backup: beliefs; sawtooth: successor beliefs;
+dense sweeps: vectors) so the estimated peak stays under ``config.memory_limit`` (default half
+the device's memory), and raises ``MemoryLimitError`` (with the terms of the estimate) before
+anything compiles when even chunks of one do not fit. Successor beliefs are formed per chunk
+(``tau = O_z * (b T_a)``), never the (A, S, S', Z) tensor; a sparse T (at most S/4 non-zeros
+per row and column) is kept as successor/predecessor lists; sawtooth anchors of large models
+keep their 64 largest entries (``anchor_support``; an anchor with a wider support is skipped,
+which keeps the bound valid).
+
+Cost per iteration and model: O(B·A·S·s_T + B·A·Z·K·S) for the lower backup (K = B + A, s_T
+the non-zeros of a T row, S with a dense T) and, with the sawtooth, O(B·A·Z·B·k) for the
+upper backup (k = S or ``anchor_support``); the corner backups (``corners``, on for S <= 256)
+add O(S·A·Z·B·k). Sweeps cost O(K·Z·S + K·S·s_T) (lower) and O(B·A·Z) (upper) each.
 """
 
 from __future__ import annotations
@@ -855,8 +876,9 @@ def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> Mem
 
 
 class AnytimeInfo(NamedTuple):
-    """What ``solve_anytime`` did: compile seconds (first compile), solve seconds, the belief capacity at
-    the end, how often it grew, the memory plan of the last capacity."""
+    """What ``solve_anytime`` did: compile seconds (the first compiles and the initial bounds: blind
+    policies and FIB), solve seconds, the belief capacity at the end, how often it grew, the memory plan
+    of the last capacity."""
 
     compile_s: float
     solve_s: float
@@ -906,12 +928,13 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     cfg = plan.config
     tc = time.perf_counter()
     prep, ini, chunk, fin = _anytime_fns(cfg)
-    tb = prep(inp)
+    tb = jax.block_until_ready(prep(inp))
     st = ini(tb, key)
+    tl = time.perf_counter()
     chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
-    compile_s = time.perf_counter() - tc
+    compile_s = time.perf_counter() - tc  # compiles and the initial bounds (blind policies, FIB)
     t0 = time.perf_counter()
-    it, n, grown, last_compile = 0, 1, 0, compile_s
+    it, n, grown, last_compile, told = 0, 1, 0, t0 - tl, False
     while it < cfg.max_iter:
         ts = time.perf_counter()
         st, fin_ = chunk_c(tb, st, jnp.int32(it + n))
@@ -923,8 +946,12 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
         if fin_ or left <= dt_it:
             break
         NB = st.beliefs.shape[0]
-        if grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs) \
-                and left > 1.5 * last_compile + 4 * dt_it:
+        full = grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs)
+        if full and not left > 1.5 * last_compile + 4 * dt_it:
+            if log and not told:
+                log(f"belief set full at {NB}: not grown ({left:.0f} s left, a compile took {last_compile:.0f} s)")
+            told = True
+        elif full:
             try:
                 new_plan = plan_inputs(cfg.replace(n_beliefs=2 * NB, chunk=config.chunk, upper_chunk=config.upper_chunk,
                                              sweep_chunk=config.sweep_chunk), inp, 1)

@@ -11,6 +11,12 @@ Channels (JSON messages, JSON-schema described; log_time = the message's ``t`` i
 - ``/fabric/errors``: refused input lines and the reason.
 
 With several socket clients every record of client k carries ``"session": k`` (1, 2, ...).
+
+The decisions and task ends are also written on the shared view topics of ``fabric_jax.foxglove``
+(state belief with state names, action/policy timeline, type belief; the conveyor scene once at
+the start), the topics and schemas the simulator's recordings use, and the Foxglove layout is
+written beside the file (``<file>.layout.json``): a lab session and its simulated twin open in
+the same layout. Log times are the recorder's wall-clock start plus the messages' ``t`` (s).
 Problems with a recording are ``RecordingError``s naming the file: a target that cannot be
 written fails when the recorder is made (the header is written and flushed at once), a file
 that is missing, empty, not MCAP or truncated fails when read.
@@ -65,6 +71,18 @@ class RecordingError(Exception):
     """An MCAP recording that cannot be written or read; the message names the file."""
 
 
+def _export_type_names(metadata) -> list | None:
+    """The type names of the export named by ``metadata["export"]`` (its abps.json), if readable."""
+    d = (metadata or {}).get("export")
+    if not d:
+        return None
+    try:
+        names = json.loads((Path(d) / "abps.json").read_text()).get("type_names")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return [str(x) for x in names] if isinstance(names, list) else None
+
+
 _MAX_NS = 2**64 - 1  # MCAP log times are unsigned 64-bit nanoseconds
 # Bytes of messages per compressed chunk: a busy session's records reach the file within about a
 # second (less is lost if the process is killed) and the compression buffers stay small.
@@ -84,9 +102,15 @@ class McapRecorder:
     or from ``close`` if a write failed later (e.g. the disk filled up).
     """
 
-    def __init__(self, path: str | Path, metadata: dict | None = None):
+    def __init__(self, path: str | Path, metadata: dict | None = None, start_time: float | None = None,
+                 state_names=None, type_names=None):
         from mcap.writer import Writer
 
+        from fabric_jax import foxglove as fx
+
+        self._start = fx.now() if start_time is None else float(start_time)
+        self._state_names = None if state_names is None else [str(x) for x in state_names]
+        self._type_names = [str(x) for x in type_names] if type_names is not None else _export_type_names(metadata)
         self.path = Path(path)
         self._f = None
         try:
@@ -94,14 +118,22 @@ class McapRecorder:
             self._f = open(self.path, "wb")
             self._w = Writer(self._f, chunk_size=CHUNK_BYTES)
             self._w.start(profile="", library="fabric_jax.runtime")
-            if metadata:
-                self._w.add_metadata("fabric", {str(k): str(v) for k, v in metadata.items()})
+            self._w.add_metadata("fabric", {**{str(k): str(v) for k, v in (metadata or {}).items()},
+                                            "start_time": repr(self._start)})
             self._ch = {}
             for key, topic in TOPICS.items():
                 sid = self._w.register_schema(name=_SCHEMAS[key]["title"], encoding="jsonschema",
                                               data=json.dumps(_SCHEMAS[key]).encode())
                 self._ch[key] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            for key, topic in fx.VIEW_TOPICS.items():
+                sid = self._w.register_schema(name=fx.SCHEMA_NAMES[key], encoding="jsonschema",
+                                              data=json.dumps(fx.VIEW_SCHEMAS[key]).encode())
+                self._ch["view/" + key] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            ns0 = fx.log_time_ns(self._start, 0.0)
+            self._w.add_message(self._ch["view/scene"], log_time=ns0, publish_time=ns0, sequence=0,
+                                data=json.dumps(fx.scene_message(0.0, self._start)).encode())
             self._f.flush()  # a full or unwritable target fails here, not at the end
+            fx.write_layout(self.path)
         except OSError as e:
             if self._f is not None:
                 try:
@@ -144,12 +176,37 @@ class McapRecorder:
     def write(self, kind: str, record: dict, t: float | None = None) -> None:
         if self._error is not None:
             raise RecordingError(self._error)
-        ns = min(_MAX_NS, max(0, int(round((t if t is not None else 0.0) * 1e9))))
-        item = (kind, ns, json.dumps(record, allow_nan=False).encode())
+        from fabric_jax import foxglove as fx
+
+        ns = fx.log_time_ns(self._start, t)
+        items = [(kind, ns, json.dumps(record, allow_nan=False).encode())]
+        for vkind, msg in self._view(kind, record, t):
+            items.append(("view/" + vkind, ns, json.dumps(msg, allow_nan=False).encode()))
         with self._lock:
             if self._closed:
                 return
-            self._q.put(item)  # under the lock: arrival order, and nothing queued after the stop
+            for item in items:
+                self._q.put(item)  # under the lock: arrival order, and nothing queued after the stop
+
+    def _view(self, kind: str, record: dict, t):
+        """The shared view messages (``fabric_jax.foxglove``) of a decision or a task end."""
+        from fabric_jax import foxglove as fx
+        from fabric_jax import vocab
+
+        tt = 0.0 if t is None else float(t)
+        pair = int(record.get("session", 0) or 0)
+        if kind == "decisions" and isinstance(record.get("belief"), list):
+            b = record["belief"]
+            names = self._state_names or (vocab.APOMDP_STATES if len(b) == len(vocab.APOMDP_STATES) else None)
+            yield "state_belief", fx.state_belief_message(tt, b, names, None, pair, record.get("task"),
+                                                          record.get("step"))
+            if "action" in record:
+                yield "timeline", fx.timeline_message(tt, record["action"], int(record.get("action_index", -1)),
+                                                      record.get("policy"), record.get("policy_index"), pair,
+                                                      record.get("task"), record.get("step"))
+        elif kind == "events" and record.get("event") == "task_end" and isinstance(record.get("type_belief"), list):
+            yield "type_belief", fx.type_belief_message(tt, record["type_belief"], self._type_names, None, pair,
+                                                        record.get("task"))
 
     def close(self) -> None:
         """Write what is queued, finish the file; ``RecordingError`` if any write failed."""

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.abps.performance import PerformanceModel, gaussian_model, is_traced
 
 __all__ = [
@@ -38,11 +39,11 @@ __all__ = [
 ]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class ObservationModel:
     """log P(code | tau, pi): log_probs[n_policies, n_types, n_codes] (natural log, rows logsumexp to 0)."""
 
-    log_probs: Any
+    log_probs: Any  # [n_policies, n_types, n_codes]
 
     @property
     def n_policies(self) -> int:
@@ -59,9 +60,6 @@ class ObservationModel:
     @property
     def probs(self):
         return jnp.exp(self.log_probs)
-
-
-jax.tree_util.register_dataclass(ObservationModel, data_fields=["log_probs"], meta_fields=[])
 
 
 def encode_observables(bits):

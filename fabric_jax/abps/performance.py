@@ -16,14 +16,13 @@ Two kinds (static metadata, so one compile serves one kind):
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fabric_jax import online
+from fabric_jax import online, struct
 
 __all__ = [
     "PerformanceModel",
@@ -50,7 +49,7 @@ def is_traced(*xs) -> bool:
     return any(isinstance(x, _Tracer) for x in xs)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class PerformanceModel:
     """P(U | tau, pi). mu, sigma: [n_types, n_policies] (utility units; sigma > 0).
 
@@ -59,11 +58,11 @@ class PerformanceModel:
     kind: "gaussian" | "ecdf" (static).
     """
 
-    mu: Any
-    sigma: Any
-    samples: Any = None
-    counts: Any = None
-    kind: str = "gaussian"
+    mu: Any  # [n_types, n_policies] mean utility
+    sigma: Any  # [n_types, n_policies] standard deviation (> 0)
+    samples: Any = None  # [n_types, n_policies, n_max] sorted, +inf padded ("ecdf"), or None
+    counts: Any = None  # [n_types, n_policies] int32 real samples, or None
+    kind: str = struct.static_field(default="gaussian")  # "gaussian" | "ecdf"
 
     @property
     def n_types(self) -> int:
@@ -73,13 +72,6 @@ class PerformanceModel:
     def n_policies(self) -> int:
         return int(self.mu.shape[-1])
 
-    def replace(self, **kw) -> "PerformanceModel":
-        return dataclasses.replace(self, **kw)
-
-
-jax.tree_util.register_dataclass(
-    PerformanceModel, data_fields=["mu", "sigma", "samples", "counts"], meta_fields=["kind"]
-)
 
 
 def gaussian_model(mu, sigma, sigma_floor: float = DEFAULT_SIGMA_FLOOR) -> PerformanceModel:

@@ -33,8 +33,8 @@ from fabric_jax.humans.model import HumanParams, HumanState, human_step, initial
 from fabric_jax.humans.spec import A, S
 from fabric_jax.models.observations import N_CODES, OBSERVABLES
 
-__all__ = ["EmissionConfig", "emission_table", "simulate", "sequence_loglik", "likelihood_matrix",
-           "DEFAULT_ROBOT_PROBS"]
+__all__ = ["EmissionConfig", "emission_table", "simulate", "sequence_loglik", "sequence_loglik_one",
+           "likelihood_matrix", "DEFAULT_ROBOT_PROBS"]
 
 _BIT = {n: i for i, n in enumerate(OBSERVABLES)}
 # Robot actions for validation rollouts (idle, grasp, cancel, point, graspPlanning).
@@ -112,7 +112,12 @@ def simulate(key, params: HumanParams, robot_actions, emission: EmissionConfig =
     return ss, aa, zz, final
 
 
-def _loglik_one(params: HumanParams, codes, mask, robot_actions, E):
+def sequence_loglik_one(params: HumanParams, codes, mask, robot_actions, E):
+    """log P(codes | type) of one sequence by the forward algorithm; () float32, -inf if impossible.
+
+    params: one unbatched type; codes, mask, robot_actions: (L,) (masked-out steps are skipped);
+    E: (S, A, n_codes) emission table (``emission_table``). Differentiable in params; vmappable.
+    """
     restart = params.rules.restart_on_terminal
     b0 = jnp.zeros(S, jnp.float32).at[spec.state("TaskHuman")].set(1.0)
     gs, gf, th = spec.state("GlobalSuccess"), spec.state("GlobalFail"), spec.state("TaskHuman")
@@ -135,10 +140,13 @@ def _loglik_one(params: HumanParams, codes, mask, robot_actions, E):
     return ll
 
 
+_loglik_one = sequence_loglik_one  # the old private name, still imported by learning.types (being edited)
+
+
 @functools.partial(jax.jit, static_argnames=("emission",))
 def _loglik_matrix(params, codes, mask, robot_actions, emission):
     E = emission_table(emission)
-    per_seq = jax.vmap(_loglik_one, in_axes=(None, 0, 0, 0, None))
+    per_seq = jax.vmap(sequence_loglik_one, in_axes=(None, 0, 0, 0, None))
     return jax.vmap(per_seq, in_axes=(0, None, None, None, None), out_axes=1)(params, codes, mask, robot_actions, E)
 
 

@@ -12,7 +12,15 @@ pandas), so it starts and makes its first decision in a fraction of a second on 
 CLI: ``python -m fabric_jax.runtime EXPORT_DIR`` (see ``fabric_jax.runtime.cli``).
 """
 
-from fabric_jax.runtime.core import Decision, FabricAgent, Lookahead  # noqa: F401
+from fabric_jax.runtime.core import (  # noqa: F401
+    Decision,
+    FabricAgent,
+    Lookahead,
+    belief_update,
+    policy_lookup,
+    select_policy,
+    type_belief_update,
+)
 from fabric_jax.runtime.protocol import InputError, Message, parse_line  # noqa: F401
 from fabric_jax.runtime.session import RealtimeLoop, Runtime, replay, serve_socket  # noqa: F401
 from fabric_jax.runtime.trigger import (  # noqa: F401
@@ -26,4 +34,4 @@ from fabric_jax.runtime.trigger import (  # noqa: F401
 
 __all__ = ["Runtime", "RealtimeLoop", "FabricAgent", "Decision", "Lookahead", "InputError", "Message", "parse_line",
            "replay", "serve_socket", "TriggerConfig", "TriggerState", "on_observation", "on_timer",
-           "DecisionQueue", "Request"]
+           "DecisionQueue", "Request", "belief_update", "policy_lookup", "select_policy", "type_belief_update"]

@@ -239,9 +239,15 @@ def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.analysis import load_run
 
     run = load_run(ctx.run_dir, stage_dirs={s: ctx.inputs[s] for s in UPSTREAM})
+    video = None
+    rec = ctx.inputs["abps_models"] / "rollouts.mcap"
+    if str(ctx.cfg.get("sim", {}).get("backend", "")) == "mjx" and rec.is_file():
+        from fabric_jax.analysis.video import rollout_gif
+
+        video = rollout_gif(rec, ctx.out / "mjx_rollout.gif")  # None (with a log line) without headless GL
     with common.progress(ctx, 2, "report: figures and HTML") as bar:
         res = write_report(run, ctx.out, title=f"fabric_jax run report: {ctx.cfg.get('run_name', ctx.run_dir.name)}",
-                           progress=bar, fidelity_dir=ctx.inputs["fidelity"], config=ctx.cfg)
+                           progress=bar, fidelity_dir=ctx.inputs["fidelity"], config=ctx.cfg, mjx_video=video)
     bad = [c for c in res["checks"] if not c.ok]
     for c in bad:
         log.warning("report: sanity check %r: %s", c.name, c.detail)

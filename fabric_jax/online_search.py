@@ -82,14 +82,19 @@ def _mm(matmul: Matmul | None, xp) -> Matmul:
     return xp.matmul if matmul is None else matmul
 
 
-def children(tab, beta, *, xp, matmul: Matmul | None = None):
-    """Unnormalised children (N, A, Z, S) of beta (N, S), dropped branches zeroed, and keep (N, A, Z) bool."""
+def children(tab, beta, *, xp, matmul: Matmul | None = None, compact: bool = False):
+    """Unnormalised children (N, A, Z, S) of beta (N, S), dropped branches zeroed, and keep (N, A, Z) bool.
+
+    ``compact``: dropped children are left as they are (the caller evaluates kept rows only).
+    """
     n, s = beta.shape
     n_actions, n_obs = tab.O_azs.shape[0], tab.O_azs.shape[1]
     pred = xp.reshape(_mm(matmul, xp)(beta, tab.T_flat), (n, n_actions, 1, s))  # (N, A, 1, S')
     child = pred * tab.O_azs[None]  # (N, A, Z, S')
     mass = xp.sum(child, axis=-1)
     keep = mass > tab.eps * xp.sum(beta, axis=-1)[:, None, None]
+    if compact:
+        return child, keep
     return xp.where(keep[..., None], child, 0.0), keep
 
 
@@ -129,6 +134,6 @@ def q_values(tab, beta, depth: int, *, xp, matmul: Matmul | None = None, compact
     """Q_depth(beta, a) (N, A) of unnormalised beliefs beta (N, S); depth >= 1 (static)."""
     if depth < 1:
         raise ValueError(f"online_search.q_values: depth={depth} (expected >= 1; depth 0 is the policy lookup)")
-    child, keep = children(tab, beta, xp=xp, matmul=matmul)
+    child, keep = children(tab, beta, xp=xp, matmul=matmul, compact=compact)
     v = child_values(tab, child, keep, depth - 1, xp=xp, matmul=matmul, compact=compact)  # (N, A, Z)
     return backup(tab, beta, v, xp=xp, matmul=matmul)

@@ -121,7 +121,7 @@ class Lookahead:
         """
         t0 = time.perf_counter()
         b = np.asarray(belief, np.float64)
-        child, keep = online_search.children(self.tables, b[None], xp=np)
+        child, keep = online_search.children(self.tables, b[None], xp=np, compact=True)
         best, depth, last, aborted = None, 0, 0.0, False
         for d in range(1, self.max_depth + 1):
             elapsed = time.perf_counter() - t0

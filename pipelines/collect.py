@@ -114,6 +114,10 @@ def paired_stats(sweep_dir: str | Path, metric: str = "regret", method: str = "e
         units[job.name] = (_label(job), df[df.method == method].groupby(["scenario", "seed"])[metric].mean())
     if not units:
         raise FileNotFoundError(f"{sweep_dir}: no job has evaluate/evaluation.parquet")
+    seeds = {str(_overrides(j).get("seed", "")) for j in _jobs(sweep_dir) if j.name in units}
+    if len(seeds) > 1:
+        log.warning("collect: the sweep varies 'seed' (%s): the jobs' humans and keys differ, so the (scenario, "
+                    "seed) units are not truly paired across configs", ", ".join(sorted(seeds)))
     ref = next(iter(units)) if reference is None else str(reference)
     if ref not in units:
         raise ValueError(f"paired_stats: reference job {ref!r} not in the sweep (jobs: {list(units)})")

@@ -14,14 +14,14 @@ from pipelines.collect import collect, paired_stats, paper_table, to_latex, to_m
 SEEDS = 6
 
 
-def _sweep(tmp_path, shifts=(0.0, -1.0, 0.0)):
+def _sweep(tmp_path, shifts=(0.0, -1.0, 0.0), seeds=(7, 7, 7)):
     rng = np.random.default_rng(0)
     base = rng.normal(5.0, 4.0, size=(2, SEEDS))  # (scenario, seed): the paired units
     for n, shift in enumerate(shifts):
         job = tmp_path / str(n)
         (job / ".hydra").mkdir(parents=True)
         (job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"abps.hazard={0.1 * (n + 1):.1f}",
-                                                                       f"seed={n}", "scenario.types=[a,b]"]))
+                                                                       f"seed={seeds[n]}", "scenario.types=[a,b]"]))
         (job / "evaluate").mkdir()
         (job / "evaluate" / "stage.json").write_text(json.dumps({"summary": {
             "rows": 10, "table": "scenario method regret\nknown ei 1.0\n", "note": "one line"}}))
@@ -38,9 +38,11 @@ def _sweep(tmp_path, shifts=(0.0, -1.0, 0.0)):
     return base
 
 
-def test_collect_types_overrides_and_leaves_printed_tables_out(tmp_path):
-    _sweep(tmp_path)
-    t = collect(tmp_path)
+def test_collect_types_overrides_and_leaves_printed_tables_out(tmp_path, caplog):
+    _sweep(tmp_path, seeds=(0, 1, 2))
+    with caplog.at_level("WARNING", logger="fabric_jax.pipeline"):
+        t = collect(tmp_path)
+    assert "varies 'seed'" in caplog.text, "a sweep over seeds is not paired: collect says so"
     assert t["seed"].tolist() == [0, 1, 2] and pd.api.types.is_integer_dtype(t["seed"])
     assert pd.api.types.is_float_dtype(t["abps.hazard"])
     assert t["scenario.types"].tolist() == ["[a,b]"] * 3, "a list override stays its text"

@@ -43,9 +43,11 @@ window of ``+-drift_window`` tasks of the segment (drift).
 With ``oracle="realised"`` (the default) the oracle is the *realised best library policy per
 human*: every library policy is run as a fixed-policy session on the evaluated seed's own keys
 (common random numbers), and the oracle picks, for each human (segment of ``switch_every``
-tasks; a drifting human's whole segment), the policy whose realised mean utility over that
+tasks), the policy whose realised mean utility over that
 segment was highest. Its realised utility on a task is that fixed session's, so a method that
-picks the same policy gets the same outcome and regret 0.
+picks the same policy gets the same outcome and regret 0. A drifting human's oracle ranks by
+the realised means over ``+-drift_window`` tasks of the segment instead (the best policy moves
+with the drift; an adaptive method can still beat it on a task).
 
 Regret: ``regret`` = the oracle method's realised utility on the same (seed, task) minus
 the utility obtained (direct rollouts, common random numbers); with the realised oracle its
@@ -96,7 +98,7 @@ from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
 
-__all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "ORACLES", "segment_means", "evaluate", "evaluate_log", "short_term",
+__all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "ORACLES", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]
 
 EVAL_METHODS = METHODS + ("reactive",)
@@ -444,20 +446,6 @@ def _rows_impl(method_ids, fixed_pols, seed_idx, keys, humans, switch, orow, rps
 _rows = jax.jit(_rows_impl, static_argnames=("st",))
 
 
-def segment_means(u, segment_length: int) -> np.ndarray:
-    """Realised oracle table (n_seeds, n_tasks, K) from fixed-policy session utilities u (K, n_seeds, n_tasks)
-    on the evaluated seeds' keys: each task gets every policy's mean utility over its human's segment."""
-    u = np.asarray(u, np.float64)
-    if u.ndim != 3:
-        raise EvalError(f"segment_means: utilities must be (K, n_seeds, n_tasks), got shape {u.shape}")
-    tab = u.transpose(1, 2, 0)
-    seg = np.arange(tab.shape[1]) // int(segment_length)
-    out = np.empty_like(tab)
-    for j in np.unique(seg):
-        out[:, seg == j] = tab[:, seg == j].mean(1, keepdims=True)
-    return out
-
-
 def _oracle_from_sessions(u, cfg: EvalScenario):
     """Oracle table (n_seeds, n_tasks, K) from fixed-policy session utilities u (K, n_seeds, reps, n_tasks):
     the mean over reps, then over the human's segment (or +-drift_window tasks of it under drift)."""
@@ -582,7 +570,7 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
     if cfg.oracle == "realised":  # every policy on the evaluated seeds' own keys (common random numbers)
         p, sd = (x.ravel() for x in np.meshgrid(np.arange(K), np.arange(S), indexing="ij"))
         crn = run(np.full(p.size, fixed_id), p, sd, seed_keys[sd], no_tab)
-        realised = segment_means(crn["utility"].astype(np.float64).reshape(K, S, -1), cfg.segment_length)
+        realised = _oracle_from_sessions(crn["utility"].astype(np.float64).reshape(K, S, 1, -1), cfg)
     mids = np.repeat([EVAL_METHODS.index(m) for m in run_methods], S)
     sids = np.tile(np.arange(S), len(run_methods))
     # only the oracle method reads the table: with the realised oracle it ranks by the realised segment means

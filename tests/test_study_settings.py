@@ -125,3 +125,51 @@ def test_simulation_study_runs_on_the_mjx_backend_with_one_storage_tray(library)
     codes = np.asarray(steps.code6)[valid]
     assert valid.sum() > 0 and codes.min() >= 0 and codes.max() < 64
     assert np.all(np.isfinite(np.asarray(tasks.utility)))
+
+
+def test_grasp_planning_gets_an_answer_that_follows_expertise():
+    """graspPlanning (effect on): an expert goes on itself (Evaluating), a beginner leaves the cube
+    to the robot (TaskRobot) with plan_answer (0, 1); with the effect off nothing changes."""
+    from fabric_jax.humans.model import HumanConfig, human_step, initial_state
+    from fabric_jax.humans.spec import robot_action, state
+
+    cfg = HumanConfig(temperature=0.5, epsilon=0.0)
+    keys = jax.random.split(jax.random.key(2), 200)
+    plan = robot_action("graspPlanning")
+    on = jnp.asarray([0.0, 1.0, 0.0, 1.0, 1.0])
+
+    def pre_states(traits, effect):
+        hp = make_params(jnp.asarray(traits, jnp.float32), None, cfg)
+        return jax.vmap(lambda k: human_step(k, hp, initial_state(), plan, effect, jnp.asarray([0.0, 1.0]))[0].s)(keys)
+
+    expert = np.asarray(pre_states([1.0, 1.0, 1.0, 1.0], on))
+    beginner = np.asarray(pre_states([0.0, 1.0, 1.0, 1.0], on))
+    # a beginner handed over ends in TaskRobot (or where its action from there leads) far more often
+    # than an expert, who goes on from Evaluating (its policy grasps there), or than without the effect
+    off = np.asarray(pre_states([0.0, 1.0, 1.0, 1.0], jnp.asarray([0.0, 1.0, 0.0, 1.0, 0.0])))
+    tr = state("TaskRobot")
+    assert np.mean(beginner == tr) > np.mean(expert == tr) + 0.15
+    assert np.mean(beginner == tr) > np.mean(off == tr) + 0.15
+
+
+def test_a_warning_stops_the_robots_take_over_in_the_event_backend(library):
+    """A robot grasp no longer places the cube at once: it needs its duration, and a warning stops it."""
+    from fabric_jax.humans.spec import state
+    from fabric_jax.sim.rollout import EventBackend
+
+    sc = st.user_study_scenario(n_tasks=1)
+    env = st.setting_env_params("user_study", sc, calibrated=False).replace(
+        event_robot_grasp_median=jnp.float32(5.0), event_robot_grasp_sigma=jnp.float32(0.0))
+    ctx = EventBackend.task_context(env, sc, jnp.float32(1.0), jnp.float32(0.0))
+    e0 = EventBackend.init(None, ctx, sc, 0)
+    from fabric_jax.humans.model import initial_state
+
+    hs = initial_state().replace(s=jnp.int32(state("RobotInterfered")))
+    keys = tuple(jax.random.split(jax.random.key(0), 4))
+    idle, warn, grasp = jnp.int32(2), jnp.int32(4), jnp.int32(ctl.GRASP)
+    r1 = EventBackend.resolve(keys, ctx, e0, grasp, idle, initial_state(), hs, sc, True)
+    assert int(r1.placed_by) == 0 and float(r1.env["rcarry"]) > 0  # 5 s take-over, the step ends at the 3 s timeout
+    r2 = EventBackend.resolve(keys, ctx, r1.env, ctl.IDLE, warn, hs, hs, sc, True)
+    assert int(r2.placed_by) == 0 and float(r2.env["rcarry"]) == 0.0  # the warning stopped it
+    r3 = EventBackend.resolve(keys, ctx, r1.env, ctl.IDLE, idle, hs, hs, sc, True)
+    assert int(r3.placed_by) == 2  # without a warning the robot finishes and places the cube

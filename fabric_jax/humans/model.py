@@ -13,8 +13,11 @@ TaskRobot.
 1. ``robot_effects``: before the human acts, a robot *grasp* puts a human in a task state
    into RobotInterfered, a robot *point* puts it into Evaluating (``pre[r, s]``), and a robot
    *graspPlanning* (the robot visibly preparing to take over, which the A-POMDP uses to find
-   out whether the human needs help) prompts it into Evaluating too (applied in ``human_step``,
-   not in ``pre``: off by default, so ``pre`` is what the likelihood assumes). Each effect happens with
+   out whether the human needs help) makes it answer: it goes on itself (Evaluating) with
+   probability ``plan_answer[0] + (plan_answer[1] - plan_answer[0]) * expertise`` (effective
+   expertise; 0.5 for a type without traits; default ``plan_answer`` (0, 1)), else it leaves the
+   cube to the robot (TaskRobot). Applied in ``human_step``, not in ``pre``: off by default, so
+   ``pre`` is what the likelihood assumes. Each effect happens with
    the probability ``effect_prob[r]`` passed to ``human_step`` (default ``DEFAULT_EFFECT_PROB``:
    grasp and point always, graspPlanning never, i.e. the effect off; the simulator's
    ``EnvParams.robot_effect_prob`` sets them).
@@ -468,14 +471,15 @@ def _batch_tables(types, config):
 DEFAULT_EFFECT_PROB = (0.0, 1.0, 0.0, 1.0, 0.0)
 
 
-def human_step(key, params: HumanParams, state: HumanState, robot_action, effect_prob=None):
+def human_step(key, params: HumanParams, state: HumanState, robot_action, effect_prob=None, plan_answer=None):
     """One decision step: ``(state', human_action)``. Pure; vmap over keys/params/states/actions.
 
     The robot's action acts first (rule 1, with probability ``effect_prob[robot_action]``,
     (R_A,), default ``DEFAULT_EFFECT_PROB``), the human then picks an action from ``pi`` in the
-    resulting state and moves by the robot-conditioned table.
+    resulting state and moves by the robot-conditioned table. plan_answer: (2,) the chance a human
+    of expertise 0 / 1 goes on itself after a graspPlanning (see rule 1).
     """
-    k_a, k_s, k_e = jax.random.split(key, 3)
+    k_a, k_s, k_e, k_c = jax.random.split(key, 4)
     r = jnp.asarray(robot_action, jnp.int32)
     s = jnp.asarray(state.s, jnp.int32)
     n_fail = state.n_fail
@@ -485,7 +489,10 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action, effect
         n_fail = jnp.where(term, 0, n_fail)
     ep = jnp.asarray(DEFAULT_EFFECT_PROB if effect_prob is None else effect_prob, jnp.float32)
     fires = jax.random.uniform(k_e) < ep[r]
-    plan = jnp.where(jnp.asarray(_TASK_MASK)[s] & params.rules.robot_effects, _s("Evaluating"), s)
+    e = jnp.where(params.eff_traits[0] >= 0, params.eff_traits[0], 0.5)
+    pa = jnp.asarray((0.0, 1.0) if plan_answer is None else plan_answer, jnp.float32)
+    answer = jnp.where(jax.random.uniform(k_c) < pa[0] + (pa[1] - pa[0]) * e, _s("Evaluating"), _s("TaskRobot"))
+    plan = jnp.where(jnp.asarray(_TASK_MASK)[s] & params.rules.robot_effects, answer, s)
     target = jnp.where(r == _r("graspPlanning"), plan, params.pre[r, s])
     s_eff = jnp.where(fires, target, s)
     a = jax.random.categorical(k_a, jnp.log(params.pi[s_eff])).astype(jnp.int32)

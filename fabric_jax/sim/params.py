@@ -21,6 +21,8 @@ Fields (float32; SI units):
 - ``robot_effect_prob`` (5,): per robot action (idle, grasp, cancel, point, graspPlanning) the
   probability that it has its effect on a human in a task state (``humans.model`` rule 1: grasp
   -> RobotInterfered, point and graspPlanning -> Evaluating; idle and cancel have none).
+- ``plan_answer`` (2,): the chance that a human of expertise 0 / 1 answers the robot's
+  graspPlanning by going on itself (Evaluating; else it leaves the cube to the robot: TaskRobot).
 - ``robot_grasp_success`` (): probability that a robot take-over picks the cube up (event
   backend: else the step passes without a placement; MJX: the effector's grasp closes).
 - ``look_threshold`` (rad), ``warn_height`` (m), ``approach_speed`` (m/s), ``idle_speed`` (m/s):
@@ -77,6 +79,7 @@ class EnvParams:
     p_false: Any
     fatigue_slowdown: Any
     robot_effect_prob: Any
+    plan_answer: Any
     robot_grasp_success: Any
     look_threshold: Any
     warn_height: Any
@@ -125,7 +128,8 @@ def default_env_params(scenario=None, *, gamma=None, recognition_accuracy=None, 
     false = np.array([0.0] + [(1.0 - a) / 8] * 4, np.float32)
     p = EnvParams(gamma=_f32(g), same_action_timeout=_f32(to), decision_latency=_f32(lat), p_miss=_f32(miss),
                   p_false=_f32(false), fatigue_slowdown=_f32(0.5),
-                  robot_effect_prob=_f32(np.asarray(DEFAULT_EFFECT_PROB)), robot_grasp_success=_f32(0.99),
+                  robot_effect_prob=_f32(np.asarray(DEFAULT_EFFECT_PROB)), plan_answer=_f32([0.0, 1.0]),
+                  robot_grasp_success=_f32(0.99),
                   look_threshold=_f32(0.35), warn_height=_f32(0.35), approach_speed=_f32(0.05),
                   idle_speed=_f32(0.02), event=event)
     check_env_params(p)
@@ -147,7 +151,7 @@ def as_env_params(scenario, params=None) -> EnvParams:
     raise EnvParamsError(f"EnvParams: expected EnvParams, EventParams or None, got {type(params).__name__}")
 
 
-_PROB = ("p_miss", "p_false", "robot_grasp_success", "robot_effect_prob")
+_PROB = ("p_miss", "p_false", "robot_grasp_success", "robot_effect_prob", "plan_answer")
 _POS = ("gamma", "same_action_timeout", "look_threshold", "warn_height", "approach_speed", "idle_speed")
 _NONNEG = ("decision_latency", "fatigue_slowdown")
 

@@ -387,7 +387,7 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
         k_h, k_d, k_r, k_place, k_conf = jax.random.split(k, 5)
         live = ~c.done
         r = ctl.robot_act(rp, c.rs, c.last_warn, c.last_detected)
-        hs, h = human_step(k_h, hp, c.hs, r, envp.robot_effect_prob)
+        hs, h = human_step(k_h, hp, c.hs, r, envp.robot_effect_prob, envp.plan_answer)
         # a human busy placing the cube (carrying it) goes on with the grasp; its MDP waits
         busy = backend.human_busy(c.env)
         hs = jax.tree_util.tree_map(lambda a, b: jnp.where(busy, a, b), c.hs, hs)

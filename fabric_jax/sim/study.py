@@ -104,16 +104,19 @@ SETTINGS = ("user_study", "simulation_study")
 
 #: Hand-set departures from ``default_env_params`` per setting (the defaults until a calibration
 #: is shipped; a shipped calibration, ``fabric_jax.fidelity.calibrated_env_params``, overrides the
-#: fields it has). In both, graspPlanning prompts the human like point (its role in the A-POMDP's
-#: transition model: it reveals whether the human needs help). The belt waits longer than the
+#: fields it has). In both, graspPlanning gets an answer from the human (its role in the A-POMDP's
+#: transition model: it reveals whether the human needs help): a beginner goes on itself half
+#: the time and leaves the cube to the robot otherwise, an expert always goes on. The belt waits longer than the
 #: scene's 10 s, which loses cubes while the A-POMDP gathers information (measured, 16 known
 #: types x 3 controllers x 4 seeds x 6 tasks: with 10 s the proactive robot's mean task utility is
 #: -3.7 against the reactive's -1.1; with 30 s +4.1 against -4.2, warnings 2.0 against 8.0; the
 #: simulation study's Spearman correlation with the original's performance means was best near
 #: 20 s among 10 / 20 / 30 s).
 HAND_SET: dict[str, dict] = {
-    "simulation_study": {"event": {"wait_time": 20.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0]},
-    "user_study": {"event": {"wait_time": 30.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0]},
+    "simulation_study": {"event": {"wait_time": 20.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0],
+                         "plan_answer": [0.5, 1.0]},
+    "user_study": {"event": {"wait_time": 30.0}, "robot_effect_prob": [0.0, 1.0, 0.0, 1.0, 1.0],
+                   "plan_answer": [0.5, 1.0]},
 }
 
 

@@ -39,7 +39,9 @@ def _env(spec, scenario, setting):
     if spec == "default":
         return base
     if spec == "calibrated":
-        return st.setting_env_params(setting, scenario)
+        from fabric_jax import fidelity
+
+        return fidelity.calibrated_env_params(base, setting=setting)
     return load_env_params(spec, base=base)
 
 

@@ -73,16 +73,31 @@ def fitted_fields(params, space) -> dict:
     return out
 
 
-def write_calibration(path, params, space, meta) -> None:
-    """Write the fitted fields of ``params`` as an EnvParams JSON (schema of ``save_env_params``; partial)."""
+#: Fitted fields that belong to the simulation study's physical setup (its belt and its decision timer), not to
+#: both settings: the file keeps them under ``settings.simulation_study`` (the user study keeps its own world).
+SETTING_SPECIFIC = ("event.wait_time", "same_action_timeout")
+
+
+def write_calibration(path, params, space, meta, setting: str = "simulation_study",
+                      setting_specific=SETTING_SPECIFIC) -> None:
+    """Write the fitted fields of ``params`` as an EnvParams JSON (schema of ``save_env_params``; partial):
+    ``params`` holds the fields shared by both settings, ``settings[setting]`` the ``setting_specific`` ones
+    (read back by ``fabric_jax.fidelity.calibrated_env_params(base, setting)``)."""
     from pathlib import Path
 
+    from fabric_jax.fidelity.calibration import ParamSpace
     from fabric_jax.sim.params import SCHEMA
 
+    idx = [i for i, n in enumerate(space.names) if n not in setting_specific]
+    own = [i for i, n in enumerate(space.names) if n in setting_specific]
+    sub = lambda ii: ParamSpace(tuple(space.names[i] for i in ii), tuple(space.lo[i] for i in ii),  # noqa: E731
+                                tuple(space.hi[i] for i in ii))
+    blob = {"schema": SCHEMA, "meta": meta, "params": fitted_fields(params, sub(idx)) if idx else {}}
+    if own:
+        blob["settings"] = {setting: fitted_fields(params, sub(own))}
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps({"schema": SCHEMA, "meta": meta, "params": fitted_fields(params, space)}, indent=1,
-                              default=float) + "\n")
+    tmp.write_text(json.dumps(blob, indent=1, default=float) + "\n")
     tmp.replace(path)
 
 

@@ -39,8 +39,10 @@ def env_params_for(cfg, scenario, setting: str):
     if cfg.fidelity.get("env_params"):
         base = st.setting_env_params(setting, scenario, calibrated=False)
         return load_env_params(cfg.fidelity.env_params, base=base), str(cfg.fidelity.env_params)
-    src = "shipped calibration" if fidelity.has_calibration() else "setting defaults (no calibration shipped)"
-    return st.setting_env_params(setting, scenario), src
+    base = st.setting_env_params(setting, scenario, calibrated=False)
+    if fidelity.has_calibration():
+        return fidelity.calibrated_env_params(base, setting=setting), "shipped calibration"
+    return base, "setting defaults (no calibration shipped)"
 
 
 @engine.register("fidelity", sections=("seed", "fidelity", "solver", "humans", "sim", "model"),

@@ -1,6 +1,7 @@
 """Calibration machinery: parameter spaces over pytrees, the fit loss, the surrogate and the batched search."""
 
 import dataclasses
+import json
 from typing import Any
 
 import jax
@@ -167,8 +168,12 @@ def test_the_written_calibration_holds_only_the_fitted_fields(tmp_path):
     write_calibration(tmp_path / "c.json", best, sp, {"fit": "test"})
     other = base.replace(gamma=jnp.float32(0.9), event_wait_time=jnp.float32(7.0))
     back = load_env_params(tmp_path / "c.json", base=other)
-    assert float(back.event.wait_time) == pytest.approx(40.0)  # fitted: from the file
+    assert float(back.p_miss[2]) == pytest.approx(0.15)  # a shared fitted field: from the file
     assert float(back.gamma) == pytest.approx(0.9)  # not fitted: the base's world stays
+    # the belt wait belongs to the simulation study's setup: kept apart, not applied to every setting
+    assert float(back.event.wait_time) == pytest.approx(7.0)
+    blob = json.loads((tmp_path / "c.json").read_text())
+    assert blob["settings"]["simulation_study"] == {"event": {"wait_time": pytest.approx(40.0)}}
 
 
 def test_calibrate_config_problems_name_the_key():

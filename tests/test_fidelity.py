@@ -240,3 +240,19 @@ def test_grid_stats_reduce_a_policy_major_grid():
     assert g.mu.shape == (1, 2) and g.mu[0, 0] == 2.0 and g.mu[0, 1] == -2.0
     np.testing.assert_allclose(g.grasp_rate[:, 0], [0.25, 0.5])
     np.testing.assert_allclose(g.success[:, 0], [1.0, 0.0])
+
+
+def test_shipped_calibration_loads_with_its_setting_specific_fields():
+    from fabric_jax import fidelity
+    from fabric_jax.sim.params import default_env_params
+
+    if not fidelity.has_calibration():
+        pytest.skip("no calibration shipped")
+    d = json.loads(fidelity.calibrated_file().read_text())
+    assert d["schema"] == "fabric_jax.sim.env_params/1" and d["meta"]["fit"].startswith("python -m pipelines.calibrate")
+    base = default_env_params().replace(event_wait_time=np.float32(30.0))
+    shared = fidelity.calibrated_env_params(base)
+    sim = fidelity.calibrated_env_params(base, setting="simulation_study")
+    assert float(shared.event.wait_time) == 30.0  # the user study keeps its belt
+    assert float(sim.event.wait_time) == pytest.approx(d["settings"]["simulation_study"]["event"]["wait_time"])
+    np.testing.assert_allclose(np.asarray(sim.p_miss), d["params"]["p_miss"], rtol=1e-6)

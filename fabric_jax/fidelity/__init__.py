@@ -28,16 +28,23 @@ def has_calibration() -> bool:
     return calibrated_file().is_file()
 
 
-def calibrated_env_params(base=None):
-    """The shipped calibrated ``EnvParams`` (fields absent from the file keep ``base``, default the defaults).
+def calibrated_env_params(base=None, setting: str | None = None):
+    """The shipped calibrated ``EnvParams``: the file's shared fields on top of ``base`` (default the defaults),
+    then, for ``setting`` ("simulation_study" | "user_study"), that setting's own fitted fields (the simulation
+    study's belt wait and decision timeout belong to its setup, not to the user study's).
 
     Raises FileNotFoundError naming the file when the package has none.
     """
+    import json
     from pathlib import Path
 
-    from fabric_jax.sim.params import load_env_params
+    from fabric_jax.sim.params import env_params_from_dict, load_env_params
 
     f = calibrated_file()
     if not f.is_file():
         raise FileNotFoundError(f"{f}: no calibrated environment parameters shipped (run python -m pipelines.calibrate)")
-    return load_env_params(Path(str(f)), base=base)
+    p = load_env_params(Path(str(f)), base=base)
+    own = json.loads(f.read_text()).get("settings", {}).get(setting) if setting else None
+    if own:
+        p = env_params_from_dict(own, base=p, source=f"{f}: settings.{setting}")
+    return p

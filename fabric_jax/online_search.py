@@ -45,7 +45,8 @@ class SearchTables:
 
     T_flat: (S, A*S) with T_flat[s, a*S + s'] = T[a, s, s'] (the prediction of every action in one
     product); O_azs: (A, Z, S) with O_azs[a, z, s'] = O[a, s', z]; r: (A, S) expected reward
-    sum_s' T R; gamma: () discount; alphas: (K, S) leaf vectors; valid: (K,) bool;
+    sum_s' T R; gamma: () discount; alphas: (K, S) leaf vectors; valid: (K,) bool, or None when
+    every vector is valid (no masking);
     eps: () observation-probability cut-off (0 <= eps < 1).
     """
 
@@ -68,13 +69,13 @@ def search_arrays(T, O, R, *, xp):
 
 
 def search_tables(T, O, R, gamma, alphas, valid, eps) -> SearchTables:
-    """Numpy float64 ``SearchTables`` of one unbatched model and its leaf vectors (contiguous copies)."""
+    """Numpy float64 ``SearchTables`` of one unbatched model and its leaf vectors (contiguous copies; valid may be None)."""
     T, O, R = (np.asarray(x, np.float64) for x in (T, O, R))
     T_flat, O_azs, r = search_arrays(T, O, R, xp=np)
     return SearchTables(
         T_flat=np.ascontiguousarray(T_flat), O_azs=np.ascontiguousarray(O_azs), r=r,
         gamma=float(gamma), alphas=np.ascontiguousarray(np.asarray(alphas, np.float64)),
-        valid=np.asarray(valid, bool), eps=float(eps),
+        valid=None if valid is None else np.asarray(valid, bool), eps=float(eps),
     )
 
 
@@ -101,7 +102,9 @@ def children(tab, beta, *, xp, matmul: Matmul | None = None, compact: bool = Fal
 def leaf_values(tab, beta, *, xp, matmul: Matmul | None = None):
     """V_0 (N,) of unnormalised beliefs beta (N, S): max over the valid vectors of alpha_k . beta."""
     v = _mm(matmul, xp)(beta, tab.alphas.T)  # (N, K)
-    return xp.max(xp.where(tab.valid, v, online.INVALID_VALUE), axis=-1)
+    if tab.valid is not None:
+        v = xp.where(tab.valid, v, online.INVALID_VALUE)
+    return xp.max(v, axis=-1)
 
 
 def backup(tab, beta, child_v, *, xp, r=None, matmul: Matmul | None = None):

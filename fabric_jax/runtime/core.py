@@ -99,8 +99,7 @@ class Lookahead:
     def __init__(self, model, policy, budget_s: float = 0.03, max_depth: int = 3, eps: float = 1e-12):
         valid = np.asarray(policy.valid, bool)
         self.tables = online_search.search_tables(
-            model.T, model.O, model.R, model.gamma, np.asarray(policy.alphas, np.float64)[valid],
-            np.ones(int(valid.sum()), bool), eps)
+            model.T, model.O, model.R, model.gamma, np.asarray(policy.alphas, np.float64)[valid], None, eps)
         self.gamma = self.tables.gamma
         self.budget_s = float(budget_s)
         self.max_depth = int(max_depth)

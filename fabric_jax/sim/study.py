@@ -132,7 +132,8 @@ def setting_scenario(setting: str, **kw) -> ro.Scenario:
 @functools.lru_cache(maxsize=32)
 def setting_env_params(setting: str, scenario: ro.Scenario | None = None, calibrated: bool = True) -> EnvParams:
     """The default world of a setting: ``default_env_params(scenario)`` with ``HAND_SET[setting]``,
-    then the shipped calibration's fields when the package has one (and ``calibrated``).
+    then the shipped calibration's fields when the package has one (and ``calibrated``): the fields
+    shared by both settings, then the setting's own (``fidelity.calibrated_env_params``).
     Cached per (setting, scenario) within a process."""
     from fabric_jax.sim.params import default_env_params, env_params_from_dict
 
@@ -143,7 +144,7 @@ def setting_env_params(setting: str, scenario: ro.Scenario | None = None, calibr
         from fabric_jax import fidelity
 
         if fidelity.has_calibration():
-            return fidelity.calibrated_env_params(base)
+            return fidelity.calibrated_env_params(base, setting=setting)
     return base
 
 

@@ -8,7 +8,6 @@ import pytest
 
 from fabric_jax.models.generators import TAG_CELLS, random_sparse, rock_sample, tag
 from fabric_jax.models.pomdp import check
-from fabric_jax.solvers import pbvi
 from fabric_jax.solvers.pbvi import (MemoryLimitError, PBVIConfig, PBVIState, finish, grow_state, init, is_finished, plan_inputs,
                                      plan_memory, prepare, solve_kernel, solve_pomdp, solver_inputs, step)
 

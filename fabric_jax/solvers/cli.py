@@ -12,7 +12,8 @@ Prints exactly one JSON line on stdout::
 
 ``lower``/``upper`` bound the optimal value at the model's ``b0``; ``seconds`` is
 the wall time of the solve (compilation included; ``compile_seconds`` is its
-compilation part under ``--time-limit``, null otherwise); ``policy_verified`` says the
+compilation part under ``--time-limit``, with the initial bounds (blind policies, FIB)
+computed before the clock starts; null otherwise); ``policy_verified`` says the
 written file was read back and gives the same value at ``b0``. The default output
 is ``<model stem>.policy`` in the current directory.
 

@@ -4,6 +4,8 @@ Lookahead and the JAX solvers.lookahead give the same action and Q values on ran
 import subprocess
 import sys
 
+import chex
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -75,6 +77,23 @@ def test_compact_expansion_equals_fixed_shape_expansion():
     # a dropped branch contributes nothing: with eps near 1 every child is cut and Q is the immediate reward
     cut = online_search.search_tables(m.T, m.O, m.R, m.gamma, p.alphas, valid, 0.999999)
     np.testing.assert_allclose(online_search.q_values(cut, B, 2, xp=np), B @ cut.r.T, rtol=1e-12)
+
+
+def test_jax_search_compiles_once_for_every_model_and_policy_of_equal_shapes():
+    # LookaheadTables is a struct pytree: switching model/policy (ABPS does per task) reuses the program
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def q2(tab, b):
+        return lookahead_q(tab, b, 2)
+
+    chex.clear_trace_counter()
+    for seed in range(3):
+        m = random_sparse(5, 3, 4, nnz_t=2, nnz_o=2, seed=10 + seed, gamma=0.9)  # equal shapes, new numbers
+        p = _random_policy(np.random.default_rng(seed), m)
+        tab = make_tables(m, p, eps=EPS, prune=False)
+        q = q2(tab, jnp.asarray(m.b0, jnp.float32))
+        np.testing.assert_allclose(np.asarray(q), np.asarray(lookahead_q(tab, jnp.asarray(m.b0, jnp.float32), 2)),
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_q_values_refuses_depth_zero():

@@ -133,7 +133,8 @@ def make_tables(model: POMDP, policy: Policy, eps: float = 1e-6, capacity: int |
     if not (0.0 <= eps < 1.0):
         raise ValueError(f"make_tables: eps={eps} (expected 0 <= eps < 1)")
     return LookaheadTables(
-        T_flat=jnp.asarray(T_flat, dtype), O_azs=jnp.asarray(O_azs, dtype), r=jnp.asarray(r, dtype), gamma=jnp.asarray(float(np.asarray(model.gamma)), dtype),
+        T_flat=jnp.asarray(T_flat, dtype), O_azs=jnp.asarray(O_azs, dtype), r=jnp.asarray(r, dtype),
+        gamma=jnp.asarray(float(np.asarray(model.gamma)), dtype),
         alphas=jnp.asarray(a_pad, dtype), actions=jnp.asarray(act_pad), valid=jnp.asarray(valid),
         eps=jnp.asarray(eps, dtype),
     )

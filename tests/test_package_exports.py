@@ -27,3 +27,51 @@ def test_exports_are_lazy():
             "bad = [m for m in ('fabric_jax.models.io', 'fabric_jax.models.generators', 'fabric_jax.abps') "
             "if m in sys.modules]; assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+# Cross-package uses of underscore names still in the tree (owners are converting them); no new ones.
+KNOWN_PRIVATE_USES = {
+    ("fabric_jax/learning/types.py", "fabric_jax.humans.likelihood._loglik_one"),  # public: sequence_loglik_one
+    ("fabric_jax/learning/types.py", "fabric_jax.humans.model._TERMINAL"),
+    ("fabric_jax/learning/types.py", "fabric_jax.humans.model._drop"),
+    ("fabric_jax/scale/sharding.py", "fabric_jax.sim.rollout._rollout_impl"),
+    ("fabric_jax/scale/sharding.py", "fabric_jax.sim.rollout._check_batch"),
+}
+
+
+def _package(module: str) -> str:
+    parts = module.split(".")
+    return ".".join(parts[:2])
+
+
+def _private_uses(root):
+    """(file, fabric_jax.pkg.module._name) for every underscore name a module takes from another package."""
+    import ast
+
+    found = set()
+    for path in sorted((root / "fabric_jax").rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        me = _package(".".join(path.relative_to(root).with_suffix("").parts))
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        modules = {}  # local name -> fabric_jax module it is bound to
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fabric_jax"):
+                for a in node.names:
+                    modules[a.asname or a.name] = f"{node.module}.{a.name}"
+                    if a.name.startswith("_") and not a.name.startswith("__") and _package(node.module) != me:
+                        found.add((rel, f"{node.module}.{a.name}"))
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.attr.startswith("_")
+                    and not node.attr.startswith("__") and node.attr not in ("_replace", "_asdict", "_fields")):
+                src = modules.get(node.value.id)
+                if src and _package(src) != me:
+                    found.add((rel, f"{src}.{node.attr}"))
+    return found
+
+
+def test_no_new_underscore_names_taken_across_packages():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    new = _private_uses(root) - KNOWN_PRIVATE_USES
+    assert not new, f"modules import another package's private names (make them public): {sorted(new)}"

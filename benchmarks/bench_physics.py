@@ -33,7 +33,9 @@ import time
 import numpy as np
 
 
-def _library(n_apomdp: int, n_alphas: int):
+def library(n_apomdp: int, n_alphas: int):
+    """The benchmark's policy library: n_apomdp A-POMDP entries (alpha sets of n_alphas vectors,
+    no solve), reactive and no robot, stacked."""
     import jax.numpy as jnp
 
     from fabric_jax.models.library import user_study_apomdp
@@ -151,7 +153,7 @@ def main(argv=None):
            "device_kind": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
            "load_avg": os.getloadavg(), "scene": dataclasses.asdict(scene_cfg) | {"control_dt": scene_cfg.control_dt},
            "results": []}
-    lib = _library(18, args.alphas)
+    lib = library(18, args.alphas)
 
     def report(r):
         res["results"].append(r)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one go on a lent machine (part A or B fits one 10-minute call).
-#   bash benchmarks/gpu_run.sh A|B OUT_DIR
+#   bash benchmarks/gpu_run.sh A|B|C|D|M OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 set -uo pipefail
 part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
@@ -13,7 +13,9 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 run() { local name=$1 limit=$2; shift 2; echo "=== $name ($(date -u +%H:%M:%S))"; timeout "$limit" "$@" > "$out/$name.log" 2>&1; echo "rc=$? $name"; tail -n 4 "$out/$name.log"; }
-if [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
+if [ "$part" = M ]; then  # the MJX paper grid, tasks side by side (about 3-4 minutes, compile included)
+  run mjx_grid 290 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --out "$out/mjx_grid.json"
+elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"
   run scale 90 python3 benchmarks/bench_scale.py --candidates 1024 --grid 20x16x90 200x16x90 --n-beliefs 64 --out "$out/scale.json"

@@ -174,3 +174,33 @@ def test_mcap_recording_with_body_poses_round_trips(mjx_run, tmp_path):
     g0 = got[got.pair == 0]
     np.testing.assert_allclose(g0[["pose_cube_x", "pose_cube_y", "pose_cube_z"]].to_numpy(), poses[:, 0, :3], atol=1e-6)
     np.testing.assert_allclose(g0[["pose_head_qw", "pose_head_qz"]].to_numpy(), poses[:, 2, [3, 6]], atol=1e-6)
+
+
+def test_tasks_side_by_side_equal_the_sequential_rollout(library):
+    """rollout_pairs_parallel (every task at once, rounds until every pair's chain of histories n_r
+    is settled) gives exactly rollout_pairs' logs; the robot's grasps change later tasks'
+    histories, so it needs more than one round, and fewer than n_tasks. Event backend (no MJX
+    compile)."""
+    from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+    sc = Scenario(n_tasks=5, max_steps=16, log_steps=False)
+    pid, tid = np.repeat(np.arange(3, dtype=np.int32), 4), np.tile(np.array([0, 5, 10, 15], np.int32), 3)
+    seq_steps, seq_tasks = _np(rollout_pairs(jax.random.key(3), library, known_types().traits, pid, tid, sc))
+    steps, tasks, info = rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc,
+                                                small_fraction=1.0, guess="none")
+    assert 2 <= info["rounds"] < sc.n_tasks
+    assert info["tasks_run"][0] == len(pid) * sc.n_tasks and info["converged"]
+    assert all(0 < n <= w for n, w in zip(info["tasks_run"], info["widths"]))
+    for f in ("utility", "task_success", "n_steps", "warnings", "n_subtasks", "policy_id", "type_id"):
+        np.testing.assert_array_equal(getattr(tasks, f), getattr(seq_tasks, f), err_msg=f)
+    for f in ("valid", "code6", "code9", "robot_action"):
+        np.testing.assert_array_equal(getattr(steps, f), getattr(seq_steps, f), err_msg=f)
+    # the histories matter: the same tasks run from a fresh human's history (one round) differ
+    _, fresh, _ = rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc,
+                                         small_fraction=1.0, max_rounds=1, check_fixed_point=False, guess="none")
+    assert not np.array_equal(fresh.utility, seq_tasks.utility)
+    # another first guess changes the rounds, never the result
+    _, robot_guess, info_r = rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc,
+                                                    small_fraction=1.0, guess="robot")
+    np.testing.assert_array_equal(robot_guess.utility, seq_tasks.utility)
+    assert info_r["converged"] and info_r["rounds"] <= sc.n_tasks

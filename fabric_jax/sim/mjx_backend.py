@@ -42,6 +42,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from fabric_jax.humans import spec as hspec
 from fabric_jax.sim import physics as P
@@ -50,7 +51,8 @@ from fabric_jax.sim.rollout import Resolution, Scenario
 from fabric_jax.sim.scene import SceneConfig, load_scene
 from fabric_jax.sim.tasks import TaskConfig
 
-__all__ = ["MjxBackend", "backend_params", "step_ticks", "BODIES", "scene_params"]
+__all__ = ["MjxBackend", "backend_params", "step_ticks", "BODIES", "scene_params", "rollout_pairs_parallel",
+           "sequential_tick_counts"]
 
 BODIES = ("cube", "hand", "head", "effector")
 _SUCCESS = hspec.state("GlobalSuccess")
@@ -217,3 +219,270 @@ class MjxBackend:
             sub_fail=c["sub_fail"], placed_by=placed_by, placed_ok=c["sub_success"], action_duration=c["adur"],
             poses=_poses(s) if scenario.log_poses and scenario.log_steps else None,
             grasp_failed=c["grasp_failed"])
+
+
+# ----------------------------------------------------------------------------------------------
+# Tasks side by side: the sequential depth of a pair cut from n_tasks tasks to a few rounds
+
+
+def _exclusive_cumsum(x):
+    """(P, N) int -> (P, N): sum of x[:, :i] at column i."""
+    c = np.cumsum(x, axis=1)
+    return np.concatenate([np.zeros_like(c[:, :1]), c[:, :-1]], axis=1)
+
+
+_BAND = 8  # the widest band of speculative n_r values around a task's implied one
+
+
+def _items_impl(keys, robot_policies, humans, pid, tid, task_index, k_t, n_r, bparams, scenario):
+    """Independent tasks, one per item (all (M,)): returns (StepLog, TaskLog, interfered (M,))."""
+    from fabric_jax.humans.model import initial_state
+    from fabric_jax.sim.rollout import StepLog, index_humans, run_task
+
+    def one(k, p, t, ti, kt, nr):
+        rp = jax.tree_util.tree_map(lambda x: x[p], robot_policies)
+        hist0 = initial_state().replace(k_t=kt, n_r=nr)
+        hist, steps, tl = run_task(k, rp, index_humans(humans, t), hist0, bparams, scenario, ti)
+        if not scenario.log_steps:  # as rollout_pairs keeps them, plus the step durations
+            steps = StepLog(valid=steps.valid, obs=None, code9=steps.code9, code6=steps.code6,
+                            obs_class=steps.obs_class, robot_action=steps.robot_action, human_action=None,
+                            human_state=None, true_state=None, belief=None, reward=None,
+                            duration=steps.duration, subtask=None, placed_by=None, placed_ok=None,
+                            action_duration=None, poses=None)
+        tl = tl._replace(policy_id=p, type_id=t)
+        return steps, tl, (hist.n_r - nr).astype(jnp.int32)
+
+    return jax.vmap(one)(keys, pid, tid, task_index, k_t, n_r)
+
+
+_items_jit = jax.jit(_items_impl, static_argnames=("scenario",))
+
+
+def _steps_ticks(steps, dt):
+    """int (M, max_steps): control ticks each decision step ran (0 for padding)."""
+    return np.rint(np.asarray(steps.duration) / dt).astype(np.int64) * np.asarray(steps.valid)
+
+
+def sequential_tick_counts(steps, dt: float, n_substeps: int) -> dict:
+    """Tick counts of a ``rollout_pairs`` run (the sequential scan over tasks).
+
+    steps: a StepLog with durations, shapes (n_pairs, n_tasks, max_steps). Under ``vmap`` the
+    while-loop of decision step s of task t runs as long as the longest pair's step, so the
+    sequential depth is ``dependent_ticks`` = sum over (t, s) of the max over pairs; ``useful``
+    counts the ticks each pair's steps needed.
+    """
+    ticks = _steps_ticks(steps, dt)
+    dep = int(ticks.max(axis=0).sum())
+    n_pairs = ticks.shape[0]
+    return dict(useful_ticks=int(ticks.sum()), dependent_ticks=dep, executed_ticks_per_round=[dep],
+                executed_physics_steps=dep * n_pairs * n_substeps, useful_physics_steps=int(ticks.sum()) * n_substeps,
+                rounds=1)
+
+
+def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, scenario: Scenario,
+                           env_params=None, *, max_rounds: int | None = None, small_fraction: float = 0.125,
+                           count: bool = True, check_fixed_point: bool = True, guess="robot"):
+    """``rollout_pairs`` with the tasks of every pair run side by side: the same logs, less depth.
+
+    The tasks of a pair depend on each other only through the human's history at the task start:
+    ``k_t`` (the task's index, known) and ``n_r`` (the earlier tasks in which the robot grasped).
+    A task's result is a function of (its PRNG key, which is ``rollout_pairs``'s split, and its
+    ``n_r``), so results are kept per (task, n_r). Each round runs, in one batch, tasks at
+    ``n_r`` values not run before; then every pair's chain is walked on the host from task 0
+    (n_r = 0), each task's interference giving the next task's n_r, up to the first task whose
+    (task, n_r) has no result yet. The first such task of a pair is run at its exact n_r; the
+    later ones at the n_r the latest results imply (round 1: ``guess``), widened to a band of
+    neighbouring n_r values as far as the batch has room (speculation: a band that holds the
+    true n_r settles the task in the same round). Every round settles at least one more task per
+    unsettled pair, so at most ``n_tasks`` rounds are needed (a handful in practice); when all
+    chains are settled the logs are exactly ``rollout_pairs``'s.
+
+    guess: the interferences round 1 assumes: ``"robot"`` (default: in every task unless the pair
+    has no robot), ``"none"`` (n_r = 0), or a bool array (n_pairs, n_tasks). Batches are padded to
+    one of two widths (``small_fraction`` of all tasks, or all of them): at most two compiles.
+    max_rounds (default n_tasks + 1): reaching it unsettled raises ``RuntimeError``, or with
+    ``check_fixed_point=False`` returns the chains as far as known, unsettled tasks at their latest
+    run (``info["converged"]`` False).
+
+    Returns ``(StepLog, TaskLog, info)`` with leading axes (n_pairs, n_tasks[, max_steps]) as
+    numpy arrays (with ``scenario.log_steps=False`` the step durations are kept too). ``info``:
+    rounds, tasks run and batch width per round, converged, and (``count``) tick counts:
+    ``useful_ticks`` (ticks the settled steps needed), ``executed_ticks_per_round`` (per round, the
+    sum over decision steps of the batch's longest step: the while-loop's trip counts),
+    ``dependent_ticks`` (their sum: the sequential depth), executed / useful physics steps.
+    """
+    from fabric_jax.humans.model import TableType
+    from fabric_jax.sim.rollout import check_batch
+    from fabric_jax.sim.rollout import backend_params as rollout_backend_params
+
+    check_batch(robot_policies, traits, policy_ids, type_ids)
+    if not 0.0 < small_fraction <= 1.0:
+        raise ValueError(f"rollout_pairs_parallel: small_fraction must be in (0, 1], got {small_fraction!r}")
+    bparams = rollout_backend_params(scenario, env_params)
+    humans = traits if isinstance(traits, TableType) else jnp.asarray(traits, jnp.float32)
+    pid = np.asarray(policy_ids, np.int32)
+    tid = np.asarray(type_ids, np.int32)
+    P_, N = len(pid), scenario.n_tasks
+    M = P_ * N
+    pair_keys = jax.random.split(key, P_)
+    keys = jax.vmap(lambda k: jax.random.split(k, N))(pair_keys).reshape((M,))
+    task_ids = np.asarray(scenario.task_ids, np.int32)
+    f_pid = np.repeat(pid, N)
+    f_tid = np.repeat(tid, N)
+    f_task = np.tile(task_ids[np.arange(N) % len(task_ids)], P_)
+    f_kt = np.tile(np.arange(N, dtype=np.int32), P_)
+    dt = scenario.scene.control_dt
+    small = max(1, math.ceil(small_fraction * M))
+    max_rounds = N + 1 if max_rounds is None else max_rounds
+
+    if isinstance(guess, str):
+        if guess not in ("robot", "none"):
+            raise ValueError(f"rollout_pairs_parallel: guess must be 'robot', 'none' or a bool array, got {guess!r}")
+        from fabric_jax.sim import controllers as ctl
+
+        kinds = np.asarray(robot_policies.kind)[pid]
+        g = np.broadcast_to(((kinds != ctl.NONE) if guess == "robot" else np.zeros(P_, bool))[:, None], (P_, N))
+    else:
+        g = np.asarray(guess, bool)
+        if g.shape != (P_, N):
+            raise ValueError(f"rollout_pairs_parallel: guess of shape {g.shape} (expected ({P_}, {N}))")
+    latest_inter = g.astype(np.int64).reshape(M)  # each task's interference at its latest run
+
+    chunks = []  # (steps, tasks, inter) of each round, numpy
+    cache = {}  # (item, n_r) -> (round, row)
+    last_run = {}  # item -> (round, row) of its latest run
+    info = dict(rounds=0, tasks_run=[], widths=[], converged=True)
+    exec_ticks = []
+
+    def walk():
+        """Settled chain per pair: (settled (M,) bool, n_r (M,) of settled items, first miss per pair, n_r there)."""
+        settled = np.zeros(M, bool)
+        n_r_at = np.zeros(M, np.int64)
+        miss = np.full(P_, N, np.int64)
+        miss_nr = np.zeros(P_, np.int64)
+        for p_ in range(P_):
+            nr = 0
+            for i_ in range(N):
+                it = p_ * N + i_
+                hit = cache.get((it, nr))
+                if hit is None:
+                    miss[p_], miss_nr[p_] = i_, nr
+                    break
+                settled[it] = True
+                n_r_at[it] = nr
+                nr += int(chunks[hit[0]][2][hit[1]])
+        return settled, n_r_at, miss, miss_nr
+
+    def plan(miss, miss_nr):
+        """Items and n_r values of the next round: per unsettled pair its first miss exactly, the
+        later tasks in a band around the n_r the latest results imply, as wide as the batch allows."""
+        centre, lo, hi, first = [], [], [], []
+        for p_ in range(P_):
+            f = int(miss[p_])
+            if f >= N:
+                continue
+            nr = int(miss_nr[p_])
+            for i_ in range(f, N):
+                it = p_ * N + i_
+                centre.append(nr)
+                lo.append(int(miss_nr[p_]))
+                hi.append(int(miss_nr[p_]) + (i_ - f))
+                first.append(it)
+                hit = cache.get((it, nr))
+                nr += int(chunks[hit[0]][2][hit[1]]) if hit is not None else int(latest_inter[it])
+        items = np.asarray(first, np.int64)
+        centre, lo, hi = (np.asarray(x, np.int64) for x in (centre, lo, hi))
+        pos = items % N - np.repeat(miss[miss < N], N - miss[miss < N])  # place in the unsettled suffix
+        done_keys = np.fromiter((it * (N + 1) + v for it, v in cache), np.int64, len(cache))
+        off = np.concatenate([[0], np.stack([-np.arange(1, _BAND + 1), np.arange(1, _BAND + 1)], 1).ravel()])
+        v = centre[:, None] + off[None, :]
+        ok = (v >= lo[:, None]) & (v <= hi[:, None])
+        ok &= ~np.isin(items[:, None] * (N + 1) + v, done_keys)
+        # rounds cost depth, width is cheap: the full width unless every candidate fits the small one
+        width = small if int(ok.sum()) <= small else M
+        # fill the batch: the band centres first (nearest the chain's start first), then ever wider
+        order = np.lexsort((np.broadcast_to(pos[:, None], v.shape).ravel(),
+                            np.broadcast_to(np.abs(off)[None, :], v.shape).ravel()))
+        flat_ok = ok.ravel()[order]
+        take = order[flat_ok][:width]
+        its = np.broadcast_to(items[:, None], v.shape).ravel()[take]
+        nrs = v.ravel()[take]
+        band = int(np.abs(np.broadcast_to(off[None, :], v.shape).ravel()[take]).max()) if take.size else 0
+        return its, nrs, width, band
+
+    def run(idx, n_r, width):
+        pad = np.concatenate([idx, np.full(width - len(idx), idx[0], idx.dtype)])
+        nr = np.concatenate([n_r, np.full(width - len(idx), n_r[0], n_r.dtype)])
+        out = _items_jit(keys[pad], robot_policies, humans, jnp.asarray(f_pid[pad]), jnp.asarray(f_tid[pad]),
+                         jnp.asarray(f_task[pad]), jnp.asarray(f_kt[pad]), jnp.asarray(nr, jnp.int32),
+                         bparams, scenario)
+        return jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], out)
+
+    # round 1: every task at the guessed history
+    miss = np.zeros(P_, np.int64)
+    miss_nr = np.zeros(P_, np.int64)
+    first_round = True
+    while True:
+        if first_round:
+            idx = np.arange(M)
+            nrs = _exclusive_cumsum(g.astype(np.int64)).reshape(M)
+            width, band = M, 0
+            first_round = False
+        else:
+            settled, n_r_at, miss, miss_nr = walk()
+            if settled.all():
+                break
+            if info["rounds"] >= max_rounds:
+                if not check_fixed_point:
+                    info["converged"] = False
+                    break
+                raise RuntimeError(f"rollout_pairs_parallel: not settled after {max_rounds} rounds "
+                                   f"({int((~settled).sum())} tasks)")
+            idx, nrs, width, band = plan(miss, miss_nr)
+        out = run(idx, nrs, width)
+        r = len(chunks)
+        chunks.append(out)
+        for row, (it, v) in enumerate(zip(idx.tolist(), nrs.tolist())):
+            cache[(it, v)] = (r, row)
+        # each task's latest interference: its run at the band's centre (the first of its rows)
+        latest_inter[idx[::-1]] = out[2][::-1]
+        last_run.update({it: (r, row) for row, it in enumerate(idx.tolist())})
+        info["rounds"] += 1
+        info["tasks_run"].append(int(len(idx)))
+        info["widths"].append(int(width))
+        info.setdefault("bands", []).append(int(band))
+        if count:
+            exec_ticks.append(int(_steps_ticks(out[0], dt).max(axis=0).sum()))
+
+    # assemble: each task's settled run (or, unsettled, its latest run)
+    settled, n_r_at, _, _ = walk()
+    src_round = np.zeros(M, np.int64)
+    src_row = np.zeros(M, np.int64)
+    for it in range(M):
+        hit = cache.get((it, int(n_r_at[it]))) if settled[it] else None
+        if hit is None:  # unsettled: the item's latest run
+            hit = last_run[it]
+        src_round[it], src_row[it] = hit
+
+    def gather(*leaves):
+        if leaves[0] is None:
+            return None
+        out = np.empty((M,) + leaves[0].shape[1:], leaves[0].dtype)
+        for r, leaf in enumerate(leaves):
+            sel = src_round == r
+            out[sel] = leaf[src_row[sel]]
+        return out
+
+    steps = jax.tree_util.tree_map(gather, *[c[0] for c in chunks], is_leaf=lambda x: x is None)
+    tasks = jax.tree_util.tree_map(gather, *[c[1] for c in chunks], is_leaf=lambda x: x is None)
+    if count:
+        ticks = _steps_ticks(steps, dt)
+        info.update(useful_ticks=int(ticks.sum()), executed_ticks_per_round=exec_ticks,
+                    dependent_ticks=int(sum(exec_ticks)),
+                    executed_physics_steps=int(sum(e * w for e, w in zip(exec_ticks, info["widths"])))
+                    * scenario.scene.n_substeps,
+                    useful_physics_steps=int(ticks.sum()) * scenario.scene.n_substeps)
+    shape = lambda x: None if x is None else x.reshape((P_, N) + x.shape[1:])
+    steps = jax.tree_util.tree_map(shape, steps, is_leaf=lambda x: x is None)
+    tasks = jax.tree_util.tree_map(shape, tasks, is_leaf=lambda x: x is None)
+    return steps, tasks, info

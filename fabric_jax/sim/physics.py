@@ -646,7 +646,8 @@ def env_step(key: jax.Array, params: SceneParams, actors: ActorParams, state: Ph
         st, ev = carry
         return _substep(params, actors, rnd, st, ev), None
 
-    (s1, ev), _ = jax.lax.scan(body, (s0, _no_events(cfg.n_trays)), None, length=cfg.n_substeps)
+    (s1, ev), _ = jax.lax.scan(body, (s0, _no_events(cfg.n_trays)), None, length=cfg.n_substeps,
+                               unroll=cfg.substep_unroll)
     s1 = dataclasses.replace(s1, events=ev)
     frozen = jax.tree.map(lambda a, b: jnp.where(state.done, a, b),
                           dataclasses.replace(state, events=_no_events(cfg.n_trays)), s1)

@@ -72,13 +72,17 @@ class SceneConfig:
 
     Trays lie in a row at ``tray_y`` with centres ``tray_x``; the bin spans
     ``[belt_end, belt_end + bin_length]`` along x. ``control_dt`` is one
-    environment tick, ``n_substeps`` physics steps of ``timestep`` each.
+    environment tick, ``n_substeps`` physics steps of ``timestep`` each; ``substep_unroll`` of
+    them are unrolled in the compiled tick (same results; fewer loop iterations on a GPU).
     """
 
     # physics
     timestep: float = 0.01
     n_substeps: int = 10
     solver_iterations: int = 2
+    # substeps of a control tick unrolled in the compiled program (1 = a loop; n_substeps = none):
+    # the same numbers, fewer dependent loop iterations on a GPU, a longer compile
+    substep_unroll: int = 1
     # belt
     belt_start: float = -0.8
     belt_end: float = 0.6
@@ -157,6 +161,9 @@ class SceneConfig:
             v = getattr(self, f)
             if not all(finite(x) for x in v):
                 bad(f, f"must hold finite numbers, got {v!r}")
+        if not isinstance(self.substep_unroll, int) or isinstance(self.substep_unroll, bool) or not (
+                1 <= self.substep_unroll <= self.n_substeps):
+            bad("substep_unroll", f"must be an integer in [1, n_substeps={self.n_substeps}], got {self.substep_unroll!r}")
         if not self.belt_start < self.stop_x < self.belt_end:
             bad("stop_x", f"{self.stop_x} must lie on the belt ({self.belt_start}, {self.belt_end})")
         if len(self.tray_x) < 1 or not all(finite(x) for x in self.tray_x):

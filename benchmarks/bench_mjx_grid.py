@@ -1,0 +1,170 @@
+"""The paper's training grid with the MJX backend: wall time and where the physics steps go.
+
+    python benchmarks/bench_mjx_grid.py [--policies 20] [--types 16] [--tasks 90] [--max-steps 64]
+        [--mode parallel|sequential|both] [--unroll 1] [--alphas 200] [--no-warm] [--out results.json]
+
+Policies and types as ``bench_physics.py --grid``: 18 A-POMDP entries (alpha sets of --alphas
+vectors, no solve) + reactive + no robot (a smaller --policies keeps reactive and no robot
+beside the first A-POMDP entries), the 16 corner types
+(the first --types), task rules cycled over the 29 user-study tasks, the default scene and the
+user study's default world (``as_env_params``), ``log_steps=False``.
+
+Modes: ``sequential`` = ``rollout_pairs`` (a scan over the tasks of each pair, the human's history
+carried); ``parallel`` = ``mjx_backend.rollout_pairs_parallel`` (every task side by side, rounds to
+the fixed point of the histories: the same logs). ``both`` runs both and checks that they agree
+(task outcomes, utilities and 6-bit code histograms equal).
+
+Prints, per mode, the headline ``MJX paper grid (<card>): <s> s, <tasks/s> tasks/s, <date>`` (the
+warm run: every program compiled by the first run; ``--no-warm``: the first run, compile
+included, marked so) and the counts: decisions per task, control ticks per decision (needed by
+each pair's step vs executed by the batch's while-loop), physics substeps per tick, sequential
+depth (dependent physics steps per task), the ratio of useful to executed physics steps, and the
+parallel mode's rounds. JSON to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def _card(dev) -> str:
+    kind = dev.device_kind
+    for name in ("H100", "H200", "A100"):
+        if name in kind:
+            return name
+    return "CPU" if dev.platform == "cpu" else kind
+
+
+def _counts(info, tasks, steps, n_substeps, n_tasks):
+    valid = np.asarray(steps.valid)
+    n_dec = int(valid.sum())
+    n_items = int(np.prod(valid.shape[:2]))
+    ex_rounds = info["executed_ticks_per_round"]
+    max_steps = valid.shape[-1]
+    return dict(
+        decisions_per_task=n_dec / n_items,
+        ticks_per_decision_needed=info["useful_ticks"] / max(n_dec, 1),
+        # the while-loop's trip count per decision step of the sequential chain (the tasks of a pair
+        # one after another: n_tasks x max_steps decision steps; side by side: rounds x max_steps)
+        ticks_per_decision_executed=info["dependent_ticks"] / (
+            (n_tasks if len(ex_rounds) == 1 and info.get("tasks_run") is None else len(ex_rounds)) * max_steps),
+        substeps_per_tick=n_substeps,
+        dependent_physics_steps_per_task=info["dependent_ticks"] * n_substeps / n_tasks,
+        dependent_ticks=info["dependent_ticks"],
+        useful_physics_steps=info["useful_physics_steps"],
+        executed_physics_steps=info["executed_physics_steps"],
+        useful_over_executed=info["useful_physics_steps"] / max(info["executed_physics_steps"], 1),
+        rounds=info["rounds"], tasks_run_per_round=info.get("tasks_run", [n_items]),
+        widths=info.get("widths", [valid.shape[0]]),
+        task_success=float(np.asarray(tasks.task_success).mean()),
+        mean_utility=float(np.asarray(tasks.utility).mean()),
+        truncated=float(np.asarray(tasks.truncated).mean()))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--policies", type=int, default=20)
+    ap.add_argument("--types", type=int, default=16)
+    ap.add_argument("--tasks", type=int, default=90)
+    ap.add_argument("--max-steps", type=int, default=64)
+    ap.add_argument("--alphas", type=int, default=200)
+    ap.add_argument("--unroll", type=int, default=1, help="SceneConfig.substep_unroll")
+    ap.add_argument("--mode", default="parallel", choices=("parallel", "sequential", "both"))
+    ap.add_argument("--small-fraction", type=float, default=0.125, help="rerun width of the parallel mode")
+    ap.add_argument("--no-warm", action="store_true", help="time only the first run (compile included)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+
+    import jax
+
+    from bench_physics import library
+    from fabric_jax.humans.model import known_types
+    from fabric_jax.sim.mjx_backend import rollout_pairs_parallel, sequential_tick_counts
+    from fabric_jax.sim.rollout import Scenario, pair_grid, rollout_pairs
+    from fabric_jax.sim.scene import SceneConfig
+
+    if not 1 <= args.policies <= 20 or not 1 <= args.types <= 16:
+        ap.error("--policies must be in 1..20 and --types in 1..16")
+    dev = jax.devices()[0]
+    card = _card(dev)
+    scene = SceneConfig(substep_unroll=args.unroll)
+    sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend="mjx", scene=scene, log_steps=False,
+                  log_poses=False, task_ids=tuple(range(29)))
+    lib = library(18, args.alphas)
+    # a smaller grid keeps the reactive and no-robot entries (the last two) beside A-POMDP ones
+    keep = np.arange(20) if args.policies == 20 else (
+        np.r_[np.arange(args.policies - 2), 18, 19] if args.policies >= 3 else np.arange(args.policies))
+    lib = jax.tree_util.tree_map(lambda x: x[keep], lib)
+    types = known_types().traits[: args.types]
+    pid, tid, _ = pair_grid(args.policies, args.types)
+    n_tasks_total = len(pid) * args.tasks
+    date = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    res = {"benchmark": "bench_mjx_grid", "date": date, "card": card, "device": str(dev),
+           "device_kind": dev.device_kind, "jax": jax.__version__, "load_avg": os.getloadavg(),
+           "command": " ".join([os.path.basename(sys.executable)] + sys.argv), "grid": [args.policies, args.types,
+                                                                                    args.tasks],
+           "max_steps": args.max_steps, "scene": dataclasses.asdict(scene), "modes": {}}
+    key = jax.random.key(args.seed)
+    outs = {}
+
+    def run(mode):
+        if mode == "parallel":
+            s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, sc, small_fraction=args.small_fraction)
+            return s, t, info
+        steps, tasks = rollout_pairs(key, lib, types, pid, tid, dataclasses.replace(sc, log_steps=True))
+        steps, tasks = jax.block_until_ready((steps, tasks))
+        steps = jax.tree_util.tree_map(np.asarray, steps)
+        return steps, jax.tree_util.tree_map(np.asarray, tasks), sequential_tick_counts(
+            steps, scene.control_dt, scene.n_substeps)
+
+    for mode in (("sequential", "parallel") if args.mode == "both" else (args.mode,)):
+        t0 = time.perf_counter()
+        steps, tasks, info = run(mode)
+        cold = time.perf_counter() - t0
+        warm = None
+        if not args.no_warm:
+            t0 = time.perf_counter()
+            steps, tasks, info = run(mode)
+            warm = time.perf_counter() - t0
+        wall = warm if warm is not None else cold
+        r = dict(mode=mode, cold_s=cold, warm_s=warm, wall_s=wall, tasks=n_tasks_total,
+                 tasks_per_s=n_tasks_total / wall, **_counts(info, tasks, steps, scene.n_substeps, args.tasks))
+        res["modes"][mode] = r
+        outs[mode] = (steps, tasks)
+        tag = "" if warm is not None else " (first run, compile included)"
+        print(f"MJX paper grid ({card}): {wall:.2f} s, {r['tasks_per_s']:.1f} tasks/s, {date[:10]}"
+              f"  [{mode}, {args.policies}x{args.types}x{args.tasks}, unroll {args.unroll}{tag}; first run {cold:.1f} s]")
+        print(f"  decisions/task {r['decisions_per_task']:.1f}; ticks/decision needed {r['ticks_per_decision_needed']:.2f}"
+              f", executed {r['ticks_per_decision_executed']:.2f}; substeps/tick {r['substeps_per_tick']}; "
+              f"dependent physics steps/task {r['dependent_physics_steps_per_task']:.0f}; useful/executed physics "
+              f"steps {r['useful_over_executed']:.3f} ({r['useful_physics_steps']:.3g} / {r['executed_physics_steps']:.3g});"
+              f" rounds {r['rounds']} (tasks run {r['tasks_run_per_round']}, widths {r['widths']})", flush=True)
+    if args.mode == "both":
+        (s0, t0_), (s1, t1) = outs["sequential"], outs["parallel"]
+        same = dict(
+            task_success=bool(np.array_equal(t0_.task_success, t1.task_success)),
+            n_steps=bool(np.array_equal(t0_.n_steps, t1.n_steps)),
+            utility_max_abs_diff=float(np.abs(np.asarray(t0_.utility) - np.asarray(t1.utility)).max()),
+            code6=bool(np.array_equal(np.where(s0.valid, s0.code6, -1), np.where(s1.valid, s1.code6, -1))))
+        res["agree"] = same
+        print(f"  sequential vs parallel: {same}")
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=2, default=float)
+    return res
+
+
+if __name__ == "__main__":
+    main()

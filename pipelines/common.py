@@ -34,7 +34,9 @@ def pbvi_config(cfg: DictConfig):
     from fabric_jax.solvers.pbvi import PBVIConfig
 
     s = cfg.solver
-    return PBVIConfig(n_beliefs=int(s.n_beliefs), n_alphas=int(s.n_alphas), max_iter=int(s.max_iter), tol=float(s.tol))
+    mem = s.get("memory_limit")
+    return PBVIConfig(n_beliefs=int(s.n_beliefs), n_alphas=int(s.n_alphas), max_iter=int(s.max_iter), tol=float(s.tol),
+                      memory_limit=None if mem is None else float(mem))
 
 
 def human_config(cfg: DictConfig):

@@ -51,6 +51,7 @@ class SolverConf:
     n_alphas: int = 128
     max_iter: int = 200
     tol: float = 0.01
+    memory_limit: Optional[float] = None  # bytes per solve call (a batch together); None: half the device memory
 
 
 @dataclass

@@ -31,7 +31,6 @@ def test_exports_are_lazy():
 
 # Cross-package uses of underscore names still in the tree (owners are converting them); no new ones.
 KNOWN_PRIVATE_USES = {
-    ("fabric_jax/learning/types.py", "fabric_jax.humans.likelihood._loglik_one"),  # public: sequence_loglik_one
     ("fabric_jax/learning/types.py", "fabric_jax.humans.model._TERMINAL"),
     ("fabric_jax/learning/types.py", "fabric_jax.humans.model._drop"),
     ("fabric_jax/scale/sharding.py", "fabric_jax.sim.rollout._rollout_impl"),

@@ -140,7 +140,7 @@ def sequence_loglik_one(params: HumanParams, codes, mask, robot_actions, E):
     return ll
 
 
-_loglik_one = sequence_loglik_one  # the old private name, still imported by learning.types (being edited)
+_loglik_one = sequence_loglik_one  # the old private name (learning.types now imports the public one)
 
 
 @functools.partial(jax.jit, static_argnames=("emission",))

@@ -43,7 +43,7 @@ import numpy as np
 import optax
 
 from fabric_jax.humans import spec
-from fabric_jax.humans.likelihood import EmissionConfig, _loglik_one, emission_table
+from fabric_jax.humans.likelihood import EmissionConfig, emission_table, sequence_loglik_one
 from fabric_jax.humans.model import (
     HumanConfig, HumanParams, HumanState, _TERMINAL, _drop, action_probs, effective_traits,
     robot_tables,
@@ -203,7 +203,7 @@ def _loglik_hist(traits, codes, mask, robot_actions, hk, hr, hidx, config, emiss
 
     def one(i, z, m, ra):
         p = jax.tree_util.tree_map(lambda x: x[i], P)
-        return _loglik_one(p, z, m, ra, E)
+        return sequence_loglik_one(p, z, m, ra, E)
 
     return jax.vmap(one)(hidx, codes, mask, robot_actions).sum()
 
@@ -372,7 +372,7 @@ def _nll_per_human(X, HK, HR, seqs, basis, config, emission):
     total = jnp.zeros(X.shape[0], jnp.float32)
     for hb, hh, C, M, R in seqs:
         def one_seq(b, h, c, m, r):
-            return _loglik_one(jax.tree_util.tree_map(lambda v: v[b, h], P), c, m, r, E)
+            return sequence_loglik_one(jax.tree_util.tree_map(lambda v: v[b, h], P), c, m, r, E)
 
         ll = jax.vmap(one_seq)(hb, hh, C, M, R)
         total = total + jax.ops.segment_sum(ll, hb, num_segments=X.shape[0])

@@ -198,6 +198,7 @@ def test_user_study_targets_met_and_not_met():
     assert t["contribution_proactive_gt_reactive"]["met"]
     assert t["warnings_reactive_ge_2.5x_proactive"]["met"] and t["warnings_reactive_ge_2.5x_proactive"]["value"] == 3.0
     assert t["reward_proactive_ge_2x_reactive"]["met"]
+    assert t["reward_proactive_ge_2x_reactive"]["value"] == pytest.approx(4.0 - 2 * 1.5, abs=0.02)
     assert t["takeovers_ge_95pct_ok"]["met"] and t["takeovers_ge_95pct_ok"]["value"] == 1.0
     tb = _table(effect=0.2)
     tb.loc[tb.controller == "proactive", "warnings"] = 2.0

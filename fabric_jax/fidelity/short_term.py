@@ -39,7 +39,7 @@ TARGETS_USER_STUDY = (
     ("contribution_proactive_gt_reactive", "human contribution proactive > reactive (paired p < 0.05)"),
     ("efficiency_proactive_gt_reactive", "efficiency proactive > reactive (paired p < 0.05)"),
     ("warnings_reactive_ge_2.5x_proactive", "warnings reactive >= 2.5 x proactive"),
-    ("reward_proactive_ge_2x_reactive", "reward proactive >= 2 x reactive (and > 0)"),
+    ("reward_proactive_ge_2x_reactive", "reward proactive >= 2 x reactive (and > 0); value: proactive - 2 x reactive"),
     ("task_success_robots_ge_1.3x_alone", "both robots' task success >= 1.3 x the human alone's"),
     ("takeovers_ge_95pct_ok", "robot take-overs >= 95 % successful (both robots)"),
 )
@@ -178,8 +178,9 @@ def user_study_targets(table: pd.DataFrame, alpha: float = 0.05) -> dict:
     put("warnings_reactive_ge_2.5x_proactive", wr, (w.mean_b >= 2.5 * w.mean_a) and w.mean_b > 0,
         proactive=w.mean_a, reactive=w.mean_b, wilcoxon_p=w.wilcoxon_p)
     u = row.loc["utility"]
-    put("reward_proactive_ge_2x_reactive", u.ratio, (u.mean_a >= 2 * u.mean_b) and u.mean_a > 0,
-        proactive=u.mean_a, reactive=u.mean_b, wilcoxon_p=u.wilcoxon_p)
+    # value: the margin proactive - 2 x reactive (a ratio means nothing once the reactive reward is negative)
+    put("reward_proactive_ge_2x_reactive", u.mean_a - 2 * u.mean_b, (u.mean_a >= 2 * u.mean_b) and u.mean_a > 0,
+        proactive=u.mean_a, reactive=u.mean_b, ratio=u.ratio, wilcoxon_p=u.wilcoxon_p)
     alone = float(pa.mean_b.iloc[0])
     rp, rr = (float(pa.mean_a.iloc[0]) / alone, float(ra.mean_a.iloc[0]) / alone) if alone > 0 else (math.inf,) * 2
     put("task_success_robots_ge_1.3x_alone", min(rp, rr), min(rp, rr) >= 1.3, proactive_ratio=rp, reactive_ratio=rr,

@@ -106,8 +106,13 @@ def test_regret_summary_matches_the_evaluation_table(run, report_dir):
             h = stats.t.ppf(0.975, len(per_seed) - 1) * per_seed.std(ddof=1) / np.sqrt(len(per_seed))
             np.testing.assert_allclose([row.regret_ci_low, row.regret_ci_high],
                                        [per_seed.mean() - h, per_seed.mean() + h], rtol=1e-6, atol=1e-9)
-    # the realised oracle: never beaten on average, regret never negative on average
-    assert (written.mean_regret >= -1e-6).all(), written[["scenario", "method", "mean_regret"]]
+    # the realised oracle (best library policy per human, same seeds): its regret is 0, and methods that keep
+    # one policy per human never have negative mean regret (adaptive ones can beat it by switching within a
+    # human's segment; the report's sanity panel flags that)
+    w = written.set_index(["scenario", "method"]).mean_regret
+    assert (w.xs("oracle", level="method").abs() < 1e-9).all()
+    single = written[written.method.isin(["fixed", "reactive"]) & ~written.scenario.str.contains("drift")]
+    assert (single.mean_regret >= -1e-6).all(), single[["scenario", "method", "mean_regret"]]
 
 
 def test_regret_curve_lines_are_the_moving_average_of_the_table(run):

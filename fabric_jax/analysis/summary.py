@@ -64,7 +64,9 @@ def sanity_checks(evaluation: pd.DataFrame, export_excluded: Sequence[str] | Non
     neg = per[per.regret < -tol]
     out.append(Check("mean regret >= 0", neg.empty,
                      "every (scenario, method) has a mean regret >= 0" if neg.empty else
-                     "negative mean regret: " + ", ".join(f"{sc}/{m} {r:.3g}" for (sc, m), r in neg.regret.items())))
+                     "negative mean regret: " + ", ".join(f"{sc}/{m} {r:.3g}" for (sc, m), r in neg.regret.items())
+                     + " (the oracle is the best single library policy per human in hindsight; a method that "
+                       "switches policies within a human's tasks can beat it, more easily with few seeds)"))
     beaten = []
     for sc, g in per.groupby(level="scenario"):
         g = g.droplevel("scenario")

@@ -946,7 +946,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
             break
         NB = st.beliefs.shape[0]
         full = grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs)
-        if full and not left > 1.5 * last_compile + 4 * dt_it:
+        if full and not left > 1.5 * last_compile + 20 * dt_it:  # room to compile and ~8 iterations at 2x
             if log and not told:
                 log(f"belief set full at {NB}: not grown ({left:.0f} s left, a compile took {last_compile:.0f} s)")
             told = True

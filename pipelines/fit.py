@@ -142,14 +142,16 @@ def _fit_types(ctx, tables, paths) -> int:
     if not todo:
         return 0
     log.info("fit: human types of %d logged human(s), %d sequences", len(todo), sum(len(d["codes"]) for *_, d in todo))
-    with common.progress(ctx, 1, "fit: human types") as bar:
+    f = ctx.cfg.fit
+    units = int(f.type_grid_points) ** 4 + int(f.type_steps) + 8  # grid points, refinement steps, curvature
+    with common.progress(ctx, units, "fit: human types") as bar:
         def tick(done, total, phase):
             bar.set_total(total)
             bar.set_postfix_str(phase)
             bar.update(done - bar.n)
 
         fits = fit_types([d for *_, d in todo], config=common.human_config(ctx.cfg),
-                         grid_points=int(ctx.cfg.fit.type_grid_points), steps=int(ctx.cfg.fit.type_steps),
+                         grid_points=int(f.type_grid_points), steps=int(f.type_steps),
                          sources=[f"{p} (human {hid})" for p, _, hid, _ in todo], progress=tick)
     rows = []
     for (p, df, hid, _), tf in zip(todo, fits):

@@ -32,6 +32,7 @@ bounds:
   p_false[3]: [0.0, 0.1]
   p_false[4]: [0.0, 0.3]
   robot_effect_prob[4]: [0.0, 1.0]   # graspPlanning prompts the human (to Evaluating)
+  plan_answer[0]: [0.0, 1.0]         # a beginner answers graspPlanning by going on itself (else leaves it to the robot)
   event.hand_speed_lo: [0.15, 0.6]   # m/s at expertise 0
   event.hand_speed_hi: [0.4, 1.2]    # m/s at expertise 1
   event.log_median[0]: [0.0, 2.5]   # graspAttempt: log of the median duration (s) at the reference speed

@@ -1,7 +1,8 @@
 """``fabric-solve`` on the generated scalable families (Tag, RockSample(n, k), random sparse), one process each.
 
     python benchmarks/bench_solve_scale.py [--models tag rs44 rs57 rs78 rand2000] [--time-limit 100]
-                                           [--belief-points 256] [--memory-limit 2GB] [--out result.json]
+                                           [--belief-points 256] [--max-belief-points N] [--memory-limit 2GB]
+                                           [--out result.json]
 
 Each model is generated (``fabric_jax.models.generators``), written as a Cassandra ``.pomdp`` file
 into a temporary directory and solved by ``python -m fabric_jax.solvers.cli`` in a fresh process
@@ -51,6 +52,8 @@ def run_one(name, args, workdir, env):
            "--belief-points", str(args.belief_points), "--out", str(Path(workdir) / f"{name}.policy")]
     if args.memory_limit:
         cmd += ["--memory-limit", args.memory_limit]
+    if args.max_belief_points:
+        cmd += ["--max-belief-points", str(args.max_belief_points)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -71,6 +74,7 @@ def main(argv=None):
     p.add_argument("--time-limit", type=float, default=100.0)
     p.add_argument("--belief-points", type=int, default=256)
     p.add_argument("--memory-limit", default="2GB")
+    p.add_argument("--max-belief-points", type=int, default=None, help="cap on the belief set's growth")
     p.add_argument("--cold", action="store_true", help="fresh compilation cache")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)

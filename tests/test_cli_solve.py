@@ -127,3 +127,8 @@ def test_memory_estimate_is_printed_before_the_solve(bench_dir, tmp_path, capsys
     cap = capsys.readouterr()
     assert "estimated peak" in cap.err and "of 512 MiB allowed" in cap.err
     assert json.loads(cap.out)["policy_verified"]
+
+
+def test_max_belief_points_below_the_start_is_refused(bench_dir, capsys):
+    assert main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "32", "--max-belief-points", "16"]) == 2
+    assert "--max-belief-points 16" in capsys.readouterr().err

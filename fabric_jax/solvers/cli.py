@@ -2,7 +2,8 @@
 
 Usage (like APPL's ``pomdpsol``)::
 
-    fabric-solve PATH [--time-limit S] [--belief-points N] [--out POLICY] [--memory-limit BYTES]
+    fabric-solve PATH [--time-limit S] [--belief-points N] [--max-belief-points N] [--out POLICY]
+                      [--memory-limit BYTES]
                       [--max-iter N] [--precision P] [--alphas K] [--seed N]
 
 Prints exactly one JSON line on stdout::
@@ -66,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop when upper - lower <= P * max(|lower|, |upper|) at b0 (default 1e-3)")
     p.add_argument("--alphas", type=int, default=None, metavar="K", help="cap on alpha vectors kept (default: all)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of belief expansion (default 0)")
+    p.add_argument("--max-belief-points", type=int, default=None, metavar="N",
+                   help="under --time-limit, the belief set doubles when full up to N (default: what the memory "
+                        "limit and the time left allow; N = --belief-points: never)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
@@ -111,7 +115,7 @@ def _finite(x: float):
 
 
 def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, precision=1e-3, alphas=None, seed=0,
-               memory_limit=None, log=None):
+               memory_limit=None, max_belief_points=None, log=None):
     """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
     under ``time_limit`` compilation is timed apart and not counted against the limit, and the solve
     is anytime (``pbvi.solve_anytime``: no stall stop, the belief set grows when full, no iteration
@@ -152,7 +156,7 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
         policy = jax.block_until_ready(batch_solver(plan.config, None)(inp, key))
         compile_s = None
     else:
-        policy, info = solve_anytime(inp, cfg, key, float(time_limit), log=log)
+        policy, info = solve_anytime(inp, cfg, key, float(time_limit), max_beliefs=max_belief_points, log=log)
         policy = jax.block_until_ready(policy)
         compile_s = info.compile_s
     return model, policy.replace(action_names=tuple(model.actions)), time.perf_counter() - t0, compile_s
@@ -167,6 +171,9 @@ def main(argv=None) -> int:
     errors = []
     if args.time_limit is not None and not (args.time_limit > 0 and math.isfinite(args.time_limit)):
         errors.append(f"--time-limit {args.time_limit} (expected a positive number of seconds)")
+    if args.max_belief_points is not None and args.max_belief_points < args.belief_points:
+        errors.append(f"--max-belief-points {args.max_belief_points} (expected >= --belief-points "
+                      f"{args.belief_points})")
     if args.belief_points < 1:
         errors.append(f"--belief-points {args.belief_points} (expected >= 1)")
     if args.max_iter is not None and args.max_iter < 0:
@@ -198,6 +205,7 @@ def main(argv=None) -> int:
         model, policy, seconds, compile_s = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
             precision=args.precision, alphas=args.alphas, seed=args.seed, memory_limit=args.memory_limit,
+            max_belief_points=args.max_belief_points,
             log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
         )
     except MemoryLimitError as e:

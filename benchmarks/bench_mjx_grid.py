@@ -15,8 +15,9 @@ the fixed point of the histories: the same logs). ``both`` runs both and checks 
 (task outcomes, utilities and 6-bit code histograms equal).
 
 Prints, per mode, the headline ``MJX paper grid (<card>): <s> s, <tasks/s> tasks/s, <date>`` (the
-warm run: every program compiled by the first run; ``--no-warm``: the first run, compile
-included, marked so) and the counts: decisions per task, control ticks per decision (needed by
+warm run: every program compiled by the first run; the parallel mode skips it when the first run
+took more than --warm-if-under s and reports the first run less its ahead-of-time compiles;
+``--no-warm``: the first run, marked so) and the counts: decisions per task, control ticks per decision (needed by
 each pair's step vs executed by the batch's while-loop), physics substeps per tick, sequential
 depth (dependent physics steps per task), the ratio of useful to executed physics steps, and the
 parallel mode's rounds. JSON to --out.
@@ -81,7 +82,10 @@ def main(argv=None):
     ap.add_argument("--unroll", type=int, default=1, help="SceneConfig.substep_unroll")
     ap.add_argument("--mode", default="parallel", choices=("parallel", "sequential", "both"))
     ap.add_argument("--small-fraction", type=float, default=0.125, help="rerun width of the parallel mode")
-    ap.add_argument("--no-warm", action="store_true", help="time only the first run (compile included)")
+    ap.add_argument("--no-warm", action="store_true", help="one run only (the parallel mode reports it less its compiles)")
+    ap.add_argument("--warm-if-under", type=float, default=60.0,
+                    help="parallel mode: run a second (warm) time only if the first took at most this many s "
+                         "besides compiling (else the headline is the first run less its compile)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -133,23 +137,28 @@ def main(argv=None):
         steps, tasks, info = run(mode)
         cold = time.perf_counter() - t0
         warm = None
-        if not args.no_warm:
+        if not args.no_warm and (mode != "parallel" or cold - info["compile_s"] <= args.warm_if_under):
             t0 = time.perf_counter()
             steps, tasks, info = run(mode)
             warm = time.perf_counter() - t0
-        wall = warm if warm is not None else cold
+        # without a warm run: the parallel mode's first run less its ahead-of-time compiles
+        wall = warm if warm is not None else (cold - info["compile_s"] if mode == "parallel" else cold)
         r = dict(mode=mode, cold_s=cold, warm_s=warm, wall_s=wall, tasks=n_tasks_total,
+                 compile_s=info.get("compile_s"), round_s=info.get("round_s"),
                  tasks_per_s=n_tasks_total / wall, **_counts(info, tasks, steps, scene.n_substeps, args.tasks))
         res["modes"][mode] = r
         outs[mode] = (steps, tasks)
-        tag = "" if warm is not None else " (first run, compile included)"
+        tag = ("" if warm is not None else " (first run less its compile)" if mode == "parallel"
+               else " (first run, compile included)")
         print(f"MJX paper grid ({card}): {wall:.2f} s, {r['tasks_per_s']:.1f} tasks/s, {date[:10]}"
               f"  [{mode}, {args.policies}x{args.types}x{args.tasks}, unroll {args.unroll}{tag}; first run {cold:.1f} s]")
         print(f"  decisions/task {r['decisions_per_task']:.1f}; ticks/decision needed {r['ticks_per_decision_needed']:.2f}"
               f", executed {r['ticks_per_decision_executed']:.2f}; substeps/tick {r['substeps_per_tick']}; "
               f"dependent physics steps/task {r['dependent_physics_steps_per_task']:.0f}; useful/executed physics "
               f"steps {r['useful_over_executed']:.3f} ({r['useful_physics_steps']:.3g} / {r['executed_physics_steps']:.3g});"
-              f" rounds {r['rounds']} (tasks run {r['tasks_run_per_round']}, widths {r['widths']})", flush=True)
+              f" rounds {r['rounds']} (tasks run {r['tasks_run_per_round']}, widths {r['widths']}"
+              + (f", s {[round(x, 2) for x in r['round_s']]}, compile {r['compile_s']:.1f} s" if r["round_s"] else "")
+              + ")", flush=True)
     if args.mode == "both":
         (s0, t0_), (s1, t1) = outs["sequential"], outs["parallel"]
         same = dict(

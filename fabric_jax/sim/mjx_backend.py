@@ -39,6 +39,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -306,7 +307,8 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
 
     Returns ``(StepLog, TaskLog, info)`` with leading axes (n_pairs, n_tasks[, max_steps]) as
     numpy arrays (with ``scenario.log_steps=False`` the step durations are kept too). ``info``:
-    rounds, tasks run and batch width per round, converged, and (``count``) tick counts:
+    rounds, tasks run and batch width per round, converged, ``compile_s`` (ahead-of-time compiles,
+    the first call per width), ``round_s`` (device time of each round), and (``count``) tick counts:
     ``useful_ticks`` (ticks the settled steps needed), ``executed_ticks_per_round`` (per round, the
     sum over decision steps of the batch's longest step: the while-loop's trip counts),
     ``dependent_ticks`` (their sum: the sequential depth), executed / useful physics steps.
@@ -351,7 +353,7 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
     chunks = []  # (steps, tasks, inter) of each round, numpy
     cache = {}  # (item, n_r) -> (round, row)
     last_run = {}  # item -> (round, row) of its latest run
-    info = dict(rounds=0, tasks_run=[], widths=[], converged=True)
+    info = dict(rounds=0, tasks_run=[], widths=[], converged=True, compile_s=0.0, round_s=[])
     exec_ticks = []
 
     def walk():
@@ -410,12 +412,21 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
         band = int(np.abs(np.broadcast_to(off[None, :], v.shape).ravel()[take]).max()) if take.size else 0
         return its, nrs, width, band
 
+    compiled_widths = set()
+
     def run(idx, n_r, width):
         pad = np.concatenate([idx, np.full(width - len(idx), idx[0], idx.dtype)])
         nr = np.concatenate([n_r, np.full(width - len(idx), n_r[0], n_r.dtype)])
-        out = _items_jit(keys[pad], robot_policies, humans, jnp.asarray(f_pid[pad]), jnp.asarray(f_tid[pad]),
-                         jnp.asarray(f_task[pad]), jnp.asarray(f_kt[pad]), jnp.asarray(nr, jnp.int32),
-                         bparams, scenario)
+        args = (keys[pad], robot_policies, humans, jnp.asarray(f_pid[pad]), jnp.asarray(f_tid[pad]),
+                jnp.asarray(f_task[pad]), jnp.asarray(f_kt[pad]), jnp.asarray(nr, jnp.int32), bparams, scenario)
+        if width not in compiled_widths:  # compile ahead (fills jit's cache) so that rounds time the runs
+            t0 = time.perf_counter()
+            _items_jit.lower(*args).compile()
+            info["compile_s"] += time.perf_counter() - t0
+            compiled_widths.add(width)
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(_items_jit(*args))
+        info["round_s"].append(time.perf_counter() - t0)
         return jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], out)
 
     # round 1: every task at the guessed history

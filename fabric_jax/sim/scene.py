@@ -73,15 +73,16 @@ class SceneConfig:
     Trays lie in a row at ``tray_y`` with centres ``tray_x``; the bin spans
     ``[belt_end, belt_end + bin_length]`` along x. ``control_dt`` is one
     environment tick, ``n_substeps`` physics steps of ``timestep`` each; ``substep_unroll`` of
-    them are unrolled in the compiled tick (same results; fewer loop iterations on a GPU).
+    them are unrolled in the compiled tick (the same computation; fewer loop iterations on a GPU).
     """
 
     # physics
     timestep: float = 0.01
     n_substeps: int = 10
     solver_iterations: int = 2
-    # substeps of a control tick unrolled in the compiled program (1 = a loop; n_substeps = none):
-    # the same numbers, fewer dependent loop iterations on a GPU, a longer compile
+    # substeps of a control tick unrolled in the compiled program (1 = a loop; n_substeps = no loop):
+    # the same computation (XLA may fuse across substeps: floats can differ in the last bits),
+    # fewer dependent loop iterations on a GPU, a longer compile
     substep_unroll: int = 1
     # belt
     belt_start: float = -0.8

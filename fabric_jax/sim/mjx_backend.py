@@ -30,6 +30,10 @@ The loop over ticks is a ``lax.while_loop`` bounded by timeout + latency ticks: 
 a batch runs as long as its slowest pair's step. Body poses at the decision (cube, hand, head,
 effector; xyz + quaternion wxyz) go to ``StepLog.poses`` when ``scenario.log_poses``.
 
+``rollout_pairs_parallel`` runs the tasks of every pair side by side instead of one after another
+(rounds until each pair's chain of human histories is settled; the same logs as ``rollout_pairs``):
+the sequential depth falls from n_tasks tasks to a few rounds, the width grows n_tasks-fold.
+
 mujoco/mjx are imported only here and in ``scene``/``physics`` functions, never at
 ``import fabric_jax``.
 """

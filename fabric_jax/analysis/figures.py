@@ -236,6 +236,8 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, m
         es = ev[ev.scenario == sc]
         twins = {m: g for g in same.get(sc, []) for m in g}
         offs = {m: float(o) for g in same.get(sc, []) for m, o in zip(g, np.linspace(-0.1, 0.1, len(g)))}
+        # identical methods also get different dash styles within their group
+        ls = dict(sty, **{m: ("-", "--", "-.", ":")[k % 4] for g in same.get(sc, []) for k, m in enumerate(g)})
         for i, (m, label) in enumerate(metrics):
             ax = axes[i, j]
             es_m = es.assign(_ma=moving_average(es, m, w))
@@ -246,7 +248,7 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, m
                 b = _band(d, "_ma", bounds=BOUNDS.get(m, (-np.inf, np.inf)))
                 # identical methods: a small x offset and their own dash style keep both lines visible
                 x = b.task + (offs[meth] if meth in twins else 0.0)
-                ax.plot(x, b["mean"], color=col[meth], lw=1.8, ls=sty[meth], label=meth, marker=mk[meth], ms=4.5,
+                ax.plot(x, b["mean"], color=col[meth], lw=1.8, ls=ls[meth], label=meth, marker=mk[meth], ms=4.5,
                         markevery=max(1, n_tasks // 12))
                 ax.fill_between(x, b.lo, b.hi, color=col[meth], alpha=0.12, lw=0)
             _mark_switches(ax, es, label=(i == 0 and j == 0))

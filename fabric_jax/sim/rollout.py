@@ -13,10 +13,13 @@ One decision step:
    then the type's noisy policy);
 3. the environment resolves the step (``scenario.backend``: an object with ``task_context``,
    ``init`` and ``resolve`` returning a ``Resolution``; the scan, vmap, rewards, belief update and
-   counters below are shared). ``"event"`` (``EventBackend``): a warning cancels the robot's
-   motion; a robot grasp takes the cube over (right tray with ``robot_accuracy``); a human grasp
-   that reaches GlobalSuccess places it (right tray with a probability following expertise and
-   fatigue); GlobalFail or the cube waiting past the belt's wait time fails the subtask. The step
+   counters below are shared). ``"event"`` (``EventBackend``): a robot grasp picks the cube up
+   and carries it for the take-over's duration (possibly over several decision steps; the
+   human's warning or the robot's cancel stops it), then places it (right tray with
+   ``robot_accuracy``); a human grasp that reaches GlobalSuccess takes the cube and places it
+   when the grasp action's duration is over (right tray with a probability following expertise
+   and fatigue; the human's MDP waits while it carries); GlobalFail or a cube nobody holds
+   waiting past the belt's wait time fails the subtask. The step
    lasts until the next decision trigger: the action's end, a tray update or warning
    (interrupts), or the same-action timeout, plus the decision latency. ``"mjx"``
    (``fabric_jax.sim.mjx_backend``, imported on first use): the conveyor scene's physics runs

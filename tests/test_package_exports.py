@@ -29,13 +29,8 @@ def test_exports_are_lazy():
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
-# Cross-package uses of underscore names still in the tree (owners are converting them); no new ones.
-KNOWN_PRIVATE_USES = {
-    ("fabric_jax/learning/types.py", "fabric_jax.humans.model._TERMINAL"),
-    ("fabric_jax/learning/types.py", "fabric_jax.humans.model._drop"),
-    ("fabric_jax/scale/sharding.py", "fabric_jax.sim.rollout._rollout_impl"),
-    ("fabric_jax/scale/sharding.py", "fabric_jax.sim.rollout._check_batch"),
-}
+# Cross-package uses of underscore names still in the tree (none left); no new ones.
+KNOWN_PRIVATE_USES: set = set()
 
 
 def _package(module: str) -> str:

@@ -65,6 +65,7 @@ __all__ = [
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
+    "TERMINAL_STATES", "drop_impossible_transitions",
 ]
 
 _s = spec.state
@@ -72,7 +73,7 @@ _a = spec.action
 _r = spec.robot_action
 TASK_STATES = tuple(s for s in HUMAN_STATES if s not in ("GlobalSuccess", "GlobalFail", "Recovery", "TaskRobot"))
 _TASK_MASK = np.array([s in TASK_STATES for s in HUMAN_STATES])
-_TERMINAL = (_s("GlobalSuccess"), _s("GlobalFail"))
+TERMINAL_STATES = (_s("GlobalSuccess"), _s("GlobalFail"))  # indices of the absorbing end states
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,7 +317,8 @@ def effective_traits(traits, k_t, n_r, config: HumanConfig = HumanConfig()):
     return traits * scale
 
 
-def _drop(T, eps):
+def drop_impossible_transitions(T, eps):
+    """T (..., S) with entries <= eps (+1e-7) set to 0 and each row renormalised (a row left empty stays as it was)."""
     small = T <= eps + 1e-7
     keep = jnp.where(small, 0.0, T)
     s = keep.sum(-1, keepdims=True)
@@ -374,7 +376,7 @@ def _solve(T, R, gamma, config):
     from fabric_jax.solvers.value_iteration import value_iteration
 
     if config.episodic:
-        R = R.at[:, jnp.asarray(_TERMINAL), :].set(0.0)
+        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
 
     mdp = MDP(T=T, R=R, gamma=gamma, b0=jnp.zeros(T.shape[-1], T.dtype).at[0].set(1.0))
     return value_iteration(mdp, tol=config.vi_tol, max_iter=config.vi_max_iter, validate=False)
@@ -382,7 +384,7 @@ def _solve(T, R, gamma, config):
 
 def _params(traits, eff, T, R, gamma, config):
     if config.rules.drop_impossible:
-        T = _drop(T, config.rules.impossible_eps)
+        T = drop_impossible_transitions(T, config.rules.impossible_eps)
     sol = _solve(T, R, gamma, config)
     T_r, pre = robot_tables(T, config.rules)
     temp = jnp.float32(config.temperature)
@@ -484,7 +486,7 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action, effect
     s = jnp.asarray(state.s, jnp.int32)
     n_fail = state.n_fail
     if params.rules.restart_on_terminal:
-        term = (s == _TERMINAL[0]) | (s == _TERMINAL[1])
+        term = (s == TERMINAL_STATES[0]) | (s == TERMINAL_STATES[1])
         s = jnp.where(term, _s("TaskHuman"), s)
         n_fail = jnp.where(term, 0, n_fail)
     ep = jnp.asarray(DEFAULT_EFFECT_PROB if effect_prob is None else effect_prob, jnp.float32)

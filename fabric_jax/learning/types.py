@@ -45,7 +45,8 @@ import optax
 from fabric_jax.humans import spec
 from fabric_jax.humans.likelihood import EmissionConfig, emission_table, sequence_loglik_one
 from fabric_jax.humans.model import (
-    HumanConfig, HumanParams, HumanState, _TERMINAL, _drop, action_probs, effective_traits,
+    HumanConfig, HumanParams, HumanState, TERMINAL_STATES, action_probs, drop_impossible_transitions,
+    effective_traits,
     robot_tables,
 )
 from fabric_jax.humans.tables import blend, trait_basis
@@ -121,7 +122,7 @@ def _solve_differentiable(T, R, gamma, config: HumanConfig):
     """Q (A, S) of the MDP, exact and differentiable: the optimal policy by policy iteration (on
     stopped gradients), then its exact evaluation, which equals the value-iteration fixed point."""
     if config.episodic:
-        R = R.at[:, jnp.asarray(_TERMINAL), :].set(0.0)
+        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
     sg = jax.lax.stop_gradient
     pi, conv = _policy_iteration(sg(T), sg(R), sg(gamma))
     r = jnp.sum(T * R, axis=-1)  # (A, S)
@@ -143,7 +144,7 @@ def differentiable_params(traits, history: HumanState | None = None, config: Hum
     T, R_next = blend(basis, eff)
     R = jnp.broadcast_to(R_next[:, None, :], T.shape)
     if config.rules.drop_impossible:
-        T = _drop(T, config.rules.impossible_eps)
+        T = drop_impossible_transitions(T, config.rules.impossible_eps)
     gamma = jnp.asarray(basis.gamma, jnp.float32)
     Q, conv = _solve_differentiable(T, R, gamma, config)
     T_r, pre = robot_tables(T, config.rules)

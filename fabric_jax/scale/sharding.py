@@ -237,14 +237,14 @@ def sharded_solve(models: POMDP, config: PBVIConfig | None = None, key=None, mes
 def _rollout_kernel(scenario: Scenario):
     def kernel(b, robot_policies, humans, bparams):
         keys, pid, tid = b
-        return _ro._rollout_impl(keys, robot_policies, humans, pid, tid, bparams, scenario)
+        return _ro.rollout_traced(keys, robot_policies, humans, pid, tid, bparams, scenario)
 
     return kernel
 
 
 def _rollout_sharded(key, robot_policies, traits, policy_ids, type_ids, scenario, event_params, mesh, chunk,
                      keys, gather):
-    _ro._check_batch(robot_policies, traits, policy_ids, type_ids)
+    _ro.check_batch(robot_policies, traits, policy_ids, type_ids)
     bparams = _ro.backend_params(scenario, event_params)
     n = int(np.shape(policy_ids)[0])
     ks = element_keys(key, n, keys)

@@ -124,7 +124,6 @@ __all__ = [
     "code_to_class",
     "obs_to_class",
     "class_names",
-    "n_classes",
     "model_for_n_obs",
     "abps_code6",
     "abps_code6_sensed",
@@ -298,10 +297,6 @@ def obs_to_class(obs_bool, model: str | int = "user_study"):
 def class_names(model: str | int = "user_study") -> tuple[str, ...]:
     """Names of the observation classes of ``model``, indexed by class."""
     return _NAMES[_model_key(model)]
-
-
-def n_classes(model: str | int = "user_study") -> int:
-    return len(class_names(model))
 
 
 def model_for_n_obs(n_obs: int) -> str:

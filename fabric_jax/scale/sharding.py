@@ -52,7 +52,7 @@ from fabric_jax.solvers.pbvi import PBVIConfig
 from fabric_jax.solvers.policy import Policy
 
 __all__ = ["AXIS", "make_mesh", "padded_size", "pad_batch", "unpad", "element_keys", "shard_map_batch",
-           "sharded_solve", "sharded_rollout_pairs", "sharded_rollout", "observation_counts",
+           "sharded_solve", "sharded_rollout_pairs", "observation_counts",
            "observation_model_from_counts", "sharded_train_abps", "fit_from_rollouts"]
 
 AXIS = "batch"
@@ -266,15 +266,6 @@ def sharded_rollout_pairs(key, robot_policies, traits, policy_ids, type_ids, sce
         raise ValueError("sharded_rollout_pairs: no pairs")
     return _rollout_sharded(key, robot_policies, traits, policy_ids, type_ids, scenario, event_params, mesh,
                             chunk, keys, gather=True)
-
-
-def sharded_rollout(key, robot_policies, human_traits, scenario: Scenario, n_seeds: int = 1, event_params=None,
-                    mesh: Mesh | int | None = None, chunk: int | None = None):
-    """``rollout`` (every (policy, type, seed) of the grid), sharded. Returns (StepLog, TaskLog, ids)."""
-    pid, tid, seed = pair_grid(int(np.shape(robot_policies.kind)[0]), n_humans(human_traits), n_seeds)
-    steps, tasks = sharded_rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params,
-                                         mesh, chunk)
-    return steps, tasks, (pid, tid, seed)
 
 
 # --------------------------------------------------------------------------- observation histogram (collective)

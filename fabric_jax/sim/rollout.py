@@ -70,7 +70,7 @@ from fabric_jax.sim.params import EnvParams, as_env_params
 from fabric_jax.sim.scene import SceneConfig
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
-__all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs", "make_scenario",
+__all__ = ["Scenario", "ScenarioError", "StepLog", "TaskLog", "rollout", "rollout_pairs",
            "pair_grid", "run_task", "n_humans", "index_humans", "backend_params", "get_backend", "Resolution",
            "EventBackend", "TEAM_SUCCESS", "TEAM_FAIL", "TEAM_WARNING", "sense_flip", "task_traits",
            "rollout_traced", "check_batch"]
@@ -162,10 +162,6 @@ class Scenario:
                               / self.scene.control_dt)
             if ticks > 10_000:
                 bad("task_config.same_action_timeout", f"{ticks} control ticks per decision step (max 10000)")
-
-
-def make_scenario(**kw) -> Scenario:
-    return Scenario(**kw)
 
 
 class StepLog(NamedTuple):
@@ -563,11 +559,6 @@ def backend_params(scenario: Scenario, params: EnvParams | EventParams | None = 
 
         return mjx_backend.backend_params(scenario, env)
     return env
-
-
-@jax.jit
-def _gather(tree, idx):
-    return jax.tree_util.tree_map(lambda x: x[idx], tree)
 
 
 def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenario):

@@ -124,7 +124,8 @@ def main(argv=None):
 
     def run(mode):
         if mode == "parallel":
-            s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, sc, small_fraction=args.small_fraction)
+            s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, sc, small_fraction=args.small_fraction,
+                                                verbose=True)
             return s, t, info
         steps, tasks = rollout_pairs(key, lib, types, pid, tid, dataclasses.replace(sc, log_steps=True))
         steps, tasks = jax.block_until_ready((steps, tasks))

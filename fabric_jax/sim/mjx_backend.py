@@ -286,7 +286,8 @@ def sequential_tick_counts(steps, dt: float, n_substeps: int) -> dict:
 
 def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, scenario: Scenario,
                            env_params=None, *, max_rounds: int | None = None, small_fraction: float = 0.125,
-                           count: bool = True, check_fixed_point: bool = True, guess="robot"):
+                           count: bool = True, check_fixed_point: bool = True, guess="robot",
+                           verbose: bool = False):
     """``rollout_pairs`` with the tasks of every pair run side by side: the same logs, less depth.
 
     The tasks of a pair depend on each other only through the human's history at the task start:
@@ -305,6 +306,7 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
     guess: the interferences round 1 assumes: ``"robot"`` (default: in every task unless the pair
     has no robot), ``"none"`` (n_r = 0), or a bool array (n_pairs, n_tasks). Batches are padded to
     one of two widths (``small_fraction`` of all tasks, or all of them): at most two compiles.
+    verbose: a line per round on stderr (tasks run, width, band, seconds).
     max_rounds (default n_tasks + 1): reaching it unsettled raises ``RuntimeError``, or with
     ``check_fixed_point=False`` returns the chains as far as known, unsettled tasks at their latest
     run (``info["converged"]`` False).
@@ -466,6 +468,11 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
         info["tasks_run"].append(int(len(idx)))
         info["widths"].append(int(width))
         info.setdefault("bands", []).append(int(band))
+        if verbose:
+            import sys
+
+            print(f"rollout_pairs_parallel: round {info['rounds']}: {len(idx)} tasks, width {width}, band {band}, "
+                  f"{info['round_s'][-1]:.2f} s (compiles so far {info['compile_s']:.1f} s)", file=sys.stderr, flush=True)
         if count:
             exec_ticks.append(int(_steps_ticks(out[0], dt).max(axis=0).sum()))
 

@@ -16,12 +16,12 @@ Robot actions are in the A-POMDP's order: idle, grasp, cancel, point, graspPlann
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from fabric_jax import struct
 from fabric_jax.models.pomdp import POMDP
 from fabric_jax.solvers.belief import belief_update
 from fabric_jax.solvers.policy import Policy, policy_action
@@ -33,34 +33,24 @@ APOMDP, REACTIVE, NONE = 0, 1, 2
 IDLE, GRASP, CANCEL, POINT, GRASP_PLANNING = 0, 1, 2, 3, 4
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class RobotPolicy:
-    """kind: () int32; model: POMDP (the policy's own A-POMDP); policy: Policy (alpha vectors);
-    reactive_time_limit: () seconds."""
+    """One robot policy (stack them for a library: every field gains a leading axis n_policies)."""
 
-    kind: Any
-    model: POMDP
-    policy: Policy
-    reactive_time_limit: Any
-
-
-jax.tree_util.register_dataclass(RobotPolicy, data_fields=["kind", "model", "policy", "reactive_time_limit"],
-                                 meta_fields=[])
+    kind: Any  # () int32: APOMDP, REACTIVE or NONE
+    model: POMDP  # the policy's own A-POMDP
+    policy: Policy  # its alpha vectors
+    reactive_time_limit: Any  # () float32 seconds
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class RobotState:
-    """belief: (S,); since_place: () seconds since the last placement; last_failed: () bool;
-    recovered: () int32 number of zero-probability observations recovered."""
+    """The robot controller's state between decision steps."""
 
-    belief: Any
-    since_place: Any
-    last_failed: Any
-    recovered: Any
-
-
-jax.tree_util.register_dataclass(RobotState, data_fields=["belief", "since_place", "last_failed", "recovered"],
-                                 meta_fields=[])
+    belief: Any  # (S,) float32
+    since_place: Any  # () float32 seconds since the last placement
+    last_failed: Any  # () bool
+    recovered: Any  # () int32 number of zero-probability observations recovered
 
 
 def make_robot_policy(kind: int, model: POMDP, policy: Policy, reactive_time_limit: float = 8.0) -> RobotPolicy:

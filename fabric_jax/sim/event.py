@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.humans.spec import HUMAN_ACTIONS
 
 __all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
@@ -36,7 +37,7 @@ class CalibrationError(ValueError):
     """A calibration file or table is unusable; the message names the file and field."""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class EventParams:
     """Duration and outcome model (SI units).
 
@@ -49,26 +50,19 @@ class EventParams:
     wait_time: () s the cube waits in the pick zone before it runs off.
     """
 
-    log_median: Any
-    log_sigma: Any
-    speed_exponent: Any
-    robot_grasp_median: Any
-    robot_grasp_sigma: Any
-    hand_speed_lo: Any
-    hand_speed_hi: Any
-    ref_speed: Any
-    acc_lo: Any
-    acc_hi: Any
-    fatigue_penalty: Any
-    robot_accuracy: Any
-    wait_time: Any
-
-    def replace(self, **kw) -> "EventParams":
-        return dataclasses.replace(self, **kw)
-
-
-jax.tree_util.register_dataclass(EventParams, data_fields=[f.name for f in dataclasses.fields(EventParams)],
-                                 meta_fields=[])
+    log_median: Any  # (N_H,) float32 log seconds
+    log_sigma: Any  # (N_H,) float32
+    speed_exponent: Any  # (N_H,) float32
+    robot_grasp_median: Any  # () float32 s
+    robot_grasp_sigma: Any  # () float32
+    hand_speed_lo: Any  # () float32 m/s
+    hand_speed_hi: Any  # () float32 m/s
+    ref_speed: Any  # () float32 m/s
+    acc_lo: Any  # () float32 probability
+    acc_hi: Any  # () float32 probability
+    fatigue_penalty: Any  # () float32 probability
+    robot_accuracy: Any  # () float32 probability
+    wait_time: Any  # () float32 s
 
 
 def default_event_params(scene=None, timeout: float = 3.0) -> EventParams:

@@ -51,6 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.humans.model import DEFAULT_EFFECT_PROB
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.vocab import OBSERVABLES
@@ -68,24 +69,24 @@ class EnvParamsError(ValueError):
     """An EnvParams value (or file) is unusable; the message names the source and field."""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class EnvParams:
     """The traced parameters of the simulated world (see the module docstring for each field)."""
 
-    gamma: Any
-    same_action_timeout: Any
-    decision_latency: Any
-    p_miss: Any
-    p_false: Any
-    fatigue_slowdown: Any
-    robot_effect_prob: Any
-    plan_answer: Any
-    robot_grasp_success: Any
-    look_threshold: Any
-    warn_height: Any
-    approach_speed: Any
-    idle_speed: Any
-    event: EventParams
+    gamma: Any  # () float32
+    same_action_timeout: Any  # () float32 s
+    decision_latency: Any  # () float32 s
+    p_miss: Any  # (5,) float32 per sensed observable
+    p_false: Any  # (5,) float32 per sensed observable
+    fatigue_slowdown: Any  # () float32
+    robot_effect_prob: Any  # (5,) float32 per robot action
+    plan_answer: Any  # (2,) float32 at expertise 0 / 1
+    robot_grasp_success: Any  # () float32
+    look_threshold: Any  # () float32 rad
+    warn_height: Any  # () float32 m
+    approach_speed: Any  # () float32 m/s
+    idle_speed: Any  # () float32 m/s
+    event: EventParams  # nested pytree (fabric_jax.sim.event)
 
     def replace(self, **kw) -> "EnvParams":
         """A copy with fields replaced; ``event_<name>=v`` replaces ``event.<name>``."""
@@ -98,7 +99,6 @@ class EnvParams:
 
 _TOP = tuple(f.name for f in dataclasses.fields(EnvParams) if f.name != "event")
 _EVENT = tuple(f.name for f in dataclasses.fields(EventParams))
-jax.tree_util.register_dataclass(EnvParams, data_fields=list(_TOP) + ["event"], meta_fields=[])
 
 
 def _f32(x):

@@ -32,13 +32,13 @@ The thresholds are pytree leaves (traced: ``EnvParams`` sets them per rollout).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.sim.physics import HOLDER_HUMAN, PhysState
 from fabric_jax.sim.scene import SceneParams
 
@@ -67,20 +67,15 @@ class SensingConfigError(ValueError):
     """Sensing parameters are invalid; the message names the field."""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class SensingParams:
     """Thresholds (m, m/s, rad; scalar leaves, may be traced) and the confusion matrix ((5, 5))."""
 
-    confusion: jax.Array
-    look_threshold: float = 0.35
-    warn_height: float = 0.35
-    approach_speed: float = 0.05
-    idle_speed: float = 0.02
-
-
-jax.tree_util.register_dataclass(
-    SensingParams, data_fields=["confusion", "look_threshold", "warn_height", "approach_speed", "idle_speed"],
-    meta_fields=[])
+    confusion: jax.Array  # (5, 5) float32
+    look_threshold: float = 0.35  # () rad
+    warn_height: float = 0.35  # () m
+    approach_speed: float = 0.05  # () m/s
+    idle_speed: float = 0.02  # () m/s
 
 
 def sensing_params(accuracy: float = 0.9, confusion=None, **thresholds) -> SensingParams:

@@ -55,6 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.humans import spec
 from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES, TRAITS, TRAIT_WORDS, A, R_A, S
 from fabric_jax.humans.tables import TraitBasis, blend, trait_basis
@@ -115,23 +116,15 @@ class HumanConfig:
     vi_max_iter: int = 5000
 
 
-def _reg(cls, data, meta=()):
-    jax.tree_util.register_dataclass(cls, data_fields=list(data), meta_fields=list(meta))
-    return cls
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class HumanType:
     """A type as a trait vector. traits: (..., 4) in [0, 1], ``spec.TRAITS`` order; names: static labels."""
 
-    traits: Any
-    names: tuple[str, ...] = ()
+    traits: Any  # (..., 4) float32
+    names: tuple[str, ...] = struct.static_field(default=())  # metadata
 
 
-_reg(HumanType, ["traits"], ["names"])
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class TableType:
     """A type given by explicit tables (e.g. a reference POMDPX file).
 
@@ -142,15 +135,12 @@ class TableType:
     fatigue growing with the tasks handled, as for trait types).
     """
 
-    T: Any
-    R: Any
-    gamma: Any
-    b0: Any
-    name: str = ""
-    traits: Any = None
-
-
-_reg(TableType, ["T", "R", "gamma", "b0", "traits"], ["name"])
+    T: Any  # (..., A, S, S) float32
+    R: Any  # (..., A, S, S) float32
+    gamma: Any  # (...,) float32
+    b0: Any  # (..., S) float32
+    name: str = struct.static_field(default="")  # metadata
+    traits: Any = None  # (..., 4) float32 or None
 
 
 # words of a type's name -> (trait index, value); unmentioned traits are average (0.5)
@@ -185,7 +175,7 @@ def traits_from_name(name: str):
     return t if found else np.full(len(TRAITS), -1.0, np.float32)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class HumanParams:
     """Everything ``human_step`` needs for one type (leading batch axes allowed).
 
@@ -197,26 +187,22 @@ class HumanParams:
     temperature, epsilon: () noise; rules: static.
     """
 
-    traits: Any
-    eff_traits: Any
-    T: Any
-    R: Any
-    gamma: Any
-    T_r: Any
-    pre: Any
-    Q: Any
-    pi: Any
-    vi_converged: Any
-    temperature: Any
-    epsilon: Any
-    rules: Rules = Rules()
+    traits: Any  # (..., 4) float32
+    eff_traits: Any  # (..., 4) float32
+    T: Any  # (..., A, S, S) float32
+    R: Any  # (..., A, S, S) float32
+    gamma: Any  # (...,) float32
+    T_r: Any  # (..., R_A, A, S, S) float32
+    pre: Any  # (..., R_A, S) int32
+    Q: Any  # (..., A, S) float32
+    pi: Any  # (..., S, A) float32
+    vi_converged: Any  # (...,) bool
+    temperature: Any  # (...,) float32
+    epsilon: Any  # (...,) float32
+    rules: Rules = struct.static_field(default=Rules())  # metadata (hashable)
 
 
-_reg(HumanParams, ["traits", "eff_traits", "T", "R", "gamma", "T_r", "pre", "Q", "pi", "vi_converged",
-                   "temperature", "epsilon"], ["rules"])
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class HumanState:
     """The human's state and history (int32 scalars, or arrays for a batch).
 
@@ -225,18 +211,12 @@ class HumanState:
     subtask; t: decision steps in the current task.
     """
 
-    s: Any
-    k_t: Any
-    n_r: Any
-    interfered: Any
-    n_fail: Any
-    t: Any
-
-    def replace(self, **kw) -> "HumanState":
-        return dataclasses.replace(self, **kw)
-
-
-_reg(HumanState, ["s", "k_t", "n_r", "interfered", "n_fail", "t"])
+    s: Any  # (...,) int32
+    k_t: Any  # (...,) int32
+    n_r: Any  # (...,) int32
+    interfered: Any  # (...,) int32
+    n_fail: Any  # (...,) int32
+    t: Any  # (...,) int32
 
 
 # --------------------------------------------------------------------------- types

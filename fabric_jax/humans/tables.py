@@ -24,16 +24,15 @@ The blend (``blend``), for traits ``x`` in ``[0, 1]^4``:
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES, TRAIT_EXTREMES, TRAITS, A, S
 
 __all__ = ["TraitBasis", "TableError", "load_tables", "trait_basis", "blend", "blend_numpy",
@@ -47,24 +46,19 @@ class TableError(ValueError):
     """The shipped (or a user-given) trait-table file is malformed; the message names file and field."""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class TraitBasis:
     """Blend basis. avg_T: (A, S, S); lo_T, hi_T: (4, A, S, S); avg_R: (A, S); lo_R, hi_R: (4, A, S);
     gamma: (); b0: (S,). Trait axis in ``spec.TRAITS`` order."""
 
-    avg_T: Any
-    lo_T: Any
-    hi_T: Any
-    avg_R: Any
-    lo_R: Any
-    hi_R: Any
-    gamma: Any
-    b0: Any
-
-
-jax.tree_util.register_dataclass(
-    TraitBasis, data_fields=["avg_T", "lo_T", "hi_T", "avg_R", "lo_R", "hi_R", "gamma", "b0"], meta_fields=[]
-)
+    avg_T: Any  # (A, S, S) float32
+    lo_T: Any  # (4, A, S, S) float32
+    hi_T: Any  # (4, A, S, S) float32
+    avg_R: Any  # (A, S) float32
+    lo_R: Any  # (4, A, S) float32
+    hi_R: Any  # (4, A, S) float32
+    gamma: Any  # () float32
+    b0: Any  # (S,) float32
 
 
 def _err(path, field, msg):

@@ -518,7 +518,8 @@ def pair_grid(n_policies: int, n_types: int, n_seeds: int = 1):
     return p.ravel().astype(np.int32), t.ravel().astype(np.int32), s.ravel().astype(np.int32)
 
 
-def _check_batch(robot_policies, traits, policy_ids, type_ids):
+def check_batch(robot_policies, traits, policy_ids, type_ids) -> None:
+    """Host-side checks of a pair batch (shapes, id ranges); raises ``ScenarioError``."""
     n_pol = int(np.shape(robot_policies.kind)[0])
     n_typ = n_humans(traits)
     if not isinstance(traits, TableType) and np.shape(traits)[-1] != len(hspec.TRAITS):
@@ -542,7 +543,7 @@ def rollout_pairs(key, robot_policies: ctl.RobotPolicy, traits, policy_ids, type
     event_params: the older form (an ``EventParams`` inside the defaults), used when env_params is None.
     Returns (StepLog, TaskLog) with leading axes (n_pairs, n_tasks[, max_steps]).
     """
-    _check_batch(robot_policies, traits, policy_ids, type_ids)
+    check_batch(robot_policies, traits, policy_ids, type_ids)
     bparams = backend_params(scenario, env_params if env_params is not None else event_params)
     keys = jax.random.split(key, int(np.shape(policy_ids)[0]))
     humans = traits if isinstance(traits, TableType) else jnp.asarray(traits, jnp.float32)
@@ -561,7 +562,10 @@ def backend_params(scenario: Scenario, params: EnvParams | EventParams | None = 
     return env
 
 
-def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenario):
+def rollout_traced(keys, robot_policies, traits, policy_ids, type_ids, ev, scenario: Scenario):
+    """The un-jitted body of ``rollout_pairs`` for callers that jit/vmap it themselves (e.g. over a
+    batch of ``EnvParams``): keys (n_pairs,), ids (n_pairs,) int32 arrays, ev from
+    ``backend_params`` (or its traced equivalent). Returns (StepLog, TaskLog)."""
     def one(k, p, t):
         rp = jax.tree_util.tree_map(lambda x: x[p], robot_policies)
         steps, tasks = _pair(k, rp, index_humans(traits, t), ev, scenario)
@@ -572,19 +576,7 @@ def _rollout_impl(keys, robot_policies, traits, policy_ids, type_ids, ev, scenar
     return jax.vmap(one)(keys, policy_ids, type_ids)
 
 
-_rollout_jit = jax.jit(_rollout_impl, static_argnames=("scenario",))
-
-
-def rollout_traced(keys, robot_policies, humans, policy_ids, type_ids, bparams, scenario: Scenario):
-    """The un-jitted body of ``rollout_pairs`` for callers that jit/vmap it themselves (e.g. over a
-    batch of ``EnvParams``): keys (n_pairs,), ids (n_pairs,) int32 arrays, bparams from
-    ``backend_params`` (or its traced equivalent). Returns (StepLog, TaskLog)."""
-    return _rollout_impl(keys, robot_policies, humans, policy_ids, type_ids, bparams, scenario)
-
-
-def check_batch(robot_policies, humans, policy_ids, type_ids) -> None:
-    """Host-side checks of a pair batch (shapes, id ranges); raises ``ScenarioError``."""
-    _check_batch(robot_policies, humans, policy_ids, type_ids)
+_rollout_jit = jax.jit(rollout_traced, static_argnames=("scenario",))
 
 
 def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenario, n_seeds: int = 1,

@@ -9,49 +9,38 @@ lookup, shared with the numpy runtime).
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fabric_jax import online
+from fabric_jax import online, struct
 
 __all__ = ["Policy", "policy_values", "policy_action", "policy_value"]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class Policy:
-    """Alpha vectors with their actions and the solver's bounds.
+    """Alpha vectors with their actions and the solver's bounds (leading batch axes allowed).
 
-    alphas: (..., K, S) float; actions: (..., K) int32; valid: (..., K) bool;
-    lower, upper: (...,) bounds on the value at the model's b0;
-    iterations: (...,) int32 backups done; converged: (...,) bool (gap within tolerance).
+    ``valid`` masks the unused slots; ``lower``/``upper`` bound the value at the model's b0;
+    ``converged`` says the gap is within the solver's tolerance.
     """
 
-    alphas: Any
-    actions: Any
-    valid: Any
-    lower: Any
-    upper: Any
-    iterations: Any
-    converged: Any
-    action_names: tuple[str, ...] = ()
-
-    def replace(self, **kw) -> "Policy":
-        return dataclasses.replace(self, **kw)
+    alphas: Any      # (..., K, S) float: one alpha vector (value per state) per slot
+    actions: Any     # (..., K) int32: action recommended by each vector
+    valid: Any       # (..., K) bool: slot in use
+    lower: Any       # (...,) float: lower bound on the value at b0
+    upper: Any       # (...,) float: upper bound on the value at b0
+    iterations: Any  # (...,) int32: backups done
+    converged: Any   # (...,) bool: upper - lower within tolerance
+    action_names: tuple[str, ...] = struct.static_field(default=())  # (A,) names, metadata
 
     @property
     def gap(self):
+        """upper - lower, (...,)."""
         return self.upper - self.lower
-
-
-jax.tree_util.register_dataclass(
-    Policy,
-    data_fields=["alphas", "actions", "valid", "lower", "upper", "iterations", "converged"],
-    meta_fields=["action_names"],
-)
 
 
 def policy_values(policy: Policy, beliefs):

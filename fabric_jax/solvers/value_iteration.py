@@ -10,41 +10,28 @@ unless the residual does fall below the tolerance (e.g. absorbing zero-reward st
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.models.pomdp import MDP, POMDP, check
 
 __all__ = ["MDPSolution", "value_iteration", "value_iteration_batch", "bellman_q"]
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class MDPSolution:
-    """Solution of an MDP (arrays may carry leading batch axes).
+    """Solution of an MDP (arrays may carry leading batch axes)."""
 
-    V: (..., S) state values; Q: (..., A, S) action values; policy: (..., S) int32 greedy action;
-    residual: (...,) last Bellman residual (max-norm); iterations: (...,) int32 sweeps done;
-    converged: (...,) bool, residual within tolerance.
-    """
-
-    V: Any
-    Q: Any
-    policy: Any
-    residual: Any
-    iterations: Any
-    converged: Any
-
-    def replace(self, **kw) -> "MDPSolution":
-        return dataclasses.replace(self, **kw)
-
-
-jax.tree_util.register_dataclass(
-    MDPSolution, data_fields=["V", "Q", "policy", "residual", "iterations", "converged"], meta_fields=[]
-)
+    V: Any           # (..., S) float: state values
+    Q: Any           # (..., A, S) float: action values
+    policy: Any      # (..., S) int32: greedy action
+    residual: Any    # (...,) float: last Bellman residual (max-norm)
+    iterations: Any  # (...,) int32: sweeps done
+    converged: Any   # (...,) bool: residual within tolerance
 
 
 def _is_traced(x) -> bool:

@@ -119,7 +119,7 @@ def test_regret_curve_lines_are_the_moving_average_of_the_table(run):
     ev = run.evaluation
     w = 2
     fig = F.regret_curves(ev, window=w)
-    scenarios = F._ordered(ev.scenario, F.SCENARIO_ORDER)
+    scenarios = F.ordered(ev.scenario, F.SCENARIO_ORDER)
     ax = fig.axes[0]  # first metric (regret) of the first scenario
     lines = {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
     d0 = ev[ev.scenario == scenarios[0]]

@@ -40,8 +40,8 @@ import pandas as pd
 __all__ = ["regret_curves", "regret_heuristics", "long_term", "type_belief", "state_belief", "why_policy",
            "library_heatmap", "library_pruning", "likelihood_matrix", "behaviour", "short_term", "regret_summary",
            "anova_table", "repeated_measures_table", "identical_methods", "mean_ci", "all_figures",
-           "moving_average", "default_window", "SHORT_TERM_METRICS", "LONG_TERM_METRICS", "CONTROLLERS",
-           "MAIN_METHODS", "PROPOSED", "BASELINES", "fidelity", "FONT"]
+           "moving_average", "default_window", "ordered", "SCENARIO_ORDER", "SHORT_TERM_METRICS",
+           "LONG_TERM_METRICS", "CONTROLLERS", "MAIN_METHODS", "PROPOSED", "BASELINES", "fidelity", "FONT"]
 
 SCENARIO_ORDER = ("known", "unknown", "drift")
 CONTROLLERS = ("proactive", "reactive", "alone")
@@ -108,7 +108,7 @@ def _need(df: pd.DataFrame, cols: Sequence[str], what: str) -> None:
         raise ValueError(f"{what}: table has no rows")
 
 
-def _ordered(values, preferred=()) -> list:
+def ordered(values, preferred=()) -> list:
     """Unique values: those in ``preferred`` first (in that order), then the rest by first appearance."""
     seen = list(dict.fromkeys(values))
     return [v for v in preferred if v in seen] + [v for v in seen if v not in preferred]
@@ -219,8 +219,8 @@ def _curves(evaluation: pd.DataFrame, metrics, window: int | None, title: str, m
     ev = evaluation if methods is None else evaluation[evaluation.method.isin(methods)]
     if ev.empty:
         raise ValueError(f"{title}: no rows for methods {list(methods)} (have {sorted(set(evaluation.method))})")
-    scenarios = _ordered(ev.scenario, SCENARIO_ORDER)
-    meths = _ordered(ev.method, MAIN_METHODS if methods is None else methods)
+    scenarios = ordered(ev.scenario, SCENARIO_ORDER)
+    meths = ordered(ev.method, MAIN_METHODS if methods is None else methods)
     col = _method_colours(meths)
     mk = dict(zip(meths, "osD^vP*Xh<>p"))
     sty = {m: _STYLES[i % len(_STYLES)] for i, m in enumerate(meths)}
@@ -300,7 +300,7 @@ def regret_curves(evaluation: pd.DataFrame, window: int | None = None, methods=M
 def regret_heuristics(evaluation: pd.DataFrame, window: int | None = None):
     """``regret_curves`` for the other selection heuristics (PI, greedy, UCB, Thompson...), with EI for reference."""
     _need(evaluation, ["regret", "utility", "switch"], "regret_heuristics")
-    others = [m for m in _ordered(evaluation.method) if m not in MAIN_METHODS]
+    others = [m for m in ordered(evaluation.method) if m not in MAIN_METHODS]
     if not others:
         raise ValueError("regret_heuristics: the evaluation has no method beyond "
                          f"{list(MAIN_METHODS)} (methods: {sorted(set(evaluation.method))})")
@@ -342,7 +342,7 @@ def regret_summary(evaluation: pd.DataFrame) -> pd.DataFrame:
                    n_seeds=len(g))
         rows.append(row)
     out = pd.DataFrame(rows)
-    order = {s: i for i, s in enumerate(_ordered(out.scenario, SCENARIO_ORDER))}
+    order = {s: i for i, s in enumerate(ordered(out.scenario, SCENARIO_ORDER))}
     return out.sort_values(["scenario", "mean_regret"], key=lambda c: c.map(order) if c.name == "scenario" else c,
                            kind="stable").reset_index(drop=True)
 
@@ -350,11 +350,11 @@ def regret_summary(evaluation: pd.DataFrame) -> pd.DataFrame:
 # --------------------------------------------------------------------------- what ABPS believes and picks
 
 def _pick_session(ev: pd.DataFrame, scenario, method, seed, what: str) -> tuple[pd.DataFrame, str, str, int]:
-    scenario = _ordered(ev.scenario, SCENARIO_ORDER)[0] if scenario is None else scenario
+    scenario = ordered(ev.scenario, SCENARIO_ORDER)[0] if scenario is None else scenario
     d = ev[ev.scenario == scenario]
     if d.empty:
         raise ValueError(f"{what}: no rows for scenario {scenario!r} (have {sorted(set(ev.scenario))})")
-    method = (PROPOSED if PROPOSED in set(d.method) else _ordered(d.method)[0]) if method is None else method
+    method = (PROPOSED if PROPOSED in set(d.method) else ordered(d.method)[0]) if method is None else method
     d = d[d.method == method]
     if d.empty:
         raise ValueError(f"{what}: no rows for method {method!r} in scenario {scenario!r}")
@@ -612,8 +612,8 @@ def library_pruning(report: pd.DataFrame):
 def likelihood_matrix(likelihood: pd.DataFrame):
     """Mean log-likelihood per sequence of each true type's sequences under each model type."""
     _need(likelihood, ["true_type", "model_type", "loglik", "rank"], "likelihood_matrix")
-    names = _ordered(likelihood.true_type)
-    models = _ordered(likelihood.model_type, names)
+    names = ordered(likelihood.true_type)
+    models = ordered(likelihood.model_type, names)
     M = likelihood.pivot_table(index="true_type", columns="model_type", values="loglik", aggfunc="mean")
     M = M.reindex(index=names, columns=models)
     A = M.to_numpy(float)
@@ -708,7 +708,7 @@ def anova_table(short_term: pd.DataFrame, metrics=None, unit: str = "episode") -
     metrics = [m for m, _ in SHORT_TERM_METRICS] if metrics is None else list(metrics)
     _need(short_term, ["controller", "type_id", "seed"] + metrics, "anova_table")
     d = _units(short_term.assign(**{m: short_term[m].astype(float) for m in metrics}), metrics, unit)
-    ctrls = _ordered(d.controller, CONTROLLERS)
+    ctrls = ordered(d.controller, CONTROLLERS)
     rows = []
     for m in metrics:
         groups = [d.loc[d.controller == c, m].to_numpy(float) for c in ctrls]
@@ -752,7 +752,7 @@ def repeated_measures_table(short_term: pd.DataFrame, metrics=None) -> pd.DataFr
     metrics = [m for m, _ in SHORT_TERM_METRICS] if metrics is None else list(metrics)
     _need(short_term, ["controller", "type_id", "seed"] + metrics, "repeated_measures_table")
     d = _units(short_term.assign(**{m: short_term[m].astype(float) for m in metrics}), metrics, "episode")
-    ctrls = _ordered(d.controller, CONTROLLERS)
+    ctrls = ordered(d.controller, CONTROLLERS)
     wide = {m: d.pivot_table(index=["type_id", "seed"], columns="controller", values=m).reindex(columns=ctrls)
             .dropna() for m in metrics}
     pairs = [(a, b) for i, a in enumerate(ctrls) for b in ctrls[i + 1:]]
@@ -810,7 +810,7 @@ def short_term(short_term: pd.DataFrame, metrics=None):
     names = [m for m, _ in metrics]
     table = repeated_measures_table(short_term, names)
     d = _units(short_term.assign(**{m: short_term[m].astype(float) for m in names}), names, "episode")
-    ctrls = _ordered(d.controller, CONTROLLERS)
+    ctrls = ordered(d.controller, CONTROLLERS)
     col = _colours(ctrls)
     ncols = 3
     nrows = int(np.ceil(len(metrics) / ncols))
@@ -926,7 +926,7 @@ def fidelity(targets: pd.DataFrame, per_type: pd.DataFrame | None = None, short_
         ms = (("task_success", "task success"), ("human_contribution", "contribution"), ("efficiency", "efficiency"))
         _need(short_term, ("controller",) + tuple(m for m, _ in ms), "fidelity short_term")
         ax = axes[0, i]
-        ctrls = _ordered(short_term.controller, CONTROLLERS)
+        ctrls = ordered(short_term.controller, CONTROLLERS)
         col = _colours(ctrls)
         means = short_term.groupby("controller")[[m for m, _ in ms]].mean()
         w = 0.8 / len(ctrls)

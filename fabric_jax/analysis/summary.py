@@ -44,7 +44,7 @@ def headline_table(evaluation: pd.DataFrame, methods: Sequence[str] = F.MAIN_MET
     order = {m: i for i, m in enumerate(methods)}
     s["_o"] = s.method.map(order)
     s = s.sort_values(["scenario", "_o"], key=lambda c: c.map({k: i for i, k in enumerate(
-        F._ordered(s.scenario, F.SCENARIO_ORDER))}) if c.name == "scenario" else c, kind="stable")
+        F.ordered(s.scenario, F.SCENARIO_ORDER))}) if c.name == "scenario" else c, kind="stable")
     out = pd.DataFrame({
         "scenario": s.scenario, "method": s.method.map(lambda m: F.METHOD_LABELS.get(m, m)),
         "regret (95% CI)": [_fmt_ci(*r) for r in zip(s.mean_regret, s.regret_ci_low, s.regret_ci_high)],
@@ -118,7 +118,7 @@ def interpretations(figures: Sequence[str], tables: dict, run) -> dict:
     rs = tables.get("regret_by_method")
     rs = F.regret_summary(ev) if rs is None else rs
     out = {}
-    sc0 = F._ordered(ev.scenario, F.SCENARIO_ORDER)[0]
+    sc0 = F.ordered(ev.scenario, F.SCENARIO_ORDER)[0]
     ei = _row(rs, sc0, F.PROPOSED)
     base = rs[(rs.scenario == sc0) & rs.method.isin(F.BASELINES)]
     if ei is not None and len(base):

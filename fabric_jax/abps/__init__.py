@@ -5,7 +5,7 @@ The names below are imported on first use (``from fabric_jax.abps import Library
 one submodule does not load the others (``evaluate`` pulls in the simulator).
 """
 
-import importlib
+from fabric_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "Library": "library", "generate_library": "library", "check_library": "library",
@@ -22,11 +22,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

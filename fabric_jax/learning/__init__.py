@@ -4,7 +4,7 @@ The names below are imported on first use (``from fabric_jax.learning import fit
 one submodule does not load the others.
 """
 
-import importlib
+from fabric_jax.lazy import lazy_exports
 
 _EXPORTS = {
     "Sequences": "sequences", "make_sequences": "sequences", "concat_sequences": "sequences",
@@ -18,11 +18,4 @@ _EXPORTS = {
 __all__ = list(_EXPORTS)
 
 
-def __getattr__(name):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())

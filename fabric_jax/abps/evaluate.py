@@ -340,6 +340,27 @@ def _whole_task(k_run, rps, pol, human, hist, ev, st: _Static, obs, lb):
     return hist, lb, pol, jnp.int32(0), info.recovered, m
 
 
+class _SegmentCarry(NamedTuple):
+    """The scan state of a task run subtask by subtask (one segment per subtask)."""
+
+    lb: Any            # (n_types,) log type belief
+    pol: Any           # () int32 current policy
+    interfered: Any    # () bool: the robot grasped in an earlier segment
+    n_succ: Any        # () int32 subtasks succeeded
+    n_fail: Any        # () int32 subtasks failed
+    n_sub: Any         # () int32 subtasks ended
+    done: Any          # () bool: the task reached success, failure or its last subtask
+    utility: Any       # () float32 discounted team utility so far
+    disc: Any          # () float32 discount at the next segment's first step
+    warnings: Any      # () int32
+    duration: Any      # () float32 s
+    n_steps: Any       # () int32 decision steps
+    h_succ: Any        # () int32 subtasks the human placed
+    h_att: Any         # () int32 human grasp attempts that resolved
+    n_switch: Any      # () int32 policy changes within the task
+    recovered: Any     # () bool: the type belief needed a recovery
+
+
 def _segmented_task(k_run, rps, pol0, human, hist0: HumanState, ev, st: _Static, obs, lb0, pm, method_idx,
                     k_sel, orow, dyn: _Dyn):
     cfg = st.sim_sc.task_config
@@ -348,56 +369,56 @@ def _segmented_task(k_run, rps, pol0, human, hist0: HumanState, ev, st: _Static,
 
     def seg(c, xs):
         k, ks = xs
-        hs = HumanState(s=hist0.s, k_t=hist0.k_t, n_r=hist0.n_r, interfered=c["interfered"],
+        hs = HumanState(s=hist0.s, k_t=hist0.k_t, n_r=hist0.n_r, interfered=c.interfered,
                         n_fail=jnp.zeros_like(hist0.n_fail), t=jnp.zeros_like(hist0.t))
-        h2, steps, tl = run_task(k, _take(rps, c["pol"]), human, hs, ev, st.seg_sc, 0)
-        live = ~c["done"]
+        h2, steps, tl = run_task(k, _take(rps, c.pol), human, hs, ev, st.seg_sc, 0)
+        live = ~c.done
         succ = tl.task_success & live
         ended = live  # a live segment always ends its subtask (a truncated one counts as failed)
-        n_succ = c["n_succ"] + succ
-        n_fail = c["n_fail"] + (ended & ~succ)
-        n_sub = c["n_sub"] + ended
-        done = c["done"] | (n_succ >= cfg.global_success) | (n_fail >= cfg.global_fail) | (n_sub >= cfg.n_subtasks)
+        n_succ = c.n_succ + succ
+        n_fail = c.n_fail + (ended & ~succ)
+        n_sub = c.n_sub + ended
+        done = c.done | (n_succ >= cfg.global_success) | (n_fail >= cfg.global_fail) | (n_sub >= cfg.n_subtasks)
         valid = steps.valid & live
         h_att = (valid & (steps.human_action == _GA)
                  & (((steps.human_state == _SUCCESS) & (steps.robot_action != ctl.GRASP))
                     | (steps.human_state == _FAIL))).sum()
-        lb, info = type_belief_update(obs, c["lb"], c["pol"], getattr(steps, st.code_field), valid, 0.0)
+        lb, info = type_belief_update(obs, c.lb, c.pol, getattr(steps, st.code_field), valid, 0.0)
         # re-select for the next subtask
         s = _all_scores(method_idx, st.methods, ks, jnp.exp(lb), pm, orow, dyn)
         best = jnp.argmax(s).astype(jnp.int32)
-        change = switchable & ~done & (best != c["pol"]) & (s[best] > s[c["pol"]] + dyn.switch_margin)
-        new = dict(
-            lb=lb, pol=jnp.where(change, best, c["pol"]).astype(jnp.int32),
-            interfered=c["interfered"] | (live & ((h2.n_r - hist0.n_r) > 0)),
+        change = switchable & ~done & (best != c.pol) & (s[best] > s[c.pol] + dyn.switch_margin)
+        new = _SegmentCarry(
+            lb=lb, pol=jnp.where(change, best, c.pol).astype(jnp.int32),
+            interfered=c.interfered | (live & ((h2.n_r - hist0.n_r) > 0)),
             n_succ=n_succ, n_fail=n_fail, n_sub=n_sub, done=done,
-            utility=c["utility"] + jnp.where(live, c["disc"] * tl.utility, 0.0),
-            disc=c["disc"] * jnp.where(live, jnp.float32(gamma) ** tl.n_steps, 1.0),
-            warnings=c["warnings"] + jnp.where(live, tl.warnings, 0),
-            duration=c["duration"] + jnp.where(live, tl.duration, 0.0),
-            n_steps=c["n_steps"] + jnp.where(live, tl.n_steps, 0),
-            h_succ=c["h_succ"] + jnp.where(succ, jnp.round(tl.human_contribution), 0.0).astype(jnp.int32),
-            h_att=c["h_att"] + h_att.astype(jnp.int32),
-            n_switch=c["n_switch"] + change.astype(jnp.int32),
-            recovered=c["recovered"] | (live & info.recovered),
+            utility=c.utility + jnp.where(live, c.disc * tl.utility, 0.0),
+            disc=c.disc * jnp.where(live, jnp.float32(gamma) ** tl.n_steps, 1.0),
+            warnings=c.warnings + jnp.where(live, tl.warnings, 0),
+            duration=c.duration + jnp.where(live, tl.duration, 0.0),
+            n_steps=c.n_steps + jnp.where(live, tl.n_steps, 0),
+            h_succ=c.h_succ + jnp.where(succ, jnp.round(tl.human_contribution), 0.0).astype(jnp.int32),
+            h_att=c.h_att + h_att.astype(jnp.int32),
+            n_switch=c.n_switch + change.astype(jnp.int32),
+            recovered=c.recovered | (live & info.recovered),
         )
         return new, None
 
     z = jnp.int32(0)
-    init = dict(lb=lb0, pol=jnp.asarray(pol0, jnp.int32), interfered=jnp.bool_(False), n_succ=z, n_fail=z,
+    init = _SegmentCarry(lb=lb0, pol=jnp.asarray(pol0, jnp.int32), interfered=jnp.bool_(False), n_succ=z, n_fail=z,
                 n_sub=z, done=jnp.bool_(False), utility=jnp.float32(0), disc=jnp.float32(1), warnings=z,
                 duration=jnp.float32(0), n_steps=z, h_succ=z, h_att=z, n_switch=z, recovered=jnp.bool_(False))
     n = cfg.n_subtasks
     c, _ = jax.lax.scan(seg, init, (jax.random.split(k_run, n), jax.random.split(k_sel, n)))
-    hist = next_task(HumanState(s=hist0.s, k_t=hist0.k_t, n_r=hist0.n_r, interfered=c["interfered"],
+    hist = next_task(HumanState(s=hist0.s, k_t=hist0.k_t, n_r=hist0.n_r, interfered=c.interfered,
                                 n_fail=hist0.n_fail, t=hist0.t))
-    n_sub = jnp.maximum(c["n_sub"], 1)
-    sr = c["n_succ"] / n_sub
-    contrib = c["h_succ"] / jnp.maximum(c["n_succ"], 1)
-    m = dict(utility=c["utility"], task_success=c["n_succ"] >= cfg.global_success, success_rate=sr,
-             human_success_rate=c["h_succ"] / jnp.maximum(c["h_att"], 1), human_contribution=contrib,
-             efficiency=sr * contrib, warnings=c["warnings"], duration=c["duration"], n_steps=c["n_steps"])
-    return hist, c["lb"], c["pol"], c["n_switch"], c["recovered"], m
+    n_sub = jnp.maximum(c.n_sub, 1)
+    sr = c.n_succ / n_sub
+    contrib = c.h_succ / jnp.maximum(c.n_succ, 1)
+    m = dict(utility=c.utility, task_success=c.n_succ >= cfg.global_success, success_rate=sr,
+             human_success_rate=c.h_succ / jnp.maximum(c.h_att, 1), human_contribution=contrib,
+             efficiency=sr * contrib, warnings=c.warnings, duration=c.duration, n_steps=c.n_steps)
+    return hist, c.lb, c.pol, c.n_switch, c.recovered, m
 
 
 def _session(method_idx, seed_key, humans, switch, orow_all, rps, pm, obs, ev, dyn: _Dyn, st: _Static):

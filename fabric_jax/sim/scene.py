@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.sim.tasks import TaskConfig, TaskConfigError, default_task_config
 
 __all__ = [
@@ -241,30 +242,21 @@ def build_mjcf(cfg: SceneConfig) -> str:
 """
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class SceneParams:
-    """What the jitted environment needs (a pytree).
+    """What the jitted environment needs (a pytree: ``model``, ``rules``, ``colour_order`` are leaves;
+    ``cfg``, ``task``, ``npair`` are static metadata, hashed into the treedef)."""
 
-    Leaves: ``model`` (mjx.Model), ``rules`` int32 ``(n_tasks, n_subtasks,
-    n_colours)``, ``colour_order`` int32 ``(n_subtasks,)``. Metadata (static):
-    ``cfg`` (SceneConfig), ``task`` (TaskConfig), ``npair``.
-    """
-
-    model: Any
-    rules: jax.Array
-    colour_order: jax.Array
-    cfg: SceneConfig
-    task: TaskConfig
-    npair: int
+    model: Any                # mjx.Model of ``build_mjcf(cfg)``
+    rules: jax.Array          # (n_tasks, n_subtasks, n_colours) int32: tray of each colour per subtask
+    colour_order: jax.Array   # (n_subtasks,) int32: colour of each cube in turn
+    cfg: SceneConfig = struct.static_field()   # geometry / physics settings (hashable)
+    task: TaskConfig = struct.static_field()   # task rules (hashable)
+    npair: int = struct.static_field()         # contact pairs in the model (static count)
 
     @property
     def n_subtasks(self) -> int:
         return self.task.n_subtasks
-
-
-jax.tree_util.register_dataclass(
-    SceneParams, data_fields=["model", "rules", "colour_order"], meta_fields=["cfg", "task", "npair"]
-)
 
 
 def load_scene(cfg: SceneConfig | None = None, task: TaskConfig | None = None):

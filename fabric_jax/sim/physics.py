@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import struct
 from fabric_jax.sim.scene import HUMAN_ACTIONS, ROBOT_ACTIONS, SceneParams
 
 __all__ = [
@@ -81,18 +82,11 @@ _P_POSE, _P_REACH, _P_CARRY, _P_BACK = 0, 1, 2, 3
 _REST_SPEED = 0.01  # m/s: a free cube slower than this (and at table height) has landed
 
 
-def _register(cls, meta=()):
-    fields = [f.name for f in dataclasses.fields(cls)]
-    jax.tree_util.register_dataclass(
-        cls, data_fields=[f for f in fields if f not in meta], meta_fields=list(meta))
-    return cls
-
-
 class ActorParamsError(ValueError):
     """Actor parameters out of range; the message names the field."""
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class ActorParams:
     """Per-pair bodies and skills (float32 scalars, or ``(B,)`` for a batch).
 
@@ -102,19 +96,17 @@ class ActorParams:
     ``actor_params_from_traits``). The robot's ``robot_p_correct`` >= 0.95.
     """
 
-    human_hand_speed: jax.Array
-    human_walk_speed: jax.Array
-    human_yaw_speed: jax.Array
-    human_p_grasp: jax.Array
-    human_p_correct: jax.Array
-    human_idle_hold: jax.Array
-    human_warn_hold: jax.Array
-    robot_speed: jax.Array
-    robot_p_grasp: jax.Array
-    robot_p_correct: jax.Array
+    human_hand_speed: jax.Array  # () or (B,) float32, m/s
+    human_walk_speed: jax.Array  # () or (B,) float32, m/s
+    human_yaw_speed: jax.Array   # () or (B,) float32, rad/s
+    human_p_grasp: jax.Array     # () or (B,) float32, probability in [0, 1]
+    human_p_correct: jax.Array   # () or (B,) float32, probability in [0, 1]
+    human_idle_hold: jax.Array   # () or (B,) float32, s
+    human_warn_hold: jax.Array   # () or (B,) float32, s
+    robot_speed: jax.Array       # () or (B,) float32, m/s
+    robot_p_grasp: jax.Array     # () or (B,) float32, probability in [0, 1]
+    robot_p_correct: jax.Array   # () or (B,) float32, probability in [0.95, 1]
 
-
-_register(ActorParams)
 
 _ACTOR_DEFAULTS = dict(
     human_hand_speed=0.5, human_walk_speed=1.0, human_yaw_speed=2.0, human_p_grasp=0.9,
@@ -209,7 +201,7 @@ def actor_params_traced(expertise, stamina, fatigue) -> ActorParams:
     return ActorParams(**{k: jnp.asarray(v, jnp.float32) for k, v in skills.items()}, **robot)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class Events:
     """What happened during one tick (booleans / int32 scalars).
 
@@ -217,29 +209,26 @@ class Events:
     outcome); ``placed_by``: HOLDER_* of the last holder of a landed cube.
     """
 
-    subtask_success: jax.Array
-    subtask_fail: jax.Array
-    tray_update: jax.Array  # a cube landed in a tray (right or wrong)
-    to_bin: jax.Array  # ran off the belt into the uninspected bin
-    dropped: jax.Array  # landed on the table outside trays and belt
-    outcome_tray: jax.Array
-    placed_by: jax.Array
-    task_success: jax.Array
-    task_fail: jax.Array
-    human_done: jax.Array
-    robot_done: jax.Array
-    human_grasped: jax.Array
-    human_grasp_failed: jax.Array
-    robot_grasped: jax.Array
-    robot_grasp_failed: jax.Array
-    robot_interfered: jax.Array  # the robot took the cube while the human reached for it
-    cube_arrived: jax.Array  # the belt stopped at the stop sensor
+    subtask_success: jax.Array     # () bool
+    subtask_fail: jax.Array        # () bool
+    tray_update: jax.Array         # () bool: a cube landed in a tray (right or wrong)
+    to_bin: jax.Array              # () bool: ran off the belt into the uninspected bin
+    dropped: jax.Array             # () bool: landed on the table outside trays and belt
+    outcome_tray: jax.Array        # () int32: tray index, -1 for none
+    placed_by: jax.Array           # () int32: HOLDER_*
+    task_success: jax.Array        # () bool
+    task_fail: jax.Array           # () bool
+    human_done: jax.Array          # () bool: the human's action finished
+    robot_done: jax.Array          # () bool: the robot's action finished
+    human_grasped: jax.Array       # () bool
+    human_grasp_failed: jax.Array  # () bool
+    robot_grasped: jax.Array       # () bool
+    robot_grasp_failed: jax.Array  # () bool
+    robot_interfered: jax.Array    # () bool: the robot took the cube while the human reached for it
+    cube_arrived: jax.Array        # () bool: the belt stopped at the stop sensor
 
 
-_register(Events)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@struct.dataclass
 class PhysState:
     """Physical + logical state of one pair (add a leading axis for a batch).
 
@@ -247,44 +236,41 @@ class PhysState:
     Times in s. Counters are int32. ``events``: the last tick's Events.
     """
 
-    data: Any
-    t: jax.Array
-    task_id: jax.Array
-    subtask: jax.Array
-    colour: jax.Array
-    correct_tray: jax.Array
-    belt_on: jax.Array
-    waited: jax.Array
-    wait_timer: jax.Array
-    holder: jax.Array
-    last_holder: jax.Array
-    target_tray: jax.Array
-    hand_vel: jax.Array  # (3,)
-    ee_vel: jax.Array  # (3,)
-    head_yaw: jax.Array
-    head_yaw_rate: jax.Array
-    h_action: jax.Array
-    h_phase: jax.Array
-    h_timer: jax.Array  # time since the action started
-    h_hold: jax.Array  # time spent at the action's pose
-    h_done: jax.Array
-    r_action: jax.Array
-    r_phase: jax.Array
-    r_timer: jax.Array
-    r_done: jax.Array
-    n_success: jax.Array
-    n_fail: jax.Array
-    n_success_human: jax.Array
-    n_success_robot: jax.Array
-    tray_load: jax.Array  # (n_trays,)
-    bin_load: jax.Array
-    done: jax.Array
-    task_success: jax.Array
-    events: Events
-    wait_limit: jax.Array = None  # s the belt stops at the sensor (``env_reset``: the scene's wait_time)
-
-
-_register(PhysState)
+    data: Any                  # mjx.Data: qpos (3,) / qvel (3,) cube, mocap_pos (3, 3) m, mocap_quat (3, 4)
+    t: jax.Array               # () float32, s since reset
+    task_id: jax.Array         # () int32: row of the task config's rules
+    subtask: jax.Array         # () int32: index of the current cube
+    colour: jax.Array          # () int32: the current cube's colour
+    correct_tray: jax.Array    # () int32: the rule's tray for it
+    belt_on: jax.Array         # () bool
+    waited: jax.Array          # () bool: the belt already stopped for this cube
+    wait_timer: jax.Array      # () float32, s stopped at the sensor
+    holder: jax.Array          # () int32: HOLDER_* holding the cube now
+    last_holder: jax.Array     # () int32: HOLDER_* that held it last
+    target_tray: jax.Array     # () int32: tray the carrier heads for, -1 for none
+    hand_vel: jax.Array        # (3,) float32, m/s
+    ee_vel: jax.Array          # (3,) float32, m/s
+    head_yaw: jax.Array        # () float32, rad
+    head_yaw_rate: jax.Array   # () float32, rad/s
+    h_action: jax.Array        # () int32: running human action (H_*)
+    h_phase: jax.Array         # () int32: its controller phase
+    h_timer: jax.Array         # () float32, s since the action started
+    h_hold: jax.Array          # () float32, s spent at the action's pose
+    h_done: jax.Array          # () bool
+    r_action: jax.Array        # () int32: running robot action (R_*)
+    r_phase: jax.Array         # () int32: its controller phase
+    r_timer: jax.Array         # () float32, s since the action started
+    r_done: jax.Array          # () bool
+    n_success: jax.Array       # () int32: subtask successes
+    n_fail: jax.Array          # () int32: subtask fails
+    n_success_human: jax.Array  # () int32: successes placed by the human
+    n_success_robot: jax.Array  # () int32: successes placed by the robot
+    tray_load: jax.Array       # (n_trays,) int32: cubes landed per tray
+    bin_load: jax.Array        # () int32: cubes in the uninspected bin
+    done: jax.Array            # () bool: task over (state frozen)
+    task_success: jax.Array    # () bool
+    events: Events             # the last tick's events
+    wait_limit: jax.Array = None  # () float32, s the belt stops at the sensor (``env_reset``: the scene's wait_time)
 
 
 def contact_count(data) -> int:

@@ -1,9 +1,7 @@
 """Export directories: round trip, atomic writes, and refusal of every kind of corruption."""
 
-import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -13,6 +11,7 @@ import pytest
 from fabric_jax.artifacts import SCHEMA_VERSION, ArtifactError, export_artifacts, load_artifacts
 from fabric_jax.artifacts.export import manifest_digest
 from fabric_jax.runtime.synthetic import random_abps, random_coding, random_library_entry, write_random_export
+from tests.export_helpers import copy_export, rehash
 
 FILES = ["manifest.json", "library.json", "models.npz", "policies.npz", "abps.json", "abps.npz", "coding.json"]
 
@@ -24,19 +23,7 @@ def export(tmp_path_factory):
 
 @pytest.fixture()
 def copy(export, tmp_path):
-    dst = tmp_path / "copy"
-    shutil.copytree(export, dst)
-    return dst
-
-
-def _rehash(path):
-    """Recompute the manifest checksums so a deliberate content change passes the checksum stage."""
-    m = json.loads((path / "manifest.json").read_text())
-    for name in m["files"]:
-        b = (path / name).read_bytes()
-        m["files"][name] = {"sha256": hashlib.sha256(b).hexdigest(), "bytes": len(b)}
-    m["manifest_sha256"] = manifest_digest(m)
-    (path / "manifest.json").write_text(json.dumps(m))
+    return copy_export(export, tmp_path)
 
 
 def test_round_trip_preserves_arrays_names_and_config(tmp_path):
@@ -156,7 +143,7 @@ def _rewrite_npz(path, name, **changes):
         d = {k: z[k] for k in z.files}
     d.update(changes)
     np.savez(path / name, **d)
-    _rehash(path)
+    rehash(path)
 
 
 @pytest.mark.parametrize(
@@ -186,13 +173,13 @@ def test_bad_json_content_names_field(copy):
     c = json.loads((copy / "coding.json").read_text())
     c["class_of_code"][5] = 99
     (copy / "coding.json").write_text(json.dumps(c))
-    _rehash(copy)
+    rehash(copy)
     with pytest.raises(ArtifactError) as e:
         load_artifacts(copy)
     assert (e.value.file, e.value.field) == ("library.json", "entries[1].model.states")
     lib["entries"][1]["model"]["states"] = [f"s{i}" for i in range(12)]
     (copy / "library.json").write_text(json.dumps(lib))
-    _rehash(copy)
+    rehash(copy)
     with pytest.raises(ArtifactError, match=r"\[0, 14\)") as e:
         load_artifacts(copy)
     assert (e.value.file, e.value.field) == ("coding.json", "class_of_code")

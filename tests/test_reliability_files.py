@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io
 import json
-import shutil
 import tracemalloc
 import zipfile
 
@@ -14,11 +13,11 @@ import numpy as np
 import pytest
 
 from fabric_jax.artifacts import ArtifactError, load_artifacts
-from fabric_jax.artifacts.export import manifest_digest, sha256_file
 from fabric_jax.models.cassandra import parse_pomdp
 from fabric_jax.models.io import MAX_MODEL_BYTES_ENV, ModelFormatError, load_model
 from fabric_jax.models.pomdp import ModelError
 from fabric_jax.runtime.synthetic import write_random_export
+from tests.export_helpers import copy_export, rehash
 
 SMALL = """discount: 0.95
 values: reward
@@ -110,18 +109,7 @@ def export(tmp_path_factory):
 
 @pytest.fixture()
 def copy(export, tmp_path):
-    dst = tmp_path / "copy"
-    shutil.copytree(export, dst)
-    return dst
-
-
-def _rehash(path):
-    """The checksums an attacker would recompute: files and the manifest's own."""
-    m = json.loads((path / "manifest.json").read_text())
-    for name in m["files"]:
-        m["files"][name] = {"sha256": sha256_file(path / name), "bytes": (path / name).stat().st_size}
-    m["manifest_sha256"] = manifest_digest(m)
-    (path / "manifest.json").write_text(json.dumps(m))
+    return copy_export(export, tmp_path)
 
 
 def test_a_byte_flip_in_the_manifest_config_is_detected(copy):
@@ -162,7 +150,7 @@ def test_a_zip_bomb_abps_npz_is_refused_before_it_is_inflated(copy):
                 f.write(zero)
     size = (copy / "abps.npz").stat().st_size
     assert size < 2 << 20
-    _rehash(copy)
+    rehash(copy)
     tracemalloc.start()
     try:
         with pytest.raises(ArtifactError, match="unpacks to") as e:
@@ -177,7 +165,7 @@ def test_a_zip_bomb_abps_npz_is_refused_before_it_is_inflated(copy):
 def test_an_npy_header_declaring_more_than_its_member_holds_is_refused(copy):
     with zipfile.ZipFile(copy / "abps.npz", "w", zipfile.ZIP_STORED) as zf:
         zf.writestr("mu.npy", _npy_header((10**12,)) + bytes(64))
-    _rehash(copy)
+    rehash(copy)
     with pytest.raises(ArtifactError, match=r"header declares shape \(1000000000000,\)") as e:
         load_artifacts(copy)
     assert (e.value.file, e.value.field) == ("abps.npz", "mu")

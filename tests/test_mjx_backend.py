@@ -2,7 +2,7 @@
 outcomes, reproducible, no NaN; the event backend calibrated from MJX runs matches them.
 
 One MJX rollout is compiled for the module (24 pairs x 1 task x 40 decision steps on a short
-belt); the event-backend comparison run is compiled once too.
+belt); the event-backend comparison run (calibrated from it) is compiled once too.
 """
 
 import dataclasses
@@ -14,6 +14,7 @@ import pytest
 from fabric_jax.humans.model import known_types
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import calibrate, calibration_table
+from fabric_jax.sim.params import as_env_params
 from fabric_jax.sim.mjx_backend import BODIES, step_ticks
 from fabric_jax.sim.rollout import Scenario, ScenarioError, StepLog, TaskLog, rollout_pairs
 from fabric_jax.sim.scene import SceneConfig
@@ -26,7 +27,8 @@ PID = np.repeat(np.arange(3, dtype=np.int32), len(TYPES))
 TID = np.tile(TYPES, 3)
 # tolerances of the event-vs-MJX comparison (see test_calibrated_event_backend_matches_mjx)
 LOG_MEDIAN_TOL = 0.25  # |log(median_event / median_mjx)| per human action
-RATE_TOL = 0.12  # absolute difference of the right-tray rates
+RATE_TOL = 0.12  # absolute difference of the right-tray rates and of the subtask outcome fractions
+WAIT_TOL_S = 1.0  # s, median time from a subtask's start to its cube running off (a third of a step)
 
 
 @pytest.fixture(scope="module")
@@ -111,16 +113,24 @@ def test_reproducible_per_key(library, mjx_run):
     assert not np.array_equal(np.asarray(other[0].code9), np.asarray(mjx_run[0].code9))
 
 
-def test_calibrated_event_backend_matches_mjx(library, mjx_run):
-    """event.calibrate on the MJX steps, then the event backend on the same pairs (8 seeds each):
-    per-action median durations within LOG_MEDIAN_TOL in log space, right-tray rates within RATE_TOL."""
+@pytest.fixture(scope="module")
+def calibrated_event_run(library, mjx_run):
+    """event.calibrate on the MJX steps (in the world the MJX run used: its hand-speed law and
+    fatigue slowdown), then the event backend on the same pairs, 8 seeds each.
+    Returns (MJX calibration table, fitted EventParams, event calibration table)."""
     mjx_tab = calibration_table(*mjx_run)
-    params = calibrate(mjx_tab)
+    world = as_env_params(SC)
+    params = calibrate(mjx_tab, base=world.event, fatigue_slowdown=float(world.fatigue_slowdown))
     rep = 8
     ev_sc = dataclasses.replace(SC, backend="event", log_poses=False)
     ev_run = rollout_pairs(jax.random.key(5), library, known_types().traits, np.tile(PID, rep), np.tile(TID, rep),
                            ev_sc, event_params=params)
-    ev_tab = calibration_table(*ev_run)
+    return mjx_tab, params, calibration_table(*ev_run)
+
+
+def test_calibrated_event_backend_matches_mjx(calibrated_event_run):
+    """Per-action median durations within LOG_MEDIAN_TOL in log space, right-tray rates within RATE_TOL."""
+    mjx_tab, _, ev_tab = calibrated_event_run
     compared = 0
     for a in range(5):
         d_m = mjx_tab.action_duration[(mjx_tab.human_action == a) & (mjx_tab.action_duration > 0)]
@@ -138,6 +148,29 @@ def test_calibrated_event_backend_matches_mjx(library, mjx_run):
         if len(m) < 10:
             continue
         assert abs(e[f"{who}_correct"].mean() - m[f"{who}_correct"].mean()) < RATE_TOL, who
+
+
+def test_calibrated_event_backend_matches_mjx_belt_wait_and_outcomes(calibrated_event_run):
+    """The belt wait fitted from MJX run-offs (cubes nobody placed or gave up on) reproduces MJX's time
+    to run-off within WAIT_TOL_S, where the world's uncalibrated wait (which leaves out the belt's
+    transport) does not; the fractions of subtasks that end in success / a wrong placement / a run-off
+    agree within RATE_TOL."""
+    mjx_tab, params, ev_tab = calibrated_event_run
+    t_off = {}
+    for name, tab in (("mjx", mjx_tab), ("event", ev_tab)):
+        off = tab[(tab.outcome == 3) & ~tab.gave_up]
+        assert len(off) >= 5, f"{name}: only {len(off)} untouched run-offs"
+        t_off[name] = float(np.median(off.subtask_time))
+    assert abs(t_off["event"] - t_off["mjx"]) < WAIT_TOL_S, t_off
+    world_wait = float(as_env_params(SC).event.wait_time)
+    assert float(params.wait_time) != pytest.approx(world_wait)
+    # the uncalibrated wait would notice run-offs about half a step after it: too early by > WAIT_TOL_S
+    half_step = 0.5 * float(np.median(ev_tab.duration))
+    assert abs(world_wait + half_step - t_off["mjx"]) > WAIT_TOL_S
+    for c, what in ((1, "success"), (2, "wrong placement"), (3, "run-off")):
+        r_m = np.mean(mjx_tab.outcome[mjx_tab.outcome > 0] == c)
+        r_e = np.mean(ev_tab.outcome[ev_tab.outcome > 0] == c)
+        assert abs(r_e - r_m) < RATE_TOL, f"{what}: {r_e:.3f} of subtasks (event) vs {r_m:.3f} (mjx)"
 
 
 @pytest.mark.parametrize("kw, field", [

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from fabric_jax import struct
-from fabric_jax.humans.spec import HUMAN_ACTIONS
+from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
 __all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
            "calibration_table", "save_calibration", "load_calibration", "CalibrationError"]
@@ -134,27 +134,44 @@ def calibration_table(steps, tasks):
 
     steps/tasks: ``StepLog`` (n_pairs, n_tasks, max_steps) and ``TaskLog`` (n_pairs, n_tasks) of a
     full-log rollout (either backend). Columns: pair, task, step, human_action, action_duration
-    (0 where cut), expertise, fatigue, human_placed, human_correct, robot_placed, robot_correct.
+    (0 where cut), duration (s, the step's), expertise, fatigue, human_placed, human_correct,
+    robot_placed, robot_correct, outcome (0 the subtask goes on, 1 success, 2 a wrong placement,
+    3 run-off: the subtask failed with no placement, the cube left on the belt), gave_up (the human
+    is in GlobalFail after the step), subtask_time (s from the subtask's start to the step's end).
     """
     import pandas as pd
 
-    if steps.placed_by is None or steps.human_action is None:
+    if steps.placed_by is None or steps.human_action is None or steps.duration is None:
         raise CalibrationError("calibration_table: the step log lacks actions/placements (log_steps=False?)")
     valid = np.asarray(steps.valid)
     if valid.ndim != 3:
         raise CalibrationError(f"calibration_table: StepLog.valid has shape {valid.shape}, expected 3 axes")
     sel = valid.ravel()
     p, t, k = np.meshgrid(*(np.arange(n) for n in valid.shape), indexing="ij")
-    by = np.asarray(steps.placed_by).ravel()[sel]
+    by_all = np.asarray(steps.placed_by)
+    obs = np.asarray(steps.obs)
+    succ, fail = obs[..., 7] & valid, obs[..., 8] & valid
+    outcome = np.where(succ, 1, np.where(fail & (by_all > 0), 2, np.where(fail, 3, 0)))
+    # time since the subtask began: step durations summed, restarted after each ended subtask
+    dur = np.where(valid, np.asarray(steps.duration, np.float64), 0.0)
+    cum = np.cumsum(dur, axis=-1)
+    ended = (succ | fail).astype(np.float64)
+    start = np.maximum.accumulate(np.concatenate([np.zeros_like(cum[..., :1]), (cum * ended)[..., :-1]], -1), -1)
+    gave_up = (np.asarray(steps.human_state) == HUMAN_STATES.index("GlobalFail")
+               if steps.human_state is not None else np.zeros(valid.shape, bool))
+    by = by_all.ravel()[sel]
     ok = np.asarray(steps.placed_ok).ravel()[sel]
     per_task = lambda a: np.broadcast_to(np.asarray(a)[..., None], valid.shape).ravel()[sel]
     return pd.DataFrame({
         "pair": p.ravel()[sel], "task": t.ravel()[sel], "step": k.ravel()[sel],
         "human_action": np.asarray(steps.human_action).ravel()[sel],
         "action_duration": np.asarray(steps.action_duration, np.float64).ravel()[sel],
+        "duration": dur.ravel()[sel],
         "expertise": per_task(tasks.expertise), "fatigue": per_task(tasks.fatigue),
         "human_placed": by == 1, "human_correct": (by == 1) & ok,
         "robot_placed": by == 2, "robot_correct": (by == 2) & ok,
+        "outcome": outcome.ravel()[sel], "gave_up": gave_up.ravel()[sel],
+        "subtask_time": (cum - start).ravel()[sel],
     })
 
 
@@ -169,6 +186,14 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 
     accuracies by least squares on expertise and fatigue. Missing actions keep ``base``'s values.
     fatigue_slowdown: the ``EnvParams.fatigue_slowdown`` the runs used (hand speed divided by
     ``1 + fatigue_slowdown * fatigue``); with a ``fatigue`` column it is taken out of the durations.
+    base: the event parameters of the world the runs used (``as_env_params(scenario).event`` for
+    MJX runs of a scenario): its hand-speed law (``hand_speed_lo/hi``, ``ref_speed``,
+    ``speed_exponent``) is what the MJX hand moved at, so it is taken out of the durations and kept
+    in the result; fitting with another law (e.g. the defaults' 0.35-0.7 m/s against a calibrated
+    world's 0.52-0.50 m/s) mis-scales the durations per expertise.
+    With the columns ``outcome``, ``gave_up``, ``subtask_time``, ``duration`` (``calibration_table``)
+    the belt wait ``wait_time`` is fitted from the run-offs (median time to run-off less half a
+    median step, the event backend's mean delay in noticing it).
     """
     import pandas as pd
 
@@ -209,6 +234,15 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 
         r = df[df["robot_placed"].astype(bool)]
         if len(r) >= 10:
             kw.update(robot_accuracy=jnp.float32(r["robot_correct"].astype(float).mean()))
+    if {"outcome", "gave_up", "subtask_time", "duration"} <= set(df.columns):
+        # belt wait: cubes nobody placed and nobody gave up on ran off subtask_time s after their
+        # subtask began (in MJX: the belt's transport, the wait, the run into the bin, the latency).
+        # The event backend notices a run-off at the end of the first step past wait_time, half a
+        # step later on average: take that half step off.
+        off = df[(df["outcome"] == 3) & ~df["gave_up"].astype(bool)]
+        if len(off) >= 5:
+            wait = float(np.median(off["subtask_time"])) - 0.5 * float(np.median(df["duration"]))
+            kw.update(wait_time=jnp.float32(max(wait, 1e-3)))
     return base.replace(**kw)
 
 

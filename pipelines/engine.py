@@ -242,6 +242,12 @@ def stage_summary(run_dir: Path, name: str) -> dict:
     return {} if rec is None else rec.get("summary", {})
 
 
+def stage_seconds(run_dir: Path, name: str) -> float | None:
+    """Wall seconds the stage's recorded computation took (None if it has no complete record)."""
+    rec = _read_record(run_dir / name)
+    return None if rec is None or rec.get("seconds") is None else float(rec["seconds"])
+
+
 @contextmanager
 def user_errors(prog: str = "fabric-train"):
     """Bad input (config, files) ends the run with its message on stderr and exit status 2, not a traceback

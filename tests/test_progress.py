@@ -84,3 +84,22 @@ def test_report_stage_advances_its_bar_per_figure(tiny_run, tmp_path, caplog):  
     msgs = [r.getMessage() for r in caplog.records if r.getMessage().startswith("report: figures and HTML")]
     assert msgs[-1].startswith(f"report: figures and HTML: done, {res['figures'] + 2}/{res['figures'] + 2} (100%)")
     assert any(".png)" in m for m in msgs)  # the figure being written is named
+
+
+def test_run_summary_prints_each_stages_recorded_seconds_and_the_total(tmp_path, capsys):
+    import json
+
+    from pipelines.engine import STAGE_RECORD
+    from pipelines.summary import print_summary
+
+    for name, secs in (("humans", 1.25), ("library", 10.5)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / STAGE_RECORD).write_text(json.dumps({"complete": True, "seconds": secs,
+                                                                "summary": {"n": 3}}))
+    print_summary(tmp_path, ["humans", "library", "report"])
+    out = capsys.readouterr().out.splitlines()
+    line = {ln.split()[0]: ln for ln in out[1:]}
+    assert "1.2 s" in line["humans"] and "n=3" in line["humans"]
+    assert "10.5 s" in line["library"]
+    assert " - " in line["report"]  # no record: no time
+    assert "11.8 s" in line["total"]

@@ -130,7 +130,9 @@ def calibrated_event_run(library, mjx_run):
 
 def test_calibrated_event_backend_matches_mjx(calibrated_event_run):
     """Per-action median durations within LOG_MEDIAN_TOL in log space, right-tray rates within RATE_TOL."""
-    mjx_tab, _, ev_tab = calibrated_event_run
+    mjx_tab, params, ev_tab = calibrated_event_run
+    # SC's world is the default one: calibrate's defaults fit in it too (not in default_event_params')
+    np.testing.assert_allclose(calibrate(mjx_tab).log_median, params.log_median, rtol=1e-6)
     compared = 0
     for a in range(5):
         d_m = mjx_tab.action_duration[(mjx_tab.human_action == a) & (mjx_tab.action_duration > 0)]

@@ -175,7 +175,7 @@ def calibration_table(steps, tasks):
     })
 
 
-def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 0.5) -> EventParams:
+def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | None = None) -> EventParams:
     """Fit durations and outcome rates from a step table of (MJX) rollouts.
 
     Needs the columns ``human_action`` (index), ``action_duration`` (s, the completed action's
@@ -186,7 +186,8 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 
     accuracies by least squares on expertise and fatigue. Missing actions keep ``base``'s values.
     fatigue_slowdown: the ``EnvParams.fatigue_slowdown`` the runs used (hand speed divided by
     ``1 + fatigue_slowdown * fatigue``); with a ``fatigue`` column it is taken out of the durations.
-    base: the event parameters of the world the runs used (``as_env_params(scenario).event`` for
+    base (default: the default world's, ``as_env_params(None).event``; fatigue_slowdown likewise):
+    the event parameters of the world the runs used (``as_env_params(scenario).event`` for
     MJX runs of a scenario): its hand-speed law (``hand_speed_lo/hi``, ``ref_speed``,
     ``speed_exponent``) is what the MJX hand moved at, so it is taken out of the durations and kept
     in the result; fitting with another law (e.g. the defaults' 0.35-0.7 m/s against a calibrated
@@ -197,7 +198,12 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float = 
     """
     import pandas as pd
 
-    base = default_event_params() if base is None else base
+    if base is None or fatigue_slowdown is None:
+        from fabric_jax.sim.params import as_env_params  # params imports this module
+
+        world = as_env_params(None)
+        base = world.event if base is None else base
+        fatigue_slowdown = float(world.fatigue_slowdown) if fatigue_slowdown is None else fatigue_slowdown
     df = pd.DataFrame(steps)
     need = {"human_action", "action_duration", "expertise"}
     missing = need - set(df.columns)

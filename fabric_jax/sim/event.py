@@ -8,7 +8,8 @@ same-action timeout, plus the decision latency. A placement lands in the right t
 with a probability that follows expertise and fatigue (human) or ``robot_accuracy``.
 
 ``EventParams`` is a pytree (vmappable); ``calibrate(step_table)`` fits its duration
-and outcome parameters from a step table of MJX rollouts, and ``save_calibration`` /
+and outcome parameters and the belt wait from a step table of MJX rollouts
+(``calibration_table``), in the world the runs used (its hand-speed law), and ``save_calibration`` /
 ``load_calibration`` write and read them as JSON (the ``sim.calibration`` config key).
 """
 

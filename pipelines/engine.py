@@ -89,12 +89,10 @@ def _section(cfg: DictConfig, name: str) -> Any:
 
 
 def file_sha256(path: Path) -> str:
-    """Hex SHA-256 of a file's contents, read in 1 MiB chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """Hex SHA-256 of a file's contents (the exports' checksum)."""
+    from fabric_jax.artifacts.export import sha256_file
+
+    return sha256_file(path)
 
 
 def _strings(x) -> Iterator[str]:

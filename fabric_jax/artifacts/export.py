@@ -181,6 +181,7 @@ def coding_tables(observables: Sequence[str], to_class: Callable, to_abps_code: 
 
 
 def sha256_file(path: Path) -> str:
+    """Hex SHA-256 of a file's contents, read in 1 MiB chunks."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):

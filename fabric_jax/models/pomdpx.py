@@ -33,6 +33,7 @@ s', else (a, s, s')), so export -> import gives identical arrays and names.
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 import xml.parsers.expat
@@ -79,6 +80,15 @@ class _Node:
         for m in re.finditer(r"\S+", text):
             out.append((m.group(0), base + text.count("\n", 0, m.start())))
         return out
+
+
+def _section(root, source, tag, required=True):
+    """The <tag> child of the <pomdpx> root, or a ModelFormatError naming the file and line if it is required."""
+    node = root.find(tag)
+    if node is None and required:
+        raise ModelFormatError(f"missing <{tag}>", path=source, line=root.line, element="pomdpx",
+                               expected=f"a <{tag}> section")
+    return node
 
 
 def _parse_xml(data, source) -> _Node:
@@ -342,12 +352,7 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
     S, A = states.size, actions.size
     sizes = {"a": A, "s": S, "s'": S, "z": obs.size if obs else 0}
 
-    def section(tag, required=True):
-        node = root.find(tag)
-        if node is None and required:
-            raise ModelFormatError(f"missing <{tag}>", path=source, line=root.line, element="pomdpx",
-                                   expected=f"a <{tag}> section")
-        return node
+    section = functools.partial(_section, root, source)
 
     b0 = np.zeros(S)
     ib = section("InitialStateBelief", required=False)
@@ -430,12 +435,7 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP
                                expected=f"at most {MAX_FLAT_ENTRIES:.3g} (A * S * S) to read it flat")
     sizes = {k: v[1].size for k, v in varmap.items() if v[1] is not None}
 
-    def section(tag, required=True):
-        node = root.find(tag)
-        if node is None and required:
-            raise ModelFormatError(f"missing <{tag}>", path=source, line=root.line, element="pomdpx",
-                                   expected=f"a <{tag}> section")
-        return node
+    section = functools.partial(_section, root, source)
 
     def product(section_node, targets, allowed, canon):
         out, seen = np.ones([sizes[d] for d in canon]), set()

@@ -247,8 +247,7 @@ def test_shipped_calibration_loads_with_its_setting_specific_fields():
     from fabric_jax import fidelity
     from fabric_jax.sim.params import default_env_params
 
-    if not fidelity.has_calibration():
-        pytest.skip("no calibration shipped")
+    assert fidelity.has_calibration(), "the package ships fabric_jax/fidelity/data/calibrated_env_params.json"
     d = json.loads(fidelity.calibrated_file().read_text())
     assert d["schema"] == "fabric_jax.sim.env_params/1" and d["meta"]["fit"].startswith("python -m pipelines.calibrate")
     base = default_env_params().replace(event_wait_time=np.float32(30.0))

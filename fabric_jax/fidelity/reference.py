@@ -23,12 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from fabric_jax.vocab import ABPS_BITS
+
 __all__ = ["Reference", "reference_models", "convert_mat", "load_reference_json", "ReferenceError",
            "DATA_FILE", "CODE6_BITS"]
 
 DATA_FILE = "sim_exp4_7000t.json"
 SCHEMA = "fabric_jax.fidelity_reference/1"
-CODE6_BITS = ("human_detected", "looking_around", "grasped_successfully", "grasp_failed", "warning", "idle")
+CODE6_BITS = ABPS_BITS  # bit i of the 6-bit code (the vocabulary's, re-exported for readers of the reference)
 
 
 class ReferenceError(ValueError):

@@ -140,9 +140,6 @@ def sequence_loglik_one(params: HumanParams, codes, mask, robot_actions, E):
     return ll
 
 
-_loglik_one = sequence_loglik_one  # the old private name (learning.types now imports the public one)
-
-
 @functools.partial(jax.jit, static_argnames=("emission",))
 def _loglik_matrix(params, codes, mask, robot_actions, emission):
     E = emission_table(emission)

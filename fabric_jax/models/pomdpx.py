@@ -82,6 +82,15 @@ class _Node:
         return out
 
 
+def _reward_function(section, rnames, source):
+    """The optional <RewardFunction>, refused when the model declares no <RewardVar> for it."""
+    rf = section("RewardFunction", required=False)
+    if rf is not None and not rnames:
+        raise ModelFormatError("<RewardFunction> but no <RewardVar>", path=source, line=rf.line,
+                               element="Variable", expected="a <RewardVar vname=...>")
+    return rf
+
+
 def _section(root, source, tag, required=True):
     """The <tag> child of the <pomdpx> root, or a ModelFormatError naming the file and line if it is required."""
     node = root.find(tag)
@@ -370,11 +379,8 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
         for arr, dims in _condprob(section("ObsFunction"), "CondProb", (oname,), {"a", "s'"}, varmap, source):
             O = _to_canonical(arr, dims, ["a", "s'", "z"], sizes)
     R = np.zeros((A, S, S))
-    rf = section("RewardFunction", required=False)
+    rf = _reward_function(section, rnames, source)
     if rf is not None:
-        if not rnames:
-            raise ModelFormatError("<RewardFunction> but no <RewardVar>", path=source, line=rf.line,
-                                   element="Variable", expected="a <RewardVar vname=...>")
         for arr, dims in _condprob(rf, "Func", tuple(rnames), {"a", "s", "s'"}, varmap, source, prob=False):
             R = R + _to_canonical(arr, dims, ["a", "s", "s'"], sizes)
     name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
@@ -465,11 +471,8 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP
         O = O[..., None] * np.eye(ssz[i]).reshape(shape)
     Z = int(np.prod(zsz)) if zsz else 0
     R = np.zeros((A, S, S))
-    rf = section("RewardFunction", required=False)
+    rf = _reward_function(section, rnames, source)
     if rf is not None:
-        if not rnames:
-            raise ModelFormatError("<RewardFunction> but no <RewardVar>", path=source, line=rf.line,
-                                   element="Variable", expected="a <RewardVar vname=...>")
         canon = [aname] + prevs + currs
         for arr, dims in _condprob(rf, "Func", tuple(rnames), set(canon), varmap, source, prob=False):
             R = R + _to_canonical(arr, dims, canon, sizes).reshape(A, S, S)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import io
 import json
-import tracemalloc
 import zipfile
 
 import numpy as np
@@ -18,6 +17,7 @@ from fabric_jax.models.io import MAX_MODEL_BYTES_ENV, ModelFormatError, load_mod
 from fabric_jax.models.pomdp import ModelError
 from fabric_jax.runtime.synthetic import write_random_export
 from tests.export_helpers import copy_export, rehash
+from tests.memory import traced_peak
 
 SMALL = """discount: 0.95
 values: reward
@@ -48,17 +48,12 @@ def test_huge_declared_sizes_are_refused_before_allocating(tmp_path, line, needl
     text = SMALL.replace(f"{key}: 2", line)
     p = _write(tmp_path, text)
     assert p.stat().st_size < 200
-    tracemalloc.start()
-    try:
-        with pytest.raises(ModelFormatError) as e:
-            load_model(p)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    with traced_peak() as peak, pytest.raises(ModelFormatError) as e:
+        load_model(p)
     msg = str(e.value)
     assert msg.startswith(f"{p}: a {p.stat().st_size}-byte file declaring") and needle in msg
     assert "dense tables need about" in msg and "allowed" in msg
-    assert peak < 16 << 20, f"{peak} bytes allocated before refusing"
+    assert peak[0] < 16 << 20, f"{peak[0]} bytes allocated before refusing"
 
 
 def test_the_size_limit_is_the_configured_one(tmp_path, monkeypatch):
@@ -151,15 +146,10 @@ def test_a_zip_bomb_abps_npz_is_refused_before_it_is_inflated(copy):
     size = (copy / "abps.npz").stat().st_size
     assert size < 2 << 20
     rehash(copy)
-    tracemalloc.start()
-    try:
-        with pytest.raises(ArtifactError, match="unpacks to") as e:
-            load_artifacts(copy)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    with traced_peak() as peak, pytest.raises(ArtifactError, match="unpacks to") as e:
+        load_artifacts(copy)
     assert (e.value.file, e.value.field) == ("abps.npz", "<npz>")
-    assert peak < 32 << 20, f"{peak} bytes allocated before refusing"
+    assert peak[0] < 32 << 20, f"{peak[0]} bytes allocated before refusing"
 
 
 def test_an_npy_header_declaring_more_than_its_member_holds_is_refused(copy):
@@ -175,15 +165,10 @@ def test_a_huge_pomdpx_count_is_refused_before_its_names_are_made(tmp_path, benc
     text = (bench_dir / "Tiger.pomdpx").read_text(encoding="iso-8859-1")
     text = text.replace("<ValueEnum>tiger-left tiger-right</ValueEnum>", "<NumValues>10000000</NumValues>")
     p = _write(tmp_path, text, "big.pomdpx")
-    tracemalloc.start()
-    try:
-        with pytest.raises(ModelFormatError, match="declares 10000000 states") as e:
-            load_model(p)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
+    with traced_peak() as peak, pytest.raises(ModelFormatError, match="declares 10000000 states") as e:
+        load_model(p)
     assert e.value.line is not None and "allowed" in str(e.value)
-    assert peak < 16 << 20, f"{peak} bytes allocated before refusing"
+    assert peak[0] < 16 << 20, f"{peak[0]} bytes allocated before refusing"
 
 
 def test_float64_solvers_accept_what_float32_cannot_hold(tmp_path):

@@ -13,7 +13,6 @@ import subprocess
 import sys
 import threading
 import time
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -23,6 +22,7 @@ from fabric_jax.runtime.protocol import MAX_LINE, LineTooLong, read_lines
 from fabric_jax.runtime.recorder import TOPICS, McapRecorder, RecordingError, read_messages
 from fabric_jax.runtime.session import RuntimeFailure, iter_replay, run_stream
 from fabric_jax.runtime.synthetic import OBSERVABLES, write_random_export
+from tests.memory import traced_peak
 
 N = len(OBSERVABLES)
 DETECTED = [True] + [False] * (N - 1)
@@ -352,15 +352,11 @@ def test_read_lines_cuts_a_100_mb_line_without_holding_it():
         yield b'\n{"t": 1}\nlast'
 
     it = chunks()
-    tracemalloc.start()
-    try:
+    with traced_peak() as peak:
         out = list(read_lines(lambda: next(it, b"")))
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
     assert len(out) == 3 and isinstance(out[0], LineTooLong) and out[1:] == [b'{"t": 1}', b"last"]
     assert out[0].n_bytes > 4 * MAX_LINE
-    assert peak < 4 * 2**20  # 100 MB went through, about one cut line's worth was held
+    assert peak[0] < 4 * 2**20  # 100 MB went through, about one cut line's worth was held
 
 
 def test_huge_line_over_the_socket_is_cut_and_the_next_line_served(export):

@@ -4,6 +4,10 @@
 - ``rock_sample(n, k)``: RockSample(n, k) (Smith & Simmons 2004): ``(n*n + 1) * 2**k`` states
   (the robot's cell or "exited", times the rocks' good/bad bits), ``5 + k`` actions, 3 observations.
 - ``random_sparse(S, A, Z)``: a random POMDP whose T and O rows have a fixed number of non-zeros.
+
+``rock_sample`` and ``random_sparse`` take ``sparse=True`` for a ``SparsePOMDP`` (T as successor lists,
+expected rewards), built without the dense (A, S, S) tables: what the sizes beyond a few thousand
+states need.
 - ``rock_sample_pomdpx(n, k)``: the same RockSample as a *factored* POMDPX (one ``<StateVar>``
   per rock plus the robot's cell), read back by ``models.pomdpx`` into the flat model.
 
@@ -15,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .pomdp import POMDP
+from .pomdp import POMDP, SparsePOMDP
 
 __all__ = ["tag", "TAG_CELLS", "rock_sample", "rock_positions", "random_sparse", "rock_sample_pomdpx"]
 
@@ -139,7 +143,7 @@ def _rock_tables(n, k, rocks, d0):
 
 
 def rock_sample(n: int = 4, k: int = 4, seed: int = 0, rocks=None, half_efficiency: float | None = None,
-                gamma: float = 0.95) -> POMDP:
+                gamma: float = 0.95, sparse: bool = False) -> POMDP | SparsePOMDP:
     """RockSample(n, k): a rover on an n x n grid with k rocks of unknown quality.
 
     State index ``cell * 2**k + rocks`` (cell ``x + n*y``, then "exited" = n*n; rock 0 the most
@@ -148,7 +152,9 @@ def rock_sample(n: int = 4, k: int = 4, seed: int = 0, rocks=None, half_efficien
     one; -100 off any rock), check_i (observe rock i: right with probability
     0.5 + 0.5 * 2**(-d / half_efficiency), d the Euclidean distance; default half_efficiency n).
     Observations: none, good, bad. b0: the robot at (0, n // 2), rocks independently good with 0.5.
-    rocks: cells (x, y) (default ``rock_positions(n, k, seed)``).
+    rocks: cells (x, y) (default ``rock_positions(n, k, seed)``). sparse: a ``SparsePOMDP`` (successor
+    lists, expected rewards; what RockSample(5,7) and (7,8) need: their dense T would take 1.3 / 16 GB),
+    else the dense ``POMDP`` (its ``to_dense()``).
     """
     rocks = tuple(rock_positions(n, k, seed) if rocks is None else tuple(map(tuple, rocks)))
     if len(rocks) != k or len(set(rocks)) != k or any(not (0 <= x < n and 0 <= y < n) for x, y in rocks):
@@ -157,59 +163,64 @@ def rock_sample(n: int = 4, k: int = 4, seed: int = 0, rocks=None, half_efficien
     P, A, move, reward, bits, rock_at, acc = _rock_tables(n, k, rocks, d0)
     K = 2 ** k
     S = P * K
-    T = np.zeros((A, S, S))
-    R = np.zeros((A, S, S))
+    p_of, m_of = np.divmod(np.arange(S), K)
+    succ = np.empty((A, S, 1), np.int32)  # deterministic moves: one successor per row
+    for a in range(A):
+        nm = m_of.copy()
+        if a == 4:  # sampling a good rock turns it bad
+            for cell, i in rock_at.items():
+                hit = (p_of == cell) & (bits[m_of, i] == 1)
+                nm[hit] = m_of[hit] & ~(1 << (k - 1 - i))
+        succ[a, :, 0] = move[a, p_of] * K + nm
+    r = reward[:, p_of, m_of]  # (A, S)
     O = np.zeros((A, S, 3))
     O[:, :, 0] = 1.0
-    for a in range(A):
-        for p in range(P):
-            for m in range(K):
-                s = p * K + m
-                nm = m
-                if a == 4 and p in rock_at and bits[m, rock_at[p]] == 1:
-                    nm = m & ~(1 << (k - 1 - rock_at[p]))
-                T[a, s, move[a, p] * K + nm] = 1.0
-                R[a, s, :] = reward[a, p, m]
     for i in range(k):
-        a = 5 + i
-        for p in range(P):
-            for m in range(K):
-                good = bits[m, i] == 1
-                q = acc[i, p]
-                O[a, p * K + m] = [0.0, q if good else 1 - q, 1 - q if good else q]
+        q = acc[i, p_of]
+        good = bits[m_of, i] == 1
+        O[5 + i] = np.stack([np.zeros(S), np.where(good, q, 1 - q), np.where(good, 1 - q, q)], axis=-1)
     b0 = np.zeros(S)
     b0[(n // 2) * n * K: (n // 2) * n * K + K] = 1.0 / K  # cell (0, n // 2)
     cell_names = [f"x{p % n}y{p // n}" for p in range(n * n)] + ["exit"]
     states = tuple(f"{c}_" + "".join("G" if b else "B" for b in bits[m]) if k else c
                    for c in cell_names for m in range(K))
     actions = ("north", "south", "east", "west", "sample") + tuple(f"check{i}" for i in range(k))
-    return POMDP(T=T, O=O, R=R, gamma=np.float64(gamma), b0=b0, states=states, actions=actions,
-                 observations=("none", "good", "bad"), name=f"rocksample_{n}_{k}")
+    model = SparsePOMDP(succ_idx=succ, succ_val=np.ones((A, S, 1)), O=O, r=r, gamma=np.float64(gamma), b0=b0,
+                        states=states, actions=actions, observations=("none", "good", "bad"),
+                        name=f"rocksample_{n}_{k}")
+    return model if sparse else model.to_dense()
 
 
 def random_sparse(n_states: int, n_actions: int, n_obs: int, nnz_t: int = 4, nnz_o: int = 2, seed: int = 0,
-                  gamma: float = 0.95) -> POMDP:
+                  gamma: float = 0.95, sparse: bool = False) -> POMDP | SparsePOMDP:
     """A random POMDP: every T row has ``nnz_t`` successors and every O row ``nnz_o`` observations, with
-    Dirichlet(1) probabilities; rewards r[a, s] uniform in [-1, 1] (on every s'); b0 uniform."""
+    Dirichlet(1) probabilities; rewards r[a, s] uniform in [-1, 1] (on every s'); b0 uniform.
+    sparse: the ``SparsePOMDP`` (T as its successor lists), else the dense ``POMDP``; same numbers."""
     S, A, Z = int(n_states), int(n_actions), int(n_obs)
     if S < 1 or A < 1 or Z < 1 or not (1 <= nnz_t <= S and 1 <= nnz_o <= Z):
         raise ValueError(f"random_sparse: S={S}, A={A}, Z={Z}, nnz_t={nnz_t}, nnz_o={nnz_o} "
                          "(expected positive sizes, 1 <= nnz_t <= S, 1 <= nnz_o <= Z)")
     rng = np.random.default_rng(seed)
 
-    def rows(n_rows, width, nnz):
-        idx = np.argsort(rng.random((n_rows, width)), axis=1)[:, :nnz]
-        out = np.zeros((n_rows, width))
-        np.put_along_axis(out, idx, rng.dirichlet(np.ones(nnz), size=n_rows), axis=1)
+    def rows(n_rows, width, nnz):  # column indices and probabilities of each row's non-zeros
+        return np.argsort(rng.random((n_rows, width)), axis=1)[:, :nnz], rng.dirichlet(np.ones(nnz), size=n_rows)
+
+    def dense(idx, val, width):
+        out = np.zeros((idx.shape[0], width))
+        np.put_along_axis(out, idx, val, axis=1)
         return out
 
-    T = rows(A * S, S, nnz_t).reshape(A, S, S)
-    O = rows(A * S, Z, nnz_o).reshape(A, S, Z)
+    t_idx, t_val = rows(A * S, S, nnz_t)
+    O = dense(*rows(A * S, Z, nnz_o), Z).reshape(A, S, Z)
     r = rng.uniform(-1.0, 1.0, size=(A, S))
-    R = np.broadcast_to(r[:, :, None], (A, S, S)).copy()
-    return POMDP(T=T, O=O, R=R, gamma=np.float64(gamma), b0=np.full(S, 1.0 / S),
-                 states=tuple(f"s{i}" for i in range(S)), actions=tuple(f"a{i}" for i in range(A)),
+    names = dict(states=tuple(f"s{i}" for i in range(S)), actions=tuple(f"a{i}" for i in range(A)),
                  observations=tuple(f"o{i}" for i in range(Z)), name=f"random_{S}_{A}_{Z}")
+    if sparse:
+        return SparsePOMDP(succ_idx=t_idx.reshape(A, S, nnz_t).astype(np.int32), succ_val=t_val.reshape(A, S, nnz_t),
+                           O=O, r=r, gamma=np.float64(gamma), b0=np.full(S, 1.0 / S), **names)
+    R = np.broadcast_to(r[:, :, None], (A, S, S)).copy()
+    return POMDP(T=dense(t_idx, t_val, S).reshape(A, S, S), O=O, R=R, gamma=np.float64(gamma),
+                 b0=np.full(S, 1.0 / S), **names)
 
 
 def rock_sample_pomdpx(n: int = 2, k: int = 1, seed: int = 0, rocks=None, half_efficiency: float | None = None,

@@ -33,6 +33,8 @@ from fabric_jax import struct
 
 __all__ = [
     "POMDP",
+    "SparsePOMDP",
+    "sparsify",
     "MDP",
     "ModelError",
     "Problem",
@@ -130,6 +132,86 @@ class POMDP:
 
 
 @struct.dataclass
+class SparsePOMDP:
+    """A finite POMDP with T as successor lists and rewards as expected rewards, for models whose dense
+    ``T``/``R`` (A, S, S) would not fit (RockSample(7,8): 12,545 states). Leading batch axes as ``POMDP``.
+
+    succ_idx: (..., A, S, k) int32 the successors s' of each (a, s) row; succ_val: (..., A, S, k)
+    P(s' | s, a) (padding entries: probability 0, any index); O: (..., A, S, Z) P(z | s', a);
+    r: (..., A, S) expected reward of taking a in s; gamma: (...,); b0: (..., S).
+    ``to_dense()`` gives the ``POMDP`` with ``R[a, s, s'] = r[a, s]`` (same values for every policy).
+    """
+
+    succ_idx: Any  # (..., A, S, k) int32 successor states
+    succ_val: Any  # (..., A, S, k) their probabilities
+    O: Any  # (..., A, S, Z) P(z | s', a)
+    r: Any  # (..., A, S) expected reward of (a, s)
+    gamma: Any  # (...,) discount
+    b0: Any  # (..., S) initial belief
+    states: tuple[str, ...] = struct.static_field(default=())
+    actions: tuple[str, ...] = struct.static_field(default=())
+    observations: tuple[str, ...] = struct.static_field(default=())
+    name: str = struct.static_field(default="")
+
+    @property
+    def n_states(self) -> int:
+        return int(np.shape(self.r)[-1])
+
+    @property
+    def n_actions(self) -> int:
+        return int(np.shape(self.r)[-2])
+
+    @property
+    def n_obs(self) -> int:
+        return int(np.shape(self.O)[-1])
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return tuple(np.shape(self.r)[:-2])
+
+    def state_index(self, name: str) -> int:
+        return _index(self.states, name, "state")
+
+    def action_index(self, name: str) -> int:
+        return _index(self.actions, name, "action")
+
+    def obs_index(self, name: str) -> int:
+        return _index(self.observations, name, "observation")
+
+    def dense_bytes(self, itemsize: int = 8) -> int:
+        """Bytes the dense ``T`` and ``R`` of ``to_dense()`` would take (per model)."""
+        return 2 * self.n_actions * self.n_states ** 2 * itemsize
+
+    def to_dense(self) -> POMDP:
+        """The same model as a dense float64 ``POMDP`` (only for models that fit; unbatched)."""
+        if self.batch_shape:
+            raise ValueError(f"SparsePOMDP.to_dense: batch shape {self.batch_shape}; convert models one by one")
+        A, S = self.n_actions, self.n_states
+        T = np.zeros((A, S, S))
+        idx = np.asarray(self.succ_idx, np.int64)
+        np.add.at(T, (np.arange(A)[:, None, None], np.arange(S)[None, :, None], idx),
+                  np.asarray(self.succ_val, np.float64))
+        r = np.asarray(self.r, np.float64)
+        return POMDP(T=T, O=np.asarray(self.O, np.float64), R=np.repeat(r[:, :, None], S, axis=2),
+                     gamma=np.asarray(self.gamma, np.float64), b0=np.asarray(self.b0, np.float64),
+                     states=self.states, actions=self.actions, observations=self.observations, name=self.name)
+
+
+def sparsify(model: POMDP) -> SparsePOMDP:
+    """The ``SparsePOMDP`` of a dense, unbatched ``POMDP`` (k = the most non-zeros of a T row; rewards
+    ``expected_reward(model)``): equal values for every policy."""
+    if model.batch_shape:
+        raise ValueError(f"sparsify: batch shape {model.batch_shape}; convert models one by one")
+    T = np.asarray(model.T, np.float64)
+    k = max(1, int((T != 0).sum(-1).max()))
+    idx = np.argsort(T == 0, axis=-1, kind="stable")[..., :k]  # non-zeros first, in index order
+    return SparsePOMDP(succ_idx=idx.astype(np.int32), succ_val=np.take_along_axis(T, idx, axis=-1),
+                       O=np.asarray(model.O, np.float64), r=np.asarray(expected_reward(model), np.float64),
+                       gamma=np.asarray(model.gamma, np.float64), b0=np.asarray(model.b0, np.float64),
+                       states=model.states, actions=model.actions, observations=model.observations, name=model.name)
+
+
+@struct.dataclass
 class MDP:
     """A finite MDP. T: (..., A, S, S); R: (..., A, S, S); gamma: (...,); b0: (..., S)."""
 
@@ -215,8 +297,43 @@ def _loc(dims, labels, idx):
     return ", ".join(f"{d}={lab[i]}" for d, lab, i in zip(dims, labels, idx))
 
 
-def validate(model: POMDP | MDP, atol: float = DEFAULT_ATOL) -> list[Problem]:
+def _validate_sparse(model: SparsePOMDP, atol: float) -> list[Problem]:
+    problems: list[Problem] = []
+    r = np.asarray(model.r)
+    if r.ndim != 2:
+        return [Problem("r", "", f"shape {r.shape} (expected (A, S))")]
+    A, S = r.shape
+    sn, an = _names_for(model.states, S, "s"), _names_for(model.actions, A, "a")
+    idx, val = np.asarray(model.succ_idx), np.asarray(model.succ_val)
+    if idx.ndim != 3 or idx.shape[:2] != (A, S) or val.shape != idx.shape:
+        return [Problem("succ_idx", "", f"shapes {idx.shape} / succ_val {val.shape} (expected (A={A}, S={S}, k))")]
+    if not np.issubdtype(idx.dtype, np.integer):
+        problems.append(Problem("succ_idx", "", f"dtype {idx.dtype} (expected integers)"))
+    else:
+        for loc in zip(*np.nonzero((idx < 0) | (idx >= S))):
+            problems.append(Problem("succ_idx", _loc(("a", "s"), (an, sn), loc[:2]),
+                                    f"successor {int(idx[loc])} out of range 0..{S - 1}"))
+    _check_table(problems, "succ_val", val, ("a", "s", "k"), (an, sn, [str(i) for i in range(val.shape[2])]), atol)
+    _check_table(problems, "r", r, ("a", "s"), (an, sn), atol, stochastic=False)
+    O = np.asarray(model.O)
+    if O.ndim != 3 or O.shape[:2] != (A, S):
+        problems.append(Problem("O", "", f"shape {O.shape} (expected (A={A}, S={S}, Z))"))
+    else:
+        _check_table(problems, "O", O, ("a", "s'", "z"), (an, sn, _names_for(model.observations, O.shape[2], "z")),
+                     atol)
+    g = np.asarray(model.gamma, dtype=np.float64)
+    if g.shape != () or not np.isfinite(g) or not (0.0 < float(g) <= 1.0):
+        problems.append(Problem("gamma", "", f"discount is {g} (expected a scalar in (0, 1])"))
+    b0 = np.asarray(model.b0, dtype=np.float64)
+    if b0.shape != (S,) or not np.all(np.isfinite(b0)) or np.any(b0 < 0) or abs(b0.sum() - 1.0) > atol:
+        problems.append(Problem("b0", "", f"shape {b0.shape}, sum {b0.sum():.9g} (expected (S={S},) >= 0, sum 1)"))
+    return problems
+
+
+def validate(model: POMDP | MDP | SparsePOMDP, atol: float = DEFAULT_ATOL) -> list[Problem]:
     """Every problem of an (unbatched) model, each with its location. Empty if valid."""
+    if isinstance(model, SparsePOMDP):
+        return _validate_sparse(model, atol)
     problems: list[Problem] = []
     T = np.asarray(model.T)
     if T.ndim != 3 or T.shape[1] != T.shape[2]:
@@ -272,7 +389,7 @@ def float32_problems(model: POMDP | MDP, margin: float = 16.0) -> list[Problem]:
     problems: list[Problem] = []
     if jax.config.jax_enable_x64:
         return problems
-    R = np.asarray(model.R, np.float64)
+    R = np.asarray(model.r if isinstance(model, SparsePOMDP) else model.R, np.float64)
     rmax = float(np.max(np.abs(R))) if R.size else 0.0
     if rmax > _F32_MAX:
         idx = np.unravel_index(int(np.argmax(np.abs(R))), R.shape)

@@ -78,7 +78,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fabric_jax.models.pomdp import POMDP, ModelError, Problem, check
+from fabric_jax.models.pomdp import POMDP, ModelError, Problem, SparsePOMDP, check
 from fabric_jax.solvers.policy import Policy
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
@@ -211,6 +211,8 @@ class SolverInputs(NamedTuple):
     Sparse form of T (or all None): succ_idx, succ_val (A, S, kS) the non-zero successors
     of each row (int32 index, probability; padding has probability 0); pred_idx, pred_val
     (A, S', kP) the non-zero predecessors of each column.
+    r: (A, S) expected rewards, or None (computed from T and R). Inputs of a ``SparsePOMDP``
+    have r and the sparse form only (T = R = None): nothing (A, S, S) is ever held.
     """
 
     T: Any
@@ -222,6 +224,7 @@ class SolverInputs(NamedTuple):
     succ_val: Any = None
     pred_idx: Any = None
     pred_val: Any = None
+    r: Any = None
 
     @property
     def sparse(self) -> bool:
@@ -282,11 +285,50 @@ def _nnz_lists(T: np.ndarray, k: int):
     return order.astype(np.int32), np.take_along_axis(T, order, axis=-1)
 
 
-def solver_inputs(models: POMDP, config: PBVIConfig | None = None) -> SolverInputs:
+def _pred_lists(succ_idx: np.ndarray, succ_val: np.ndarray):
+    """Predecessor lists (A, S', kP) of successor lists (A, S, kS) (padding: index 0, probability 0)."""
+    A, S, k = succ_idx.shape
+    a = np.repeat(np.arange(A), S * k)
+    src = np.tile(np.repeat(np.arange(S), k), A)
+    dst, val = succ_idx.reshape(-1).astype(np.int64), succ_val.reshape(-1)
+    keep = val != 0
+    a, src, dst, val = a[keep], src[keep], dst[keep], val[keep]
+    order = np.lexsort((src, dst, a))  # by action, then target, predecessors in index order
+    a, src, dst, val = a[order], src[order], dst[order], val[order]
+    col = a * S + dst
+    counts = np.bincount(col, minlength=A * S)
+    kp = max(1, int(counts.max()) if counts.size else 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(col.size) - start[col]
+    idx, out = np.zeros((A * S, kp), np.int32), np.zeros((A * S, kp), succ_val.dtype)
+    idx[col, slot], out[col, slot] = src, val
+    return idx.reshape(A, S, kp), out.reshape(A, S, kp)
+
+
+def _sparse_inputs(models: SparsePOMDP, dt) -> SolverInputs:
+    """Inputs of a (batch of) ``SparsePOMDP``: successor and predecessor lists, r, O; no (A, S, S) array."""
+    batch = models.batch_shape
+    si = np.asarray(models.succ_idx, np.int32)
+    sv = np.asarray(models.succ_val, dt)
+    flat_i, flat_v = si.reshape((-1,) + si.shape[-3:]), sv.reshape((-1,) + sv.shape[-3:])
+    preds = [_pred_lists(i, v) for i, v in zip(flat_i, flat_v)]
+    kp = max(p[0].shape[-1] for p in preds)
+    pad = [(0, 0), (0, 0)]
+    pi = np.stack([np.pad(i, pad + [(0, kp - i.shape[-1])]) for i, _ in preds]).reshape(batch + preds[0][0].shape[:2] + (kp,))
+    pv = np.stack([np.pad(v, pad + [(0, kp - v.shape[-1])]) for _, v in preds]).reshape(batch + preds[0][0].shape[:2] + (kp,))
+    return SolverInputs(T=None, O=np.asarray(models.O, dt), R=None, gamma=np.asarray(models.gamma, dt),
+                        b0=np.asarray(models.b0, dt), succ_idx=si, succ_val=sv, pred_idx=pi, pred_val=pv,
+                        r=np.asarray(models.r, dt))
+
+
+def solver_inputs(models: POMDP | SparsePOMDP, config: PBVIConfig | None = None) -> SolverInputs:
     """Host arrays of a model (or a stacked batch) for the kernels, with T's sparse form when
-    ``config.sparse`` asks for it ("auto": at most S/4 non-zeros in every row and column)."""
+    ``config.sparse`` asks for it ("auto": at most S/4 non-zeros in every row and column).
+    A ``SparsePOMDP`` gives its lists (and r) only, whatever ``config.sparse`` says."""
     config = config or PBVIConfig()
     dt = jnp.result_type(float)
+    if isinstance(models, SparsePOMDP):
+        return _sparse_inputs(models, dt)
     T = np.asarray(models.T, dt)
     base = SolverInputs(T=T, O=np.asarray(models.O, dt), R=np.asarray(models.R, dt),
                         gamma=np.asarray(models.gamma, dt), b0=np.asarray(models.b0, dt))
@@ -379,13 +421,33 @@ def fib_bound(T, O, r, gamma, max_iter=5000, tol=1e-7):
     return _fib(SolverInputs(T=T, O=O, R=None, gamma=gamma, b0=None), r, gamma, max_iter, tol)
 
 
+def _blind_sparse(inp: SolverInputs, r, gamma, max_iter, tol):
+    """Blind-policy values (A, S) by iterating alpha <- r + gamma T alpha from min_s r[a] / (1 - gamma): every
+    iterate is a lower bound (a monotone operator from below), O(A S kS) each; for T held as lists only."""
+    a0 = jnp.broadcast_to(jnp.min(r, axis=-1, keepdims=True) / (1.0 - gamma), r.shape)
+
+    def body(c):
+        al, _, it = c
+        nxt = jnp.maximum(r + gamma * _back(inp, al), al)  # max keeps float noise from falling
+        return nxt, jnp.max(jnp.abs(nxt - al)), it + 1
+
+    def cond(c):
+        al, res, it = c
+        return (it < max_iter) & (res > tol * jnp.maximum(1.0, jnp.max(jnp.abs(al))))
+
+    return jax.lax.while_loop(cond, body, (a0, jnp.asarray(jnp.inf, r.dtype), jnp.int32(0)))[0]
+
+
 def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     """Tables of one model: expected rewards, blind-policy lower bounds, FIB upper bound."""
     dt = jnp.result_type(float)
-    inp = inp._replace(**{f: jnp.asarray(getattr(inp, f), dt) for f in ("T", "O", "R", "gamma", "b0")
-                          + (("succ_val", "pred_val") if inp.sparse else ())})
-    r = jnp.sum(inp.T * inp.R, axis=-1)  # (A, S)
-    blind = blind_alphas(inp.T, r, inp.gamma)
+    inp = inp._replace(**{f: jnp.asarray(getattr(inp, f), dt) for f in ("T", "O", "R", "gamma", "b0", "r")
+                          + (("succ_val", "pred_val") if inp.sparse else ()) if getattr(inp, f) is not None})
+    r = inp.r if inp.r is not None else jnp.sum(inp.T * inp.R, axis=-1)  # (A, S)
+    if inp.T is None:
+        blind = _blind_sparse(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
+    else:
+        blind = blind_alphas(inp.T, r, inp.gamma)
     Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
     return Tables(inp=inp, r=r, Oz=jnp.transpose(inp.O, (0, 2, 1)), blind=blind, Qf=Qf)
 
@@ -794,7 +856,7 @@ def _fmt(b: float) -> str:
     return f"{b / 2**20:.0f} MiB" if b < 2**30 else f"{b / 2**30:.2f} GiB"
 
 
-def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W):
+def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
     config = config.resolved(S)
     NB, NW = config.n_beliefs, config.n_walkers
     kA = min(S, config.anchor_support or S)
@@ -802,28 +864,34 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W):
     saw = config.upper == "sawtooth"
     sparse = k_s > 0
     t = {
-        "model (T, R, O)": f * (2 * A * S * S + 2 * A * S * Z) + (4 + f) * A * S * (k_s + k_p),
+        "model (T, R, O)": (f * (2 * A * S * S + 2 * A * S * Z) if dense_t else f * (A * S + 2 * A * S * Z))
+                           + (4 + f) * A * S * (k_s + k_p),
         "state (beliefs, vectors, bounds; x2 loop buffers)": 2 * (f * (2 * NB * S + NB + NW * S + S + 3 * A * S)
                                                                    + 4 * (NB * Z + NB)),
         "sawtooth structure": (NB + (S if config.corners else 0)) * A * Z * (3 * f + 4 + f * A) if saw else 0,
     }
     trans = {
-        "blind policies (LU)": f * 2 * A * S * S,
+        "blind policies (LU)" if dense_t else "blind policies (iterated)": f * (2 * A * S * S if dense_t else 3 * A * S),
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
         "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
         "sawtooth chunk": f * R * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) if saw else 0,
         "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * kA + 4 * NB) if saw else 0),
+        # finish: duplicate detection over (K, K) (a float compare and bool masks: ~(f + 1) K^2 measured by
+        # XLA's memory analysis), and with n_alphas the (NB, K) support values
+        "policy compaction": (f + 1) * K * K + (f * NB * K if config.n_alphas else 0),
     }
     return t, trans
 
 
-def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None) -> MemoryPlan:
+def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None,
+                dense_t: bool = True) -> MemoryPlan:
     """Chunk sizes that keep one call's peak memory under the limit, and the estimate.
 
     shape: (A, S, Z); n_models: models solved at once (a vmapped batch multiplies the memory);
     sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
-    or ``default_memory_limit()``). Raises ``MemoryLimitError`` when even chunks of one do not fit.
+    or ``default_memory_limit()``); dense_t: False where T is held as lists only (a ``SparsePOMDP``: no
+    (A, S, S) array, blind policies iterated). Raises ``MemoryLimitError`` when even chunks of one do not fit.
     """
     A, S, Z = (int(x) for x in shape)
     k_s, k_p = (int(x) for x in sparse_k)
@@ -831,7 +899,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     limit = int(limit or config.memory_limit or default_memory_limit())
     budget = limit / max(1, n_models)
     NB, K = config.n_beliefs, config.n_beliefs + A
-    fixed, trans = _terms(config, A, S, Z, k_s, k_p, f, 1, 1, 1)
+    fixed, trans = _terms(config, A, S, Z, k_s, k_p, f, 1, 1, 1, dense_t)
     persistent = sum(fixed.values())
     avail = budget - persistent
 
@@ -843,7 +911,8 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
             + ", ".join(f"{k} {_fmt(v)}" for k, v in fixed.items())
             + ". Lower --belief-points (n_beliefs), use upper='fib' or corners=False, or raise --memory-limit")
 
-    base = max(trans["blind policies (LU)"], trans["FIB iteration"])
+    base = max(trans["blind policies (LU)" if dense_t else "blind policies (iterated)"], trans["FIB iteration"],
+               trans["policy compaction"])
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
     per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
@@ -860,7 +929,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
         raise need(f"one successor's sawtooth needs {_fmt(per_r)}, {_fmt(max(0, avail))} left")
     R = max(R, 1)
     cfg = config.replace(chunk=C, sweep_chunk=W, upper_chunk=R)
-    fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W)
+    fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W, dense_t)
     est = int(n_models * (sum(fixed.values()) + max(trans.values())))
     return MemoryPlan(config=cfg, estimate=est, limit=limit, terms={**fixed, **trans})
 
@@ -868,7 +937,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
 def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> MemoryPlan:
     """``plan_memory`` for the shapes (dense or sparse) of ``solver_inputs``."""
     sparse_k = (inp.succ_idx.shape[-1], inp.pred_idx.shape[-1]) if inp.sparse else (0, 0)
-    return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k)
+    return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k, dense_t=inp.T is not None)
 
 
 # --------------------------------------------------------------------------- anytime solving
@@ -979,7 +1048,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
 # --------------------------------------------------------------------------- public API
 
 
-def check_solvable(model: POMDP, source: str | None = None):
+def check_solvable(model: POMDP | SparsePOMDP, source: str | None = None):
     """``models.pomdp.check`` plus gamma < 1; ``ModelError`` naming ``source`` otherwise."""
     check(model, source=source)
     g = float(np.asarray(model.gamma))
@@ -990,7 +1059,7 @@ def check_solvable(model: POMDP, source: str | None = None):
 
 def check_batch(models: POMDP, what: str = "solve_pomdp_batch"):
     """``check_solvable`` on every model of a stacked batch with one leading axis."""
-    if not isinstance(models, POMDP) or len(models.batch_shape) != 1:
+    if not isinstance(models, (POMDP, SparsePOMDP)) or len(models.batch_shape) != 1:
         raise ValueError(f"{what}: expected a POMDP batch with one leading axis, "
                          f"got batch shape {getattr(models, 'batch_shape', None)}")
     host = jax.tree_util.tree_map(np.asarray, models)
@@ -999,7 +1068,7 @@ def check_batch(models: POMDP, what: str = "solve_pomdp_batch"):
                        source=f"{models.name or 'model'} (batch index {i})")
 
 
-def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None, time_limit: float | None = None) -> Policy:
+def solve_pomdp(model: POMDP | SparsePOMDP, config: PBVIConfig | None = None, key=None, time_limit: float | None = None) -> Policy:
     """Solve one POMDP: a ``Policy`` with its lower and upper bound at ``b0``.
 
     The model is validated first (``models.pomdp.check``; ``ModelError`` on wrong shapes,
@@ -1009,8 +1078,8 @@ def solve_pomdp(model: POMDP, config: PBVIConfig | None = None, key=None, time_l
     stop, the belief set grows when full) until it is spent (at least one iteration).
     """
     config = config or PBVIConfig()
-    if not isinstance(model, POMDP):
-        raise TypeError(f"solve_pomdp: expected a POMDP, got {type(model).__name__}")
+    if not isinstance(model, (POMDP, SparsePOMDP)):
+        raise TypeError(f"solve_pomdp: expected a POMDP or SparsePOMDP, got {type(model).__name__}")
     if model.batch_shape:
         raise ValueError(f"solve_pomdp: model has batch shape {model.batch_shape}; use solve_pomdp_batch")
     check_solvable(model)

@@ -878,8 +878,8 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
         "sawtooth chunk": f * R * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) if saw else 0,
         "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * kA + 4 * NB) if saw else 0),
         # finish: duplicate detection over (K, K) (a float compare and bool masks: ~(f + 1) K^2 measured by
-        # XLA's memory analysis), and with n_alphas the (NB, K) support values
-        "policy compaction": (f + 1) * K * K + (f * NB * K if config.n_alphas else 0),
+        # XLA's memory analysis) beside copies of the (K, S) vectors, and with n_alphas the (NB, K) support values
+        "policy compaction": (f + 1) * K * K + 2 * f * K * (S + 1) + (f * NB * K if config.n_alphas else 0),
     }
     return t, trans
 

@@ -1,6 +1,7 @@
 """``fabric-solve``: solve a ``.pomdp``/``.pomdpx`` model file and write a SARSOP ``.policy`` file.
 
-Usage (like APPL's ``pomdpsol``)::
+Usage (like APPL's ``pomdpsol``; PATH may be ``generator:NAME[:key=value,...]``, a generated
+benchmark such as ``generator:rock_sample:n=7,k=8``, solved from its sparse lists)::
 
     fabric-solve PATH [--time-limit S] [--belief-points N] [--max-belief-points N] [--out POLICY]
                       [--memory-limit BYTES]
@@ -45,7 +46,36 @@ import sys
 import time
 from pathlib import Path
 
-__all__ = ["main", "solve_file"]
+__all__ = ["main", "solve_file", "generated_model", "GENERATORS"]
+
+
+GENERATORS = ("tag", "rock_sample", "random_sparse")
+
+
+def generated_model(spec: str):
+    """The model of a ``generator:NAME[:key=value,...]`` spec (NAME one of ``GENERATORS`` of
+    ``fabric_jax.models.generators``; values int or float), e.g. ``generator:rock_sample:n=7,k=8``.
+    RockSample and random sparse models are built as ``SparsePOMDP`` (no dense (A, S, S) tables)."""
+    from fabric_jax.models import generators
+
+    parts = spec.split(":", 2)
+    if len(parts) < 2 or parts[0] != "generator" or parts[1] not in GENERATORS:
+        raise ValueError(f"{spec!r}: expected generator:NAME[:key=value,...] with NAME one of {', '.join(GENERATORS)}")
+    kw = {}
+    for item in filter(None, (parts[2] if len(parts) > 2 else "").split(",")):
+        key, eq, val = item.partition("=")
+        if not eq:
+            raise ValueError(f"{spec!r}: {item!r} is not key=value")
+        try:
+            kw[key.strip()] = int(val) if val.strip().lstrip("-").isdigit() else float(val)
+        except ValueError:
+            raise ValueError(f"{spec!r}: {key}={val!r} (expected a number)") from None
+    if parts[1] != "tag":
+        kw["sparse"] = True
+    try:
+        return getattr(generators, parts[1])(**kw)
+    except TypeError as e:  # unknown keyword
+        raise ValueError(f"{spec!r}: {e}") from None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -56,7 +86,8 @@ def _parser() -> argparse.ArgumentParser:
     from fabric_jax import __version__
 
     p.add_argument("--version", action="version", version=f"fabric-solve (fabric_jax) {__version__}")
-    p.add_argument("path", metavar="PATH", help="model file (.pomdp or .pomdpx)")
+    p.add_argument("path", metavar="PATH", help="model file (.pomdp or .pomdpx), or generator:NAME[:key=value,...] "
+                                                "(NAME: tag, rock_sample, random_sparse; e.g. generator:rock_sample:n=7,k=8)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
                    help="wall-clock limit for the solve, seconds (default: none, run --max-iter iterations)")
     p.add_argument("--belief-points", type=int, default=256, metavar="N", help="belief-set capacity (default 256)")
@@ -124,12 +155,12 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
     import jax
 
     from fabric_jax.models.io import load_model
-    from fabric_jax.models.pomdp import POMDP
+    from fabric_jax.models.pomdp import POMDP, SparsePOMDP
     from fabric_jax.solvers.pbvi import (PBVIConfig, batch_solver, check_solvable, plan_inputs, solve_anytime,
                                          solver_inputs)
 
-    model = load_model(path)
-    if not isinstance(model, POMDP):
+    model = generated_model(str(path)) if str(path).startswith("generator:") else load_model(path)
+    if not isinstance(model, (POMDP, SparsePOMDP)):
         raise ValueError(f"{path}: the file defines an {type(model).__name__} (no observations); "
                          "fabric-solve solves POMDPs")
     check_solvable(model)
@@ -149,7 +180,8 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
     if log:
         A, S, Z = model.n_actions, model.n_states, model.n_obs
         log(f"memory: estimated peak {plan.estimate / 2**20:.0f} MiB of {plan.limit / 2**20:.0f} MiB allowed "
-            f"(A={A} S={S} Z={Z}, {belief_points} beliefs, T {'sparse' if inp.sparse else 'dense'}; chunks: "
+            f"(A={A} S={S} Z={Z}, {belief_points} beliefs, T "
+            f"{'dense' if not inp.sparse else 'sparse' if inp.T is not None else 'as lists only'}; chunks: "
             f"{plan.config.chunk} beliefs, {plan.config.upper_chunk} sawtooth successors)")
     t0 = time.perf_counter()
     if time_limit is None:
@@ -197,10 +229,16 @@ def main(argv=None) -> int:
     from fabric_jax.solvers.policy_io import PolicyFileError, read_policy, write_policy
 
     enable_compilation_cache()
+    generated = args.path.startswith("generator:")
     path = Path(args.path)
-    out = Path(args.out) if args.out else Path(path.stem + ".policy")
     try:
-        if not path.is_file():
+        stem = generated_model(args.path).name if generated else path.stem
+    except ValueError as e:
+        print(f"fabric-solve: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(stem + ".policy")
+    try:
+        if not generated and not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
         model, policy, seconds, compile_s = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
@@ -228,7 +266,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     try:
-        write_policy(policy, out, model_name=path.name)
+        write_policy(policy, out, model_name=model.name if generated else path.name)
         back = read_policy(out, model=model)
     except (OSError, PolicyFileError) as e:
         print(f"fabric-solve: error: cannot write policy {out}: {e}", file=sys.stderr)
@@ -236,7 +274,7 @@ def main(argv=None) -> int:
     lower, upper = float(policy.lower), float(policy.upper)
     verified = bool(np.isclose(float(back.lower), lower, rtol=1e-5, atol=1e-5 * max(1.0, abs(lower))))
     record = {
-        "model": str(path),
+        "model": args.path,
         "lower": _finite(lower),
         "upper": _finite(upper),
         "gap": _finite(upper - lower),

@@ -215,11 +215,12 @@ def run_stage(name: str, cfg: DictConfig, run_dir: Path, _keys: dict[str, str] |
     tmp.mkdir(parents=True)
     ctx = StageContext(cfg=cfg, out=tmp, inputs={u: run_dir / u for u in stage.upstream}, run_dir=run_dir)
     log.info("stage %-12s computing (%s, key %s)", name, reason, key)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         summary = stage.compute(ctx) or {}
         outputs = output_checksums(tmp, ctx.external)
         record.update(key=key, complete=True, seconds=round(time.perf_counter() - t0, 3),
+                      cpu_seconds=round(time.process_time() - c0, 3),
                       finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), summary=summary, outputs=outputs)
         (tmp / STAGE_RECORD).write_text(json.dumps(record, indent=2, sort_keys=True, default=str))
     except BaseException:  # a failed attempt leaves nothing behind (a killed one: see above)
@@ -230,7 +231,7 @@ def run_stage(name: str, cfg: DictConfig, run_dir: Path, _keys: dict[str, str] |
         os.replace(out, trash)
     os.replace(tmp, out)
     _discard(trash)
-    log.info("stage %-12s done in %.1f s", name, record["seconds"])
+    log.info("stage %-12s done in %.1f s (%.1f s CPU)", name, record["seconds"], record["cpu_seconds"])
     keys[name] = _identity(key, outputs)
     return keys
 
@@ -240,10 +241,11 @@ def stage_summary(run_dir: Path, name: str) -> dict:
     return {} if rec is None else rec.get("summary", {})
 
 
-def stage_seconds(run_dir: Path, name: str) -> float | None:
-    """Wall seconds the stage's recorded computation took (None if it has no complete record)."""
+def stage_seconds(run_dir: Path, name: str, field: str = "seconds") -> float | None:
+    """Wall seconds the stage's recorded computation took (``field="cpu_seconds"``: the process's CPU
+    seconds, all threads; on a shared machine the steadier figure); None if it has no such record."""
     rec = _read_record(run_dir / name)
-    return None if rec is None or rec.get("seconds") is None else float(rec["seconds"])
+    return None if rec is None or rec.get(field) is None else float(rec[field])
 
 
 @contextmanager

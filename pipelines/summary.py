@@ -9,20 +9,25 @@ from pipelines.engine import stage_seconds, stage_summary
 
 
 def print_summary(run_dir: Path, stages: list[str]) -> None:
-    """Print one line per stage: the seconds its computation took (when it was computed, not reused:
-    ``stage.json``'s ``seconds``) and its summary values; then the total."""
+    """Print one line per stage: the wall seconds its computation took (when it was computed, not reused:
+    ``stage.json``'s ``seconds``), the process CPU seconds (``cpu_seconds``, where recorded) and its summary
+    values; then the totals."""
     print(f"\nfabric_jax run: {run_dir}")
-    total = 0.0
+    total, total_cpu = 0.0, 0.0
     for name in stages:
         s = stage_summary(run_dir, name)
         secs = stage_seconds(run_dir, name)
+        cpu = stage_seconds(run_dir, name, "cpu_seconds")
         total += secs or 0.0
+        total_cpu += cpu or 0.0
         took = f"{secs:7.1f} s " if secs is not None else "        - "
+        took += f"(cpu {cpu:6.1f} s) " if cpu is not None else ""
         table = s.pop("table", None) if isinstance(s, dict) else None
         print(f"  {name:<12} {took}" + ", ".join(f"{k}={format_value(v)}" for k, v in s.items()))
         if table:
             print(table)
-    print(f"  {'total':<12} {total:7.1f} s (stage computations as recorded; reused stages count their first run)")
+    print(f"  {'total':<12} {total:7.1f} s (cpu {total_cpu:6.1f} s) (stage computations as recorded; reused stages "
+          "count their first run)")
 
 
 #: width (characters) of one list or dict value on a summary line; longer ones end in "... +N more"

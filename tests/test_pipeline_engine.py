@@ -103,6 +103,8 @@ def test_rerun_reuses_and_a_changed_section_recomputes_only_downstream(tmp_path,
     engine.run_stage("toy_b", OmegaConf.create({"a": 2, "b": 11}), tmp_path)
     assert CALLS == ["a", "b", "b", "a", "b"], "a changed: b recomputed as its input changed"
     assert json.loads((tmp_path / "toy_b" / "b.json").read_text())["v"] == 15
+    rec = json.loads((tmp_path / "toy_b" / engine.STAGE_RECORD).read_text())
+    assert isinstance(rec["cpu_seconds"], float) and rec["cpu_seconds"] >= 0.0  # the process CPU time, beside wall
 
 
 def test_a_failing_stage_leaves_finished_stages_and_the_previous_result(tmp_path, toy_stages):

@@ -92,14 +92,16 @@ def test_run_summary_prints_each_stages_recorded_seconds_and_the_total(tmp_path,
     from pipelines.engine import STAGE_RECORD
     from pipelines.summary import print_summary
 
-    for name, secs in (("humans", 1.25), ("library", 10.5)):
+    for name, secs, cpu in (("humans", 1.25, None), ("library", 10.5, 19.25)):
         (tmp_path / name).mkdir()
-        (tmp_path / name / STAGE_RECORD).write_text(json.dumps({"complete": True, "seconds": secs,
-                                                                "summary": {"n": 3}}))
+        rec = {"complete": True, "seconds": secs, "summary": {"n": 3}}
+        if cpu is not None:
+            rec["cpu_seconds"] = cpu
+        (tmp_path / name / STAGE_RECORD).write_text(json.dumps(rec))
     print_summary(tmp_path, ["humans", "library", "report"])
     out = capsys.readouterr().out.splitlines()
     line = {ln.split()[0]: ln for ln in out[1:]}
-    assert "1.2 s" in line["humans"] and "n=3" in line["humans"]
-    assert "10.5 s" in line["library"]
+    assert "1.2 s" in line["humans"] and "n=3" in line["humans"] and "cpu" not in line["humans"]  # an older record
+    assert "10.5 s" in line["library"] and "cpu   19.2 s" in line["library"]
     assert " - " in line["report"]  # no record: no time
-    assert "11.8 s" in line["total"]
+    assert "11.8 s" in line["total"] and "cpu   19.2 s" in line["total"]

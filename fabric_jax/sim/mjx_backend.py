@@ -7,7 +7,8 @@ One decision step (``MjxBackend.resolve``), after the robot chose ``r`` and the 
 
 1. Commands. The human's MDP action becomes the hand/head controller's target
    (``physics.env_step``); a human in Recovery stays away (walkAway), a human in GlobalFail
-   gives up (idles, and the belt runs the cube off into the bin); a human or robot holding the
+   gives up (idles; with ``task_config.give_up_fails`` the belt runs the cube off into the bin at
+   once, else the cube waits for the robot or its run-off); a human or robot holding the
    cube finishes the placement first (a robot only drops it on cancel). The MDP decides whether
    the human's grasp succeeds (``s'`` = GlobalSuccess: the grasp closes once the hand reaches
    the cube in the pick zone; else it fails on contact); the physics decides whether and when
@@ -163,7 +164,8 @@ class MjxBackend:
         r_cmd = jnp.where(cont_r, P.NO_CHANGE, r).astype(jnp.int32)
         actors = ctx["actors"]
         actors = dataclasses.replace(actors, human_p_grasp=jnp.where(hs.s == _SUCCESS, 1.0, 0.0).astype(jnp.float32))
-        release = give_up & (env.holder == P.HOLDER_NONE)
+        # the belt runs a given-up cube off at once only where the task rules say so (give_up_fails)
+        release = give_up & (env.holder == P.HOLDER_NONE) & scenario.task_config.give_up_fails
         env = dataclasses.replace(env, belt_on=env.belt_on | release, waited=env.waited | release)
         # a freshly started human action whose own end is measured (for calibration)
         fresh = (h_cmd != P.NO_CHANGE) & (h_phys == h) & (hs_prev.s != _RECOVERY)

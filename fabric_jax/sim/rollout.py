@@ -18,8 +18,10 @@ One decision step:
    human's warning or the robot's cancel stops it), then places it (right tray with
    ``robot_accuracy``); a human grasp that reaches GlobalSuccess takes the cube and places it
    when the grasp action's duration is over (right tray with a probability following expertise
-   and fatigue; the human's MDP waits while it carries); GlobalFail or a cube nobody holds
-   waiting past the belt's wait time fails the subtask. The step
+   and fatigue; the human's MDP waits while it carries); a cube nobody holds waiting past the
+   belt's wait time fails the subtask, and so does the human giving up (GlobalFail) where the
+   task rules say so (``TaskConfig.give_up_fails``: the simulation study; in the user study the
+   cube waits for the robot). The step
    lasts until the next decision trigger: the action's end, a tray update or warning
    (interrupts), or the same-action timeout, plus the decision latency. ``"mjx"``
    (``fabric_jax.sim.mjx_backend``, imported on first use): the conveyor scene's physics runs
@@ -330,7 +332,8 @@ class EventBackend:
         elapsed = env["wait"] + dur
         held = holds | r_active  # a held cube is neither lost to the belt nor given up
         lost = ~placed & ~held & (elapsed > ev.wait_time)
-        human_fail = (hs.s == _FAIL) & ~placed & ~held
+        # giving up fails the subtask only where the task rules say so; else the cube waits on the belt
+        human_fail = (hs.s == _FAIL) & ~placed & ~held & scenario.task_config.give_up_fails
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
         detected = (hs.s != _RECOVERY) & (h != _WALK)

@@ -72,7 +72,7 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
     return TaskConfig(n_subtasks=1, global_success=1, global_fail=1, same_action_timeout=same_action_timeout,
                       decision_latency=decision_latency, task_max=1, colours=("package",), trays=("storage",),
                       colour_order=(0,), task_names=("package",), task_types=("inspect_and_store",),
-                      rules=(((0,),),))
+                      rules=(((0,),),), give_up_fails=True)
 
 
 def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", log_steps: bool = True,

@@ -4,7 +4,12 @@ A *task* is ``n_subtasks`` subtasks; each subtask brings one cube of a colour
 (``colour_order[i]``) that belongs in one tray (``rules[task, i, colour]``).
 A task ends when ``global_success`` subtasks succeeded (task success), when
 ``global_fail`` subtasks failed (task fail), or after ``n_subtasks`` subtasks
-(success if ``global_success`` was reached, else fail).
+(success if ``global_success`` was reached, else fail). A subtask fails when its
+cube lands in a wrong tray or runs off the belt unplaced; with ``give_up_fails``
+also as soon as the human gives up on it (its MDP reaches GlobalFail). The physical
+setup has no such rule (its tray sensors and the belt decide; the original's task
+manager likewise ends a subtask only on a tray or the uninspected bin), so by default
+a cube the human gave up on stays on the belt for the robot until it runs off.
 
 The defaults are transcribed from the physical setup's ``IE_task_config.json``
 (29 tasks, 3 colours, 3 trays, 10 subtasks, success at 7, fail at 3,
@@ -94,6 +99,8 @@ class TaskConfig:
     of subtask ``i``'s cube. ``decision_latency`` is the robot's time to decide
     (used by the trigger logic); ``decision_timer_period`` and ``task_max`` are
     carried over from the IE schema (``decision_timer_periode``, ``task_max``).
+    ``give_up_fails``: a human giving up (GlobalFail) fails the subtask at once
+    (default False: the cube waits on the belt; see the module docstring).
     """
 
     n_subtasks: int = 10
@@ -109,6 +116,7 @@ class TaskConfig:
     task_names: tuple[str, ...] = tuple(_IE_RULES)
     task_types: tuple[str, ...] = tuple(t for t, _ in _IE_RULES.values())
     rules: tuple[tuple[tuple[int, ...], ...], ...] = dataclasses.field(default_factory=_ie_rules)
+    give_up_fails: bool = False
 
     def __post_init__(self):
         self.validate()
@@ -128,6 +136,8 @@ class TaskConfig:
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 bad(f, f"must be a finite time >= 0 s, got {v!r}")
+        if not isinstance(self.give_up_fails, (bool, np.bool_)):
+            bad("give_up_fails", f"must be a bool, got {self.give_up_fails!r}")
         if self.same_action_timeout <= 0:
             bad("same_action_timeout", f"must be > 0 s, got {self.same_action_timeout!r}")
         if self.global_success > self.n_subtasks:

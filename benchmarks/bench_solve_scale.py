@@ -4,8 +4,9 @@
                                            [--belief-points 256] [--max-belief-points N] [--memory-limit 2GB]
                                            [--out result.json]
 
-Each model is generated (``fabric_jax.models.generators``), written as a Cassandra ``.pomdp`` file
-into a temporary directory and solved by ``python -m fabric_jax.solvers.cli`` in a fresh process
+Each model is generated (``fabric_jax.models.generators``): Tag written as a Cassandra ``.pomdp`` file into a
+temporary directory, RockSample and the random models passed as ``generator:NAME:k=v,...`` (built as
+``SparsePOMDP`` lists, never dense); each solved by ``python -m fabric_jax.solvers.cli`` in a fresh process
 under ``--time-limit`` (the anytime solve: no stall stop, the belief set grows when full).
 Reported per model: lower / upper bound at b0, gap, iterations, compile seconds (the first
 compile; timed apart, not counted in the limit), wall seconds of the whole process, and the
@@ -45,9 +46,13 @@ def run_one(name, args, workdir, env):
     from fabric_jax.models.cassandra import write_pomdp
 
     fn, kw = MODELS[name]
-    model = getattr(generators, fn)(**kw)
-    path = Path(workdir) / f"{name}.pomdp"
-    write_pomdp(model, path)
+    if fn == "tag":
+        model = generators.tag()
+        path = Path(workdir) / f"{name}.pomdp"
+        write_pomdp(model, path)
+    else:  # solved from its sparse lists: RockSample(7,8)'s dense T and R would take 34 GB
+        model = getattr(generators, fn)(**kw, sparse=True)
+        path = f"generator:{fn}:" + ",".join(f"{k}={v}" for k, v in kw.items())
     cmd = [sys.executable, "-m", "fabric_jax.solvers.cli", str(path), "--time-limit", str(args.time_limit),
            "--belief-points", str(args.belief_points), "--out", str(Path(workdir) / f"{name}.policy")]
     if args.memory_limit:

@@ -107,3 +107,22 @@ def test_memory_plan_bounds_the_compiled_policy_compaction():
     assert measured > 8 * 2**20  # the (K, K) masks dominate at this size
     assert plan.terms["policy compaction"] >= ma.temp_size_in_bytes
     assert plan.estimate >= measured
+
+
+def test_factored_pomdpx_reads_into_the_same_sparse_model():
+    from fabric_jax.models.generators import rock_sample_pomdpx
+    from fabric_jax.models.pomdpx import parse_pomdpx
+
+    text = rock_sample_pomdpx(3, 2)
+    flat = parse_pomdpx(text, "rs.pomdpx", sparse=False)
+    sp = parse_pomdpx(text, "rs.pomdpx", sparse=True)
+    assert isinstance(sp, SparsePOMDP) and sp.succ_idx.shape == (7, 40, 1) and check(sp) is sp
+    back = sp.to_dense()
+    for f in ("T", "O", "b0"):
+        np.testing.assert_array_equal(getattr(back, f), getattr(flat, f))
+    np.testing.assert_allclose(np.asarray(sp.r), (flat.T * flat.R).sum(-1), atol=1e-12)
+    assert (sp.states, sp.observations, sp.actions) == (flat.states, flat.observations, flat.actions)
+    # a state CPT with a current-slice parent cannot become successor lists: refused, naming the variable
+    bad = text.replace("<Parent>action_robot robot_0 rock0_0</Parent>", "<Parent>action_robot robot_1 rock0_0</Parent>")
+    with pytest.raises(ValueError, match=r"rs\.pomdpx:\d+: .*rock0_1 has current-slice parents robot_1"):
+        parse_pomdpx(bad, "rs.pomdpx", sparse=True)

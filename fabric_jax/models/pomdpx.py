@@ -16,7 +16,9 @@ Supported subset (what the reference files and SARSOP's examples use):
 - ``fullyObs="true"`` without an ``<ObsVar>`` gives an ``MDP``.
 - Factored models (several ``<StateVar>`` and/or ``<ObsVar>``, one CPT per variable) are read
   into the flat model over the product of the variables (``_parse_factored`` says the order);
-  refused when the flat T would exceed ``MAX_FLAT_ENTRIES``. Export writes flat models only.
+  where the flat T would exceed ``MAX_FLAT_ENTRIES`` (or with ``sparse=True``) into a ``SparsePOMDP``
+  (successor lists; needs state CPTs whose parents are the action and the previous slice).
+  Export writes flat models only.
 - Rewards: ``<Func>`` parents among action, ``vnamePrev``, ``vnameCurr``; the
   result is ``R[a, s, s']`` broadcast over the missing ones (the reference
   files give (action, next state)). Several ``<Func>`` add up.
@@ -42,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import ModelFormatError, _num, _write_text, check_declared_count, finish
-from .pomdp import DEFAULT_ATOL, MDP, POMDP
+from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, SparsePOMDP, check, float32_problems
 
 __all__ = ["parse_pomdpx", "read_pomdpx", "write_pomdpx"]
 
@@ -313,8 +315,12 @@ def _condprob(section: _Node, tag, var_name, allowed, varmap, source, *, prob=Tr
     return out
 
 
-def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
-    """Parse POMDPX text into a float64 POMDP (or MDP), as written: no normalisation or validation."""
+def parse_pomdpx(text: str | bytes, source: str = "<string>", sparse="auto") -> POMDP | MDP | SparsePOMDP:
+    """Parse POMDPX text into a float64 POMDP (or MDP), as written: no normalisation or validation.
+
+    sparse (factored models only): True gives a ``SparsePOMDP`` (successor lists from the per-variable CPTs,
+    expected rewards; never the flat (A, S, S) tables), "auto" when the flat T would exceed
+    ``MAX_FLAT_ENTRIES`` entries, False never (such a model is then refused)."""
     root = _parse_xml(text, source)
     disc = root.find("Discount")
     if disc is None:
@@ -331,7 +337,7 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
                                expected="a <Variable> section")
     svs, ovs, avs = variable.findall("StateVar"), variable.findall("ObsVar"), variable.findall("ActionVar")
     if len(svs) > 1 or len(ovs) > 1:
-        return _parse_factored(root, variable, gamma, source)
+        return _parse_factored(root, variable, gamma, source, sparse)
     for lst, tag, most in ((svs, "StateVar", 1), (ovs, "ObsVar", 1), (avs, "ActionVar", 1)):
         if len(lst) > most:
             raise ModelFormatError(f"{len(lst)} <{tag}> elements", path=source, line=lst[1].line, element=tag,
@@ -394,7 +400,7 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>") -> POMDP | MDP:
 MAX_FLAT_ENTRIES = 2**28  # A * S * S of a factored model read flat (2 GiB of float64)
 
 
-def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP | MDP:
+def _parse_factored(root: _Node, variable: _Node, gamma: float, source, sparse="auto") -> POMDP | MDP | SparsePOMDP:
     """Several ``<StateVar>``/``<ObsVar>``: the flat model over the product of the variables.
 
     Flat state: the product of the state variables, the fully observed ones (``fullyObs="true"``)
@@ -435,11 +441,13 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP
     prevs, currs = [v[0] for v in svars], [v[1] for v in svars]
     ssz = [v[2].size for v in svars]
     S, A = int(np.prod(ssz)), actions.size
+    sizes = {k: v[1].size for k, v in varmap.items() if v[1] is not None}
+    if sparse is True or (sparse == "auto" and A * S * S > MAX_FLAT_ENTRIES):
+        return _factored_sparse(root, variable, gamma, source, svars, ovars, aname, actions, varmap, sizes, rnames)
     if A * S * S > MAX_FLAT_ENTRIES:
         raise ModelFormatError(f"factored model with {S} states: the flat T would hold {A * S * S:.3g} numbers",
                                path=source, line=variable.line, element="Variable",
                                expected=f"at most {MAX_FLAT_ENTRIES:.3g} (A * S * S) to read it flat")
-    sizes = {k: v[1].size for k, v in varmap.items() if v[1] is not None}
 
     section = functools.partial(_section, root, source)
 
@@ -488,10 +496,95 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source) -> POMDP
                  actions=tuple(actions.names), observations=observations, name=name)
 
 
-def read_pomdpx(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:
-    """Read and validate a POMDPX file (see ``io.load_model`` for normalise/atol)."""
+def _factored_sparse(root, variable, gamma, source, svars, ovars, aname, actions, varmap, sizes, rnames):
+    """The factored model as a ``SparsePOMDP``, in ``_parse_factored``'s state and observation order: each
+    state variable's CPT over (action, previous slice) -> its next value (A, S, v_i, at most A * S * max v_i
+    numbers), the successor lists their products (k = the product of the variables' most non-zeros);
+    O as in the flat reader; rewards summed per (a, s) over the successor lists."""
+    import itertools
+
+    section = functools.partial(_section, root, source)
+    prevs, currs = [v[0] for v in svars], [v[1] for v in svars]
+    ssz = [v[2].size for v in svars]
+    S, A = int(np.prod(ssz)), actions.size
+    canon_prev = [aname] + prevs
+    tsec = section("StateTransitionFunction")
+    cpts = {}
+    for arr, dims in _condprob(tsec, "CondProb", tuple(currs), set([aname] + prevs + currs), varmap, source):
+        var, within = dims[-1], [d for d in dims[:-1] if d in currs]
+        if within:
+            raise ModelFormatError(f"<CondProb> of {var} has current-slice parents {' '.join(within)}",
+                                   path=source, line=tsec.line, element="StateTransitionFunction",
+                                   expected=f"parents among the action and previous slice to read {S} states "
+                                            "as successor lists (the flat T is too large)")
+        cpt = _to_canonical(arr, dims, canon_prev + [var], sizes).reshape(A, S, sizes[var])
+        cpts[var] = cpt * cpts[var] if var in cpts else cpt
+    missing = [c for c in currs if c not in cpts]
+    if missing:
+        raise ModelFormatError(f"no <CondProb> for {' '.join(missing)}", path=source, line=tsec.line,
+                               element=tsec.tag, expected="one <CondProb> per variable")
+    idx, val = np.zeros((A, S, 1), np.int64), np.ones((A, S, 1))
+    for curr in currs:  # mixed radix, the first variable most significant (the flat reader's order)
+        cpt = cpts.pop(curr)
+        k = max(1, int((cpt != 0).sum(-1).max()))
+        order = np.argsort(cpt == 0, axis=-1, kind="stable")[..., :k]
+        idx = (idx[..., :, None] * cpt.shape[-1] + order[..., None, :]).reshape(A, S, -1)
+        val = (val[..., :, None] * np.take_along_axis(cpt, order, axis=-1)[..., None, :]).reshape(A, S, -1)
+    ib = section("InitialStateBelief", required=False)
+    if ib is not None:
+        b0 = np.ones(ssz)
+        for arr, dims in _condprob(ib, "CondProb", tuple(prevs), set(prevs), varmap, source):
+            b0 = b0 * _to_canonical(arr, dims, prevs, sizes)
+        b0 = b0.reshape(S)
+    else:
+        b0 = np.full(S, 1.0 / S)
+    fully = [v for v in svars if v[3]]
+    if not ovars and len(fully) == len(svars):
+        raise ModelFormatError(f"a fully observed factored model (an MDP) with {S} states", path=source,
+                               line=variable.line, element="Variable", expected="an MDP small enough to read flat")
+    onames = [n for n, _ in ovars]
+    O = np.ones([A] + ssz + [1])
+    if ovars:
+        O = np.ones([sizes[d] for d in [aname] + currs + onames])
+        osec = section("ObsFunction")
+        for arr, dims in _condprob(osec, "CondProb", tuple(onames), set([aname] + currs), varmap, source):
+            O = O * _to_canonical(arr, dims, [aname] + currs + onames, sizes)
+    ns = len(svars)
+    for i in range(len(fully)):  # a MOMDP observes its fully observed variables: one more axis each
+        shape = [1] + [ssz[j] if j == i else 1 for j in range(ns)] + [1] * (O.ndim - 1 - ns) + [ssz[i]]
+        O = O[..., None] * np.eye(ssz[i]).reshape(shape)
+    O = O.reshape(A, S, -1)
+    r = np.zeros((A, S))
+    rf = _reward_function(section, rnames, source)
+    if rf is not None:
+        prev_vals = np.unravel_index(np.arange(S), ssz)  # per variable (S,)
+        curr_vals = np.unravel_index(idx, ssz)  # per variable (A, S, k)
+        for arr, dims in _condprob(rf, "Func", tuple(rnames), set([aname] + prevs + currs), varmap, source,
+                                   prob=False):
+            ind = [np.arange(A)[:, None, None] if d == aname else prev_vals[prevs.index(d)][None, :, None]
+                   if d in prevs else curr_vals[currs.index(d)] for d in dims]
+            r = r + np.sum(val * arr[tuple(ind)], axis=-1)  # expected over the successors
+    states = tuple("_".join(c) for c in itertools.product(*[v[2].names for v in svars]))
+    observations = tuple("_".join(c) for c in itertools.product(*([vals.names for _, vals in ovars]
+                                                                  + [v[2].names for v in fully])))
+    name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
+    return SparsePOMDP(succ_idx=idx.astype(np.int32), succ_val=val, O=O, r=r, gamma=np.float64(gamma), b0=b0,
+                       states=states, actions=tuple(actions.names), observations=observations, name=name)
+
+
+def read_pomdpx(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL,
+                sparse="auto") -> POMDP | MDP | SparsePOMDP:
+    """Read and validate a POMDPX file (see ``io.load_model`` for normalise/atol; ``parse_pomdpx`` for sparse).
+    A ``SparsePOMDP`` is validated as read (rows are not rescaled)."""
     data = Path(path).read_bytes()
-    return finish(parse_pomdpx(data, str(path)), str(path), normalise=normalise, atol=atol)
+    model = parse_pomdpx(data, str(path), sparse=sparse)
+    if isinstance(model, SparsePOMDP):
+        check(model, atol, source=str(path))
+        f32 = float32_problems(model)
+        if f32:
+            raise ModelError(f32, str(path))
+        return model
+    return finish(model, str(path), normalise=normalise, atol=atol)
 
 
 # --------------------------------------------------------------------------- writer

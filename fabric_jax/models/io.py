@@ -167,7 +167,8 @@ def finish(model: POMDP | MDP, source: str, *, normalise: bool = True, atol: flo
 
 
 def load_model(path, *, normalise: bool = True, atol: float = DEFAULT_ATOL) -> POMDP | MDP:
-    """Read a POMDPX or Cassandra file into a validated float64 ``POMDP`` (or ``MDP``)."""
+    """Read a POMDPX or Cassandra file into a validated float64 ``POMDP`` (or ``MDP``; a factored POMDPX too
+    large to read flat gives a ``SparsePOMDP``, see ``pomdpx.parse_pomdpx``)."""
     fmt = format_of(path)
     if fmt == "pomdpx":
         from .pomdpx import read_pomdpx

@@ -21,7 +21,7 @@ The models and their files (both solvers read the same model):
 - ``hallway``, ``hallway2``: SARSOP's own ``examples/POMDP/Hallway{,2}.pomdp`` (from its source tree).
 
 Recorded per run: lower and upper bound at b0, wall seconds of the process, peak RSS of that process
-(``os.wait4``'s ``ru_maxrss``: Python and XLA included for ours), the 1-minute load average before and after
+(GNU time's maximum resident set size: Python and XLA included for ours), the 1-minute load average before and after
 (the CPU is shared), ours' iterations and compile seconds, SARSOP's own last ``Time`` row.
 """
 
@@ -67,28 +67,26 @@ def model_files(name: str, workdir: Path, sarsop_dir: Path):
     return str(path), path, (m.n_states, m.n_actions, m.n_obs)
 
 
-def _run(cmd, cwd, timeout):
-    """Run cmd; (rc, stdout, stderr, wall seconds, peak RSS MiB of that process, load before, load after)."""
+def _run(cmd, cwd):
+    """Run cmd; (rc, stdout, stderr, wall seconds, peak RSS MiB of that process, load before, load after).
+    The peak comes from GNU time (``%M``): a child forked straight from this Python process would count the
+    parent's pages it held before exec."""
     load0 = os.getloadavg()[0]
+    rss_file = Path(cwd) / "maxrss.txt"
     t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(cmd, cwd=cwd, stdout=out, stderr=err, text=True)
-        try:
-            _, status, ru = os.wait4(proc.pid, 0)
-        except KeyboardInterrupt:
-            proc.kill()
-            raise
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        out.seek(0), err.seek(0)
-        return proc.returncode, out.read(), err.read(), wall, ru.ru_maxrss / 1024, load0, os.getloadavg()[0]
+    proc = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", str(rss_file), *cmd], cwd=cwd, capture_output=True,
+                          text=True)
+    wall = time.perf_counter() - t0
+    lines = rss_file.read_text().split() if rss_file.is_file() else []
+    rss = int(lines[-1]) / 1024 if lines and lines[-1].isdigit() else None
+    return proc.returncode, proc.stdout, proc.stderr, wall, rss, load0, os.getloadavg()[0]
 
 
 def run_ours(arg, limit, args, workdir):
     cmd = [sys.executable, "-m", "fabric_jax.solvers.cli", arg, "--time-limit", str(limit), "--belief-points",
            str(args.belief_points), "--memory-limit", args.memory_limit, "--out", str(workdir / "ours.policy")]
-    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir, None)
-    row = {"solver": "fabric-solve", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": round(rss, 1),
+    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir)
+    row = {"solver": "fabric-solve", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
            "load_before": l0, "load_after": l1}
     if rc == 0:
         rec = json.loads(out.strip().splitlines()[-1])
@@ -118,8 +116,8 @@ def parse_sarsop(text: str):
 def run_sarsop(path, limit, args, workdir):
     exe = Path(args.sarsop_dir) / "src" / "pomdpsol"
     cmd = [str(exe), str(path), "--timeout", str(limit), "--output", str(workdir / "sarsop.policy")]
-    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir, None)
-    row = {"solver": "sarsop", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": round(rss, 1),
+    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir)
+    row = {"solver": "sarsop", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
            "load_before": l0, "load_after": l1}
     last = parse_sarsop(out)
     if last:
@@ -163,7 +161,7 @@ def main(argv=None):
                     lo, up = row.get("lower"), row.get("upper")
                     fmt = (lambda x: "–" if x is None else f"{x:.3f}")
                     print(f"| {name} | {shape[0]} / {shape[1]} / {shape[2]} | {limit:g} | {row['solver']} | {fmt(lo)} | "
-                          f"{fmt(up)} | {row['wall_s']:.1f} | {row['peak_rss_mib']:.0f} | "
+                          f"{fmt(up)} | {row['wall_s']:.1f} | {fmt(row['peak_rss_mib'])} | "
                           f"{row['load_before']:.1f}→{row['load_after']:.1f} |"
                           + ("" if row["rc"] == 0 else f" rc={row['rc']}"), flush=True)
                 if args.out:  # after every model: a cut-off run keeps what it measured

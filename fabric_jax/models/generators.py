@@ -249,7 +249,10 @@ def rock_sample_pomdpx(n: int = 2, k: int = 1, seed: int = 0, rocks=None, half_e
                 "</StateVar>"]
     out += ['<ObsVar vname="obs_sensor">', "<ValueEnum>none good bad</ValueEnum>", "</ObsVar>",
             '<ActionVar vname="action_robot">', "<ValueEnum>" + " ".join(actions) + "</ValueEnum>", "</ActionVar>",
-            '<RewardVar vname="reward_move"/>', '<RewardVar vname="reward_sample"/>', "</Variable>",
+            '<RewardVar vname="reward_move"/>', '<RewardVar vname="reward_sample"/>']
+    # one <RewardVar> per <Func>: SARSOP's parser refuses a model with more functions than reward variables
+    out += [f'<RewardVar vname="reward_rock{i}"/>' for i in range(k)]
+    out += ["</Variable>",
             "<InitialStateBelief>", "<CondProb>", "<Var>robot_0</Var>", "<Parent>null</Parent>",
             '<Parameter type="TBL">', "<Entry>", "<Instance>-</Instance>",
             "<ProbTable>" + " ".join("1.0" if p == (n // 2) * n else "0.0" for p in range(P)) + "</ProbTable>",
@@ -301,7 +304,7 @@ def rock_sample_pomdpx(n: int = 2, k: int = 1, seed: int = 0, rocks=None, half_e
     out += ["</Parameter>", "</Func>"]
     for i in range(k):
         rx, ry = rocks[i]
-        out += ["<Func>", "<Var>reward_sample</Var>", f"<Parent>action_robot robot_0 rock{i}_0</Parent>",
+        out += ["<Func>", f"<Var>reward_rock{i}</Var>", f"<Parent>action_robot robot_0 rock{i}_0</Parent>",
                 '<Parameter type="TBL">', "<Entry>", f"<Instance>sample {cells[rx + n * ry]} -</Instance>",
                 "<ValueTable>-10.0 10.0</ValueTable>", "</Entry>", "</Parameter>", "</Func>"]
     out += ["</RewardFunction>", "</pomdpx>", ""]

@@ -400,6 +400,28 @@ def parse_pomdpx(text: str | bytes, source: str = "<string>", sparse="auto") -> 
 MAX_FLAT_ENTRIES = 2**28  # A * S * S of a factored model read flat (2 GiB of float64)
 
 
+def _observe_fully(O, ssz, n_fully):
+    """O over (action, state variables..., observation variables...) with one more axis per fully observed
+    variable (the first ``n_fully``): a MOMDP observes their next values exactly."""
+    ns = len(ssz)
+    for i in range(n_fully):
+        shape = [1] + [ssz[j] if j == i else 1 for j in range(ns)] + [1] * (O.ndim - 1 - ns) + [ssz[i]]
+        O = O[..., None] * np.eye(ssz[i]).reshape(shape)
+    return O
+
+
+def _factored_names(svars, ovars):
+    """Flat state names (values joined by ``_``, row-major) and observation names (the observation
+    variables', then the fully observed state variables' values)."""
+    import itertools
+
+    fully = [v for v in svars if v[3]]
+    states = tuple("_".join(c) for c in itertools.product(*[v[2].names for v in svars]))
+    observations = tuple("_".join(c) for c in itertools.product(*([vals.names for _, vals in ovars]
+                                                                  + [v[2].names for v in fully])))
+    return states, observations
+
+
 def _parse_factored(root: _Node, variable: _Node, gamma: float, source, sparse="auto") -> POMDP | MDP | SparsePOMDP:
     """Several ``<StateVar>``/``<ObsVar>``: the flat model over the product of the variables.
 
@@ -473,10 +495,7 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source, sparse="
         O = product(section("ObsFunction"), onames, [aname] + currs, [aname] + currs + onames)
     else:
         O = np.ones([A] + ssz)
-    ns = len(svars)
-    for i in range(len(fully)):  # a MOMDP observes its fully observed variables: one more axis each
-        shape = [1] + [ssz[j] if j == i else 1 for j in range(ns)] + [1] * (O.ndim - 1 - ns) + [ssz[i]]
-        O = O[..., None] * np.eye(ssz[i]).reshape(shape)
+    O = _observe_fully(O, ssz, len(fully))
     Z = int(np.prod(zsz)) if zsz else 0
     R = np.zeros((A, S, S))
     rf = _reward_function(section, rnames, source)
@@ -484,14 +503,10 @@ def _parse_factored(root: _Node, variable: _Node, gamma: float, source, sparse="
         canon = [aname] + prevs + currs
         for arr, dims in _condprob(rf, "Func", tuple(rnames), set(canon), varmap, source, prob=False):
             R = R + _to_canonical(arr, dims, canon, sizes).reshape(A, S, S)
-    import itertools
-
-    states = tuple("_".join(c) for c in itertools.product(*[v[2].names for v in svars]))
+    states, observations = _factored_names(svars, ovars)
     name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
     if not ovars and all(v[3] for v in svars):
         return MDP(T=T, R=R, gamma=np.float64(gamma), b0=b0, states=states, actions=tuple(actions.names), name=name)
-    observations = tuple("_".join(c) for c in itertools.product(*([vals.names for _, vals in ovars]
-                                                                  + [v[2].names for v in fully])))
     return POMDP(T=T, O=O.reshape(A, S, Z), R=R, gamma=np.float64(gamma), b0=b0, states=states,
                  actions=tuple(actions.names), observations=observations, name=name)
 
@@ -501,8 +516,6 @@ def _factored_sparse(root, variable, gamma, source, svars, ovars, aname, actions
     state variable's CPT over (action, previous slice) -> its next value (A, S, v_i, at most A * S * max v_i
     numbers), the successor lists their products (k = the product of the variables' most non-zeros);
     O as in the flat reader; rewards summed per (a, s) over the successor lists."""
-    import itertools
-
     section = functools.partial(_section, root, source)
     prevs, currs = [v[0] for v in svars], [v[1] for v in svars]
     ssz = [v[2].size for v in svars]
@@ -549,10 +562,7 @@ def _factored_sparse(root, variable, gamma, source, svars, ovars, aname, actions
         osec = section("ObsFunction")
         for arr, dims in _condprob(osec, "CondProb", tuple(onames), set([aname] + currs), varmap, source):
             O = O * _to_canonical(arr, dims, [aname] + currs + onames, sizes)
-    ns = len(svars)
-    for i in range(len(fully)):  # a MOMDP observes its fully observed variables: one more axis each
-        shape = [1] + [ssz[j] if j == i else 1 for j in range(ns)] + [1] * (O.ndim - 1 - ns) + [ssz[i]]
-        O = O[..., None] * np.eye(ssz[i]).reshape(shape)
+    O = _observe_fully(O, ssz, len(fully))
     O = O.reshape(A, S, -1)
     r = np.zeros((A, S))
     rf = _reward_function(section, rnames, source)
@@ -564,9 +574,7 @@ def _factored_sparse(root, variable, gamma, source, svars, ovars, aname, actions
             ind = [np.arange(A)[:, None, None] if d == aname else prev_vals[prevs.index(d)][None, :, None]
                    if d in prevs else curr_vals[currs.index(d)] for d in dims]
             r = r + np.sum(val * arr[tuple(ind)], axis=-1)  # expected over the successors
-    states = tuple("_".join(c) for c in itertools.product(*[v[2].names for v in svars]))
-    observations = tuple("_".join(c) for c in itertools.product(*([vals.names for _, vals in ovars]
-                                                                  + [v[2].names for v in fully])))
+    states, observations = _factored_names(svars, ovars)
     name = Path(str(source)).stem if source and not str(source).startswith("<") else ""
     return SparsePOMDP(succ_idx=idx.astype(np.int32), succ_val=val, O=O, r=r, gamma=np.float64(gamma), b0=b0,
                        states=states, actions=tuple(actions.names), observations=observations, name=name)

@@ -8,7 +8,7 @@ one submodule does not load the others.
 from fabric_jax.lazy import lazy_exports
 
 _EXPORTS = {
-    "POMDP": "pomdp", "MDP": "pomdp", "ModelError": "pomdp", "Problem": "pomdp", "validate": "pomdp",
+    "POMDP": "pomdp", "SparsePOMDP": "pomdp", "sparsify": "pomdp", "MDP": "pomdp", "ModelError": "pomdp", "Problem": "pomdp", "validate": "pomdp",
     "check": "pomdp", "stack": "pomdp", "unstack": "pomdp", "expected_reward": "pomdp",
     "load_model": "io", "save_model": "io", "ModelFormatError": "io",
     "builtin_model": "library", "BUILTIN_MODELS": "library", "reactive_mdp": "library",

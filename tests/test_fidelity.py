@@ -228,19 +228,33 @@ def test_grid_stats_reduce_a_policy_major_grid():
 
     from fabric_jax.fidelity.measure import grid_stats
 
-    # 2 policies x 1 type x 2 seeds = 4 pairs, 1 task of 3 steps each
-    code = np.array([[[5, 33, 0]], [[5, 5, 5]], [[33, 33, 0]], [[33, 0, 0]]])
-    valid = np.array([[[True, True, False]]] * 4)
+    # 2 policies x 1 type x 2 seeds = 4 pairs, 1 task of 3 steps each; the first step of a task is not recorded
+    # and every task weighs alike (the original's observation model)
+    code = np.array([[[5, 33, 33]], [[5, 5, 0]], [[33, 33, 0]], [[33, 0, 0]]])
+    valid = np.array([[[True, True, True]], [[True, True, False]], [[True, True, True]], [[True, True, False]]])
     ra = np.array([[[ctl.GRASP, 0, 0]], [[0, 0, 0]], [[ctl.GRASP, ctl.GRASP, 0]], [[0, 0, 0]]])
     steps = SimpleNamespace(code6=code, valid=valid, robot_action=ra)
     tasks = SimpleNamespace(utility=np.array([[1.0], [3.0], [-1.0], [-3.0]]), task_success=np.array([[1], [1], [0], [0]]),
-                            n_steps=np.array([[2], [2], [2], [2]]), human_success_rate=np.ones((4, 1)))
+                            n_steps=np.array([[3], [2], [3], [2]]), human_success_rate=np.ones((4, 1)))
     g = grid_stats(steps, tasks, n_policies=2, n_types=1, n_seeds=2)
-    np.testing.assert_allclose(g.hist[0, 0, [5, 33]], [0.75, 0.25])
-    np.testing.assert_allclose(g.hist[1, 0, [33, 0]], [0.75, 0.25])
+    np.testing.assert_allclose(g.hist[0, 0, [5, 33]], [0.5, 0.5])  # step-weighted it would be 1/3, 2/3
+    np.testing.assert_allclose(g.hist[1, 0, [33, 0]], [0.25, 0.75])
     assert g.mu.shape == (1, 2) and g.mu[0, 0] == 2.0 and g.mu[0, 1] == -2.0
-    np.testing.assert_allclose(g.grasp_rate[:, 0], [0.25, 0.5])
+    np.testing.assert_allclose(g.grasp_rate[:, 0], [0.2, 0.4])
     np.testing.assert_allclose(g.success[:, 0], [1.0, 0.0])
+
+
+def test_task_code_histograms_weigh_tasks_alike_and_skip_the_first_step():
+    codes = np.array([[[[1, 5, 5, 5], [1, 33, 0, 0]]]])  # one cell, two tasks
+    mask = np.array([[[[True, True, True, True], [True, True, False, False]]]])
+    h = fm.task_code_histograms(codes, mask)
+    np.testing.assert_allclose(h[0, 0, [1, 5, 33]], [0.0, 0.5, 0.5])
+    np.testing.assert_allclose(fm.task_code_histograms(codes, mask, recorded_from=0)[0, 0, [1, 5, 33]],
+                               [0.375, 0.375, 0.25])
+    with pytest.raises(ValueError, match="no recorded step"):
+        fm.task_code_histograms(codes, mask & (np.arange(4) < 1))
+    with pytest.raises(ValueError, match="n_tasks, n_steps"):
+        fm.task_code_histograms(codes[0])
 
 
 def test_shipped_calibration_loads_with_its_setting_specific_fields():
@@ -256,3 +270,21 @@ def test_shipped_calibration_loads_with_its_setting_specific_fields():
     assert float(shared.event.wait_time) == 30.0  # the user study keeps its belt
     assert float(sim.event.wait_time) == pytest.approx(d["settings"]["simulation_study"]["event"]["wait_time"])
     np.testing.assert_allclose(np.asarray(sim.p_miss), d["params"]["p_miss"], rtol=1e-6)
+
+
+def test_cell_arrays_with_task_histograms_weigh_tasks_not_steps():
+    from fabric_jax.fidelity.calibration import cell_arrays
+
+    counts = np.zeros((1, 2, 64))
+    counts[0, 0, 5], counts[0, 1, 33] = 9, 1  # pair 0: 9 steps in 3 tasks; pair 1: 1 step in 1 task
+    th = np.zeros((1, 2, 64))
+    th[0, 0, 5], th[0, 1, 33] = 3.0, 1.0  # sums of per-task normalised histograms
+    nt = np.array([[3, 1]])
+    util = np.zeros((1, 2, 3))
+    pid, tid = np.array([0, 0]), np.array([0, 0])
+    h_step, _ = cell_arrays(counts, util, pid, tid, 1, 1)
+    h_task, _ = cell_arrays(counts, util, pid, tid, 1, 1, task_hist=th, n_hist_tasks=nt)
+    np.testing.assert_allclose(h_step[0, 0, 0, [5, 33]], [0.9, 0.1])
+    np.testing.assert_allclose(h_task[0, 0, 0, [5, 33]], [0.75, 0.25])
+    with pytest.raises(ValueError, match="go together"):
+        cell_arrays(counts, util, pid, tid, 1, 1, task_hist=th)

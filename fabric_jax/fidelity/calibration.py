@@ -33,7 +33,8 @@ import optax
 import pandas as pd
 import scipy.stats
 
-__all__ = ["ParamSpace", "ParamSpaceError", "sobol_points", "cell_arrays", "study_fit", "FIT_COLUMNS",
+__all__ = ["ParamSpace", "ParamSpaceError", "sobol_points", "cell_arrays", "summary_cells", "study_fit",
+           "FIT_COLUMNS",
            "Surrogate", "fit_surrogate", "minimise_surrogate", "calibrate", "CalibrationResult", "study_evaluator",
            "reference_cells"]
 
@@ -183,30 +184,53 @@ FIT_COLUMNS = ("loss", "tv_fit", "tv_heldout", "spearman_fit", "spearman_heldout
                "reactive_best_types", "base_minus_random", "type_separation")
 
 
-def cell_arrays(code6_counts, utility, policy_id, type_id, n_policies: int, n_types: int):
+def cell_arrays(code6_counts, utility, policy_id, type_id, n_policies: int, n_types: int, task_hist=None,
+                n_hist_tasks=None):
     """Per-setting cell statistics from per-pair ones.
 
     code6_counts: (n_settings, n_pairs, 64); utility: (n_settings, n_pairs, n_tasks); policy_id / type_id:
-    (n_pairs,). Returns (hist (n_settings, P, T, 64), mu (n_settings, T, P)). A cell with no valid step gets
-    a uniform histogram (and is reported by ``study_fit``'s caller through its count).
+    (n_pairs,). Returns (hist (n_settings, P, T, 64), mu (n_settings, T, P)). By default a cell's histogram
+    weighs every step alike (its summed counts, normalised); with ``task_hist`` (n_settings, n_pairs, 64: sums
+    of per-task normalised histograms) and ``n_hist_tasks`` (n_settings, n_pairs) it is the mean over the
+    cell's tasks of each task's histogram, as the original's observation model was built
+    (``StudySummary.code6_task_hist`` / ``n_recorded_tasks``; see ``fabric_jax.fidelity.metrics``). A cell
+    with no valid step (or no recorded task) gets a uniform histogram.
     """
     c = np.asarray(code6_counts, np.float64)
     u = np.asarray(utility, np.float64)
     pid, tid = np.asarray(policy_id), np.asarray(type_id)
     n = c.shape[0]
     cell = pid * n_types + tid
-    counts = np.zeros((n, n_policies * n_types, c.shape[-1]))
-    np.add.at(counts, (slice(None), cell), c)
-    usum = np.zeros((n, n_policies * n_types))
-    np.add.at(usum, (slice(None), cell), u.mean(-1))
     npair = np.bincount(cell, minlength=n_policies * n_types)
     if np.any(npair == 0):
         i = int(np.argmin(npair))
         raise ValueError(f"cell_arrays: no pair for (policy={i // n_types}, type={i % n_types})")
-    tot = counts.sum(-1, keepdims=True)
+    if (task_hist is None) != (n_hist_tasks is None):
+        raise ValueError("cell_arrays: task_hist and n_hist_tasks go together")
+    counts = np.zeros((n, n_policies * n_types, c.shape[-1]))
+    if task_hist is None:
+        np.add.at(counts, (slice(None), cell), c)
+        tot = counts.sum(-1, keepdims=True)
+    else:
+        th, nt = np.asarray(task_hist, np.float64), np.asarray(n_hist_tasks, np.float64)
+        if th.shape != c.shape or nt.shape != c.shape[:2]:
+            raise ValueError(f"cell_arrays: task_hist {th.shape} / n_hist_tasks {nt.shape} do not match "
+                             f"code6_counts {c.shape}")
+        np.add.at(counts, (slice(None), cell), th)
+        tot = np.zeros((n, n_policies * n_types, 1))
+        np.add.at(tot, (slice(None), cell), nt[..., None])
+    usum = np.zeros((n, n_policies * n_types))
+    np.add.at(usum, (slice(None), cell), u.mean(-1))
     hist = np.where(tot > 0, counts / np.where(tot > 0, tot, 1.0), 1.0 / c.shape[-1])
     mu = (usum / npair).reshape(n, n_policies, n_types).transpose(0, 2, 1)
     return hist.reshape(n, n_policies, n_types, -1), mu
+
+
+def summary_cells(summary, n_policies: int, n_types: int):
+    """(hist, mu) of a ``fabric_jax.sim.study.StudySummary`` in the original's terms: per cell the mean over its
+    tasks of each task's histogram of recorded steps (``cell_arrays`` with ``code6_task_hist``)."""
+    return cell_arrays(summary.code6_counts, summary.utility, summary.policy_id, summary.type_id, n_policies,
+                       n_types, task_hist=summary.code6_task_hist, n_hist_tasks=summary.n_recorded_tasks)
 
 
 def _spearman_rows(a, b):
@@ -414,7 +438,7 @@ def study_evaluator(key, study, reference, space: ParamSpace, base, fit_mask=Non
     def evaluate(U):
         batch = space.batch(base, U)
         s = run(key, study.robot_policies, study.humans, study.scenario, batch, n_seeds=n_seeds, chunk=chunk)
-        hist, mu = cell_arrays(s.code6_counts, s.utility, s.policy_id, s.type_id, P, T)
+        hist, mu = summary_cells(s, P, T)
         out = study_fit(hist, mu, rh, rm, fit, w_rank=w_rank, w_mu=w_mu, reactive=reactive, base=base_i)
         out["mean_mu"] = mu.mean((-1, -2))
         out["task_success"] = np.asarray(s.task_success, np.float64).mean((-1, -2))

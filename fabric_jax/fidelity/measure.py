@@ -2,7 +2,8 @@
 
 ``simulate_grid(key, library, types, scenario, n_seeds, env_params)`` rolls out every
 (library policy, type, seed) for ``scenario.n_tasks`` tasks and returns ``GridStats``:
-code-6 histograms [P, T, 64] over every valid decision step, mean discounted task utility
+code-6 histograms [P, T, 64] as the original built its observation model
+(``metrics.task_code_histograms``: the mean over tasks of each task's histogram of its recorded steps), mean discounted task utility
 mu [T, P] (the original's ``mu_model`` layout), its std, the task success rate [P, T] and the
 robot's grasp share of decision steps [P, T].
 
@@ -18,9 +19,10 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from fabric_jax.fidelity.metrics import code_histograms
+from fabric_jax.fidelity.metrics import task_code_histograms
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout
+from fabric_jax.sim.study import RECORDED_FROM
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
 __all__ = ["GridStats", "simulate_grid", "grid_stats", "simulation_task_config"]
@@ -50,9 +52,11 @@ def simulation_task_config(base: TaskConfig | None = None) -> TaskConfig:
 def grid_stats(steps, tasks, n_policies: int, n_types: int, n_seeds: int = 1) -> GridStats:
     """Reduce a policy-major grid's (StepLog, TaskLog) (leading axis P*T*S pairs) to ``GridStats``."""
     P, T, S = int(n_policies), int(n_types), int(n_seeds)
-    code = np.asarray(steps.code6).reshape(P, T, -1)
-    valid = np.asarray(steps.valid).reshape(P, T, -1)
-    hist = code_histograms(code, valid)
+    code = np.asarray(steps.code6)
+    code = code.reshape((P, T, -1) + code.shape[-1:])  # [P, T, seeds x tasks, steps]
+    valid = np.asarray(steps.valid).reshape(code.shape)
+    hist = task_code_histograms(code, valid, recorded_from=RECORDED_FROM)
+    valid = valid.reshape(P, T, -1)
     u = np.asarray(tasks.utility, np.float64).reshape(P, T, -1)
     succ = np.asarray(tasks.task_success, np.float64).reshape(P, T, -1).mean(-1)
     nst = np.asarray(tasks.n_steps, np.float64).reshape(P, T, -1).mean(-1)

@@ -3,7 +3,16 @@
 Everything takes the layouts of the original's ``.mat``: histograms ``[n_policies, n_types, 64]``
 (6-bit ABPS code, rows sum to 1) and performance means ``mu[n_types, n_policies]``.
 
-- ``code_histograms``: per-(policy, type) histograms from rollout codes (no smoothing);
+- ``code_histograms``: per-(policy, type) histograms from rollout codes (no smoothing), every step alike;
+- ``task_code_histograms``: the original's definition of the observation model: per cell the mean over its
+  tasks of each task's normalised histogram of its recorded steps (all but the first ``recorded_from``).
+  The original's trainer (``BPR_training_set_creation.py`` of cangorur/human_robot_collaboration) adds
+  1 / (the task's number of observations) per recorded observation and divides by the 50 tasks of a cell,
+  and its recorder saw no observation for a task's first human action (taken in TaskHuman). Rebuilt from
+  the published per-step logs of that experiment (``results/exp4_training/exp4_parts/*/raw_data.csv``,
+  112 cells with all 50 tasks), the task-weighted histograms reproduce ``observation_model`` to a mean TV
+  distance of 0.002, the step-weighted ones only to 0.18; experts' short tasks (1-2 recorded steps) are
+  why the original shows "detected + grasped" in about 0.7 of its histogram but in 0.4-0.5 of its steps;
 - ``tv_distance``: total-variation distance 0.5 * sum |p - q| over the last axis (in [0, 1]);
 - ``cell_split``: the fit / held-out halves of the (policy, type) cells (a checkerboard, so every
   policy and every type has cells in both halves);
@@ -20,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.stats
 
-__all__ = ["code_histograms", "tv_distance", "cell_split", "type_separation", "best_policies", "spearman",
+__all__ = ["code_histograms", "task_code_histograms", "tv_distance", "cell_split", "type_separation", "best_policies", "spearman",
            "base_vs_random", "simulation_fidelity", "code_rates", "TARGETS_SIMULATION"]
 
 # issue 14's simulation-study targets: (metric key, comparison, threshold)
@@ -57,6 +66,40 @@ def code_histograms(codes, mask=None, n_codes: int = 64) -> np.ndarray:
         p, t = (int(x) for x in np.argwhere(tot[..., 0] == 0)[0])
         raise ValueError(f"code_histograms: no valid step for (policy={p}, type={t})")
     return out / tot
+
+
+def task_code_histograms(codes, mask=None, recorded_from: int = 1, n_codes: int = 64) -> np.ndarray:
+    """The original's observation model from rollout codes: codes [P, T, K, N] (K tasks of N steps; mask the
+    valid steps) -> [P, T, n_codes], per cell the mean over its tasks of each task's normalised histogram of
+    its steps from index ``recorded_from`` on (tasks with no such step are left out).
+
+    A cell without a recorded step is refused.
+    """
+    c = np.asarray(codes)
+    if c.ndim != 4:
+        raise ValueError(f"task_code_histograms: codes must be [n_policies, n_types, n_tasks, n_steps], "
+                         f"got shape {c.shape}")
+    m = np.ones(c.shape, bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != c.shape:
+        raise ValueError(f"task_code_histograms: mask shape {m.shape} != codes shape {c.shape}")
+    if recorded_from < 0:
+        raise ValueError(f"task_code_histograms: recorded_from must be >= 0, got {recorded_from}")
+    m = m & (np.arange(c.shape[-1]) >= recorded_from)
+    bad = np.argwhere(m & ((c < 0) | (c >= n_codes)))
+    if bad.size:
+        i = tuple(int(x) for x in bad[0])
+        raise ValueError(f"task_code_histograms: codes{i} = {int(c[i])} outside [0, {n_codes})")
+    n_p, n_t, n_k, _ = c.shape
+    per = np.zeros((n_p, n_t, n_k, n_codes))
+    pi, ti, ki, _ = np.nonzero(m)
+    np.add.at(per, (pi, ti, ki, c[m]), 1.0)
+    tot = per.sum(-1, keepdims=True)
+    per = np.where(tot > 0, per / np.where(tot > 0, tot, 1.0), 0.0)
+    n_rec = (tot[..., 0] > 0).sum(-1)
+    if np.any(n_rec == 0):
+        p, t = (int(x) for x in np.argwhere(n_rec == 0)[0])
+        raise ValueError(f"task_code_histograms: no recorded step for (policy={p}, type={t})")
+    return per.sum(2) / n_rec[..., None]
 
 
 def tv_distance(p, q) -> np.ndarray:

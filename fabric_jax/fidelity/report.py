@@ -37,13 +37,13 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     run: the study runner (default ``fabric_jax.sim.study.run_study``). Adds ``n_steps`` (valid decision steps
     per cell, (P, T) list) and ``task_success`` (mean).
     """
-    from fabric_jax.fidelity.calibration import cell_arrays
+    from fabric_jax.fidelity.calibration import summary_cells
     from fabric_jax.sim import study as st
 
     run = st.run_study if run is None else run
     s = run(key, study.robot_policies, study.humans, study.scenario, env_params, n_seeds=n_seeds)
     P, T = len(study.policy_names), len(study.type_names)
-    hist, mu = cell_arrays(s.code6_counts, s.utility, s.policy_id, s.type_id, P, T)
+    hist, mu = summary_cells(s, P, T)
     out = simulation_fidelity(hist[0], mu[0], reference_models(), study.policy_names, study.type_names, fit_mask)
     steps = np.zeros(P * T)
     np.add.at(steps, np.asarray(s.policy_id) * T + np.asarray(s.type_id), np.asarray(s.n_steps, float)[0])

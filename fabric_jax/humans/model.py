@@ -37,6 +37,19 @@ TaskRobot.
    this flag entries <= ``impossible_eps`` are set to 0 and the rows renormalised
    (before rules 1-5, and before solving).
 
+The original simulator's sampler (``Rules(mc_sampler=True)``; ``MC_SAMPLER_RULES``; the simulation study's
+humans): the rules of ``human_mc_sampler.py`` and ``HumanAgent.cpp`` of the original (cangorur/
+human_robot_collaboration) instead of 1-5. The human picks its action in its own state, not knowing the robot's
+action of the same step (the two act at once); a warnRobot in TaskHuman or Evaluating is carried out as an idle;
+the world draws the next state from the file's table with each row's smallest entries (the 0.01 "practically
+impossible" ones) set to 0 and their mass added to its largest entry, and redraws a GlobalFail (nobody gives up),
+a RobotInterfered not reached from RobotInterfered, and a GlobalSuccess after anything but a grasp (the table's
+rows renormalised without them). A grasp's outcome is drawn from the human's own state first: a success
+stands whatever the robot does; else a walkAway, or a human in Recovery, stays in (goes to) Recovery; a robot
+grasp puts the human in RobotInterfered and the next state is drawn from that row; a robot point puts it in
+Evaluating; a warnRobot while the robot idles or cancels lands in RobotIsWarned. graspPlanning has no effect.
+The human plans (``Q``, ``pi``) with the file's tables as they are.
+
 Responsive dynamics (per type, across the tasks of a scenario; ``HumanConfig``): after
 ``k_t`` tasks the stamina trait is scaled by ``1 - min(1, k_t / fatigue_tasks)``; with
 ``n_r`` tasks in which the robot interfered (grasped), collaborativeness is scaled by
@@ -66,7 +79,7 @@ __all__ = [
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
-    "TERMINAL_STATES", "drop_impossible_transitions",
+    "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "sampler_tables",
 ]
 
 _s = spec.state
@@ -89,6 +102,11 @@ class Rules:
     restart_on_terminal: bool = True
     drop_impossible: bool = False
     impossible_eps: float = 0.01
+    mc_sampler: bool = False
+
+
+#: The original simulator's sampler (see the module docstring), the simulation study's humans.
+MC_SAMPLER_RULES = Rules(mc_sampler=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -341,6 +359,30 @@ def robot_tables(T, rules: Rules = Rules()):
     return Tr, jnp.asarray(pre)
 
 
+def sampler_tables(T):
+    """The original sampler's world tables from a file's T (A, S, S) (``Rules(mc_sampler=True)``).
+
+    Per row: the entries equal to the row's smallest (when it is below the largest) are set to 0 and their sum
+    added to the largest entry; then GlobalFail, RobotInterfered (except from RobotInterfered) and GlobalSuccess
+    (except after graspAttempt) are removed and the row renormalised, as the original's redraws do. A row left
+    without mass keeps the first step's result (the original would redraw forever).
+    """
+    T = jnp.asarray(T)
+    lo = T.min(-1, keepdims=True)
+    hi = T.max(-1, keepdims=True)
+    small = (T <= lo + 1e-7) & (lo < hi - 1e-7)
+    first_max = jax.nn.one_hot(jnp.argmax(T, -1), T.shape[-1], dtype=T.dtype)
+    moved = jnp.where(small, 0.0, T) + first_max * jnp.where(small, T, 0.0).sum(-1, keepdims=True)
+    aa = jnp.arange(T.shape[0])[:, None, None]
+    ss = jnp.arange(T.shape[1])[None, :, None]
+    tt = jnp.arange(T.shape[2])[None, None, :]
+    banned = ((tt == _s("GlobalFail")) | ((tt == _s("RobotInterfered")) & (ss != _s("RobotInterfered")))
+              | ((tt == _s("GlobalSuccess")) & (aa != _a("graspAttempt"))))
+    cut = jnp.where(banned, 0.0, moved)
+    tot = cut.sum(-1, keepdims=True)
+    return jnp.where(tot > 0, cut / jnp.where(tot > 0, tot, 1.0), moved)
+
+
 def action_probs(Q, temperature, epsilon):
     """pi (S, A) from Q (A, S): (1 - epsilon) softmax(Q / temperature) + epsilon / A; temperature 0 = greedy."""
     Q = jnp.asarray(Q).T
@@ -366,7 +408,11 @@ def _params(traits, eff, T, R, gamma, config):
     if config.rules.drop_impossible:
         T = drop_impossible_transitions(T, config.rules.impossible_eps)
     sol = _solve(T, R, gamma, config)
-    T_r, pre = robot_tables(T, config.rules)
+    if config.rules.mc_sampler:  # the world's tables; the robot's effects are applied in human_step
+        T_r = jnp.broadcast_to(sampler_tables(T), (R_A,) + T.shape)
+        pre = jnp.tile(jnp.arange(S, dtype=jnp.int32), (R_A, 1))
+    else:
+        T_r, pre = robot_tables(T, config.rules)
     temp = jnp.float32(config.temperature)
     eps = jnp.float32(config.epsilon)
     return HumanParams(traits=traits, eff_traits=eff, T=T, R=R, gamma=jnp.asarray(gamma, jnp.float32), T_r=T_r,
@@ -471,6 +517,8 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action, effect
         n_fail = jnp.where(term, 0, n_fail)
     ep = jnp.asarray(DEFAULT_EFFECT_PROB if effect_prob is None else effect_prob, jnp.float32)
     fires = jax.random.uniform(k_e) < ep[r]
+    if params.rules.mc_sampler:
+        return _sampler_step((k_a, k_s, k_c), params, state, s, n_fail, r, fires)
     e = jnp.where(params.eff_traits[0] >= 0, params.eff_traits[0], 0.5)
     pa = jnp.asarray((0.0, 1.0) if plan_answer is None else plan_answer, jnp.float32)
     answer = jnp.where(jax.random.uniform(k_c) < pa[0] + (pa[1] - pa[0]) * e, _s("Evaluating"), _s("TaskRobot"))
@@ -481,6 +529,33 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action, effect
     s_next = jax.random.categorical(k_s, jnp.log(params.T_r[r, a, s_eff])).astype(jnp.int32)
     failed = (a == _a("graspAttempt")) & (s_next == _s("FailedToGrasp"))
     new = state.replace(s=s_next, interfered=state.interfered | (r == _r("grasp")),
+                        n_fail=jnp.where(failed, n_fail + 1, n_fail).astype(jnp.int32), t=state.t + 1)
+    return new, a
+
+
+def _sampler_step(keys, params: HumanParams, state: HumanState, s, n_fail, r, fires):
+    """``human_step`` under the original simulator's sampler (``Rules(mc_sampler=True)``, module docstring)."""
+    k_a, k_s, k_g = keys
+    W = params.T_r[0]  # (A, S, S) the world's tables (sampler_tables)
+    a = jax.random.categorical(k_a, jnp.log(params.pi[s])).astype(jnp.int32)
+    a = jnp.where((a == _a("warnRobot")) & ((s == _s("TaskHuman")) | (s == _s("Evaluating"))), _a("idle"), a)
+    grasp = a == _a("graspAttempt")
+    outcome = jax.random.categorical(k_g, jnp.log(W[_a("graspAttempt"), s])).astype(jnp.int32)
+    after = jnp.where(grasp, outcome, s)  # the state the rest of the step starts from
+    robot_grasp = fires & (r == _r("grasp"))
+    src = jnp.where(robot_grasp, _s("RobotInterfered"), after)
+    drawn = jax.random.categorical(k_s, jnp.log(W[a, src])).astype(jnp.int32)
+    quiet = (r == _r("idle")) | (r == _r("cancel"))
+    s_next = jnp.where(
+        grasp & (outcome == _s("GlobalSuccess")), outcome,
+        jnp.where((after == _s("Recovery")) | (a == _a("walkAway")), _s("Recovery"),
+                  jnp.where(robot_grasp, drawn,
+                            jnp.where(grasp, outcome,
+                                      jnp.where(fires & (r == _r("point")), _s("Evaluating"),
+                                                jnp.where((a == _a("warnRobot")) & quiet, _s("RobotIsWarned"),
+                                                          drawn))))))
+    failed = grasp & (s_next == _s("FailedToGrasp"))
+    new = state.replace(s=s_next.astype(jnp.int32), interfered=state.interfered | (r == _r("grasp")),
                         n_fail=jnp.where(failed, n_fail + 1, n_fail).astype(jnp.int32), t=state.t + 1)
     return new, a
 

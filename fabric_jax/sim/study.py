@@ -38,9 +38,9 @@ from fabric_jax.sim.params import EnvParams, check_env_params
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
 
 __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SIM_POLICIES", "SIM_TYPES",
-           "simulation_files", "simulation_task_config", "simulation_scenario",
+           "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
-           "n_settings"]
+           "n_settings", "RECORDED_FROM"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -75,18 +75,43 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
                       rules=(((0,),),), give_up_fails=True)
 
 
+#: The simulation study's human action noise: softmax of the solved Q at this temperature (reward units), with
+#: this share of uniformly random actions. Fitted (maximum likelihood, one pair for all 10 types) to the human
+#: actions the original logged in its simulation study (``results/exp4_training/exp4_parts/*/raw_data.csv``
+#: of cangorur/human_robot_collaboration: 27,592 actions of the 10 types, each with the state it was taken
+#: in): log-likelihood per action -0.664 at (2.0, 0.05) against -1.97 at the pipeline's (0.5, 0.0) and -1.61
+#: for uniform choice. The original's humans planned online with DESPOT, far noisier than VI's Q.
+SIM_HUMAN_TEMPERATURE = 2.0
+SIM_HUMAN_EPSILON = 0.05
+
+
+def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON):
+    """The simulation study's humans (``HumanConfig``): the original simulator's sampler
+    (``humans.model.MC_SAMPLER_RULES``), its action noise, and no fatigue or annoyance across tasks (the
+    original trained its models with ``useTransitionFunction`` off)."""
+    from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
+
+    return HumanConfig(rules=MC_SAMPLER_RULES, temperature=temperature, epsilon=epsilon, fatigue=False,
+                       annoyance=False)
+
+
 def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", log_steps: bool = True,
                         human_config=None, **kw) -> ro.Scenario:
     """The simulation study's ``Scenario``: one package per task, the 12-class observation
-    alphabet; for MJX a scene with one storage tray."""
-    from fabric_jax.humans.model import HumanConfig
+    alphabet; for MJX a scene with one storage tray. human_config: default ``simulation_human_config()``; a
+    config with the default ``Rules()`` gets the original's sampler rules (``MC_SAMPLER_RULES``)."""
+    import dataclasses as dc
+
+    from fabric_jax.humans.model import MC_SAMPLER_RULES, Rules
     from fabric_jax.sim.scene import SceneConfig
 
     tc = simulation_task_config()
     scene = kw.pop("scene", None) or SceneConfig(tray_x=(0.0,))
+    hc = simulation_human_config() if human_config is None else human_config
+    if hc.rules == Rules():
+        hc = dc.replace(hc, rules=MC_SAMPLER_RULES)
     return ro.Scenario(n_tasks=n_tasks, max_steps=max_steps, task_config=tc, obs_model="simulation", backend=backend,
-                       human_config=human_config or HumanConfig(), log_steps=log_steps, scene=scene,
-                       setting="simulation_study", **kw)
+                       human_config=hc, log_steps=log_steps, scene=scene, setting="simulation_study", **kw)
 
 
 def user_study_scenario(n_tasks: int = 10, max_steps: int = 64, backend: str = "event", log_steps: bool = True,
@@ -183,6 +208,10 @@ class StudySummary(NamedTuple):
     pair's tasks); robot_grasps: (n_settings, n_pairs) decision steps in which the robot chose
     grasp; n_steps: (n_settings, n_pairs) valid decision steps; utility, task_success, warnings,
     human_contribution, efficiency, success_rate: (n_settings, n_pairs, n_tasks) per task;
+    code6_task_hist: (n_settings, n_pairs, 64) the sum over the pair's tasks of each task's normalised
+    histogram of its *recorded* steps (every valid step but the first ``RECORDED_FROM``), and
+    n_recorded_tasks: (n_settings, n_pairs) the tasks with a recorded step: the original's observation
+    model is their ratio per cell (``fabric_jax.fidelity.metrics``: how the original recorded it);
     policy_id, type_id, seed: (n_pairs,) the grid.
     """
 
@@ -195,9 +224,16 @@ class StudySummary(NamedTuple):
     human_contribution: Any
     efficiency: Any
     success_rate: Any
+    code6_task_hist: Any
+    n_recorded_tasks: Any
     policy_id: Any
     type_id: Any
     seed: Any
+
+
+#: Decision steps at the start of each task that the original's observation model did not record (its
+#: recorder saw the human's actions from the second on: the first, in TaskHuman, was taken as given).
+RECORDED_FROM = 1
 
 
 def summarise(steps: ro.StepLog, tasks: ro.TaskLog):
@@ -205,12 +241,20 @@ def summarise(steps: ro.StepLog, tasks: ro.TaskLog):
     valid = steps.valid
     code = jnp.where(valid, steps.code6, 64)
     counts = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=65)[:64])(code)
+    n_tasks = valid.shape[1]
+    rec = valid & (jnp.arange(valid.shape[-1]) >= RECORDED_FROM)
+    slot = jnp.arange(n_tasks)[:, None] * 65 + jnp.where(rec, steps.code6, 64)  # (n_pairs, n_tasks, max_steps)
+    per_task = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=n_tasks * 65))(slot)
+    per_task = per_task.reshape(-1, n_tasks, 65)[..., :64].astype(jnp.float32)
+    n_rec = per_task.sum(-1, keepdims=True)
+    task_hist = jnp.where(n_rec > 0, per_task / jnp.maximum(n_rec, 1.0), 0.0).sum(-2)
     grasps = jnp.sum((steps.robot_action == 1) & valid, axis=(1, 2)) if steps.robot_action is not None else \
         jnp.zeros(valid.shape[0], jnp.int32)
     return dict(code6_counts=counts.astype(jnp.int32), robot_grasps=grasps.astype(jnp.int32),
                 n_steps=valid.sum((1, 2)).astype(jnp.int32), utility=tasks.utility, task_success=tasks.task_success,
                 warnings=tasks.warnings, human_contribution=tasks.human_contribution, efficiency=tasks.efficiency,
-                success_rate=tasks.success_rate)
+                success_rate=tasks.success_rate, code6_task_hist=task_hist,
+                n_recorded_tasks=(n_rec[..., 0] > 0).sum(-1).astype(jnp.int32))
 
 
 @functools.partial(jax.jit, static_argnames=("scenario",))

@@ -20,7 +20,10 @@ The models and their files (both solvers read the same model):
 - ``user_study``, ``simulation``: the shipped A-POMDPs (``models.library``) written as ``.pomdp``;
 - ``hallway``, ``hallway2``: SARSOP's own ``examples/POMDP/Hallway{,2}.pomdp`` (from its source tree).
 
-Recorded per run: lower and upper bound at b0, wall seconds of the process, peak RSS of that process
+Clocks: ours' limit is wall-clock seconds; SARSOP's is CPU seconds (``std::clock``), so on a loaded CPU its
+10 s take longer in wall time. Both are recorded (``wall_s``; ``cpu_s`` user + system of the process).
+
+Recorded per run: lower and upper bound at b0, wall and CPU seconds of the process, peak RSS of that process
 (GNU time's maximum resident set size: Python and XLA included for ours), the 1-minute load average before and after
 (the CPU is shared), ours' iterations and compile seconds, SARSOP's own last ``Time`` row.
 """
@@ -68,25 +71,29 @@ def model_files(name: str, workdir: Path, sarsop_dir: Path):
 
 
 def _run(cmd, cwd):
-    """Run cmd; (rc, stdout, stderr, wall seconds, peak RSS MiB of that process, load before, load after).
-    The peak comes from GNU time (``%M``): a child forked straight from this Python process would count the
-    parent's pages it held before exec."""
+    """Run cmd; (rc, stdout, stderr, wall seconds, peak RSS MiB of that process, CPU seconds (user + system),
+    load before, load after). Peak and CPU come from GNU time (``%M %U %S``): a child forked straight from this
+    Python process would count the parent's pages it held before exec."""
     load0 = os.getloadavg()[0]
-    rss_file = Path(cwd) / "maxrss.txt"
+    stats_file = Path(cwd) / "time.txt"
     t0 = time.perf_counter()
-    proc = subprocess.run(["/usr/bin/time", "-f", "%M", "-o", str(rss_file), *cmd], cwd=cwd, capture_output=True,
-                          text=True)
+    proc = subprocess.run(["/usr/bin/time", "-f", "%M %U %S", "-o", str(stats_file), *cmd], cwd=cwd,
+                          capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    lines = rss_file.read_text().split() if rss_file.is_file() else []
-    rss = int(lines[-1]) / 1024 if lines and lines[-1].isdigit() else None
-    return proc.returncode, proc.stdout, proc.stderr, wall, rss, load0, os.getloadavg()[0]
+    last = stats_file.read_text().strip().splitlines()[-1].split() if stats_file.is_file() else []
+    try:
+        rss, cpu = int(last[0]) / 1024, float(last[1]) + float(last[2])
+    except (IndexError, ValueError):
+        rss = cpu = None
+    return proc.returncode, proc.stdout, proc.stderr, wall, rss, cpu, load0, os.getloadavg()[0]
 
 
 def run_ours(arg, limit, args, workdir):
     cmd = [sys.executable, "-m", "fabric_jax.solvers.cli", arg, "--time-limit", str(limit), "--belief-points",
            str(args.belief_points), "--memory-limit", args.memory_limit, "--out", str(workdir / "ours.policy")]
-    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir)
+    rc, out, err, wall, rss, cpu, l0, l1 = _run(cmd, workdir)
     row = {"solver": "fabric-solve", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
+           "cpu_s": cpu,
            "load_before": l0, "load_after": l1}
     if rc == 0:
         rec = json.loads(out.strip().splitlines()[-1])
@@ -116,8 +123,9 @@ def parse_sarsop(text: str):
 def run_sarsop(path, limit, args, workdir):
     exe = Path(args.sarsop_dir) / "src" / "pomdpsol"
     cmd = [str(exe), str(path), "--timeout", str(limit), "--output", str(workdir / "sarsop.policy")]
-    rc, out, err, wall, rss, l0, l1 = _run(cmd, workdir)
+    rc, out, err, wall, rss, cpu, l0, l1 = _run(cmd, workdir)
     row = {"solver": "sarsop", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
+           "cpu_s": cpu,
            "load_before": l0, "load_after": l1}
     last = parse_sarsop(out)
     if last:

@@ -86,8 +86,10 @@ def test_scene_loads_into_mjx_with_one_contact_pair(params):
 
     m = params.model
     assert isinstance(m, mjx.Model)
-    assert params.npair == 1 and m.nq == 3 and m.nv == 3 and m.nmocap == 3
+    # the physics model is the cube and the table alone (hand, head and effector are state, not bodies)
+    assert params.npair == 1 and m.nq == 3 and m.nv == 3 and m.nmocap == 0 and m.nbody == 2
     mj = mujoco.MjModel.from_xml_string(build_mjcf(CFG))
+    assert mj.nmocap == 3  # the rendered scene keeps them
     assert np.all(mj.geom_contype == 0) and np.all(mj.geom_conaffinity == 0), "only the explicit pair collides"
     d = mjx.make_data(m, impl="jax")
     assert P.contact_count(d) == 1

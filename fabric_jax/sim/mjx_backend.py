@@ -105,9 +105,8 @@ def step_ticks(scenario: Scenario, env=None):
 
 
 def _poses(state: P.PhysState):
-    d = state.data
-    cube = jnp.concatenate([d.qpos[:3], jnp.asarray([1.0, 0.0, 0.0, 0.0], jnp.float32)])
-    bodies = jnp.concatenate([d.mocap_pos, d.mocap_quat], axis=-1)  # hand, head, effector
+    cube = jnp.concatenate([state.data.qpos[:3], jnp.asarray([1.0, 0.0, 0.0, 0.0], jnp.float32)])
+    bodies = jnp.concatenate([state.mocap_pos, state.mocap_quat], axis=-1)  # hand, head, effector
     return jnp.concatenate([cube[None], bodies], axis=0).astype(jnp.float32)
 
 
@@ -315,10 +314,13 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
 
     Returns ``(StepLog, TaskLog, info)`` with leading axes (n_pairs, n_tasks[, max_steps]) as
     numpy arrays (with ``scenario.log_steps=False`` the step durations are kept too). ``info``:
-    rounds, tasks run and batch width per round, converged, ``compile_s`` (ahead-of-time compiles,
+    rounds, tasks run and batch width per round, ``settled`` (tasks settled after each round),
+    converged, ``compile_s`` (ahead-of-time compiles,
     the first call per width), ``round_s`` (device time of each round), and (``count``) tick counts:
     ``useful_ticks`` (ticks the settled steps needed), ``executed_ticks_per_round`` (per round, the
     sum over decision steps of the batch's longest step: the while-loop's trip counts),
+    ``max_task_ticks`` (per round, the longest task's ticks: the depth of a loop over ticks that
+    decided inside it),
     ``dependent_ticks`` (their sum: the sequential depth), executed / useful physics steps.
     """
     from fabric_jax.humans.model import TableType
@@ -361,7 +363,7 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
     chunks = []  # (steps, tasks, inter) of each round, numpy
     cache = {}  # (item, n_r) -> (round, row)
     last_run = {}  # item -> (round, row) of its latest run
-    info = dict(rounds=0, tasks_run=[], widths=[], converged=True, compile_s=0.0, round_s=[])
+    info = dict(rounds=0, tasks_run=[], widths=[], settled=[], converged=True, compile_s=0.0, round_s=[])
     exec_ticks = []
 
     def walk():
@@ -449,6 +451,7 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
             first_round = False
         else:
             settled, n_r_at, miss, miss_nr = walk()
+            info["settled"].append(int(settled.sum()))
             if settled.all():
                 break
             if info["rounds"] >= max_rounds:
@@ -476,7 +479,9 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
             print(f"rollout_pairs_parallel: round {info['rounds']}: {len(idx)} tasks, width {width}, band {band}, "
                   f"{info['round_s'][-1]:.2f} s (compiles so far {info['compile_s']:.1f} s)", file=sys.stderr, flush=True)
         if count:
-            exec_ticks.append(int(_steps_ticks(out[0], dt).max(axis=0).sum()))
+            t_round = _steps_ticks(out[0], dt)
+            exec_ticks.append(int(t_round.max(axis=0).sum()))
+            info.setdefault("max_task_ticks", []).append(int(t_round.sum(axis=1).max()))
 
     # assemble: each task's settled run (or, unsettled, its latest run)
     settled, n_r_at, _, _ = walk()

@@ -232,11 +232,13 @@ class Events:
 class PhysState:
     """Physical + logical state of one pair (add a leading axis for a batch).
 
-    ``data``: mjx.Data (cube qpos/qvel; mocap 0 hand, 1 head, 2 effector).
+    ``data``: mjx.Data (cube qpos/qvel); ``mocap_pos`` / ``mocap_quat``: 0 hand, 1 head, 2 effector.
     Times in s. Counters are int32. ``events``: the last tick's Events.
     """
 
-    data: Any                  # mjx.Data: qpos (3,) / qvel (3,) cube, mocap_pos (3, 3) m, mocap_quat (3, 4)
+    data: Any                  # mjx.Data of ``scene.physics_mjcf``: qpos (3,) / qvel (3,) cube
+    mocap_pos: jax.Array       # (3, 3) float32, m: hand, head, effector (kinematic bodies)
+    mocap_quat: jax.Array      # (3, 4) float32: their orientations (wxyz; the head's yaw)
     t: jax.Array               # () float32, s since reset
     task_id: jax.Array         # () int32: row of the task config's rules
     subtask: jax.Array         # () int32: index of the current cube
@@ -310,17 +312,14 @@ def env_reset(key: jax.Array, params: SceneParams, task_id=0) -> PhysState:
     d = mjx.make_data(m, impl="jax")
     task_id = jnp.asarray(task_id, jnp.int32)
     colour = params.colour_order[0]
-    d = d.replace(
-        qpos=jnp.asarray(cfg.cube_start, jnp.float32),
-        qvel=jnp.zeros(3, jnp.float32),
-        mocap_pos=jnp.asarray([cfg.hand_rest, cfg.head_pos, cfg.ee_home], jnp.float32),
-        mocap_quat=jnp.asarray([[1.0, 0, 0, 0]] * 3, jnp.float32),
-    )
+    d = d.replace(qpos=jnp.asarray(cfg.cube_start, jnp.float32), qvel=jnp.zeros(3, jnp.float32))
     i32 = lambda v: jnp.asarray(v, jnp.int32)
     f32 = lambda v: jnp.asarray(v, jnp.float32)
     b = lambda v: jnp.asarray(v, bool)
     return PhysState(
-        data=d, t=f32(0.0), task_id=task_id, subtask=i32(0), colour=colour,
+        data=d, mocap_pos=jnp.asarray([cfg.hand_rest, cfg.head_pos, cfg.ee_home], jnp.float32),
+        mocap_quat=jnp.asarray([[1.0, 0, 0, 0]] * 3, jnp.float32),
+        t=f32(0.0), task_id=task_id, subtask=i32(0), colour=colour,
         correct_tray=params.rules[task_id, 0, colour],
         belt_on=b(True), waited=b(False), wait_timer=f32(0.0),
         holder=i32(HOLDER_NONE), last_holder=i32(HOLDER_NONE), target_tray=i32(-1),
@@ -379,7 +378,7 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
     n_trays = cfg.n_trays
     d = s.data
     cube = d.qpos
-    hand, head, ee = d.mocap_pos[0], d.mocap_pos[1], d.mocap_pos[2]
+    hand, head, ee = s.mocap_pos[0], s.mocap_pos[1], s.mocap_pos[2]
     tray_x = jnp.asarray(cfg.tray_x, jnp.float32)
 
     # --- where things are ----------------------------------------------------
@@ -503,11 +502,7 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
     qvel = jnp.where(on_belt_now, jnp.stack([belt_v, 0.0 * belt_v, qvel[2]]), qvel)
     qpos = jnp.where(arrive, qpos.at[0].set(cfg.stop_x), qpos)
 
-    d = d.replace(
-        qpos=qpos, qvel=qvel,
-        mocap_pos=jnp.stack([new_hand, new_head, new_ee]),
-        mocap_quat=d.mocap_quat.at[1].set(_yaw_quat(new_yaw)),
-    )
+    d = d.replace(qpos=qpos, qvel=qvel)
     pre = qpos
     d = mjx.step(params.model, d)
     cube = d.qpos
@@ -591,7 +586,9 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
         cube_arrived=ev.cube_arrived | arrive,
     )
     s = dataclasses.replace(
-        s, data=d, t=s.t + dt, colour=colour, correct_tray=correct, subtask=subtask,
+        s, data=d, mocap_pos=jnp.stack([new_hand, new_head, new_ee]),
+        mocap_quat=s.mocap_quat.at[1].set(_yaw_quat(new_yaw)), t=s.t + dt, colour=colour,
+        correct_tray=correct, subtask=subtask,
         belt_on=belt_on, waited=waited, wait_timer=wait_timer, holder=holder,
         last_holder=last_holder, target_tray=target_tray, hand_vel=hand_v, ee_vel=ee_v,
         head_yaw=new_yaw, head_yaw_rate=dyaw / dt,

@@ -21,13 +21,15 @@ Scene and MJX choices (for speed; see ``benchmarks/bench_physics.py``):
   past its end into the bin.
 - **Hand, head and robot end-effector are mocap bodies** moved kinematically
   toward action targets at per-actor speeds (durations follow from distances
-  and speeds). The head's yaw is its mocap quaternion.
+  and speeds). The head's yaw is its mocap quaternion. They collide with
+  nothing, so the physics model leaves them out (their poses are state).
 - **Suction / grip is a kinematic attachment:** while held, the cube's qpos
   follows the holder and its qvel equals the holder's velocity (no weld
   equality: nothing for the constraint solver to do).
 
 ``SceneConfig`` is static, validated Python config; ``build_mjcf(cfg)`` writes
-the MJCF; ``load_scene(cfg, task_cfg)`` returns ``SceneParams``, the pytree the
+the MJCF (``physics_mjcf(cfg)``: only the cube, the table and their contact, what
+MJX steps); ``load_scene(cfg, task_cfg)`` returns ``SceneParams``, the pytree the
 jitted environment takes (the MJX model, the task rule arrays, and the static
 configs as metadata).
 """
@@ -50,6 +52,7 @@ __all__ = [
     "SceneConfigError",
     "SceneParams",
     "build_mjcf",
+    "physics_mjcf",
     "load_scene",
     "HUMAN_ACTIONS",
     "ROBOT_ACTIONS",
@@ -191,7 +194,8 @@ def _f(*v) -> str:
 
 
 def build_mjcf(cfg: SceneConfig) -> str:
-    """The scene as an MJCF string (one contact pair; see the module doc)."""
+    """The scene as an MJCF string (one contact pair; see the module doc): every body and geom,
+    for viewers and rendering (``mj_model``); the physics runs ``physics_mjcf``."""
     belt_len = cfg.belt_end - cfg.belt_start
     belt_cx = 0.5 * (cfg.belt_start + cfg.belt_end)
     bin_cx = cfg.belt_end + 0.5 * cfg.bin_length
@@ -202,11 +206,7 @@ def build_mjcf(cfg: SceneConfig) -> str:
     )
     h = cfg.cube_half
     return f"""<mujoco model="fabric_conveyor">
-  <compiler angle="radian"/>
-  <option timestep="{_f(cfg.timestep)}" integrator="Euler" cone="pyramidal"
-          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_iterations}">
-    <flag eulerdamp="disable"/>
-  </option>
+{_option_xml(cfg)}
   <default>
     <geom contype="0" conaffinity="0"/>
   </default>
@@ -247,7 +247,7 @@ class SceneParams:
     """What the jitted environment needs (a pytree: ``model``, ``rules``, ``colour_order`` are leaves;
     ``cfg``, ``task``, ``npair`` are static metadata, hashed into the treedef)."""
 
-    model: Any                # mjx.Model of ``build_mjcf(cfg)``
+    model: Any                # mjx.Model of ``physics_mjcf(cfg)`` (the cube and the table)
     rules: jax.Array          # (n_tasks, n_subtasks, n_colours) int32: tray of each colour per subtask
     colour_order: jax.Array   # (n_subtasks,) int32: colour of each cube in turn
     cfg: SceneConfig = struct.static_field()   # geometry / physics settings (hashable)
@@ -257,6 +257,45 @@ class SceneParams:
     @property
     def n_subtasks(self) -> int:
         return self.task.n_subtasks
+
+
+def _option_xml(cfg: SceneConfig) -> str:
+    return f"""  <compiler angle="radian"/>
+  <option timestep="{_f(cfg.timestep)}" integrator="Euler" cone="pyramidal"
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_iterations}">
+    <flag eulerdamp="disable"/>
+  </option>"""
+
+
+def physics_mjcf(cfg: SceneConfig) -> str:
+    """The part of the scene the physics needs, as MJCF: the table plane and the cube on its three
+    slide joints with its sphere collider, and their contact pair.
+
+    The other geoms, the sites and the mocap bodies of ``build_mjcf`` collide with nothing and
+    carry no mass, so they change no dynamics; MJX would still compute their kinematics every
+    step (about 15 % of ``mjx.step``). The hand, head and effector poses live in ``PhysState``
+    (``mocap_pos`` / ``mocap_quat``) instead. Same cube mass, inertia, joints, contact and options.
+    """
+    h = cfg.cube_half
+    return f"""<mujoco model="fabric_conveyor_physics">
+{_option_xml(cfg)}
+  <default>
+    <geom contype="0" conaffinity="0"/>
+  </default>
+  <worldbody>
+    <geom name="table" type="plane" size="2 2 0.05"/>
+    <body name="cube">
+      <joint name="cube_x" type="slide" axis="1 0 0" damping="0.01"/>
+      <joint name="cube_y" type="slide" axis="0 1 0" damping="0.01"/>
+      <joint name="cube_z" type="slide" axis="0 0 1" damping="0.01"/>
+      <geom name="cube_collider" type="sphere" size="{_f(h)}" mass="{_f(cfg.cube_mass)}"/>
+    </body>
+  </worldbody>
+  <contact>
+    <pair name="cube_table" geom1="table" geom2="cube_collider" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+  </contact>
+</mujoco>
+"""
 
 
 def load_scene(cfg: SceneConfig | None = None, task: TaskConfig | None = None):
@@ -280,7 +319,7 @@ def load_scene(cfg: SceneConfig | None = None, task: TaskConfig | None = None):
         raise SceneConfigError(
             f"SceneConfig: field 'tray_x': {cfg.n_trays} trays in the scene, "
             f"the task config names {task.n_trays} ({task.trays})")
-    mj = mujoco.MjModel.from_xml_string(build_mjcf(cfg))
+    mj = mujoco.MjModel.from_xml_string(physics_mjcf(cfg))
     m = mjx.put_model(mj, impl="jax")
     return SceneParams(
         model=m,

@@ -113,9 +113,8 @@ def true_observables(params: SceneParams, state: PhysState, sensing: SensingPara
     """bool ``(9,)``: the observables as the physical state defines them (no noise)."""
     sp = sensing_params() if sensing is None else sensing
     cfg = params.cfg
-    d = state.data
-    hand = d.mocap_pos[0]
-    cube = d.qpos
+    hand = state.mocap_pos[0]
+    cube = state.data.qpos
     detected = ((hand[0] >= cfg.workspace_x[0]) & (hand[0] <= cfg.workspace_x[1])
                 & (hand[1] >= cfg.workspace_y[0]) & (hand[1] <= cfg.workspace_y[1]))
     looking = detected & (jnp.abs(state.head_yaw) > sp.look_threshold)

@@ -1,0 +1,60 @@
+"""The physics model MJX steps (``scene.physics_mjcf``: the cube and the table) has the same
+dynamics as the full scene (``build_mjcf``: visual geoms, sites, mocap bodies): the same cube
+inertia, joints, contact and options, and the same trajectories under MuJoCo's own stepper.
+No JAX compile: MuJoCo's C stepper on both models."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from fabric_jax.sim.scene import SceneConfig, build_mjcf, physics_mjcf
+
+CFGS = [SceneConfig(), SceneConfig(tray_x=(0.0,), cube_half=0.03, cube_mass=0.2, timestep=0.005, n_substeps=20)]
+
+
+def _models(cfg):
+    return (mujoco.MjModel.from_xml_string(build_mjcf(cfg)), mujoco.MjModel.from_xml_string(physics_mjcf(cfg)))
+
+
+@pytest.mark.parametrize("cfg", CFGS)
+def test_physics_model_keeps_the_cube_its_contact_and_options(cfg):
+    full, slim = _models(cfg)
+    assert (slim.nbody, slim.ngeom, slim.nsite, slim.nmocap, slim.npair) == (2, 2, 0, 0, 1)
+    assert (full.nq, full.nv, full.npair) == (slim.nq, slim.nv, slim.npair) == (3, 3, 1)
+    cube_f, cube_s = full.body("cube").id, slim.body("cube").id
+    for f in ("body_mass", "body_inertia", "body_ipos", "body_pos"):
+        np.testing.assert_array_equal(getattr(full, f)[cube_f], getattr(slim, f)[cube_s], err_msg=f)
+    for f in ("dof_damping", "dof_armature", "dof_frictionloss", "jnt_axis", "jnt_type", "qpos0"):
+        np.testing.assert_array_equal(getattr(full, f), getattr(slim, f), err_msg=f)
+    for f in ("pair_friction", "pair_dim", "pair_solref", "pair_solimp", "pair_margin", "pair_gap"):
+        np.testing.assert_array_equal(getattr(full, f), getattr(slim, f), err_msg=f)
+    col_f, col_s = full.geom("cube_collider").id, slim.geom("cube_collider").id
+    np.testing.assert_array_equal(full.geom_size[col_f], slim.geom_size[col_s])
+    np.testing.assert_array_equal(full.geom_size[full.geom("table").id], slim.geom_size[slim.geom("table").id])
+    for f in ("timestep", "gravity", "iterations", "ls_iterations", "integrator", "cone", "disableflags"):
+        np.testing.assert_array_equal(getattr(full.opt, f), getattr(slim.opt, f), err_msg=f)
+
+
+@pytest.mark.parametrize("cfg", CFGS)
+def test_physics_model_steps_like_the_full_scene(cfg):
+    """Drops (onto a tray, onto the table, sliding with a belt speed) give the same qpos/qvel,
+    step by step, with the mocap bodies moving in the full scene meanwhile."""
+    full, slim = _models(cfg)
+    h = cfg.cube_half
+    starts = [((cfg.tray_x[0], cfg.tray_y, cfg.carry_height + h), (0.0, 0.0, 0.0)),
+              ((0.5, -0.5, 0.3), (0.1, -0.2, 0.5)),
+              ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
+    for qpos, qvel in starts:
+        df, ds = mujoco.MjData(full), mujoco.MjData(slim)
+        for d in (df, ds):
+            d.qpos[:], d.qvel[:] = qpos, qvel
+        moved = 0.0
+        for i in range(150):
+            df.mocap_pos[:] = df.mocap_pos + 0.001 * np.array([1.0, -1.0, 0.5])  # the bodies move, touching nothing
+            mujoco.mj_step(full, df)
+            mujoco.mj_step(slim, ds)
+            np.testing.assert_array_equal(df.qpos, ds.qpos, err_msg=f"step {i} from {qpos}")
+            np.testing.assert_array_equal(df.qvel, ds.qvel, err_msg=f"step {i} from {qpos}")
+            moved = max(moved, float(np.abs(ds.qpos - np.asarray(qpos)).max()))
+        assert moved > 1e-3  # the cube fell or slid: the comparison saw dynamics, not a resting state
+        assert ds.qpos[2] == pytest.approx(h, abs=0.005)  # and came to rest on the table

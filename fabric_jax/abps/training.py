@@ -1,7 +1,8 @@
 """Training the ABPS models from rollouts of every (library policy, human type) pair.
 
 ``train_abps`` rolls out the full grid (paper scale: 20 policies x 16 types x 90
-sequential tasks, one jitted program), then fits
+sequential tasks, one jitted program; with the MJX backend the tasks of every pair run side by
+side, ``mjx_backend.rollout_pairs_parallel``, the same logs in a few rounds), then fits
 
 - the performance model P(U | tau, pi) from the per-task discounted utilities
   (``fit_performance``: "gaussian" or "ecdf"),
@@ -26,7 +27,7 @@ from fabric_jax.abps.observation_model import ObservationModel, check_models, fi
 from fabric_jax.abps.performance import PerformanceModel, fit_performance
 from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.humans.model import HumanType, TableType
-from fabric_jax.sim.rollout import Scenario, n_humans, rollout
+from fabric_jax.sim.rollout import Scenario, n_humans, pair_grid, rollout
 
 __all__ = ["train_abps", "training_setup", "fit_grid", "types_array", "OBS_CODES"]
 
@@ -104,7 +105,13 @@ def train_abps(key, library: Library, types, scenario: Scenario | None = None, n
     humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, return_logs,
                                        type_names)
     n_t, n_p = n_humans(humans), library.n_policies
-    steps, tasks, _ = rollout(key, library.robot_policies, humans, sc)
+    if sc.backend == "mjx":  # the tasks of every pair side by side: the same logs, a few rounds deep
+        from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+        pid, tid, _ = pair_grid(n_p, n_t)
+        steps, tasks, _ = rollout_pairs_parallel(key, library.robot_policies, humans, pid, tid, sc)
+    else:
+        steps, tasks, _ = rollout(key, library.robot_policies, humans, sc)
     # grid order is policy-major: reshape to [n_policies, n_types, ...]
     codes = np.asarray(getattr(steps, obs_code)).reshape(n_p, n_t, -1)
     mask = np.asarray(steps.valid).reshape(n_p, n_t, -1)

@@ -1,7 +1,8 @@
 """The paper's training grid with the MJX backend: wall time and where the physics steps go.
 
     python benchmarks/bench_mjx_grid.py [--policies 20] [--types 16] [--tasks 90] [--max-steps 64]
-        [--mode parallel|sequential|both] [--unroll 1] [--alphas 200] [--no-warm] [--out results.json]
+        [--mode parallel|sequential|both] [--unroll 1] [--substeps N --timestep DT] [--alphas 200]
+        [--no-warm] [--out results.json]
 
 Policies and types as ``bench_physics.py --grid``: 18 A-POMDP entries (alpha sets of --alphas
 vectors, no solve) + reactive + no robot (a smaller --policies keeps reactive and no robot
@@ -20,7 +21,8 @@ took more than --warm-if-under s and reports the first run less its ahead-of-tim
 ``--no-warm``: the first run, marked so) and the counts: decisions per task, control ticks per decision (needed by
 each pair's step vs executed by the batch's while-loop), physics substeps per tick, sequential
 depth (dependent physics steps per task), the ratio of useful to executed physics steps, and the
-parallel mode's rounds. JSON to --out.
+parallel mode's rounds (tasks run and settled per round, and the device time per dependent physics
+step of each round: its wall time over its sequential depth, the latency floor a round pays). JSON to --out.
 """
 
 from __future__ import annotations
@@ -66,6 +68,11 @@ def _counts(info, tasks, steps, n_substeps, n_tasks):
         executed_physics_steps=info["executed_physics_steps"],
         useful_over_executed=info["useful_physics_steps"] / max(info["executed_physics_steps"], 1),
         rounds=info["rounds"], tasks_run_per_round=info.get("tasks_run", [n_items]),
+        settled_after_round=info.get("settled"),
+        max_task_ticks_per_round=info.get("max_task_ticks"),
+        # device time per dependent physics step of each round (its wall time over its depth)
+        ms_per_dependent_substep=[1e3 * s / max(e * n_substeps, 1) for s, e in zip(info["round_s"], ex_rounds)]
+        if info.get("round_s") else None,
         widths=info.get("widths", [valid.shape[0]]),
         task_success=float(np.asarray(tasks.task_success).mean()),
         mean_utility=float(np.asarray(tasks.utility).mean()),
@@ -80,6 +87,9 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=64)
     ap.add_argument("--alphas", type=int, default=200)
     ap.add_argument("--unroll", type=int, default=1, help="SceneConfig.substep_unroll")
+    ap.add_argument("--substeps", type=int, default=None,
+                    help="SceneConfig.n_substeps (with --timestep: the control tick stays 0.1 s; default the scene's)")
+    ap.add_argument("--timestep", type=float, default=None, help="SceneConfig.timestep (default the scene's)")
     ap.add_argument("--mode", default="parallel", choices=("parallel", "sequential", "both"))
     ap.add_argument("--small-fraction", type=float, default=0.125, help="rerun width of the parallel mode")
     ap.add_argument("--no-warm", action="store_true", help="one run only (the parallel mode reports it less its compiles)")
@@ -102,7 +112,8 @@ def main(argv=None):
         ap.error("--policies must be in 1..20 and --types in 1..16")
     dev = jax.devices()[0]
     card = _card(dev)
-    scene = SceneConfig(substep_unroll=args.unroll)
+    extra = {k: v for k, v in (("n_substeps", args.substeps), ("timestep", args.timestep)) if v is not None}
+    scene = SceneConfig(substep_unroll=args.unroll, **extra)
     sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend="mjx", scene=scene, log_steps=False,
                   log_poses=False, task_ids=tuple(range(29)))
     lib = library(18, args.alphas)
@@ -159,6 +170,11 @@ def main(argv=None):
               f"steps {r['useful_over_executed']:.3f} ({r['useful_physics_steps']:.3g} / {r['executed_physics_steps']:.3g});"
               f" rounds {r['rounds']} (tasks run {r['tasks_run_per_round']}, widths {r['widths']}"
               + (f", s {[round(x, 2) for x in r['round_s']]}, compile {r['compile_s']:.1f} s" if r["round_s"] else "")
+              + (f", settled after each round {r['settled_after_round']}" if r.get("settled_after_round") else "")
+              + (f", executed ticks per round {info['executed_ticks_per_round']} vs the longest task's "
+                 f"{r['max_task_ticks_per_round']}" if r.get("max_task_ticks_per_round") else "")
+              + (f", ms per dependent substep {[round(x, 3) for x in r['ms_per_dependent_substep']]}"
+                 if r.get("ms_per_dependent_substep") else "")
               + ")", flush=True)
     if args.mode == "both":
         (s0, t0_), (s1, t1) = outs["sequential"], outs["parallel"]

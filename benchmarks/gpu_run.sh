@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one go on a lent machine (part A or B fits one 10-minute call).
-#   bash benchmarks/gpu_run.sh A|B|C|D|M OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py)
+#   bash benchmarks/gpu_run.sh A|B|C|D|M|N OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py;
+#   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 set -uo pipefail
 part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
@@ -15,6 +16,19 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out
 run() { local name=$1 limit=$2; shift 2; echo "=== $name ($(date -u +%H:%M:%S))"; timeout "$limit" "$@" > "$out/$name.log" 2>&1; echo "rc=$? $name"; tail -n 4 "$out/$name.log"; }
 if [ "$part" = M ]; then  # the MJX paper grid, tasks side by side (about 3-4 minutes, compile included)
   run mjx_grid 290 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --out "$out/mjx_grid.json"
+elif [ "$part" = N ]; then  # issue 19 in one call (< 8 min): the MJX paper grid, then the MJX paper pipeline
+  # (a) 20 x 16 x 90 side by side, one run (compiles apart): s, tasks/s, useful/executed, rounds (tasks run and
+  #     settled), s per round and ms per dependent physics step (the device-side timer of each round)
+  run mjx_grid 280 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --out "$out/mjx_grid.json"
+  grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid.log"
+  # (b) python -m pipelines.train experiment=paper (MJX) end to end, per-stage seconds (whatever finishes in 170 s)
+  rm -rf /tmp/paper_run
+  SECONDS=0
+  run paper 170 python3 -m pipelines.train experiment=paper hydra.run.dir=/tmp/paper_run
+  echo "paper pipeline wall s: $SECONDS (limit 170)"
+  grep -E "stage .* done in|Error|error" "$out/paper.log" | head -20
+  for f in /tmp/paper_run/*/stage.json; do [ -f "$f" ] && cp "$f" "$out/paper_$(basename "$(dirname "$f")")_stage.json"; done
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

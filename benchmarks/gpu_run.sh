@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one go on a lent machine (part A or B fits one 10-minute call).
 #   bash benchmarks/gpu_run.sh A|B|C|D|M|N OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py;
-#   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages)
+#   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
+#   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 set -uo pipefail
 part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
@@ -29,6 +30,11 @@ elif [ "$part" = N ]; then  # issue 19 in one call (< 8 min): the MJX paper grid
   echo "paper pipeline wall s: $SECONDS (limit 170)"
   grep -E "stage .* done in|Error|error" "$out/paper.log" | head -20
   for f in /tmp/paper_run/*/stage.json; do [ -f "$f" ] && cp "$f" "$out/paper_$(basename "$(dirname "$f")")_stage.json"; done
+elif [ "$part" = N2 ]; then  # issue 19's depth lever, not the default physics: the same grid with 5 physics steps of
+  # 0.02 s per 0.1 s tick instead of 10 of 0.01 s (half the dependent steps; outcomes agree only statistically)
+  run mjx_grid_5x002 300 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --substeps 5 --timestep 0.02 --out "$out/mjx_grid_5x002.json"
+  grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_5x002.log"
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

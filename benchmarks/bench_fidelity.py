@@ -77,6 +77,9 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=200)
     ap.add_argument("--backend", default="event")
     ap.add_argument("--no-user", action="store_true")
+    ap.add_argument("--no-sim", action="store_true", help="skip the simulation study (user study only)")
+    ap.add_argument("--give-up-fails", action="store_true",
+                    help="user study: a human giving up fails the subtask at once (the rule before 2026-12-18)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -98,18 +101,25 @@ def main(argv=None):
         a.env = "default"
     pbvi = PBVIConfig(n_beliefs=a.n_beliefs, n_alphas=a.n_alphas, max_iter=a.max_iter, tol=0.01)
     hc = HumanConfig(temperature=0.5, epsilon=0.0)  # the pipeline's humans defaults
-    t = time.perf_counter()
-    S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
-                            human_config=hc)
-    res["solve_simulation_library_s"] = time.perf_counter() - t
-    env = _env(a.env, S.scenario, "simulation_study")
-    t = time.perf_counter()
-    sim = simulation_study_fidelity(jax.random.PRNGKey(0), S, env, n_seeds=a.sim_seeds)
-    res["simulation_study_s"] = time.perf_counter() - t
-    res["simulation_study"] = {k: v for k, v in sim.items() if k not in ("histograms", "mu", "tv_cells", "fit_mask")}
+    sim = S = env = None
+    if not a.no_sim:
+        t = time.perf_counter()
+        S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
+                                human_config=st.simulation_human_config())  # the original's sampler and noise
+        res["solve_simulation_library_s"] = time.perf_counter() - t
+        env = _env(a.env, S.scenario, "simulation_study")
+        t = time.perf_counter()
+        sim = simulation_study_fidelity(jax.random.PRNGKey(0), S, env, n_seeds=a.sim_seeds)
+        res["simulation_study_s"] = time.perf_counter() - t
+        res["simulation_study"] = {k: v for k, v in sim.items()
+                                   if k not in ("histograms", "mu", "tv_cells", "fit_mask")}
     user = None
     if not a.no_user:
-        sc = st.user_study_scenario(n_tasks=a.short_tasks, max_steps=64, backend=a.backend, human_config=hc)
+        from fabric_jax.sim.tasks import default_task_config
+
+        tc = default_task_config().replace(give_up_fails=bool(a.give_up_fails))
+        sc = st.user_study_scenario(n_tasks=a.short_tasks, max_steps=64, backend=a.backend, human_config=hc,
+                                    task_config=tc)
         m = user_study_apomdp()
         t = time.perf_counter()
         pol = jax.tree_util.tree_map(lambda x: x[0], solve_pomdp_batch(stack([m]), pbvi, jax.random.PRNGKey(0)))
@@ -127,7 +137,7 @@ def main(argv=None):
             paired=paired_tests(table).to_dict(orient="records"))
     tt = target_table(sim, user)
     res["targets"] = tt.to_dict(orient="records")
-    if a.settings:
+    if a.settings and S is not None:
         from fabric_jax.fidelity.calibration import ParamSpace, sobol_points
         from pipelines.fidelity_conf import DEFAULT_BOUNDS
 

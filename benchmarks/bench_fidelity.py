@@ -68,6 +68,8 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=24, help="decision steps per package")
     ap.add_argument("--short-tasks", type=int, default=6, help="user study: tasks per (controller, type, seed)")
     ap.add_argument("--short-seeds", type=int, default=8)
+    ap.add_argument("--short-max-steps", type=int, default=64,
+                    help="user study: decision steps per task (a task cut there counts as failed)")
     ap.add_argument("--env", default="calibrated", help="default | calibrated | an EnvParams JSON")
     ap.add_argument("--settings", type=int, default=0, help="also time a batch of N settings (calibration)")
     ap.add_argument("--settings-tasks", type=int, default=20)
@@ -118,7 +120,8 @@ def main(argv=None):
         from fabric_jax.sim.tasks import default_task_config
 
         tc = default_task_config().replace(give_up_fails=bool(a.give_up_fails))
-        sc = st.user_study_scenario(n_tasks=a.short_tasks, max_steps=64, backend=a.backend, human_config=hc,
+        sc = st.user_study_scenario(n_tasks=a.short_tasks, max_steps=a.short_max_steps, backend=a.backend,
+                                    human_config=hc,
                                     task_config=tc)
         m = user_study_apomdp()
         t = time.perf_counter()

@@ -111,8 +111,9 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
 
     c = cfg.calibrate
     t0 = time.perf_counter()
+    # the original's humans (its sampler and action noise, st.simulation_human_config), whatever cfg.humans says
     S = st.simulation_study(n_tasks=int(c.n_tasks), max_steps=int(c.max_steps), backend=str(cfg.sim.backend),
-                            pbvi_config=common.pbvi_config(cfg), human_config=common.human_config(cfg))
+                            pbvi_config=common.pbvi_config(cfg), human_config=st.simulation_human_config())
     t_solve = time.perf_counter() - t0
     ref = reference_models()
     base = base_params(cfg, S.scenario)

@@ -6,6 +6,13 @@
 # The abps_models stage trains on the 10 POMDPX types; later stages see their traits (from the names).
 defaults:
   - override /model: simulation
+# The humans: the original simulator's sampler (fabric_jax.sim.study.simulation_human_config) with its action
+# noise (softmax temperature 2.0, epsilon 0.05, fitted to the original's logged human actions) and no fatigue
+# or annoyance across tasks (the original trained its models with useTransitionFunction off).
+humans:
+  temperature: 2.0
+  epsilon: 0.05
+  responsive: false
 sim:
   setting: simulation_study
   max_steps_per_task: 24

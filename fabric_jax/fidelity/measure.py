@@ -3,8 +3,8 @@
 ``simulate_grid(key, library, types, scenario, n_seeds, env_params)`` rolls out every
 (library policy, type, seed) for ``scenario.n_tasks`` tasks and returns ``GridStats``:
 code-6 histograms [P, T, 64] as the original built its observation model
-(``metrics.task_code_histograms``: the mean over tasks of each task's histogram of its recorded steps), mean discounted task utility
-mu [T, P] (the original's ``mu_model`` layout), its std, the task success rate [P, T] and the
+(``metrics.task_code_histograms``: the mean over tasks of each task's histogram of its recorded steps),
+mean discounted task utility mu [T, P] (the original's ``mu_model`` layout), its std, the task success rate [P, T] and the
 robot's grasp share of decision steps [P, T].
 
 ``simulation_task_config()`` is the simulation study's task: one package per task (success when

@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.stats
 
-__all__ = ["code_histograms", "task_code_histograms", "tv_distance", "cell_split", "type_separation", "best_policies", "spearman",
-           "base_vs_random", "simulation_fidelity", "code_rates", "TARGETS_SIMULATION"]
+__all__ = ["code_histograms", "task_code_histograms", "tv_distance", "cell_split", "type_separation",
+           "best_policies", "spearman", "base_vs_random", "simulation_fidelity", "code_rates", "TARGETS_SIMULATION"]
 
 # issue 14's simulation-study targets: (metric key, comparison, threshold)
 TARGETS_SIMULATION = (

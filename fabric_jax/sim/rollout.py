@@ -336,8 +336,11 @@ class EventBackend:
         human_fail = (hs.s == _FAIL) & ~placed & ~held & scenario.task_config.give_up_fails
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
-        detected = (hs.s != _RECOVERY) & (h != _WALK)
-        true5 = jnp.stack([detected, h == _LOOK, detected & (h == _GA), detected & warned,
+        # the original simulator's humans (MC_SAMPLER_RULES) act at the station after a walk-away: only the
+        # walk itself is out of range, its head turned away (not detected + looking around)
+        sampler = scenario.human_config.rules.mc_sampler
+        detected = (h != _WALK) & ((hs.s != _RECOVERY) | sampler)
+        true5 = jnp.stack([detected, (h == _LOOK) | ((h == _WALK) & sampler), detected & (h == _GA), detected & warned,
                            detected & ((h == _IDLE) | (h == _LOOK))])
         obs5 = sense_flip(k_conf, true5, envp.p_miss, envp.p_false)
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)

@@ -219,7 +219,10 @@ class Resolution(NamedTuple):
     whoever placed the cube this step (0 none, 1 human, 2 robot); placed_ok: it landed in the
     rule's tray; action_duration: s the human's action took when it started and finished within
     the step (0 where it was cut by a trigger, continued, or not measured); poses: (n_bodies, 7)
-    body poses at the decision (xyz + quaternion wxyz) or None.
+    body poses at the decision (xyz + quaternion wxyz) or None; true5: (5,) bool the same observables
+    before recognition (None: not known). The simulation study's 6-bit ABPS code is built from ``true5``
+    where known: the original's task manager recorded the human's real observables for its ABPS models,
+    the robot saw the noisy ones.
     """
 
     env: Any
@@ -232,6 +235,7 @@ class Resolution(NamedTuple):
     action_duration: Any
     poses: Any = None
     grasp_failed: Any = None  # bool: the human's grasp attempt of this step failed (None: unknown)
+    true5: Any = None  # (5,) bool: obs5 before recognition (None: unknown)
 
 
 class _Step(NamedTuple):
@@ -352,7 +356,7 @@ class EventBackend:
                           duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
                           action_duration=jnp.where((d_raw < timeout) & ~carrying, d_raw, 0.0),
-                          grasp_failed=grasp_failed)
+                          grasp_failed=grasp_failed, true5=true5)
 
 
 def get_backend(name: str):
@@ -413,8 +417,11 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
         obs = jnp.concatenate([res.obs5, jnp.stack([task_success, task_fail, sub_success, sub_fail])])
         code9 = obsmod.encode(obs)
         cls = obsmod.code_to_class(code9, scenario.obs_model)
-        code6 = (obsmod.abps_code6(obs) if res.grasp_failed is None
-                 else obsmod.abps_code6_sensed(obs, res.grasp_failed))
+        rec = obs  # what the 6-bit ABPS code records (Resolution.true5)
+        if scenario.setting == "simulation_study" and res.true5 is not None:
+            rec = jnp.concatenate([jnp.asarray(res.true5, bool), obs[5:]])
+        code6 = (obsmod.abps_code6(rec) if res.grasp_failed is None
+                 else obsmod.abps_code6_sensed(rec, res.grasp_failed))
         reward = TEAM_SUCCESS * sub_success + TEAM_FAIL * sub_fail + TEAM_WARNING * warned
         # robot belief; a new cube resets it to b0
         rs = ctl.robot_observe(rp, c.rs, r, cls, dur, placed, sub_fail)

@@ -1,8 +1,11 @@
-"""The MJX backend's tasks side by side (``mjx_backend.rollout_pairs_parallel``) give exactly the
-sequential rollout's logs, and ``train_abps`` with the MJX backend trains from them.
+"""The MJX backend's tasks side by side (``mjx_backend.rollout_pairs_parallel``): a task's result
+depends only on its key and history, not on the batch it ran in, so another first guess (other
+rounds, other batches) gives the same logs; ``train_abps`` with the MJX backend trains from them.
+(That the side-by-side logs equal ``rollout_pairs``' sequential ones is tested on the event backend
+in test_mjx_backend.py: the round logic and ``run_task`` are shared by both backends.)
 
-Tiny: 3 library policies x 2 types x 3 tasks of at most 12 decisions on a short belt. One compile
-of the sequential rollout (6 pairs) and one of the side-by-side batch (18 tasks, one width).
+Tiny: 3 library policies x 2 types x 3 tasks of at most 12 decisions on a short belt; one MJX
+compile (the side-by-side batch of 18 tasks, one width).
 """
 
 import dataclasses
@@ -15,7 +18,7 @@ from fabric_jax.abps.library import library_from_files
 from fabric_jax.abps.training import train_abps
 from fabric_jax.humans.model import known_types
 from fabric_jax.sim import mjx_backend
-from fabric_jax.sim.rollout import Scenario, pair_grid, rollout_pairs
+from fabric_jax.sim.rollout import Scenario, pair_grid
 from fabric_jax.sim.scene import SceneConfig
 from test_abps_library import cheap_solve
 
@@ -42,33 +45,34 @@ def grid(lib, traits):
     return pair_grid(lib.n_policies, len(TYPE_IDS))[:2]
 
 
-@pytest.fixture(scope="module")
-def sequential(lib, traits, grid):
+def _run(lib, traits, grid, guess):
     sc = dataclasses.replace(SC, obs_model=lib.obs_model)
-    steps, tasks = rollout_pairs(jax.random.key(7), lib.robot_policies, traits, *grid, sc)
-    return jax.tree_util.tree_map(np.asarray, (steps, tasks))
+    return mjx_backend.rollout_pairs_parallel(jax.random.key(7), lib.robot_policies, traits, *grid, sc,
+                                              small_fraction=1.0, guess=guess)
 
 
 @pytest.fixture(scope="module")
 def side_by_side(lib, traits, grid):
-    sc = dataclasses.replace(SC, obs_model=lib.obs_model)
-    return mjx_backend.rollout_pairs_parallel(jax.random.key(7), lib.robot_policies, traits, *grid, sc,
-                                              small_fraction=1.0)
+    return _run(lib, traits, grid, "robot")
 
 
-def test_side_by_side_equals_the_sequential_mjx_rollout(sequential, side_by_side):
-    (seq_steps, seq_tasks), (steps, tasks, info) = sequential, side_by_side
-    assert info["converged"] and 1 <= info["rounds"] <= N_TASKS
-    assert info["settled"][-1] == seq_tasks.utility.size
+def test_side_by_side_mjx_results_do_not_depend_on_the_batches(lib, traits, grid, side_by_side):
+    steps, tasks, info = side_by_side
+    n = len(grid[0]) * N_TASKS
+    assert info["converged"] and 1 <= info["rounds"] <= N_TASKS and info["settled"][-1] == n
+    steps_0, tasks_0, info_0 = _run(lib, traits, grid, "none")  # other n_r guesses, other rounds and batches
+    assert info_0["converged"] and (info_0["tasks_run"] != info["tasks_run"] or info_0["settled"] != info["settled"])
+    # the robot's grasps matter here: a wrong first guess had tasks re-run at other histories
+    assert max(info["rounds"], info_0["rounds"]) >= 2
     for f in ("utility", "task_success", "n_steps", "warnings", "n_subtasks", "duration", "policy_id", "type_id"):
-        np.testing.assert_array_equal(getattr(tasks, f), getattr(seq_tasks, f), err_msg=f)
-    for f in ("valid", "code6", "code9", "robot_action"):
-        np.testing.assert_array_equal(getattr(steps, f), getattr(seq_steps, f), err_msg=f)
+        np.testing.assert_array_equal(getattr(tasks_0, f), getattr(tasks, f), err_msg=f)
+    for f in ("valid", "code6", "code9", "robot_action", "duration"):
+        np.testing.assert_array_equal(getattr(steps_0, f), getattr(steps, f), err_msg=f)
     # the physics ran: decisions took several ticks, and the executed ticks cover the needed ones
-    assert info["useful_ticks"] > seq_steps.valid.sum() and info["executed_physics_steps"] >= info["useful_physics_steps"]
+    assert info["useful_ticks"] > steps.valid.sum() and info["executed_physics_steps"] >= info["useful_physics_steps"]
 
 
-def test_train_abps_with_mjx_rolls_the_tasks_out_side_by_side(lib, traits, grid, sequential, monkeypatch):
+def test_train_abps_with_mjx_rolls_the_tasks_out_side_by_side(lib, traits, grid, side_by_side, monkeypatch):
     calls = []
     real = mjx_backend.rollout_pairs_parallel
 
@@ -82,8 +86,7 @@ def test_train_abps_with_mjx_rolls_the_tasks_out_side_by_side(lib, traits, grid,
     np.testing.assert_array_equal(calls[0][0], grid[0])
     np.testing.assert_array_equal(calls[0][1], grid[1])
     assert calls[0][2].backend == "mjx"
-    # the models come from the same logs as the sequential MJX rollout's
-    seq_tasks = sequential[1]
-    u = np.asarray(seq_tasks.utility).reshape(lib.n_policies, len(TYPE_IDS), N_TASKS)
+    # the models come from those logs
+    u = np.asarray(side_by_side[1].utility).reshape(lib.n_policies, len(TYPE_IDS), N_TASKS)
     np.testing.assert_allclose(np.asarray(perf.mu), u.mean(-1).T, rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(np.sort(tt.utility.to_numpy()), np.sort(seq_tasks.utility.ravel()))
+    np.testing.assert_array_equal(np.sort(tt.utility.to_numpy()), np.sort(u.ravel()))

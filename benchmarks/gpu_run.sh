@@ -29,7 +29,11 @@ elif [ "$part" = N ]; then  # issue 19 in one call (< 8 min): the MJX paper grid
   run paper 170 python3 -m pipelines.train experiment=paper hydra.run.dir=/tmp/paper_run
   echo "paper pipeline wall s: $SECONDS (limit 170)"
   grep -E "stage .* done in|Error|error" "$out/paper.log" | head -20
-  for f in /tmp/paper_run/*/stage.json; do [ -f "$f" ] && cp "$f" "$out/paper_$(basename "$(dirname "$f")")_stage.json"; done
+  # one file for every finished stage's record (at most 8 files come back from a lent machine)
+  python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
+    for f in sorted(glob.glob("/tmp/paper_run/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' "$out/paper_stages.json"
+  python3 -c 'import json, sys; print({k: v.get("seconds") for k, v in json.load(open(sys.argv[1])).items()})' \
+    "$out/paper_stages.json"
 elif [ "$part" = N2 ]; then  # issue 19's depth lever, not the default physics: the same grid with 5 physics steps of
   # 0.02 s per 0.1 s tick instead of 10 of 0.01 s (half the dependent steps; outcomes agree only statistically)
   run mjx_grid_5x002 300 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \

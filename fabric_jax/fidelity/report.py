@@ -23,7 +23,8 @@ __all__ = ["simulation_study_fidelity", "target_table", "per_type_table", "TARGE
 TARGET_COLUMNS = ("setting", "target", "metric", "ours", "original", "op", "threshold", "met", "note")
 
 SIM_NOTES = {
-    "tv_heldout": "mean TV distance of the per-(policy, type) 6-bit code histograms, held-out cells",
+    "tv_heldout": "mean TV distance of the per-(policy, type) 6-bit code histograms (task-weighted, as the original "
+                  "built them), held-out cells",
     "spearman": "Spearman of the 10 x 14 performance means with mu_model",
     "reactive_best_types": "types for which the reactive model is the best policy",
     "base_minus_random": "base A-POMDP's mean performance minus random selection's",

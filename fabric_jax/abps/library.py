@@ -184,11 +184,10 @@ def _agglomerative(X, k: int):
 
 
 def _entries(models: POMDP, policies: Policy, kinds, reactive_time_limit):
-    n = len(kinds)
-    rps = [ctl.make_robot_policy(int(kinds[i]), jax.tree_util.tree_map(lambda x, i=i: x[i], models),
-                                 jax.tree_util.tree_map(lambda x, i=i: x[i], policies), reactive_time_limit)
-           for i in range(n)]
-    return stack(rps)
+    """The stacked ``RobotPolicy`` of stacked models/policies (leading axis len(kinds)), built batched: the
+    same pytree as stacking ``make_robot_policy`` per entry, without one slice and stack per entry."""
+    return jax.vmap(ctl.make_robot_policy, in_axes=(0, 0, 0, None))(
+        jnp.asarray(kinds, jnp.int32), models, policies, jnp.float32(reactive_time_limit))
 
 
 def _take(tree, idx):

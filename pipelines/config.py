@@ -51,6 +51,9 @@ class SolverConf:
     n_alphas: int = 128
     max_iter: int = 200
     tol: float = 0.01
+    # the upper bound (PBVIConfig.upper): the stages act on the lower bound's vectors only, and "fib" gives the
+    # default library the same policies as "sawtooth" (per-candidate utility within 0.04) at a third of the CPU
+    upper: str = "fib"  # fib | sawtooth
     memory_limit: Optional[float] = None  # bytes per solve call (a batch together); None: half the device memory
 
 
@@ -173,6 +176,7 @@ _CHOICES = {
     "model.name": ("user_study", "simulation"),
     "humans.distribution": ("beta", "uniform"),
     "library.cluster": ("kmedoids", "agglomerative"),
+    "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
     "sim.setting": ("user_study", "simulation_study"),
     "abps.performance": ("gaussian", "ecdf"),

@@ -181,6 +181,7 @@ def test_an_unknown_top_level_section_is_refused_listing_the_valid_ones():
     ("sim.recognition_accuracy=1.2", "sim.recognition_accuracy=1.2"),
     ("solver.tol=-1", "solver.tol=-1"),
     ("library.cluster=kmeans", "library.cluster='kmeans'"),
+    ("solver.upper=hsvi", "solver.upper='hsvi': unknown (expected one of fib, sawtooth)"),
     ("fit.method=magic", "fit.method='magic'"),
     ("abps.methods=[ei,psychic]", "abps.methods: unknown method(s) 'psychic'"),
     ("model.path=/nonexistent/m.pomdp", "model.path='/nonexistent/m.pomdp': no such file"),

@@ -16,3 +16,4 @@ run_name: paper
 solver:
   n_beliefs: 128
   n_alphas: 256
+  upper: sawtooth  # as before; fib (the default run's choice, measured there) is unmeasured at this scale

@@ -2,7 +2,8 @@
 # Every GPU benchmark in one go on a lent machine (part A or B fits one 10-minute call).
 #   bash benchmarks/gpu_run.sh A|B|C|D|M|N OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py;
 #   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
-#   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes)
+#   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
+#   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 set -uo pipefail
 part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
@@ -39,6 +40,11 @@ elif [ "$part" = N2 ]; then  # issue 19's depth lever, not the default physics: 
   run mjx_grid_5x002 300 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
     --substeps 5 --timestep 0.02 --out "$out/mjx_grid_5x002.json"
   grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_5x002.log"
+elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
+  # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
+  run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \
+    --trace-dir /tmp/mjx_traces --out "$out/mjx_profile.json"
+  grep -E "^width|%" "$out/mjx_profile.log"
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

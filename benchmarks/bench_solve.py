@@ -1,6 +1,6 @@
 """Batched point-based solve of N perturbed base A-POMDPs in one call, and the same single model with pomdp_py.
 
-    python benchmarks/bench_solve.py [--n 1 64 1024] [--belief-points 64] [--max-iter 300]
+    python benchmarks/bench_solve.py [--n 1 64 1024] [--belief-points 64] [--max-iter 300] [--grid auto|0|M]
                                      [--pomdppy /work/venv-pomdppy/bin/python] [--out result.json]
 
 Per N: ``perturb_batch`` (concentration 50) of the user-study A-POMDP, then the
@@ -9,7 +9,8 @@ jitted vmapped solve that ``solve_pomdp_batch`` runs: compiled ahead of time
 ``solve_pomdp_batch`` does before solving.
 Memory: the device's peak bytes in use where the backend reports them (GPU),
 else the process' peak RSS (CPU; ``ru_maxrss``, so it includes everything the
-process did before). Gaps: upper - lower at b0, relative to |upper|, over the batch.
+process did before). Gaps: upper - lower at b0, relative to |upper|, over the batch;
+``--grid 0`` turns the Freudenthal-grid upper bound off (the sawtooth and FIB alone, as before it).
 
 pomdp_py (https://github.com/h2r/pomdp-py) has no point-based solver; its exact
 ``ValueIteration`` is exponential in the horizon, so the comparison is its online
@@ -262,6 +263,8 @@ def main(argv=None):
     p.add_argument("--tol", type=float, default=0.01, help="relative gap target at b0 (default 1 %%)")
     p.add_argument("--chunk", type=int, default=64, help="beliefs per backup chunk (lower: less memory)")
     p.add_argument("--sweeps", type=int, default=30, help="policy-graph sweeps per iteration")
+    p.add_argument("--grid", default="auto",
+                   help="Freudenthal-grid upper bound: resolution M >= 2, 0 off, 'auto' (default; M = 4 here)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pomdppy", default="/work/venv-pomdppy/bin/python",
                    help="python interpreter with pomdp_py installed ('' to skip)")
@@ -285,7 +288,7 @@ def main(argv=None):
 
     base = user_study_apomdp()
     cfg = PBVIConfig(n_beliefs=args.belief_points, max_iter=args.max_iter, tol=args.tol, chunk=args.chunk,
-                     sweeps=args.sweeps)
+                     sweeps=args.sweeps, grid=args.grid if args.grid == "auto" else int(args.grid))
     dev = jax.devices()[0]
     result = {
         "benchmark": "bench_solve", "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -296,7 +299,8 @@ def main(argv=None):
         "config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__}, "batches": [],
     }
     print(f"device {dev.platform}/{dev.device_kind}; model user_study_apomdp S={base.n_states} A={base.n_actions} "
-          f"Z={base.n_obs}; PBVIConfig(n_beliefs={cfg.n_beliefs}, max_iter={cfg.max_iter}, tol={cfg.tol})", flush=True)
+          f"Z={base.n_obs}; PBVIConfig(n_beliefs={cfg.n_beliefs}, max_iter={cfg.max_iter}, tol={cfg.tol}, "
+          f"grid={cfg.grid} -> M={cfg.resolved(base.n_states).grid})", flush=True)
     print("| N | compile s | solve s | validate s | models/s | lower (mean) | upper (mean) | "
           "rel. gap median / max | within 1 % | iterations median / max | peak memory |", flush=True)
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)

@@ -24,6 +24,11 @@ that grows by reachable-belief expansion, and iterates:
    corner values (classic sawtooth) or FIB (tighter where the remainder is
    interior); the best anchor per successor is chosen in the full backup, then
    ``sweeps`` cheap sweeps reuse those anchors with the improving point values.
+   For small models (``grid``, "auto": at most 2,048 grid points, i.e. S <= 63) a fixed
+   Freudenthal grid of upper values (``fabric_jax.solvers.upper_bound``, Lovejoy 1991) is
+   backed up as well and read wherever FIB is (min with it): its interpolation passes an
+   improvement on in full where the sawtooth's ratio passes only a fraction, so on the
+   A-POMDPs it is what lowers the upper bound (user study: 161.5 FIB -> ~153.6).
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
@@ -80,6 +85,7 @@ import numpy as np
 
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, SparsePOMDP, check
 from fabric_jax.solvers.policy import Policy
+from fabric_jax.solvers import upper_bound as ugrid
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
            "solver_inputs", "prepare", "init", "step", "run", "is_finished", "finish", "solve_kernel",
@@ -125,6 +131,11 @@ class PBVIConfig:
     stall_iter, stall_tol: stop (unconverged) when neither bound at b0 moved by more than
         stall_tol * max(1, |bound|) for stall_iter iterations (not under ``solve_anytime``).
     fib_iter, fib_tol: FIB iteration cap and relative residual tolerance.
+    grid: with the sawtooth, the resolution M of a fixed Freudenthal grid of upper values
+        (``fabric_jax.solvers.upper_bound``: every belief with entries in multiples of 1/M), backed up
+        up to ``grid_sweeps`` times per iteration (fewer once no value falls by ``grid_tol`` relative) and
+        used wherever the upper bound is read (min with the sawtooth); 0: off; "auto": the largest
+        M >= 2 with at most ``grid_points`` points (off when none: S > 63 at the default 2048).
     """
 
     n_beliefs: int = 256
@@ -151,6 +162,10 @@ class PBVIConfig:
     stall_tol: float = 1e-4
     fib_iter: int = 5000
     fib_tol: float = 1e-7
+    grid: Any = "auto"
+    grid_points: int = 2048
+    grid_sweeps: int = 30
+    grid_tol: float = 1e-6
 
     def __post_init__(self):
         errs = []
@@ -183,6 +198,12 @@ class PBVIConfig:
             errs.append(f"sparse={self.sparse!r} (expected 'auto', True or False)")
         if self.stall_iter < 1 or self.stall_tol < 0:
             errs.append(f"stall_iter={self.stall_iter}, stall_tol={self.stall_tol} (expected >= 1, >= 0)")
+        if not (self.grid == "auto" or (isinstance(self.grid, int) and not isinstance(self.grid, bool)
+                                         and (self.grid == 0 or self.grid >= 2))):
+            errs.append(f"grid={self.grid!r} (expected 'auto', 0 or a resolution >= 2)")
+        if self.grid_points < 1 or self.grid_sweeps < 1 or self.grid_tol < 0:
+            errs.append(f"grid_points={self.grid_points}, grid_sweeps={self.grid_sweeps}, grid_tol={self.grid_tol} "
+                        "(expected >= 1, >= 1, >= 0)")
         if self.sweeps < 0:
             errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
@@ -198,7 +219,9 @@ class PBVIConfig:
         big = n_states > 256
         return self.replace(corners=(not big) if self.corners == "auto" else self.corners,
                             anchor_support=(64 if big else None) if self.anchor_support == "auto"
-                            else self.anchor_support)
+                            else self.anchor_support,
+                            grid=0 if self.upper != "sawtooth" else ugrid.grid_resolution(n_states, self.grid_points)
+                            if self.grid == "auto" else self.grid)
 
 
 # --------------------------------------------------------------------------- inputs, tables, state
@@ -236,7 +259,8 @@ class Tables(NamedTuple):
 
     inp: the ``SolverInputs`` (float arrays in the solver's dtype); r: (A, S) expected
     immediate reward; Oz: (A, Z, S') O transposed; blind: (A, S) "always a" values (exact
-    lower bounds); Qf: (A, S) fast informed bound (upper bound).
+    lower bounds); Qf: (A, S) fast informed bound (upper bound); grid: the Freudenthal grid's
+    backup structure (``_GridTables``) or None.
     """
 
     inp: SolverInputs
@@ -244,6 +268,33 @@ class Tables(NamedTuple):
     Oz: Any
     blind: Any
     Qf: Any
+    grid: Any = None
+
+
+class _GridTables(NamedTuple):
+    """The grid's successors, fixed for a solve: for grid point g, action a, observation z, the
+    Freudenthal vertices idx (G, A, Z, S) int32 and weights w (G, A, Z, S) of the unnormalised successor
+    (weights sum to P(z | g, a)), its FIB value fib (G, A, Z); rg (G, A) expected rewards; corner (S,)
+    int32 the grid index of each corner; init (G,) FIB at the grid points."""
+
+    idx: Any
+    w: Any
+    fib: Any
+    rg: Any
+    corner: Any
+    init: Any
+
+
+def _grid_tables(inp: SolverInputs, Oz, r, Qf, M: int) -> _GridTables:
+    A, S = r.shape
+    P = jnp.asarray(ugrid.grid_points(S, M), r.dtype)  # (G, S)
+    G, Z = P.shape[0], Oz.shape[1]
+    tau = (_pred(inp, P)[:, :, None, :] * Oz[None]).reshape(G * A * Z, S)
+    idx, w = ugrid.interpolation(tau, M)
+    fib = jnp.max(tau @ Qf.T, axis=-1)
+    corner = jnp.asarray(ugrid.corner_indices(S, M))
+    return _GridTables(idx=idx.reshape(G, A, Z, S), w=w.reshape(G, A, Z, S), fib=fib.reshape(G, A, Z),
+                       rg=P @ r.T, corner=corner, init=jnp.max(P @ Qf.T, axis=-1))
 
 
 @chex.dataclass(frozen=True)
@@ -255,7 +306,8 @@ class PBVIState:
     actions: (NB,) int32 its action; successors: (NB, Z) int32 the vector it continues
     with per observation (index into alphas ++ blind, blind a at NB + a);
     upper_points: (NB,) upper values at the beliefs; upper_corners: (S,) upper values at the
-    corners; walkers: (NW, S) expansion beliefs; walker_steps: (NW,) int32 steps since b0;
+    corners; upper_grid: (G,) upper values at the Freudenthal grid's points ((0,) without a grid);
+    walkers: (NW, S) expansion beliefs; walker_steps: (NW,) int32 steps since b0;
     lower, upper: () bounds at b0; stall_lower, stall_upper: () the bounds when they last
     moved, at iteration stall_since (() int32); iteration: () int32; key: PRNG key.
     """
@@ -268,6 +320,7 @@ class PBVIState:
     successors: jax.Array
     upper_points: jax.Array
     upper_corners: jax.Array
+    upper_grid: jax.Array
     walkers: jax.Array
     walker_steps: jax.Array
     lower: jax.Array
@@ -449,7 +502,9 @@ def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     else:
         blind = blind_alphas(inp.T, r, inp.gamma)
     Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
-    return Tables(inp=inp, r=r, Oz=jnp.transpose(inp.O, (0, 2, 1)), blind=blind, Qf=Qf)
+    Oz = jnp.transpose(inp.O, (0, 2, 1))
+    M = config.resolved(r.shape[-1]).grid
+    return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M) if M else None)
 
 
 # --------------------------------------------------------------------------- the kernels (one model)
@@ -478,20 +533,24 @@ class _Anchors(NamedTuple):
     vc: Any  # (S,) corner values
     bq: Any  # (NB, A) B @ Qf.T
     coef: Any  # (NB,) ub - B @ vc on valid slots
+    gv: Any = None  # (G,) grid upper values, or None
+    M: int = 0  # grid resolution (static), 0 without a grid
 
 
-def _anchors(tb: Tables, B, valid, ub, vc, config: PBVIConfig) -> _Anchors:
+def _anchors(tb: Tables, B, valid, ub, vc, config: PBVIConfig, gv=None) -> _Anchors:
     bq, coef = B @ tb.Qf.T, jnp.where(valid, ub - B @ vc, 0.0)
-    k = config.resolved(B.shape[-1]).anchor_support
+    rc = config.resolved(B.shape[-1])
+    k = rc.anchor_support
+    grid = (gv, rc.grid) if gv is not None and rc.grid else (None, 0)
     if k is None or k >= B.shape[-1]:
         pos = B > 0
         inv = jnp.where(pos, 1.0 / jnp.where(pos, B, 1.0), 0.0)
-        return _Anchors(B, inv, pos, None, valid, ub, vc, bq, coef)
+        return _Anchors(B, inv, pos, None, valid, ub, vc, bq, coef, *grid)
     val, idx = jax.lax.top_k(B, k)  # (NB, k)
     pos = val > 0
     inv = jnp.where(pos, 1.0 / jnp.where(pos, val, 1.0), 0.0)
     fits = jnp.sum(B > 0, axis=-1) <= k  # otherwise skipped: rho = 0 is always valid
-    return _Anchors(B, inv, pos, idx.astype(jnp.int32), valid & fits, ub, vc, bq, coef)
+    return _Anchors(B, inv, pos, idx.astype(jnp.int32), valid & fits, ub, vc, bq, coef, *grid)
 
 
 def _saw_terms(tb: Tables, tau, an: _Anchors):
@@ -501,10 +560,13 @@ def _saw_terms(tb: Tables, tau, an: _Anchors):
     V(tau) <= rho_j ub_j + U(tau - rho_j b_j) for any upper bound U of the remainder:
     the corner values (classic sawtooth) or FIB. Returns the FIB value at tau (N,), the
     corner value tau . vc (N,), FIB's action values at tau (N, A), and the best anchor
-    j (N,) with its ratio (N,) (the anchor minimising the FIB-remainder bound).
+    j (N,) with its ratio (N,) (the anchor minimising the FIB-remainder bound). With a grid,
+    the "FIB value" is the smaller of FIB and the grid's interpolation at tau.
     """
     tq = tau @ tb.Qf.T  # (N, A)
     fib = jnp.max(tq, axis=-1)
+    if an.M:
+        fib = jnp.minimum(fib, ugrid.interpolate(*ugrid.interpolation(tau, an.M), an.gv))
     corner = tau @ an.vc
     if an.idx is None:
         ratio = jnp.min(jnp.where(an.pos, tau[:, None, :] * an.inv, jnp.inf), axis=-1)  # (N, NB)
@@ -635,11 +697,16 @@ def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
 
 
 def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
-    """Sawtooth backup at the beliefs (choosing each successor's anchor), ``sweeps`` cheap sweeps
-    reusing those anchors, then (``corners``) a backup of the corner values. Returns (ub, vc)."""
+    """With a grid, first its backups (``_grid_backup``; its corners lower the corner values); then the
+    sawtooth backup at the beliefs (choosing each successor's anchor), ``sweeps`` cheap sweeps reusing those
+    anchors, then (``corners``) a backup of the corner values. Returns (ub, vc, grid values or None)."""
     A, S, Z, NB = _dims(tb, st)
     B, bvalid, vc = st.beliefs, st.belief_valid, st.upper_corners
-    an = _anchors(tb, B, bvalid, st.upper_points, vc, config)
+    gv = None
+    if tb.grid is not None:
+        gv = _grid_backup(tb, st.upper_grid, config)
+        vc = jnp.minimum(vc, gv[tb.grid.corner])
+    an = _anchors(tb, B, bvalid, st.upper_points, vc, config, gv)
     fib, cor, tq, j, rj = _saw_structure(tb, B, an, config)
     rb, gamma = B @ tb.r.T, tb.inp.gamma
 
@@ -650,12 +717,32 @@ def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
 
     ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, st.upper_points)
     if not config.resolved(S).corners:
-        return ub, vc
-    an = _anchors(tb, B, bvalid, ub, vc, config)
+        return ub, vc, gv
+    an = _anchors(tb, B, bvalid, ub, vc, config, gv)
     eye = jnp.eye(S, dtype=B.dtype)
     cterms = _saw_structure(tb, eye, an, config)  # the corners are beliefs too
     qc = tb.r.T + gamma * jnp.sum(_saw_value(*cterms, ub, an.coef, an.bq), axis=-1)
-    return ub, jnp.minimum(vc, jnp.max(qc, axis=-1))
+    return ub, jnp.minimum(vc, jnp.max(qc, axis=-1)), gv
+
+
+def _grid_backup(tb: Tables, gv, config: PBVIConfig):
+    """Bellman backups of the grid's upper values through the Freudenthal interpolation of each successor
+    (the min with its FIB value), each kept only where lower, until no value falls by more than
+    ``grid_tol * max(1, |value|)`` or ``grid_sweeps`` sweeps: (G,) -> (G,). The grid reads neither the
+    belief set nor the point values, so once converged an iteration costs one sweep."""
+    g, gamma = tb.grid, tb.inp.gamma
+
+    def body(c):
+        u, _, it = c
+        succ = jnp.minimum(g.fib, ugrid.interpolate(g.idx, g.w, u))  # (G, A, Z)
+        un = jnp.minimum(u, jnp.max(g.rg + gamma * jnp.sum(succ, axis=-1), axis=-1))
+        return un, jnp.max(u - un), it + 1
+
+    def cond(c):
+        u, res, it = c
+        return (it < config.grid_sweeps) & (res > config.grid_tol * jnp.maximum(1.0, jnp.max(jnp.abs(u))))
+
+    return jax.lax.while_loop(cond, body, (gv, jnp.asarray(jnp.inf, gv.dtype), jnp.int32(0)))[0]
 
 
 def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
@@ -664,7 +751,8 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
     NW = st.walkers.shape[0]
     k_u, k_a, k_z = jax.random.split(key, 3)
     al, ac, av, sc = _all_alphas(tb, st)
-    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config)
+    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config,
+                  st.upper_grid if tb.grid is not None else None)
     wb = st.walkers
     a_lb = ac[_best_index(wb, al, av)[0]]
     a_ub = jnp.argmax(_upper_q(tb, wb, an, config), axis=-1).astype(jnp.int32)
@@ -717,6 +805,9 @@ def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
     up = jnp.max(tb.Qf @ b0)
     if config.upper == "sawtooth":
         up = jnp.minimum(up, st.upper_points[0])
+    if tb.grid is not None:
+        up = jnp.minimum(up, ugrid.interpolate(*ugrid.interpolation(b0[None], config.resolved(b0.shape[-1]).grid),
+                                               st.upper_grid)[0])
     return lo, up
 
 
@@ -736,6 +827,7 @@ def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
         actions=jnp.zeros((NB,), jnp.int32).at[0].set(k0),
         successors=jnp.zeros((NB, Z), jnp.int32).at[0].set(NB + k0),
         upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0),
+        upper_grid=tb.grid.init if tb.grid is not None else jnp.zeros((0,), dt),
         walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
         lower=jnp.zeros((), dt), upper=up0, stall_lower=jnp.zeros((), dt), stall_upper=up0,
         stall_since=jnp.int32(0), iteration=jnp.int32(0), key=key)
@@ -751,8 +843,8 @@ def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     if config.sweeps > 0:
         st = st.replace(alphas=_lower_sweeps(tb, st, config))
     if config.upper == "sawtooth":
-        ub, vc = _upper_backup(tb, st, config)
-        st = st.replace(upper_points=ub, upper_corners=vc)
+        ub, vc, gv = _upper_backup(tb, st, config)
+        st = st.replace(upper_points=ub, upper_corners=vc, **({} if gv is None else {"upper_grid": gv}))
     st = _expand(tb, st, k_e, config)
     lo, up = _bounds(tb, st, config)
     # stall detection: reference bounds move on when either bound moved by more than stall_tol
@@ -863,12 +955,14 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
     K = NB + A
     saw = config.upper == "sawtooth"
     sparse = k_s > 0
+    G = ugrid.grid_size(S, config.grid) if saw and config.grid else 0
     t = {
         "model (T, R, O)": (f * (2 * A * S * S + 2 * A * S * Z) if dense_t else f * (A * S + 2 * A * S * Z))
                            + (4 + f) * A * S * (k_s + k_p),
         "state (beliefs, vectors, bounds; x2 loop buffers)": 2 * (f * (2 * NB * S + NB + NW * S + S + 3 * A * S)
                                                                    + 4 * (NB * Z + NB)),
         "sawtooth structure": (NB + (S if config.corners else 0)) * A * Z * (3 * f + 4 + f * A) if saw else 0,
+        "upper grid (vertices, weights; values x2)": G * A * Z * ((4 + f) * S + f) + f * G * (A + 3),
     }
     trans = {
         "blind policies (LU)" if dense_t else "blind policies (iterated)": f * (2 * A * S * S if dense_t else 3 * A * S),
@@ -879,6 +973,7 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
         "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * kA + 4 * NB) if saw else 0),
         # finish: duplicate detection over (K, K) (a float compare and bool masks: ~(f + 1) K^2 measured by
         # XLA's memory analysis) beside copies of the (K, S) vectors, and with n_alphas the (NB, K) support values
+        "grid sweep / grid tables": f * G * A * Z * 4 * S,
         "policy compaction": (f + 1) * K * K + 2 * f * K * (S + 1) + (f * NB * K if config.n_alphas else 0),
     }
     return t, trans

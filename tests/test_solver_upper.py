@@ -1,0 +1,122 @@
+"""The Freudenthal-grid upper bound (fabric_jax.solvers.upper_bound) and its use in the point-based solver:
+the interpolation is exact barycentric, every iterate stays an upper bound (Tiger: SARSOP's lower bound; small
+random models: an independent lower bound), and it tightens the user-study A-POMDP's upper bound."""
+
+from math import comb
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fabric_jax.models.library import base_apomdp
+from fabric_jax.models.pomdp import POMDP
+from fabric_jax.solvers.pbvi import PBVIConfig, init, prepare, solve_pomdp, solver_inputs, step
+from fabric_jax.solvers.upper_bound import (corner_indices, grid_points, grid_resolution, grid_size, interpolate,
+                                            interpolation)
+
+SARSOP_TIGER_LOWER = 19.3711
+
+
+@pytest.mark.parametrize("S,M", [(2, 9), (5, 3), (12, 4)])
+def test_grid_is_every_belief_in_multiples_of_one_over_m(S, M):
+    P = grid_points(S, M)
+    assert P.shape == (comb(M + S - 1, S - 1), S) == (grid_size(S, M), S)
+    counts = P * M
+    np.testing.assert_allclose(counts, np.round(counts), atol=1e-9)
+    np.testing.assert_allclose(P.sum(-1), 1.0, atol=1e-12)
+    assert len(np.unique(np.round(counts).astype(int), axis=0)) == len(P)
+    np.testing.assert_array_equal(P[corner_indices(S, M)], np.eye(S))
+
+
+@pytest.mark.parametrize("S,M", [(2, 9), (5, 3), (12, 4)])
+def test_interpolation_is_a_convex_combination_of_grid_points_equal_to_the_belief(S, M):
+    rng = np.random.default_rng(S * 10 + M)
+    tau = rng.dirichlet(np.full(S, 0.4), size=300) * rng.uniform(0.1, 2.0, size=(300, 1))
+    P = grid_points(S, M)
+    tau[0] = 0.0  # zero mass: no weight
+    tau[1] = 1.5 * P[len(P) // 2]  # a grid point itself: one vertex carries all the mass
+    tau[2, :] = 0.0
+    tau[2, -1] = 0.7  # a corner
+    idx, w = (np.asarray(x) for x in interpolation(jnp.asarray(tau, jnp.float32), M))
+    assert idx.shape == w.shape == (300, S)
+    assert (w >= 0).all() and (idx >= 0).all() and (idx < len(P)).all()
+    np.testing.assert_allclose(w.sum(-1), tau.sum(-1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.einsum("nk,nks->ns", w, P[idx]), tau, atol=2e-6)
+    assert w[1].max() == pytest.approx(1.5, rel=1e-5) and P[idx[1, np.argmax(w[1])]] == pytest.approx(P[len(P) // 2])
+    # a linear function is interpolated exactly
+    c = rng.normal(size=S)
+    np.testing.assert_allclose(np.asarray(interpolate(jnp.asarray(idx), jnp.asarray(w), jnp.asarray(P @ c))),
+                               tau @ c, rtol=1e-4, atol=1e-4)
+
+
+def test_resolution_choice_and_config_refusals():
+    assert grid_resolution(12, 2048) == 4 and grid_resolution(2, 100) == 99
+    assert grid_resolution(64, 2048) == 0  # M = 2 would need 2080 points
+    assert PBVIConfig(grid="auto").resolved(12).grid == 4
+    assert PBVIConfig(grid="auto", upper="fib").resolved(12).grid == 0
+    assert PBVIConfig(grid="auto").resolved(300).grid == 0
+    for bad in (1, -2, True, 2.5):
+        with pytest.raises(ValueError, match="grid="):
+            PBVIConfig(grid=bad)
+    with pytest.raises(ValueError, match="grid_sweeps=0"):
+        PBVIConfig(grid_sweeps=0)
+
+
+def _tiger():
+    T = np.stack([np.eye(2), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
+    O = np.stack([np.array([[0.85, 0.15], [0.15, 0.85]]), np.full((2, 2), 0.5), np.full((2, 2), 0.5)])
+    r = np.array([[-1.0, -1.0], [-100.0, 10.0], [10.0, -100.0]])
+    return POMDP(T=T, O=O, R=np.broadcast_to(r[:, :, None], (3, 2, 2)).copy(), gamma=np.float64(0.95),
+                 b0=np.array([0.5, 0.5]), name="tiger")
+
+
+def test_tiger_grid_upper_bound_certifies_and_stays_above_sarsop_lower_bound():
+    p = solve_pomdp(_tiger(), PBVIConfig(n_beliefs=32, max_iter=60, tol=1e-5, grid=200))
+    lo, up = float(p.lower), float(p.upper)
+    assert up >= SARSOP_TIGER_LOWER - 2e-3  # SARSOP's lower bound is a policy's value: no upper bound is below
+    assert 0.0 <= up - lo <= 2e-3 * abs(up)
+
+
+def _random_model(seed, S=3, A=2, Z=2):
+    rng = np.random.default_rng(seed)
+    T = rng.dirichlet(np.full(S, 0.5), size=(A, S))
+    O = rng.dirichlet(np.full(Z, 0.5), size=(A, S))
+    R = np.broadcast_to(rng.normal(size=(A, S, 1)) * 3, (A, S, S)).copy()
+    return POMDP(T=T, O=O, R=R, gamma=np.float64(0.9), b0=rng.dirichlet(np.ones(S)), name=f"random{seed}")
+
+
+def test_every_grid_iterate_is_an_upper_bound_and_never_rises():
+    """Step by step on small random models: the grid values and the bound at b0 never rise, stay finite, and
+    every iterate stays above a lower bound computed without the grid (many beliefs, long run)."""
+    cfg = PBVIConfig(n_beliefs=16, n_walkers=4, grid=12, grid_sweeps=5, max_iter=8)
+    ref_cfg = PBVIConfig(n_beliefs=48, max_iter=80, grid=0, tol=1e-6)
+    stepper = jax.jit(lambda tb, st: step(tb, st, cfg))
+    for seed in range(2):
+        m = _random_model(seed)
+        ref = float(solve_pomdp(m, ref_cfg).lower)
+        tb = prepare(solver_inputs(m, cfg), cfg)
+        st = init(tb, jax.random.PRNGKey(seed), cfg)
+        fib_b0 = float(jnp.max(tb.Qf @ tb.inp.b0))
+        prev_grid, prev_up = np.asarray(st.upper_grid), float(st.upper)
+        for _ in range(cfg.max_iter):
+            st = stepper(tb, st)
+            g, up = np.asarray(st.upper_grid), float(st.upper)
+            assert np.isfinite(g).all() and np.isfinite(up)
+            assert (g <= prev_grid + 1e-5).all() and up <= prev_up + 1e-5
+            assert up >= ref - 1e-3 * max(1.0, abs(ref)), (seed, up, ref)
+            prev_grid, prev_up = g, up
+        assert float(st.upper) >= float(st.lower) - 1e-5
+        assert float(st.upper) <= fib_b0 + 1e-5
+
+
+def test_grid_tightens_the_user_study_upper_bound():
+    """The A-POMDP (12 states, gamma 0.98): with the M = 4 grid (1,365 points) a few iterations already bring the
+    upper bound at b0 several points below the sawtooth-only bound, and it stays above the lower bound."""
+    m = base_apomdp("user_study")
+    base = PBVIConfig(n_beliefs=8, n_walkers=4, max_iter=4, sweeps=5, stall_iter=100)
+    with_grid = solve_pomdp(m, base.replace(grid="auto", grid_sweeps=60))
+    without = solve_pomdp(m, base.replace(grid=0))
+    assert float(with_grid.upper) <= float(without.upper) - 4.0
+    assert float(with_grid.upper) >= float(with_grid.lower)
+    assert float(without.upper) >= float(without.lower)

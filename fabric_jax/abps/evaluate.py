@@ -14,8 +14,9 @@ program (``vmap`` over the (method, seed) grid, ``lax.scan`` over tasks):
 
 Common random numbers: the task ``t`` of seed ``s`` uses the same simulation key for every
 method, so the methods differ only by their choices. All sessions (every method, and the
-oracle table's fixed-policy sessions) are rows of one compiled program, padded to one row
-count, so the three scenario kinds and any method subset share a compile.
+oracle table's fixed-policy sessions) are rows of one jitted program, padded to one row count
+for the method and common-random-number sessions (the three scenario kinds and any method
+subset share that compile) and run at their own count for the oracle table's sessions.
 
 Scenarios (``EvalScenario.kind``):
 
@@ -565,13 +566,16 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
                  within=bool(cfg.within_task), code_field=_code_field(obs), sim_sc=sim_sc, seg_sc=seg_sc)
     S, K, reps = int(n_seeds), library.n_policies, int(cfg.oracle_reps)
     seed_keys = jax.random.split(k_s, S)
-    n_rows = max(len(EVAL_METHODS) * S, K * S * reps)  # equal for every kind and method subset: one compile
+    # rows are padded to n_rows (the method and common-random-number sessions: equal for every kind and method
+    # subset) or, for the oracle table's K * S * reps fixed-policy sessions, to their own count: two compiles,
+    # not one, and no call pays for the largest one's padding
+    n_rows = max(len(EVAL_METHODS) * S, K * S)
     pm = jax.tree_util.tree_map(jnp.asarray, perf)
     sw = jnp.asarray(switch)
 
     def run(mids, fps, sids, keys, tab):
         n = len(mids)
-        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], n_rows - n, 0)])  # noqa: E731
+        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], max(n, n_rows) - n, 0)])  # noqa: E731
         kd = jax.random.key_data(keys)
         out = _rows(jnp.asarray(pad(np.asarray(mids, np.int32))), jnp.asarray(pad(np.asarray(fps, np.int32))),
                     jnp.asarray(pad(np.asarray(sids, np.int32))), jax.random.wrap_key_data(pad(np.asarray(kd))),

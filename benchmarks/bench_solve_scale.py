@@ -88,7 +88,8 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as td:
         if args.cold:
             env["FABRIC_JAX_CACHE"] = str(Path(td) / "cache")
-        print(f"| model | S / A / Z | lower | upper | gap | iterations | compile s | wall s | peak RSS |", flush=True)
+        print(f"| model | S / A / Z | lower | upper | gap (relative) | iterations | compile s | wall s | peak RSS |",
+              flush=True)
         print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
         for name in args.models:
             r = run_one(name, args, td, env)
@@ -99,7 +100,7 @@ def main(argv=None):
                 continue
             rss = f"{r['peak_rss_mib']:.0f} MiB" if r["peak_rss_mib"] else "n/a"
             print(f"| {name} | {r['states']} / {r['actions']} / {r['observations']} | {r['lower']:.3f} | "
-                  f"{r['upper']:.3f} | {r['gap']:.3f} | {r['iterations']} | {r['compile_seconds']:.1f} | "
+                  f"{r['upper']:.3f} | {r['gap']:.3f} ({r['gap'] / max(abs(r['upper']), 1e-12):.1%}) | {r['iterations']} | {r['compile_seconds']:.1f} | "
                   f"{r['wall_s']:.1f} | {rss} |", flush=True)
             est = [ln for ln in r["stderr"].splitlines() if "estimated peak" in ln]
             if est:

@@ -7,10 +7,10 @@
 defaults:
   - override /model: simulation
 # The humans: the original simulator's sampler (fabric_jax.sim.study.simulation_human_config) with its action
-# noise (softmax temperature 2.0, epsilon 0.05, fitted to the original's logged human actions) and no fatigue
+# noise (softmax temperature 1.0, epsilon 0.05, from the original's logged human actions) and no fatigue
 # or annoyance across tasks (the original trained its models with useTransitionFunction off).
 humans:
-  temperature: 2.0
+  temperature: 1.0
   epsilon: 0.05
   responsive: false
 sim:

@@ -239,3 +239,27 @@ def test_tasks_side_by_side_equal_the_sequential_rollout(library):
                                                     small_fraction=1.0, guess="robot")
     np.testing.assert_array_equal(robot_guess.utility, seq_tasks.utility)
     assert info_r["converged"] and info_r["rounds"] <= sc.n_tasks
+
+
+def test_calibrate_fits_durations_truncated_at_the_timeout():
+    """Both backends record an action's duration only when it ends before the same-action timeout:
+    calibrate recovers a log-normal's median and spread from such truncated records (their plain
+    median and MAD, which the event backend would truncate again, are too short and too narrow)."""
+    import pandas as pd
+
+    world = as_env_params(SC)
+    timeout = float(world.same_action_timeout)
+    rng = np.random.default_rng(0)
+    n, mu, sigma = 4000, 0.3, 0.8
+    expertise, fatigue = rng.uniform(0, 1, n), rng.uniform(0, 1, n)
+    ev = world.event
+    speed = float(ev.hand_speed_lo) + (float(ev.hand_speed_hi) - float(ev.hand_speed_lo)) * expertise
+    e = float(ev.speed_exponent[0])
+    shift = e * np.log(float(ev.ref_speed) / speed) + e * np.log1p(float(world.fatigue_slowdown) * fatigue)
+    d = np.exp(mu + shift + sigma * rng.standard_normal(n))
+    keep = d < timeout
+    tab = pd.DataFrame({"human_action": 0, "action_duration": d[keep], "expertise": expertise[keep], "fatigue": fatigue[keep]})
+    p = calibrate(tab, base=ev, fatigue_slowdown=float(world.fatigue_slowdown), timeout=timeout)
+    assert abs(float(p.log_median[0]) - mu) < 0.08 and abs(float(p.log_sigma[0]) - sigma) < 0.08
+    naive = np.median(np.log(d[keep]) - shift[keep])  # the untruncated fit's median is well below the truth
+    assert mu - naive > 0.1

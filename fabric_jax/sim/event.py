@@ -176,7 +176,8 @@ def calibration_table(steps, tasks):
     })
 
 
-def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | None = None) -> EventParams:
+def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | None = None,
+              timeout: float | None = None) -> EventParams:
     """Fit durations and outcome rates from a step table of (MJX) rollouts.
 
     Needs the columns ``human_action`` (index), ``action_duration`` (s, the completed action's
@@ -193,18 +194,24 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | 
     ``speed_exponent``) is what the MJX hand moved at, so it is taken out of the durations and kept
     in the result; fitting with another law (e.g. the defaults' 0.35-0.7 m/s against a calibrated
     world's 0.52-0.50 m/s) mis-scales the durations per expertise.
+    timeout (s, default: the world's ``same_action_timeout``): durations are recorded only for
+    actions that end before it (in both backends), so the log-normal is fitted as truncated there:
+    its median and spread are those whose truncated samples, over the table's rows, have the
+    table's median and median absolute deviation of log-duration (a fit of the recorded durations
+    as if untruncated makes the event backend, which truncates its samples again, too short).
     With the columns ``outcome``, ``gave_up``, ``subtask_time``, ``duration`` (``calibration_table``)
     the belt wait ``wait_time`` is fitted from the run-offs (median time to run-off less half a
     median step, the event backend's mean delay in noticing it).
     """
     import pandas as pd
 
-    if base is None or fatigue_slowdown is None:
+    if base is None or fatigue_slowdown is None or timeout is None:
         from fabric_jax.sim.params import as_env_params  # params imports this module
 
         world = as_env_params(None)
         base = world.event if base is None else base
         fatigue_slowdown = float(world.fatigue_slowdown) if fatigue_slowdown is None else fatigue_slowdown
+        timeout = float(world.same_action_timeout) if timeout is None else timeout
     df = pd.DataFrame(steps)
     need = {"human_action", "action_duration", "expertise"}
     missing = need - set(df.columns)
@@ -220,15 +227,18 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | 
         if len(g) < 5:
             continue
         speed = float(base.hand_speed_lo) + (float(base.hand_speed_hi) - float(base.hand_speed_lo)) * g["expertise"].to_numpy()
-        y = np.log(g["action_duration"].to_numpy()) - exps[a] * np.log(ref / speed)
+        shift = exps[a] * np.log(ref / speed)
         if "fatigue" in g.columns:
-            y = y - exps[a] * np.log1p(fatigue_slowdown * g["fatigue"].to_numpy(np.float64))
+            shift = shift + exps[a] * np.log1p(fatigue_slowdown * g["fatigue"].to_numpy(np.float64))
+        log_d = np.log(g["action_duration"].to_numpy(np.float64))
+        y = log_d - shift
         log_med[a] = float(np.median(y))
         # robust spread (1.4826 x median absolute deviation = sigma for a log-normal): physics
         # durations are multi-modal (an action already at its pose ends within a tick), and a
         # std inflated by those would censor the event backend's samples at the timeout far
         # more often than the MJX runs were
         log_sig[a] = float(max(1.4826 * np.median(np.abs(y - log_med[a])), 1e-3))
+        log_med[a], log_sig[a] = _truncated_fit(log_d, shift, math.log(timeout), log_med[a], log_sig[a])
     kw = dict(log_median=jnp.asarray(log_med, jnp.float32), log_sigma=jnp.asarray(log_sig, jnp.float32))
     if {"human_placed", "human_correct", "fatigue"} <= set(df.columns):
         h = df[df["human_placed"].astype(bool)]
@@ -251,6 +261,31 @@ def calibrate(steps, base: EventParams | None = None, fatigue_slowdown: float | 
             wait = float(np.median(off["subtask_time"])) - 0.5 * float(np.median(df["duration"]))
             kw.update(wait_time=jnp.float32(max(wait, 1e-3)))
     return base.replace(**kw)
+
+
+def _truncated_fit(log_d, shift, log_cut, mu0, sigma0):
+    """(mu, sigma) of a log-normal whose samples exp(mu + shift_i + sigma z), kept below exp(log_cut),
+    have over the rows i the median and median absolute deviation of ``log_d`` (log s). Starts from
+    the untruncated (mu0, sigma0) and keeps it where no such pair exists (e.g. a zero spread)."""
+    from scipy import optimize, special
+
+    m = float(np.median(log_d))
+    s = float(np.median(np.abs(log_d - m)))
+    if s <= 0.0 or not np.all(log_d < log_cut):
+        return mu0, sigma0
+    ncdf = special.ndtr
+
+    def cdf(x, mu, sig):  # the truncated samples' CDF at log-duration x, mixed over the rows
+        return np.mean(np.minimum(ncdf((x - shift - mu) / sig) / np.maximum(ncdf((log_cut - shift - mu) / sig), 1e-300), 1.0))
+
+    def resid(p):
+        mu, sig = p[0], math.exp(p[1])
+        return [cdf(m, mu, sig) - 0.5, cdf(m + s, mu, sig) - cdf(m - s, mu, sig) - 0.5]
+
+    fit = optimize.least_squares(resid, [mu0, math.log(min(max(sigma0, 2e-3), 10.0))], bounds=([-np.inf, math.log(1e-3)], [np.inf, math.log(20.0)]))
+    if not fit.success or np.max(np.abs(fit.fun)) > 1e-3:
+        return mu0, sigma0
+    return float(fit.x[0]), float(math.exp(fit.x[1]))
 
 
 def save_calibration(params: EventParams, path) -> Path:

@@ -308,6 +308,9 @@ class EventBackend:
         k_d, k_r, k_place, k_conf = keys
         envp, ev, expertise = ctx["env"], ctx["ev"], ctx["expertise"]
         k_place, k_rg = jax.random.split(k_place)
+        # a human who gave up idles, as the MJX hand does: its MDP action takes no grasp, gesture or warning time
+        gave_up = hs.s == _FAIL
+        h = jnp.where(gave_up, _IDLE, h)
         warned = h == _WARN
         timeout = envp.same_action_timeout
         # fatigue slows the hand (like the MJX hand speed): durations scale by slow ** speed_exponent
@@ -355,7 +358,7 @@ class EventBackend:
                                    rcarry=jnp.where(end, zero, r_next)),
                           duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
-                          action_duration=jnp.where((d_raw < timeout) & ~carrying, d_raw, 0.0),
+                          action_duration=jnp.where((d_raw < timeout) & ~carrying & ~gave_up, d_raw, 0.0),
                           grasp_failed=grasp_failed, true5=true5)
 
 

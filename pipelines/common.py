@@ -36,7 +36,7 @@ def pbvi_config(cfg: DictConfig):
     s = cfg.solver
     mem = s.get("memory_limit")
     return PBVIConfig(n_beliefs=int(s.n_beliefs), n_alphas=int(s.n_alphas), max_iter=int(s.max_iter), tol=float(s.tol),
-                      upper=str(s.get("upper", "fib")), memory_limit=None if mem is None else float(mem))
+                      upper=str(s.get("upper", "fib")), grid=int(s.get("grid", 0)), memory_limit=None if mem is None else float(mem))
 
 
 def human_config(cfg: DictConfig):

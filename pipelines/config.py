@@ -54,6 +54,9 @@ class SolverConf:
     # the upper bound (PBVIConfig.upper): the stages act on the lower bound's vectors only, and "fib" gives the
     # default library the same policies as "sawtooth" (per-candidate utility within 0.04) at a third of the CPU
     upper: str = "fib"  # fib | sawtooth
+    # PBVIConfig.grid with upper=sawtooth: 0 (off) or a resolution; the grid tightens only the upper bound (the
+    # policies are the lower bound's) and costs ~4x the solve time of the sawtooth alone, so the stages leave it off
+    grid: int = 0
     memory_limit: Optional[float] = None  # bytes per solve call (a batch together); None: half the device memory
 
 
@@ -198,6 +201,7 @@ _RANGES = {
     "solver.n_alphas": (1, None, True, True),
     "solver.max_iter": (0, None, True, True),
     "solver.tol": (0, None, True, True),
+    "solver.grid": (0, None, True, True),
     "library.n_candidates": (1, None, True, True),
     "library.concentration": (0, None, False, True),
     "library.n_eval_humans": (1, None, True, True),

@@ -180,6 +180,7 @@ def test_an_unknown_top_level_section_is_refused_listing_the_valid_ones():
     ("sim.backend=foo", "sim.backend='foo': unknown (expected one of event, mjx)"),
     ("sim.recognition_accuracy=1.2", "sim.recognition_accuracy=1.2"),
     ("solver.tol=-1", "solver.tol=-1"),
+    ("solver.grid=-2", "solver.grid=-2"),
     ("library.cluster=kmeans", "library.cluster='kmeans'"),
     ("solver.upper=hsvi", "solver.upper='hsvi': unknown (expected one of fib, sawtooth)"),
     ("fit.method=magic", "fit.method='magic'"),

@@ -67,7 +67,10 @@ def compute(ctx: engine.StageContext) -> dict:
     doc, sim = {}, None
     if bool(f.simulation):
         S = st.simulation_study(n_tasks=int(f.sim_tasks), max_steps=int(f.max_steps), backend=str(cfg.sim.backend),
-                                pbvi_config=common.pbvi_config(cfg), human_config=common.human_config(cfg))
+                                pbvi_config=common.pbvi_config(cfg),
+                                # the study's own humans (the original's sampler and noise) unless this run is it
+                                human_config=common.human_config(cfg)
+                                if str(cfg.sim.setting) == "simulation_study" else None)
         env, src = env_params_for(cfg, S.scenario, "simulation_study")
         sim = simulation_study_fidelity(k_sim, S, env, n_seeds=int(f.sim_seeds))
         per_type_table(sim).to_parquet(ctx.out / "per_type.parquet")

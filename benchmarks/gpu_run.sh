@@ -5,6 +5,9 @@
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
+# More GPU measurements, one script each (wheels from .whl/ as here): benchmarks/gpu/solver_ub.sh (1,024 A-POMDPs, gap
+#   with and without the grid), solver_big.sh (RockSample(7,8)/(5,7)), fid_sim.sh (simulation-study calibration and
+#   fidelity at H200 size), fid_user.sh (user-study table 16 x 32 x 10); each: bash benchmarks/gpu/<name>.sh OUT_DIR
 set -uo pipefail
 part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
 if ls .whl/*.whl >/dev/null 2>&1; then

@@ -76,8 +76,25 @@ class Problem:
         return f"{self.field}{loc}: {self.message}"
 
 
+class _Named:
+    """What the dense and the sparse POMDP share: the observation count and name lookups."""
+
+    @property
+    def n_obs(self) -> int:
+        return int(np.shape(self.O)[-1])
+
+    def state_index(self, name: str) -> int:
+        return _index(self.states, name, "state")
+
+    def action_index(self, name: str) -> int:
+        return _index(self.actions, name, "action")
+
+    def obs_index(self, name: str) -> int:
+        return _index(self.observations, name, "observation")
+
+
 @struct.dataclass
-class POMDP:
+class POMDP(_Named):
     """A finite POMDP. Arrays may carry leading batch axes (see ``stack``).
 
     T: (..., A, S, S); O: (..., A, S, Z); R: (..., A, S, S); gamma: (...,); b0: (..., S).
@@ -102,21 +119,8 @@ class POMDP:
         return int(np.shape(self.T)[-3])
 
     @property
-    def n_obs(self) -> int:
-        return int(np.shape(self.O)[-1])
-
-    @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(np.shape(self.T)[:-3])
-
-    def state_index(self, name: str) -> int:
-        return _index(self.states, name, "state")
-
-    def action_index(self, name: str) -> int:
-        return _index(self.actions, name, "action")
-
-    def obs_index(self, name: str) -> int:
-        return _index(self.observations, name, "observation")
 
     def as_numpy(self, dtype=np.float64) -> "POMDP":
         return self.replace(
@@ -132,7 +136,7 @@ class POMDP:
 
 
 @struct.dataclass
-class SparsePOMDP:
+class SparsePOMDP(_Named):
     """A finite POMDP with T as successor lists and rewards as expected rewards, for models whose dense
     ``T``/``R`` (A, S, S) would not fit (RockSample(7,8): 12,545 states). Leading batch axes as ``POMDP``.
 
@@ -162,21 +166,8 @@ class SparsePOMDP:
         return int(np.shape(self.r)[-2])
 
     @property
-    def n_obs(self) -> int:
-        return int(np.shape(self.O)[-1])
-
-    @property
     def batch_shape(self) -> tuple[int, ...]:
         return tuple(np.shape(self.r)[:-2])
-
-    def state_index(self, name: str) -> int:
-        return _index(self.states, name, "state")
-
-    def action_index(self, name: str) -> int:
-        return _index(self.actions, name, "action")
-
-    def obs_index(self, name: str) -> int:
-        return _index(self.observations, name, "observation")
 
     def dense_bytes(self, itemsize: int = 8) -> int:
         """Bytes the dense ``T`` and ``R`` of ``to_dense()`` would take (per model)."""

@@ -32,9 +32,7 @@ def load_stages() -> None:
 
 def enable_compilation_cache() -> None:
     """Persist XLA compilations across runs (``$FABRIC_JAX_CACHE``, default ~/.cache/fabric_jax/jax;
-    empty: off): a rerun or a resumed run skips the compiles, which dominate small runs on a CPU. Every
-    compilation is kept, the small ones too: a default run compiles ~270 programs, most under a second each,
-    which a minimum compile time would leave to be compiled again by every run."""
+    empty: off): a rerun or a resumed run skips the compiles, which dominate small runs on a CPU."""
     import os
 
     path = os.environ.get("FABRIC_JAX_CACHE", str(Path.home() / ".cache" / "fabric_jax" / "jax"))
@@ -43,7 +41,7 @@ def enable_compilation_cache() -> None:
     import jax
 
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def run_dir() -> Path:

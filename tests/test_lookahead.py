@@ -15,7 +15,7 @@ from fabric_jax.solvers.lookahead import (
     prune_alphas,
     simulate_controller,
 )
-from fabric_jax.solvers.pbvi import PBVIConfig, blind_alphas, solve_pomdp
+from fabric_jax.solvers.pbvi import PBVIConfig, blind_alphas, fib_bound, solve_pomdp
 from fabric_jax.solvers.policy import Policy, policy_action, policy_value
 
 
@@ -106,13 +106,29 @@ def test_depth_zero_is_the_offline_policy(apomdp, offline):
             float(jnp.max(jnp.where((offline.actions == a) & offline.valid, offline.alphas @ b, -1e30))), abs=1e-3)
 
 
-def test_deeper_search_value_never_below_leaf_value_for_a_pbvi_lower_bound(apomdp, offline):
-    # PBVI vectors are backups of each other (plus blind vectors): V_L <= H V_L, so V_d is monotone in d.
-    tab = make_tables(apomdp, offline)
+def test_deeper_search_value_never_below_leaf_value_for_uniformly_improvable_leaves(apomdp):
+    # Blind vectors are their own backups (alpha_a = r_a + gamma T_a alpha_a), so V_L <= H V_L everywhere and the
+    # depth-d value H^d V_L is monotone in d. (The PBVI solve's set is not uniformly improvable: a belief slot's
+    # vector is replaced by a backup better at that belief only; at random beliefs its V_2 falls up to ~0.05 below
+    # V_1, so monotonicity is checked where it is guaranteed.)
+    tab = make_tables(apomdp, _blind_policy(apomdp))
     fn = jax.jit(lambda b: jnp.stack([lookahead_value(tab, b, d)[1] for d in (0, 1, 2)]))
     for b in _random_beliefs(np.random.default_rng(2), 8, apomdp.n_states):
         vals = [float(v) for v in fn(jnp.asarray(b))]
         assert vals[0] <= vals[1] + 1e-3 and vals[1] <= vals[2] + 1e-3, vals
+        assert vals[2] > vals[0] + 1e-2, vals  # the search adds value over the blind leaves here
+
+
+def test_deeper_search_value_stays_below_the_fast_informed_upper_bound(apomdp, offline):
+    # V_L <= V* and H is monotone, so H^d V_L <= V* <= V_FIB at every belief and depth.
+    tab = make_tables(apomdp, offline)
+    T = jnp.asarray(apomdp.T, jnp.float32)
+    r = jnp.sum(T * jnp.asarray(apomdp.R, jnp.float32), axis=-1)
+    q_fib = np.asarray(fib_bound(T, jnp.asarray(apomdp.O, jnp.float32), r, jnp.float32(apomdp.gamma))[0])
+    fn = jax.jit(lambda b: jnp.stack([lookahead_value(tab, b, d)[1] for d in (0, 1, 2)]))
+    for b in _random_beliefs(np.random.default_rng(2), 8, apomdp.n_states):
+        vals = np.asarray(fn(jnp.asarray(b)))
+        assert np.all(vals <= np.max(q_fib @ b) + 1e-3), (vals, np.max(q_fib @ b))
 
 
 def test_prune_keeps_the_upper_envelope():

@@ -35,3 +35,17 @@ def reference_dir(shared_dir) -> Path:
 @pytest.fixture(scope="session")
 def bench_dir(shared_dir) -> Path:
     return shared_dir / "benchmarks"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _free_compiled_programs_after_each_module():
+    """Drop JAX's in-memory compiled programs after each test module. The suite runs ~70 modules in one
+    process; without this their executables pile up (each module compiles its own solves and rollouts), and the
+    full suite's process crashed inside an XLA compile late in the run."""
+    yield
+    import gc
+
+    import jax
+
+    jax.clear_caches()
+    gc.collect()

@@ -32,6 +32,8 @@ import os
 import warnings
 from pathlib import Path
 
+from fabric_jax.fileio import atomic_write_text
+
 from .pomdp import DEFAULT_ATOL, MDP, POMDP, ModelError, check, float32_problems, normalise_rows, validate
 
 __all__ = ["ModelFormatError", "load_model", "save_model", "finish", "format_of", "check_declared_sizes",
@@ -193,10 +195,7 @@ def save_model(model: POMDP | MDP, path) -> str:
 
 def _write_text(text: str, path, encoding: str = "utf-8") -> None:
     """Write atomically (temp file + rename) so a crash never leaves half a model file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding=encoding)
-    os.replace(tmp, path)
+    atomic_write_text(path, text, encoding=encoding)
 
 
 def _num(x: float) -> str:

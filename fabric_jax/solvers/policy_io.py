@@ -28,14 +28,13 @@ read, not solved. These are the documented "unknown" sentinels; no NaN is used.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import xml.parsers.expat
 from pathlib import Path
 from xml.sax.saxutils import escape
 
 import numpy as np
 
+from fabric_jax.fileio import atomic_write_text
 from fabric_jax.solvers.policy import Policy
 
 __all__ = ["PolicyFileError", "write_policy", "read_policy", "policy_to_xml", "parse_policy"]
@@ -122,24 +121,8 @@ def _momdp_xml(alphas, actions, model_name, n_x, y):
 def write_policy(policy: Policy, path, model_name: str = "", observed_values: int = 1) -> Path:
     """Write ``policy`` to ``path`` in SARSOP's ``.policy`` format, atomically (``observed_values``: see
     ``policy_to_xml``). Returns the path."""
-    path = Path(path)
     text = policy_to_xml(policy, model_name, source=str(path), observed_values=observed_values)
-    data = text.encode("iso-8859-1", errors="xmlcharrefreplace")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return atomic_write_text(path, text, encoding="iso-8859-1", errors="xmlcharrefreplace")
 
 
 # --------------------------------------------------------------------------- reading

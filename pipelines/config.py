@@ -73,6 +73,8 @@ class LibraryConf:
     cluster: str = "kmedoids"  # kmedoids | agglomerative
     policy_files: list[str] = field(default_factory=list)  # a published library (POMDPX robot models)
     include_reactive: bool = True
+    evaluation: str = "sim"  # sim (sim.backend) | event | event_mjx (event, calibrated from an MJX run of base+reactive)
+    side_by_side: bool = False  # the evaluation's tasks side by side (rollout_pairs_parallel): same utilities
 
 
 @dataclass

@@ -41,16 +41,25 @@ def compute(ctx: engine.StageContext) -> dict:
                 n_eval_humans=int(lc.n_eval_humans), eval_tasks=int(lc.eval_tasks),
                 prune_fraction=float(lc.prune_fraction), k=int(lc.k), cluster=str(lc.cluster),
                 pbvi_config=common.pbvi_config(cfg), scenario=common.scenario(cfg, n_tasks=int(lc.eval_tasks)),
-                include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg))
+                include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg),
+                evaluation=str(lc.get("evaluation", "sim")), side_by_side=bool(lc.get("side_by_side", False)),
+                return_info=True)
+            lib, ev_info = lib
             bar.update(int(lc.n_candidates) + 1)
+        log.info("library: candidates evaluated (%s)", ", ".join(
+            f"{k}={ev_info[k]}" for k in ("evaluation", "backend", "method", "tasks", "rounds", "dependent_ticks",
+                                          "calibration_steps") if k in ev_info))
     save_library(ctx.out / "library.npz", lib)
     lib.report.to_parquet(ctx.out / "report.parquet")
     lower = np.asarray(lib.policies.lower, np.float64)
     upper = np.asarray(lib.policies.upper, np.float64)
     gap = np.where(np.asarray(lib.kinds) == 0, (upper - lower) / np.maximum(np.abs(lower), 1e-9), np.nan)
     log.info("library: %d entries %s", lib.n_policies, list(lib.names))
-    return {"entries": lib.n_policies, "names": list(lib.names), "candidates": int(len(lib.report)),
-            "max_rel_gap": float(np.nanmax(gap)) if np.isfinite(gap).any() else None}
+    out = {"entries": lib.n_policies, "names": list(lib.names), "candidates": int(len(lib.report)),
+           "max_rel_gap": float(np.nanmax(gap)) if np.isfinite(gap).any() else None}
+    if not lc.policy_files:
+        out["evaluation"] = {k: v for k, v in ev_info.items() if k not in ("round_s", "tasks_run", "widths")}
+    return out
 
 
 main = entry(("library",))

@@ -87,6 +87,37 @@ def test_generation_is_reproducible_per_key(lib):
     assert not np.allclose(other.report.mean_utility[1:-1], lib.report.mean_utility[1:-1])
 
 
+def test_side_by_side_evaluation_gives_the_sequential_utilities(lib):
+    """Issue 19: the evaluation's tasks side by side (``rollout_pairs_parallel``: a few rounds instead of
+    eval_tasks tasks in a row) give every (entry, human, task) utility of the sequential ``rollout``,
+    and so the same library."""
+    from fabric_jax.abps.library import evaluate_entries
+    from fabric_jax.humans.model import sample_types
+
+    humans = sample_types(jax.random.key(5), 4).traits
+    sc = dataclasses.replace(SC, n_tasks=4, log_steps=False)
+    u_seq, i_seq = evaluate_entries(jax.random.key(2), lib.robot_policies, humans, sc)
+    u_par, i_par = evaluate_entries(jax.random.key(2), lib.robot_policies, humans, sc, side_by_side=True)
+    assert u_seq.shape == (K, 4, 4) and np.isfinite(u_seq).all() and np.ptp(u_seq) > 0
+    assert i_seq["method"] == "sequential" and i_par["method"] == "side_by_side"
+    assert i_par["settled"][-1] == K * 4 * 4 and 1 <= i_par["rounds"] <= 4
+    np.testing.assert_array_equal(u_par, u_seq)
+    seq, info = _gen(jax.random.key(3), eval_tasks=2, return_info=True)
+    par = _gen(jax.random.key(3), eval_tasks=2, side_by_side=True)
+    assert info["method"] == "sequential" and info["tasks"] == (N + 2) * M * 2
+    assert par.names == seq.names
+    np.testing.assert_array_equal(par.report.mean_utility, seq.report.mean_utility)
+
+
+def test_event_evaluation_of_an_mjx_scenario_is_the_event_run(lib):
+    """evaluation="event": an MJX run's candidates are evaluated on the event backend (no physics)."""
+    ev, info = _gen(jax.random.key(0), scenario=dataclasses.replace(SC, backend="mjx"), evaluation="event",
+                    return_info=True)
+    assert info["backend"] == "event" and info["evaluation"] == "event"
+    assert ev.names == lib.names
+    np.testing.assert_array_equal(ev.report.mean_utility, lib.report.mean_utility)
+
+
 def test_agglomerative_merge_also_reaches_k():
     lib = _gen(jax.random.key(0), cluster="agglomerative")
     assert lib.n_policies == K and lib.names[0] == "base" and lib.names[-1] == "reactive"
@@ -109,6 +140,7 @@ def test_nan_bound_candidates_are_dropped_and_reported():
     (dict(prune_fraction=1.0), "prune_fraction"),
     (dict(cluster="dbscan"), "cluster"),
     (dict(n_eval_humans=0), "n_eval_humans"),
+    (dict(evaluation="gazebo"), "evaluation must be one of"),
 ])
 def test_bad_generation_arguments_are_refused(kw, msg):
     with pytest.raises(LibraryError, match=msg):

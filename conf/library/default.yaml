@@ -5,3 +5,8 @@ eval_tasks: 2
 prune_fraction: 0.25
 k: 8
 cluster: kmedoids
+# how the candidates are evaluated: sim (the run's sim.backend), event (the event backend), event_mjx (the event
+# backend with durations, belt wait and placement rates calibrated from an MJX run of the base and reactive entries
+# against the same humans and tasks); side_by_side: a pair's tasks side by side (the same utilities, fewer rounds)
+evaluation: sim
+side_by_side: false

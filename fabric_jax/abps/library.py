@@ -6,7 +6,10 @@
 2. the base and the N candidates are solved in ONE batched PBVI call;
 3. every candidate, the base and the reactive baseline are rolled out against M random
    humans (``sample_types``) for ``eval_tasks`` tasks: the *performance profile* of an
-   entry is its per-human mean utility, a vector of length M;
+   entry is its per-human mean utility, a vector of length M (``evaluate_entries``: the
+   scenario's backend, or the event backend, optionally with its durations and outcome rates
+   calibrated from an MJX run of the named entries, ``evaluation``; the tasks of a pair one
+   after another or side by side, ``side_by_side``: the same utilities);
 4. the worst ``prune_fraction`` of the candidates by mean utility are pruned (and any
    candidate with a NaN bound or a non-finite profile);
 5. the survivors are clustered by their profile (Euclidean) into ``k - n_named``
@@ -45,7 +48,9 @@ from fabric_jax.solvers.policy import Policy
 from fabric_jax.vocab import REACTIVE_ACTIONS
 
 __all__ = ["Library", "LibraryError", "generate_library", "library_from_files", "types_from_files",
-           "check_library", "kmedoids", "obs_model_of"]
+           "check_library", "kmedoids", "obs_model_of", "evaluate_entries", "mjx_calibrated_world", "EVALUATIONS"]
+
+EVALUATIONS = ("sim", "event", "event_mjx")  # generate_library(evaluation=...)
 
 
 class LibraryError(ValueError):
@@ -195,19 +200,85 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], tree)
 
 
+def evaluate_entries(key, robot_policies: ctl.RobotPolicy, humans, scenario: Scenario, env_params=None,
+                     side_by_side: bool = False) -> tuple[np.ndarray, dict]:
+    """Utilities (n_entries, n_humans, n_tasks) of every (entry, human) pair over ``scenario.n_tasks`` tasks.
+
+    The pairs are the full grid (entry-major, ``rollout``'s order and keys). side_by_side: the tasks of a
+    pair run side by side (``mjx_backend.rollout_pairs_parallel``, any backend: a few rounds instead of
+    ``n_tasks`` tasks one after another; the same logs); else one after another (``rollout``).
+    env_params: the world (default: the scenario's setting's). Returns (utilities, info): info has
+    ``method``, ``backend`` and, side by side, the rounds and tick counts of ``rollout_pairs_parallel``.
+    """
+    from fabric_jax.sim.rollout import n_humans, pair_grid
+
+    n_pol = int(np.shape(robot_policies.kind)[0])
+    n_hum = n_humans(humans)
+    info: dict = dict(method="side_by_side" if side_by_side else "sequential", backend=scenario.backend,
+                      pairs=n_pol * n_hum, tasks=n_pol * n_hum * int(scenario.n_tasks))
+    if side_by_side:
+        from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+        pid, tid, _ = pair_grid(n_pol, n_hum)
+        _, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, scenario, env_params)
+        info.update({k: par[k] for k in ("rounds", "tasks_run", "widths", "settled", "compile_s", "round_s",
+                                         "useful_ticks", "executed_ticks_per_round", "dependent_ticks",
+                                         "executed_physics_steps", "useful_physics_steps") if k in par})
+    else:
+        _, tasks, _ = rollout(key, robot_policies, humans, scenario, env_params=env_params)
+    u = np.asarray(tasks.utility, np.float64)
+    return u.reshape(n_pol, n_hum, int(scenario.n_tasks)), info
+
+
+def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario: Scenario, env_params=None,
+                         side_by_side: bool = False):
+    """The world ``env_params`` (default: the scenario's setting's) with the event backend's durations,
+    belt wait and placement rates fitted (``event.calibrate``) to an MJX rollout of every (entry, human)
+    pair over ``scenario.n_tasks`` tasks. Returns (EnvParams, n calibration steps)."""
+    from fabric_jax.sim.event import calibrate, calibration_table
+    from fabric_jax.sim.params import as_env_params
+    from fabric_jax.sim.rollout import pair_grid
+
+    sc = dataclasses.replace(scenario, backend="mjx", log_steps=True, log_poses=False)
+    world = as_env_params(sc, env_params)
+    if side_by_side:
+        from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+        from fabric_jax.sim.rollout import n_humans
+
+        pid, tid, _ = pair_grid(int(np.shape(robot_policies.kind)[0]), n_humans(humans))
+        steps, tasks, _ = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, sc, world, count=False)
+    else:
+        steps, tasks, _ = rollout(key, robot_policies, humans, sc, env_params=world)
+    tab = calibration_table(steps, tasks)
+    ev = calibrate(tab, base=world.event, fatigue_slowdown=float(world.fatigue_slowdown),
+                   timeout=float(world.same_action_timeout))
+    return world.replace(event=ev), int(len(tab))
+
+
 def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: float = 50.0,
                      n_eval_humans: int = 32, eval_tasks: int = 4, prune_fraction: float = 0.5, k: int = 20,
                      cluster: str = "kmedoids", pbvi_config: PBVIConfig | None = None,
                      scenario: Scenario | None = None, include_reactive: bool = True,
                      reactive_time_limit: float = 8.0,
-                     solve_fn: Callable[[POMDP, Any], Policy] | None = None) -> Library:
+                     solve_fn: Callable[[POMDP, Any], Policy] | None = None, env_params=None,
+                     evaluation: str = "sim", side_by_side: bool = False, return_info: bool = False):
     """A K-entry library from ``n_candidates`` perturbations of ``base`` (see module docstring).
 
     k: final size, including the named entries ("base", and "reactive" if include_reactive);
     scenario: the evaluation rollouts' scenario (its n_tasks is replaced by eval_tasks, its
     obs_model by the base's alphabet); solve_fn(models, key) -> Policy: the batch solver
-    (default ``solve_pomdp_batch`` with ``pbvi_config``).
+    (default ``solve_pomdp_batch`` with ``pbvi_config``); env_params: the evaluation's world
+    (default: the scenario's setting's).
+    evaluation: ``"sim"`` the scenario's backend; ``"event"`` the event backend in that world;
+    ``"event_mjx"`` the event backend with its durations, belt wait and placement rates calibrated
+    (``mjx_calibrated_world``) from an MJX rollout of the named entries (base, reactive) against the
+    same humans and tasks (the candidates' 131k MJX tasks at paper size are what the event backend
+    saves). side_by_side: the rollouts' tasks side by side (``evaluate_entries``; the same utilities).
+    return_info: also return a dict of how the evaluation ran (backend, rounds, tick counts, calibration).
+    Returns the ``Library`` (and the info dict with ``return_info``).
     """
+    if evaluation not in EVALUATIONS:
+        raise LibraryError(f"generate_library: evaluation must be one of {EVALUATIONS}, got {evaluation!r}")
     if not isinstance(base, POMDP) or np.ndim(base.T) != 3:
         raise LibraryError("generate_library: base must be one unbatched POMDP")
     n_named = 1 + int(include_reactive)
@@ -245,8 +316,18 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(eval_tasks),
                              obs_model=obs_alpha, log_steps=False)
     humans = sample_types(k_hum, int(n_eval_humans)).traits
-    _, tasks, (pid, tid, _) = rollout(k_roll, rps, humans, sc)
-    prof = np.asarray(tasks.utility, np.float64).mean(-1).reshape(len(kinds), int(n_eval_humans))
+    info: dict = dict(evaluation=evaluation)
+    world = env_params
+    if evaluation == "event_mjx":
+        named = [0] + ([len(kinds) - 1] if include_reactive else [])
+        world, n_cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
+                                            env_params, side_by_side)
+        info.update(calibration_steps=n_cal, calibration_entries=len(named))
+    if evaluation != "sim":
+        sc = dataclasses.replace(sc, backend="event")
+    util, ev_info = evaluate_entries(k_roll, rps, humans, sc, world, side_by_side)
+    info.update(ev_info)
+    prof = util.mean(-1)
     mean_u = prof.mean(1)
 
     lower = np.asarray(pols_e.lower, np.float64)
@@ -298,7 +379,7 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     lib = Library(names=names, robot_policies=_take(rps, keep), models=_take(models_e, keep),
                   policies=_take(pols_e, keep), kinds=kinds[keep], obs_model=obs_alpha, report=report)
     check_library(lib)
-    return lib
+    return (lib, info) if return_info else lib
 
 
 # --------------------------------------------------------------------------- from files

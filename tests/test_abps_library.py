@@ -96,24 +96,22 @@ def test_side_by_side_evaluation_gives_the_sequential_utilities(lib):
 
     humans = sample_types(jax.random.key(5), 4).traits
     sc = dataclasses.replace(SC, n_tasks=4, log_steps=False)
-    u_seq, i_seq = evaluate_entries(jax.random.key(2), lib.robot_policies, humans, sc)
-    u_par, i_par = evaluate_entries(jax.random.key(2), lib.robot_policies, humans, sc, side_by_side=True)
+    # a raw uint32 key, as the pipeline's stage keys are (jax.random.PRNGKey)
+    u_seq, i_seq = evaluate_entries(jax.random.PRNGKey(2), lib.robot_policies, humans, sc)
+    u_par, i_par = evaluate_entries(jax.random.PRNGKey(2), lib.robot_policies, humans, sc, side_by_side=True)
     assert u_seq.shape == (K, 4, 4) and np.isfinite(u_seq).all() and np.ptp(u_seq) > 0
     assert i_seq["method"] == "sequential" and i_par["method"] == "side_by_side"
     assert i_par["settled"][-1] == K * 4 * 4 and 1 <= i_par["rounds"] <= 4
     np.testing.assert_array_equal(u_par, u_seq)
-    seq, info = _gen(jax.random.key(3), eval_tasks=2, return_info=True)
-    par = _gen(jax.random.key(3), eval_tasks=2, side_by_side=True)
-    assert info["method"] == "sequential" and info["tasks"] == (N + 2) * M * 2
-    assert par.names == seq.names
-    np.testing.assert_array_equal(par.report.mean_utility, seq.report.mean_utility)
 
 
 def test_event_evaluation_of_an_mjx_scenario_is_the_event_run(lib):
-    """evaluation="event": an MJX run's candidates are evaluated on the event backend (no physics)."""
+    """evaluation="event": an MJX run's candidates are evaluated on the event backend (no physics), here
+    side by side: the library of the sequential event evaluation (the ``lib`` fixture)."""
     ev, info = _gen(jax.random.key(0), scenario=dataclasses.replace(SC, backend="mjx"), evaluation="event",
-                    return_info=True)
-    assert info["backend"] == "event" and info["evaluation"] == "event"
+                    side_by_side=True, return_info=True)
+    assert info["backend"] == "event" and info["evaluation"] == "event" and info["method"] == "side_by_side"
+    assert info["tasks"] == (N + 2) * M and info["rounds"] == 1
     assert ev.names == lib.names
     np.testing.assert_array_equal(ev.report.mean_utility, lib.report.mean_utility)
 

@@ -337,7 +337,8 @@ def rollout_pairs_parallel(key, robot_policies, traits, policy_ids, type_ids, sc
     P_, N = len(pid), scenario.n_tasks
     M = P_ * N
     pair_keys = jax.random.split(key, P_)
-    keys = jax.vmap(lambda k: jax.random.split(k, N))(pair_keys).reshape((M,))
+    keys = jax.vmap(lambda k: jax.random.split(k, N))(pair_keys)
+    keys = keys.reshape((M,) + keys.shape[2:])  # typed keys (M,), raw uint32 ones (M, 2)
     task_ids = np.asarray(scenario.task_ids, np.int32)
     f_pid = np.repeat(pid, N)
     f_tid = np.repeat(tid, N)

@@ -9,6 +9,7 @@ from fabric_jax.humans import likelihood as L
 from fabric_jax.humans import model as M
 from fabric_jax.humans import spec
 from fabric_jax.models.pomdp import MDP, check
+from fabric_jax.humans.model import HumanConfig, Rules, make_params
 
 s_, a_, r_ = spec.state, spec.action, spec.robot_action
 
@@ -210,3 +211,76 @@ def test_everything_jits_and_vmaps_over_1000_types():
     codes = jnp.ones((2, 5), jnp.int32)
     ll = np.asarray(L.sequence_loglik(P, codes))
     assert ll.shape == (2, 1000) and np.all(np.isfinite(ll))
+
+
+# --------------------------------------------------------------------------- bounded lookahead (HumanConfig.horizon)
+
+
+def _tiny_mdp():
+    """2 states, 2 actions: a0 stays (+1 in s0), a1 moves s0 -> s1 (0) where every step pays +3."""
+    T = np.zeros((2, 2, 2), np.float32)
+    T[0, 0, 0] = T[0, 1, 1] = 1.0
+    T[1, 0, 1] = T[1, 1, 1] = 1.0
+    R = np.zeros((2, 2, 2), np.float32)
+    R[0, 0, :] = 1.0
+    R[:, 1, :] = 3.0
+    return jnp.asarray(T), jnp.asarray(R)
+
+
+def test_lookahead_q_is_the_h_step_backup_and_a_short_horizon_is_myopic():
+    from fabric_jax.humans.model import lookahead_q, random_policy_value
+
+    T, R = _tiny_mdp()
+    g = 0.9
+    q1 = np.asarray(lookahead_q(T, R, g, 1, jnp.zeros(2)))
+    np.testing.assert_allclose(q1[:, 0], [1.0, 0.0], atol=1e-6)  # one step: staying pays now
+    q2 = np.asarray(lookahead_q(T, R, g, 2, jnp.zeros(2)))
+    np.testing.assert_allclose(q2[:, 0], [1.0 + g * 1.0, 0.0 + g * 3.0], atol=1e-5)  # two: moving wins
+    # the random policy's value solves its Bellman equation; with V* leaves any horizon gives Q*
+    vr = np.asarray(random_policy_value(T, R, g))
+    r = np.asarray((T * R).sum(-1)).mean(0)
+    np.testing.assert_allclose(vr, r + g * np.asarray(T).mean(0) @ vr, atol=1e-4)
+    vstar = np.array([g * 3.0 / (1 - g), 3.0 / (1 - g)], np.float32)
+    qs = np.asarray(lookahead_q(T, R, g, 3, jnp.asarray(vstar)))
+    np.testing.assert_allclose(qs.max(0), vstar, rtol=1e-5)
+    with pytest.raises(ValueError, match="horizon"):
+        lookahead_q(T, R, g, 0, jnp.zeros(2))
+
+
+def test_human_config_horizon_changes_the_policy_only_when_asked():
+    import dataclasses
+
+    from fabric_jax.humans.model import TableType
+
+    T, R = _tiny_mdp()
+    # pad the tiny MDP into the 12-state, 5-action human shape: states/actions beyond it stay put, reward 0
+    Tb = np.tile(np.eye(12, dtype=np.float32), (5, 1, 1))
+    Rb = np.zeros((5, 12, 12), np.float32)
+    Tb[:2, :2, :2] = np.asarray(T)
+    Tb[:2, :2, 2:] = 0
+    Rb[:2, :2, :2] = np.asarray(R)
+    t = TableType(T=jnp.asarray(Tb), R=jnp.asarray(Rb), gamma=jnp.float32(0.9), b0=jnp.eye(12)[0], name="tiny")
+    base = HumanConfig(temperature=0.0, epsilon=0.0, fatigue=False, annoyance=False)
+    inf = make_params(t, None, base)
+    short = make_params(t, None, dataclasses.replace(base, horizon=1, leaf="zero"))
+    assert int(np.argmax(np.asarray(inf.pi)[0])) == 1  # the solved Q moves on
+    assert int(np.argmax(np.asarray(short.pi)[0])) == 0  # a one-step planner stays for the +1
+    opt = make_params(t, None, dataclasses.replace(base, horizon=2, leaf="optimal"))
+    np.testing.assert_allclose(np.asarray(opt.Q), np.asarray(inf.Q), rtol=1e-3, atol=1e-3)
+    with pytest.raises(ValueError, match="horizon"):
+        HumanConfig(horizon=-1)
+    with pytest.raises(ValueError, match="leaf"):
+        HumanConfig(horizon=3, leaf="rollout")
+
+
+def test_executed_action_probs_moves_warn_to_idle_where_the_sampler_does():
+    from fabric_jax.humans.model import MC_SAMPLER_RULES, WARN_AS_IDLE_STATES, executed_action_probs
+
+    pi = jnp.full((12, 5), 0.2)
+    ex = np.asarray(executed_action_probs(pi, MC_SAMPLER_RULES))
+    np.testing.assert_allclose(ex.sum(-1), 1.0, atol=1e-6)
+    for s in range(12):
+        want_warn = 0.0 if s in WARN_AS_IDLE_STATES else 0.2
+        assert ex[s, a_("warnRobot")] == pytest.approx(want_warn)
+        assert ex[s, a_("idle")] == pytest.approx(0.4 if s in WARN_AS_IDLE_STATES else 0.2)
+    np.testing.assert_array_equal(np.asarray(executed_action_probs(pi, Rules())), np.asarray(pi))

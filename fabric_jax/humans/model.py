@@ -80,6 +80,7 @@ __all__ = [
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
     "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "sampler_tables",
+    "lookahead_q", "random_policy_value", "LOOKAHEAD_LEAVES", "WARN_AS_IDLE_STATES", "executed_action_probs",
 ]
 
 _s = spec.state
@@ -109,6 +110,10 @@ class Rules:
 MC_SAMPLER_RULES = Rules(mc_sampler=True)
 
 
+#: Leaf values of the bounded lookahead (``HumanConfig.leaf``, ``lookahead_q``).
+LOOKAHEAD_LEAVES = ("random", "zero", "optimal")
+
+
 @dataclasses.dataclass(frozen=True)
 class HumanConfig:
     """How a type becomes a human (static, hashable).
@@ -120,7 +125,12 @@ class HumanConfig:
     default: the files make them absorbing with a per-step reward (+5 forever in
     GlobalSuccess) and their rewards are tuned for that; episodic solving makes every type
     prefer the per-step rewards of idling (Evaluating +2, Recovery +4) to finishing;
-    vi_tol, vi_max_iter: value-iteration settings.
+    vi_tol, vi_max_iter: value-iteration settings;
+    horizon: 0 (default) = the action values are the solved infinite-horizon Q; H > 0 = the Q of an H-step
+    lookahead (``lookahead_q``: H backups from ``leaf``), a bounded planner like the original simulator's
+    humans (online DESPOT search) rather than a converged one;
+    leaf: the value at the lookahead's leaves: "random" (the discounted value of the uniform-random policy, the
+    rollout value of an uninformed default policy), "zero", or "optimal" (V*; any H then gives the solved Q).
     """
 
     rules: Rules = Rules()
@@ -132,6 +142,14 @@ class HumanConfig:
     episodic: bool = False
     vi_tol: float = 1e-5
     vi_max_iter: int = 5000
+    horizon: int = 0
+    leaf: str = "random"
+
+    def __post_init__(self):
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 0:
+            raise ValueError(f"HumanConfig.horizon: {self.horizon!r} (expected an int >= 0; 0 = infinite horizon)")
+        if self.leaf not in LOOKAHEAD_LEAVES:
+            raise ValueError(f"HumanConfig.leaf: {self.leaf!r} (expected one of {LOOKAHEAD_LEAVES})")
 
 
 @struct.dataclass
@@ -201,7 +219,8 @@ class HumanParams:
     T: (A, S, S) the type's MDP (blended tables); R: (A, S, S); gamma: ();
     T_r: (R_A, A, S, S) transitions after the robot rules, indexed by the state the human
     acts in; pre: (R_A, S) int32 state the human acts in after the robot's action;
-    Q: (A, S) solved action values; pi: (S, A) action distribution; vi_converged: ();
+    Q: (A, S) the action values the human acts on (solved, or a bounded lookahead: ``HumanConfig.horizon``);
+    pi: (S, A) action distribution; vi_converged: ();
     temperature, epsilon: () noise; rules: static.
     """
 
@@ -404,10 +423,45 @@ def _solve(T, R, gamma, config):
     return value_iteration(mdp, tol=config.vi_tol, max_iter=config.vi_max_iter, validate=False)
 
 
+def random_policy_value(T, R, gamma):
+    """V (S,) of the uniform-random policy: solves (I - gamma * mean_a T) V = mean_a sum_s' T R. T, R: (A, S, S)."""
+    T = jnp.asarray(T)
+    r = (T * jnp.asarray(R)).sum(-1).mean(0)
+    return jnp.linalg.solve(jnp.eye(T.shape[-1], dtype=T.dtype) - gamma * T.mean(0), r)
+
+
+def lookahead_q(T, R, gamma, horizon: int, leaf):
+    """Q (A, S) of an H-step lookahead: Q_1 = r + gamma T leaf, Q_{k+1} = r + gamma T max_a Q_k, returns Q_H.
+
+    T, R: (A, S, S); gamma: (); horizon: static int >= 1; leaf: (S,) the value at the leaves.
+    """
+    if int(horizon) < 1:
+        raise ValueError(f"lookahead_q: horizon {horizon!r} (expected >= 1)")
+    T = jnp.asarray(T)
+    r = (T * jnp.asarray(R)).sum(-1)  # (A, S) expected immediate reward
+    backup = lambda V: r + gamma * jnp.einsum("ast,t->as", T, V)  # noqa: E731
+    V = jax.lax.fori_loop(0, int(horizon) - 1, lambda _, V: backup(V).max(0), jnp.asarray(leaf, T.dtype))
+    return backup(V)
+
+
+def _planning_q(T, R, gamma, config):
+    """(Q (A, S), converged ()) the human's action values under ``config`` (solved, or a bounded lookahead)."""
+    if config.horizon == 0 or config.leaf == "optimal":
+        sol = _solve(T, R, gamma, config)
+        if config.horizon == 0:
+            return sol.Q, sol.converged
+        return lookahead_q(T, R, gamma, config.horizon, sol.V), sol.converged
+    if config.episodic:
+        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
+    g = jnp.asarray(gamma, jnp.float32)
+    leaf = random_policy_value(T, R, g) if config.leaf == "random" else jnp.zeros(T.shape[-1], T.dtype)
+    return lookahead_q(T, R, g, config.horizon, leaf), jnp.bool_(True)
+
+
 def _params(traits, eff, T, R, gamma, config):
     if config.rules.drop_impossible:
         T = drop_impossible_transitions(T, config.rules.impossible_eps)
-    sol = _solve(T, R, gamma, config)
+    Q, converged = _planning_q(T, R, gamma, config)
     if config.rules.mc_sampler:  # the world's tables; the robot's effects are applied in human_step
         T_r = jnp.broadcast_to(sampler_tables(T), (R_A,) + T.shape)
         pre = jnp.tile(jnp.arange(S, dtype=jnp.int32), (R_A, 1))
@@ -416,7 +470,7 @@ def _params(traits, eff, T, R, gamma, config):
     temp = jnp.float32(config.temperature)
     eps = jnp.float32(config.epsilon)
     return HumanParams(traits=traits, eff_traits=eff, T=T, R=R, gamma=jnp.asarray(gamma, jnp.float32), T_r=T_r,
-                       pre=pre, Q=sol.Q, pi=action_probs(sol.Q, temp, eps), vi_converged=sol.converged,
+                       pre=pre, Q=Q, pi=action_probs(Q, temp, eps), vi_converged=converged,
                        temperature=temp, epsilon=eps, rules=config.rules)
 
 
@@ -533,12 +587,27 @@ def human_step(key, params: HumanParams, state: HumanState, robot_action, effect
     return new, a
 
 
+#: States in which the original simulator carried a chosen warnRobot out as an idle (``Rules(mc_sampler=True)``).
+WARN_AS_IDLE_STATES = (_s("TaskHuman"), _s("Evaluating"))
+_WARN_AS_IDLE_MASK = np.isin(np.arange(S), WARN_AS_IDLE_STATES)
+
+
+def executed_action_probs(pi, rules: Rules = MC_SAMPLER_RULES):
+    """(..., S, A) distribution of the action carried out from the chosen one's ``pi`` (..., S, A): under the
+    original's sampler a warnRobot in ``WARN_AS_IDLE_STATES`` is an idle (its mass moves to idle); else pi."""
+    pi = jnp.asarray(pi)
+    if not rules.mc_sampler:
+        return pi
+    warn = pi[..., _a("warnRobot")] * jnp.asarray(_WARN_AS_IDLE_MASK, pi.dtype)
+    return pi.at[..., _a("idle")].add(warn).at[..., _a("warnRobot")].add(-warn)
+
+
 def _sampler_step(keys, params: HumanParams, state: HumanState, s, n_fail, r, fires):
     """``human_step`` under the original simulator's sampler (``Rules(mc_sampler=True)``, module docstring)."""
     k_a, k_s, k_g = keys
     W = params.T_r[0]  # (A, S, S) the world's tables (sampler_tables)
     a = jax.random.categorical(k_a, jnp.log(params.pi[s])).astype(jnp.int32)
-    a = jnp.where((a == _a("warnRobot")) & ((s == _s("TaskHuman")) | (s == _s("Evaluating"))), _a("idle"), a)
+    a = jnp.where((a == _a("warnRobot")) & jnp.asarray(_WARN_AS_IDLE_MASK)[s], _a("idle"), a)
     grasp = a == _a("graspAttempt")
     outcome = jax.random.categorical(k_g, jnp.log(W[_a("graspAttempt"), s])).astype(jnp.int32)
     after = jnp.where(grasp, outcome, s)  # the state the rest of the step starts from

@@ -88,14 +88,20 @@ SIM_HUMAN_TEMPERATURE = 1.0
 SIM_HUMAN_EPSILON = 0.05
 
 
-def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON):
+SIM_HUMAN_HORIZON = 0
+SIM_HUMAN_LEAF = "random"
+
+
+def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON,
+                            horizon: int = SIM_HUMAN_HORIZON, leaf: str = SIM_HUMAN_LEAF):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
-    (``humans.model.MC_SAMPLER_RULES``), its action noise, and no fatigue or annoyance across tasks (the
-    original trained its models with ``useTransitionFunction`` off)."""
+    (``humans.model.MC_SAMPLER_RULES``), its action noise and planning horizon (``HumanConfig.horizon``,
+    ``leaf``), and no fatigue or annoyance across tasks (the original trained its models with
+    ``useTransitionFunction`` off)."""
     from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
 
     return HumanConfig(rules=MC_SAMPLER_RULES, temperature=temperature, epsilon=epsilon, fatigue=False,
-                       annoyance=False)
+                       annoyance=False, horizon=horizon, leaf=leaf)
 
 
 def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", log_steps: bool = True,

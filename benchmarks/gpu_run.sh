@@ -3,7 +3,10 @@
 #   bash benchmarks/gpu_run.sh A|B|C|D|M|N OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py;
 #   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
-#   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes)
+#   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
+#   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) in MJX one after another,
+#   side by side, and on the event backend calibrated from MJX: seconds, rounds, dependent steps, < 9 minutes;
+#   N5: python -m pipelines.train experiment=paper end to end (library.evaluation=event_mjx) with per-stage seconds)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 # More GPU measurements, one script each (wheels from .whl/ as here): benchmarks/gpu/solver_ub.sh (1,024 A-POMDPs, gap
 #   with and without the grid), solver_big.sh (RockSample(7,8)/(5,7)), fid_sim.sh (simulation-study calibration and
@@ -42,6 +45,22 @@ elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a 
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \
     --trace-dir /tmp/mjx_traces --out "$out/mjx_profile.json"
   grep -E "^width|%" "$out/mjx_profile.log"
+elif [ "$part" = N4 ]; then  # issue 19: the library stage at paper size (< 9 min): the calibrated event evaluation
+  # first (MJX calibration run of base + reactive, then 131k event tasks), then all 131k tasks in MJX side by side,
+  # then one after another (the stage before issue 19's change); the PBVI solve of 1,025 models at paper settings once
+  run mjx_library 500 python3 benchmarks/bench_mjx_library.py --backend mjx --methods event_mjx,sbs,seq \
+    --out "$out/mjx_library.json"
+  grep -E "^entries|^event_mjx|^sbs|^seq" "$out/mjx_library.log" | cut -c1-600
+elif [ "$part" = N5 ]; then  # issue 19's headline: experiment=paper end to end on one GPU, per stage (< 9 min)
+  rm -rf /tmp/paper_run5
+  SECONDS=0
+  run paper5 500 python3 -m pipelines.train experiment=paper hydra.run.dir=/tmp/paper_run5 progress=false
+  echo "paper pipeline wall s: $SECONDS (limit 500; goal 120)"
+  grep -E "stage .* done in|candidates evaluated|Error|error" "$out/paper5.log" | head -20
+  python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
+    for f in sorted(glob.glob("/tmp/paper_run5/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' "$out/paper5_stages.json"
+  python3 -c 'import json, sys; print({k: v.get("seconds") for k, v in json.load(open(sys.argv[1])).items()})' \
+    "$out/paper5_stages.json"
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

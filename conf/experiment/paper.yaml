@@ -6,6 +6,11 @@ library:
   n_candidates: 1024
   n_eval_humans: 64
   k: 20
+  # the 1,025 + 1 entries x 64 humans x 2 tasks (131k tasks) are evaluated on the event backend, its durations,
+  # belt wait and placement rates calibrated in the stage from an MJX run of the base and reactive entries against
+  # the same humans (256 MJX tasks); library.evaluation=sim evaluates all 131k in MJX (2.7 G executed physics steps)
+  evaluation: event_mjx
+  side_by_side: false
 abps:
   n_tasks: 90
 scenario:

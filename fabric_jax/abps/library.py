@@ -29,6 +29,7 @@ fully observable MDP file, e.g. ``reactive.pomdpx``, becomes the REACTIVE entry)
 from __future__ import annotations
 
 import dataclasses
+import time
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -220,10 +221,15 @@ def evaluate_entries(key, robot_policies: ctl.RobotPolicy, humans, scenario: Sce
         from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
 
         pid, tid, _ = pair_grid(n_pol, n_hum)
-        _, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, scenario, env_params)
+        from fabric_jax.sim.mjx_backend import sequential_tick_counts
+
+        steps, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, scenario, env_params)
         info.update({k: par[k] for k in ("rounds", "tasks_run", "widths", "settled", "compile_s", "round_s",
                                          "useful_ticks", "executed_ticks_per_round", "dependent_ticks",
                                          "executed_physics_steps", "useful_physics_steps") if k in par})
+        # the same logs' depth had the tasks run one after another (``rollout``): the comparison's baseline
+        seq = sequential_tick_counts(steps, scenario.scene.control_dt, scenario.scene.n_substeps)
+        info["sequential"] = {k: seq[k] for k in ("dependent_ticks", "executed_physics_steps")}
     else:
         _, tasks, _ = rollout(key, robot_policies, humans, scenario, env_params=env_params)
     u = np.asarray(tasks.utility, np.float64)
@@ -303,7 +309,10 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     if solve_fn is None:
         cfg = pbvi_config or PBVIConfig()
         solve_fn = lambda m, kk: solve_pomdp_batch(m, cfg, kk)  # noqa: E731
+    t0 = time.perf_counter()
     pols = solve_fn(allm, k_solve)
+    jax.block_until_ready(pols.lower)
+    t_solve = time.perf_counter() - t0
     n_all = n_candidates + 1
     kinds = np.full(n_all + int(include_reactive), ctl.APOMDP, np.int32)
     models_e, pols_e = allm, pols
@@ -316,17 +325,19 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(eval_tasks),
                              obs_model=obs_alpha, log_steps=False)
     humans = sample_types(k_hum, int(n_eval_humans)).traits
-    info: dict = dict(evaluation=evaluation)
+    info: dict = dict(evaluation=evaluation, solve_s=t_solve)  # seconds: wall, compiles included
     world = env_params
     if evaluation == "event_mjx":
         named = [0] + ([len(kinds) - 1] if include_reactive else [])
+        t0 = time.perf_counter()
         world, n_cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
                                             env_params, side_by_side)
-        info.update(calibration_steps=n_cal, calibration_entries=len(named))
+        info.update(calibration_steps=n_cal, calibration_entries=len(named), calibration_s=time.perf_counter() - t0)
     if evaluation != "sim":
         sc = dataclasses.replace(sc, backend="event")
+    t0 = time.perf_counter()
     util, ev_info = evaluate_entries(k_roll, rps, humans, sc, world, side_by_side)
-    info.update(ev_info)
+    info.update(ev_info, evaluation_s=time.perf_counter() - t0)
     prof = util.mean(-1)
     mean_u = prof.mean(1)
 

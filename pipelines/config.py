@@ -181,6 +181,7 @@ _CHOICES = {
     "model.name": ("user_study", "simulation"),
     "humans.distribution": ("beta", "uniform"),
     "library.cluster": ("kmedoids", "agglomerative"),
+    "library.evaluation": ("sim", "event", "event_mjx"),  # fabric_jax.abps.library.EVALUATIONS
     "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
     "sim.setting": ("user_study", "simulation_study"),

@@ -47,8 +47,9 @@ def compute(ctx: engine.StageContext) -> dict:
             lib, ev_info = lib
             bar.update(int(lc.n_candidates) + 1)
         log.info("library: candidates evaluated (%s)", ", ".join(
-            f"{k}={ev_info[k]}" for k in ("evaluation", "backend", "method", "tasks", "rounds", "dependent_ticks",
-                                          "calibration_steps") if k in ev_info))
+            f"{k}={ev_info[k]:.1f}" if k.endswith("_s") else f"{k}={ev_info[k]}"
+            for k in ("evaluation", "backend", "method", "tasks", "rounds", "dependent_ticks", "calibration_steps",
+                      "solve_s", "calibration_s", "evaluation_s") if k in ev_info))
     save_library(ctx.out / "library.npz", lib)
     lib.report.to_parquet(ctx.out / "report.parquet")
     lower = np.asarray(lib.policies.lower, np.float64)

@@ -128,6 +128,9 @@ def main(argv=None):
             "round_s", "tasks_run", "calibration_sequential")}), flush=True)
         if "calibration_sequential" in rec:
             print(f"{m}: calibration run, sequential: {json.dumps(rec['calibration_sequential'])}", flush=True)
+        if a.out:  # after every method: a run stopped by its time limit keeps what finished
+            with open(a.out, "w") as f:
+                json.dump(out, f, indent=1, default=float)
     if "seq" in utils and "sbs" in utils:
         out["seq_equals_sbs"] = bool(np.array_equal(utils["seq"], utils["sbs"]))
         print(f"seq == sbs utilities: {out['seq_equals_sbs']}", flush=True)

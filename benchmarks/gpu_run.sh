@@ -6,7 +6,8 @@
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) in MJX one after another,
 #   side by side, and on the event backend calibrated from MJX: seconds, rounds, dependent steps, < 9 minutes;
-#   N5: python -m pipelines.train experiment=paper end to end (library.evaluation=event_mjx) with per-stage seconds)
+#   N5: python -m pipelines.train experiment=paper end to end (library.evaluation=event_mjx) with per-stage seconds;
+#   N5c: the same run continued on the same warm machine where N5's 500 s stopped it)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
 # More GPU measurements, one script each (wheels from .whl/ as here): benchmarks/gpu/solver_ub.sh (1,024 A-POMDPs, gap
 #   with and without the grid), solver_big.sh (RockSample(7,8)/(5,7)), fid_sim.sh (simulation-study calibration and
@@ -51,16 +52,21 @@ elif [ "$part" = N4 ]; then  # issue 19: the library stage at paper size (< 9 mi
   run mjx_library 500 python3 benchmarks/bench_mjx_library.py --backend mjx --methods event_mjx,sbs,seq \
     --out "$out/mjx_library.json"
   grep -E "^entries|^event_mjx|^sbs|^seq" "$out/mjx_library.log" | cut -c1-600
-elif [ "$part" = N5 ]; then  # issue 19's headline: experiment=paper end to end on one GPU, per stage (< 9 min)
-  rm -rf /tmp/paper_run5
+elif [ "$part" = N5 ] || [ "$part" = N5c ]; then  # issue 19's headline: experiment=paper end to end on one GPU,
+  # per stage (< 9 min a call). N5 starts afresh; N5c, on the same warm machine, continues the run where the last call
+  # stopped (finished stages are reused from outputs/paper_gpu, which stays between calls; each stage's own seconds
+  # are in its stage.json, so the stages of two calls add up to the end-to-end figure)
+  d=outputs/paper_gpu
+  [ "$part" = N5 ] && rm -rf "$d"
   SECONDS=0
-  run paper5 500 python3 -m pipelines.train experiment=paper hydra.run.dir=/tmp/paper_run5 progress=false
-  echo "paper pipeline wall s: $SECONDS (limit 500; goal 120)"
-  grep -E "stage .* done in|candidates evaluated|Error|error" "$out/paper5.log" | head -20
+  run "paper_$part" 500 python3 -m pipelines.train experiment=paper hydra.run.dir="$d" progress=false
+  echo "paper pipeline wall s this call: $SECONDS (limit 500; goal 120 end to end)"
+  grep -E "stage .* (done in|reused)|candidates evaluated|Error|error" "$out/paper_$part.log" | head -24
   python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
-    for f in sorted(glob.glob("/tmp/paper_run5/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' "$out/paper5_stages.json"
-  python3 -c 'import json, sys; print({k: v.get("seconds") for k, v in json.load(open(sys.argv[1])).items()})' \
-    "$out/paper5_stages.json"
+    for f in sorted(glob.glob(sys.argv[2] + "/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' \
+    "$out/paper_${part}_stages.json" "$d"
+  python3 -c 'import json, sys; d = json.load(open(sys.argv[1])); print({k: v.get("seconds") for k, v in d.items()},
+    "sum", round(sum(v.get("seconds", 0) for v in d.values()), 1))' "$out/paper_${part}_stages.json"
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

@@ -54,7 +54,6 @@ def main(argv=None):
     from fabric_jax.models.library import user_study_apomdp
     from fabric_jax.models.perturb import perturb_batch
     from fabric_jax.sim import controllers as ctl
-    from fabric_jax.sim.mjx_backend import sequential_tick_counts
     from fabric_jax.sim.rollout import Scenario
     from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp_batch
 
@@ -97,18 +96,10 @@ def main(argv=None):
             named = jax.tree_util.tree_map(lambda x: x[np.array([0, len(kinds) - 1])], rps)
             csc = dataclasses.replace(sc, backend="mjx")
             tc = time.perf_counter()
-            world, n_cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, csc)
-            rec["calibration_s"] = time.perf_counter() - tc
-            rec["calibration_steps"] = n_cal
-            # the calibration run's depth: its tasks one after another, the pairs' longest step per decision
-            from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
-            from fabric_jax.sim.rollout import pair_grid
-
-            if a.backend == "event":  # count the calibration rollout's depth on the event proxy
-                pid, tid, _ = pair_grid(2, a.humans)
-                st, _, _ = rollout_pairs_parallel(jax.random.fold_in(k_roll, 1), named, humans, pid, tid,
-                                                  dataclasses.replace(sc, backend="event"), count=False)
-                rec["calibration_sequential"] = sequential_tick_counts(st, sc.scene.control_dt, nsub)
+            world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, csc)
+            rec["calibration_s"] = time.perf_counter() - tc  # compile included
+            # the MJX calibration run's depth: its tasks one after another, the pairs' longest step per decision
+            rec["calibration_mjx"] = dict(cal, dependent_physics_steps=cal["dependent_ticks"] * nsub)
             te = time.perf_counter()
             u, info = evaluate_entries(k_roll, rps, humans, dataclasses.replace(sc, backend="event"), world)
             rec["event_eval_s"] = time.perf_counter() - te
@@ -125,9 +116,7 @@ def main(argv=None):
             rec["sequential"]["dependent_physics_steps"] = rec["sequential"]["dependent_ticks"] * nsub
         out["methods"][m] = rec
         print(f"{m}: {rec['seconds']:.1f} s " + json.dumps({k: v for k, v in rec.items() if k not in (
-            "round_s", "tasks_run", "calibration_sequential")}), flush=True)
-        if "calibration_sequential" in rec:
-            print(f"{m}: calibration run, sequential: {json.dumps(rec['calibration_sequential'])}", flush=True)
+            "round_s", "tasks_run")}), flush=True)
         if a.out:  # after every method: a run stopped by its time limit keeps what finished
             with open(a.out, "w") as f:
                 json.dump(out, f, indent=1, default=float)

@@ -45,8 +45,11 @@ def test_event_evaluation_calibrated_from_mjx():
     humans = sample_types(k_hum, M).traits
     sc = dataclasses.replace(SC, n_tasks=1, log_steps=False)
     named = jax.tree_util.tree_map(lambda x: x[np.array([0, K - 1])], lib.robot_policies)
-    world, n_cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, sc)
-    assert n_cal == info["calibration_steps"]
+    world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, sc)
+    assert cal["steps"] == info["calibration_steps"] and cal == dict(steps=cal["steps"], **info["calibration_mjx"])
+    # the MJX rollout's depth: 1 task of <= 10 decisions of <= 32 ticks, every pair's steps counted
+    assert cal["rounds"] == 1 and 0 < cal["dependent_ticks"] <= 10 * 32
+    assert cal["executed_physics_steps"] >= cal["useful_physics_steps"] > 0
     ev, ev_info = _gen("event", env_params=world)
     assert ev_info["evaluation"] == "event" and "calibration_steps" not in ev_info
     assert ev.names == lib.names

@@ -240,7 +240,9 @@ def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario:
                          side_by_side: bool = False):
     """The world ``env_params`` (default: the scenario's setting's) with the event backend's durations,
     belt wait and placement rates fitted (``event.calibrate``) to an MJX rollout of every (entry, human)
-    pair over ``scenario.n_tasks`` tasks. Returns (EnvParams, n calibration steps)."""
+    pair over ``scenario.n_tasks`` tasks. Returns (EnvParams, info): info has ``steps`` (decision steps fitted
+    on), ``dependent_ticks`` and ``executed_physics_steps`` of the MJX rollout (``sequential_tick_counts``, or
+    the side-by-side rounds' counts)."""
     from fabric_jax.sim.event import calibrate, calibration_table
     from fabric_jax.sim.params import as_env_params
     from fabric_jax.sim.rollout import pair_grid
@@ -252,13 +254,18 @@ def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario:
         from fabric_jax.sim.rollout import n_humans
 
         pid, tid, _ = pair_grid(int(np.shape(robot_policies.kind)[0]), n_humans(humans))
-        steps, tasks, _ = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, sc, world, count=False)
+        steps, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, sc, world)
+        counts = {k: par[k] for k in ("rounds", "dependent_ticks", "executed_physics_steps", "useful_physics_steps")}
     else:
+        from fabric_jax.sim.mjx_backend import sequential_tick_counts
+
         steps, tasks, _ = rollout(key, robot_policies, humans, sc, env_params=world)
+        seq = sequential_tick_counts(steps, sc.scene.control_dt, sc.scene.n_substeps)
+        counts = {k: seq[k] for k in ("rounds", "dependent_ticks", "executed_physics_steps", "useful_physics_steps")}
     tab = calibration_table(steps, tasks)
     ev = calibrate(tab, base=world.event, fatigue_slowdown=float(world.fatigue_slowdown),
                    timeout=float(world.same_action_timeout))
-    return world.replace(event=ev), int(len(tab))
+    return world.replace(event=ev), dict(steps=int(len(tab)), **counts)
 
 
 def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: float = 50.0,
@@ -330,9 +337,11 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     if evaluation == "event_mjx":
         named = [0] + ([len(kinds) - 1] if include_reactive else [])
         t0 = time.perf_counter()
-        world, n_cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
-                                            env_params, side_by_side)
-        info.update(calibration_steps=n_cal, calibration_entries=len(named), calibration_s=time.perf_counter() - t0)
+        world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
+                                          env_params, side_by_side)
+        info.update(calibration_steps=cal["steps"], calibration_entries=len(named),
+                    calibration_s=time.perf_counter() - t0,
+                    calibration_mjx={k: v for k, v in cal.items() if k != "steps"})
     if evaluation != "sim":
         sc = dataclasses.replace(sc, backend="event")
     t0 = time.perf_counter()

@@ -146,6 +146,33 @@ def test_regret_curve_lines_are_the_moving_average_of_the_table(run):
     assert vlines == switches, "type switches must be marked where the table says switch"
 
 
+def test_moving_average_and_bands_match_pandas_rolling_and_mean_ci():
+    """The vectorised helpers behind the curves: pandas' rolling(min_periods=1) per group (NaNs skipped, an
+    all-NaN window stays NaN) and mean_ci per task (non-finite values dropped, one value: no interval)."""
+    rng = np.random.default_rng(3)
+    rows = [(sc, m, s, t) for sc in ("a", "b") for m in ("x", "y") for s in range(3) for t in range(7)]
+    df = pd.DataFrame(rows, columns=["scenario", "method", "seed", "task"]).sample(frac=1.0, random_state=1)
+    df["v"] = rng.normal(size=len(df))
+    df.loc[df.index[:9], "v"] = np.nan
+    df.loc[(df.scenario == "a") & (df.method == "x") & (df.seed == 0) & (df.task <= 2), "v"] = np.nan
+    for w in (1, 3, 10):
+        got = F.moving_average(df, "v", w)
+        d = df.sort_values(["scenario", "method", "seed", "task"])
+        want = d.groupby(["scenario", "method", "seed"])["v"].transform(
+            lambda s: s.rolling(w, min_periods=1).mean()).reindex(df.index)
+        np.testing.assert_allclose(got.to_numpy(), want.to_numpy(), rtol=1e-12, atol=1e-12, equal_nan=True)
+        assert got.isna().sum() >= 1  # the all-NaN start of one group stays NaN
+    d = df[(df.scenario == "a") & (df.method == "x")].copy()
+    d.loc[d.index[0], "v"] = np.inf
+    b = F._band(d, "v", bounds=(-0.5, np.inf))
+    for _, r in b.iterrows():
+        m, lo, hi = F.mean_ci(d.loc[d.task == r.task, "v"], bounds=(-0.5, np.inf))
+        np.testing.assert_allclose([r["mean"], r.lo, r.hi], [m, lo, hi], rtol=1e-12, atol=1e-12, equal_nan=True)
+        assert r.n == int((d.task == r.task).sum())
+    with pytest.raises(ValueError, match="window"):
+        F.moving_average(df, "v", 0)
+
+
 def test_figures_label_their_axes_and_have_legends(run):
     figs, tables = F.all_figures(run)
     assert set(figs) == set(F.FIGURES) and set(tables) == {"regret_by_method", "short_term_tests"}

@@ -149,10 +149,31 @@ def default_window(n_tasks: int) -> int:
 
 
 def moving_average(df: pd.DataFrame, value: str, window: int, by=("scenario", "method", "seed")) -> pd.Series:
-    """Trailing moving average of ``value`` over ``task`` within each group (first tasks: what exists)."""
-    d = df.sort_values(list(by) + ["task"])
-    ma = d.groupby(list(by), sort=False)[value].transform(lambda s: s.astype(float).rolling(window, min_periods=1).mean())
-    return ma.reindex(df.index)
+    """Trailing moving average of ``value`` over ``task`` within each group (first tasks: what exists).
+
+    The mean of the non-NaN values among the group's last ``window`` tasks (NaN if there are none), as
+    ``rolling(window, min_periods=1).mean()`` per group; computed with array shifts, not per group."""
+    window = int(window)
+    if window < 1:
+        raise ValueError(f"moving_average: window must be >= 1, got {window}")
+    d = df.sort_values(list(by) + ["task"], kind="stable")
+    x = d[value].to_numpy(np.float64)
+    n = x.size
+    gid = d.groupby(list(by), sort=False).ngroup().to_numpy()  # sorted by the keys: groups are contiguous
+    idx = np.arange(n)
+    first = np.r_[True, gid[1:] != gid[:-1]] if n else np.zeros(0, bool)
+    pos = idx - np.maximum.accumulate(np.where(first, idx, 0))  # position within the group
+    ok = ~np.isnan(x)
+    xv = np.where(ok, x, 0.0)
+    tot, cnt = np.zeros(n), np.zeros(n)
+    for k in range(min(window, n)):
+        inside = pos >= k
+        src = np.where(inside, idx - k, 0)
+        tot += np.where(inside, xv[src], 0.0)
+        cnt += inside & ok[src]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ma = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan)
+    return pd.Series(ma, index=d.index).reindex(df.index)
 
 
 def mean_ci(x, level: float = 0.95, bounds=(-np.inf, np.inf)) -> tuple[float, float, float]:
@@ -174,13 +195,23 @@ def mean_ci(x, level: float = 0.95, bounds=(-np.inf, np.inf)) -> tuple[float, fl
     return m, float(np.clip(lo, *bounds)), float(np.clip(hi, *bounds))
 
 
-def _band(df: pd.DataFrame, value: str, by=("task",), bounds=(-np.inf, np.inf)) -> pd.DataFrame:
-    """Mean over seeds of per-seed values per task, with its 95% t-interval clipped to ``bounds``."""
-    rows = []
-    for k, g in df.groupby(list(by)):
-        m, lo, hi = mean_ci(g[value], bounds=bounds)
-        rows.append({by[0]: k[0] if isinstance(k, tuple) else k, "mean": m, "lo": lo, "hi": hi, "n": len(g)})
-    return pd.DataFrame(rows)
+def _band(df: pd.DataFrame, value: str, by=("task",), bounds=(-np.inf, np.inf), level: float = 0.95) -> pd.DataFrame:
+    """Mean over seeds of per-seed values per task, with its 95% t-interval clipped to ``bounds``
+    (``mean_ci`` per group, vectorised: one groupby; non-finite values are dropped)."""
+    from scipy import stats
+
+    v = df[value].astype(np.float64)
+    v = v.where(np.isfinite(v))
+    g = v.groupby([df[b] for b in by], sort=True)
+    m, sd, k, n = g.mean(), g.std(ddof=1), g.count(), g.size()
+    kk = k.to_numpy(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        h = stats.t.ppf(0.5 + level / 2, np.maximum(kk - 1, 1)) * sd.to_numpy(np.float64) / np.sqrt(kk)
+    h = np.where(kk >= 2, h, 0.0)
+    mean = m.to_numpy(np.float64)
+    lo, hi = np.clip(mean - h, *bounds), np.clip(mean + h, *bounds)
+    keys = m.index.get_level_values(0) if isinstance(m.index, pd.MultiIndex) else m.index
+    return pd.DataFrame({by[0]: np.asarray(keys), "mean": mean, "lo": lo, "hi": hi, "n": n.to_numpy()})
 
 
 def _mark_switches(ax, ev: pd.DataFrame, label: bool) -> None:
@@ -806,6 +837,8 @@ def short_term(short_term: pd.DataFrame, metrics=None):
     short_term: ``evaluate/short_term.parquet``; metrics: (column, label) pairs (default
     ``SHORT_TERM_METRICS``). Returns ``(Figure, repeated_measures_table DataFrame)``.
     """
+    from matplotlib.collections import LineCollection
+
     metrics = SHORT_TERM_METRICS if metrics is None else tuple(metrics)
     names = [m for m, _ in metrics]
     table = repeated_measures_table(short_term, names)
@@ -819,8 +852,11 @@ def short_term(short_term: pd.DataFrame, metrics=None):
         ax = axes[i // ncols, i % ncols]
         wide = d.pivot_table(index=["type_id", "seed"], columns="controller", values=m).reindex(columns=ctrls)
         data = [wide[c].dropna().to_numpy(float) for c in ctrls]
-        for row in wide.to_numpy(float):
-            ax.plot(range(1, len(ctrls) + 1), row, color="0.6", lw=0.5, alpha=0.35, zorder=1)
+        # each unit's values joined by a faint line: one collection, not one Line2D per unit
+        xs = np.arange(1, len(ctrls) + 1, dtype=float)
+        rows = wide.to_numpy(float)
+        ax.add_collection(LineCollection([np.column_stack([xs, r]) for r in rows], colors="0.6", linewidths=0.5,
+                                         alpha=0.35, zorder=1))
         bp = ax.boxplot(data, patch_artist=True, widths=0.6,
                         medianprops=dict(color="black", lw=2.4, zorder=4), zorder=2)
         ax.set_xticks(range(1, len(ctrls) + 1), ctrls)
@@ -842,8 +878,9 @@ def short_term(short_term: pd.DataFrame, metrics=None):
         ax.set_ylabel(label)
         ax.set_xlabel("controller")
         ax.grid(alpha=0.3, axis="y")
-        if i == 0:
-            ax.legend(fontsize=9, loc="best")
+    # one key for every panel, below them (a per-panel "best" placement covered the data and cost a search)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=9,
+               frameon=False)
     for j in range(len(metrics), nrows * ncols):
         axes[j // ncols, j % ncols].set_visible(False)
     n_units = int(table.n_units.max()) if len(table) else 0

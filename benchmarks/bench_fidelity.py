@@ -31,7 +31,8 @@ import numpy as np
 
 def _env(spec, scenario, setting):
     """default: the setting's world without a calibration; calibrated: with the shipped one; else a JSON file
-    on top of the uncalibrated world."""
+    on top of the uncalibrated world (its shared fields, then its ``settings[setting]`` ones, as the shipped
+    calibration is read)."""
     from fabric_jax.sim import study as st
     from fabric_jax.sim.params import load_env_params
 
@@ -42,7 +43,11 @@ def _env(spec, scenario, setting):
         from fabric_jax import fidelity
 
         return fidelity.calibrated_env_params(base, setting=setting)
-    return load_env_params(spec, base=base)
+    from fabric_jax.sim.params import env_params_from_dict
+
+    p = load_env_params(spec, base=base)
+    own = json.loads(Path(spec).read_text()).get("settings", {}).get(setting)
+    return env_params_from_dict(own, base=p, source=f"{spec}: settings.{setting}") if own else p
 
 
 def _clean(o):
@@ -82,6 +87,11 @@ def main(argv=None):
     ap.add_argument("--no-sim", action="store_true", help="skip the simulation study (user study only)")
     ap.add_argument("--give-up-fails", action="store_true",
                     help="user study: a human giving up fails the subtask at once (the rule before 2026-12-18)")
+    ap.add_argument("--human-horizon", type=int, default=None,
+                    help="simulation study humans: lookahead steps (0 = solved Q; default the study's)")
+    ap.add_argument("--human-temperature", type=float, default=None)
+    ap.add_argument("--human-epsilon", type=float, default=None)
+    ap.add_argument("--human-leaf", default=None, help="random | zero | optimal")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -106,8 +116,13 @@ def main(argv=None):
     sim = S = env = None
     if not a.no_sim:
         t = time.perf_counter()
+        over = {k: v for k, v in dict(horizon=a.human_horizon, temperature=a.human_temperature,
+                                      epsilon=a.human_epsilon, leaf=a.human_leaf).items() if v is not None}
+        shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
+        res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
+                                        leaf=shc.leaf)
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
-                                human_config=st.simulation_human_config())  # the original's sampler and noise
+                                human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t
         env = _env(a.env, S.scenario, "simulation_study")
         t = time.perf_counter()

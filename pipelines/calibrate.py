@@ -137,9 +137,21 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
                           w_rank=float(c.w_rank), w_mu=float(c.w_mu))
     final = fin(np.stack([res.best_u, space.to_unit(base)]))
     final.index = ["best", "base"]
-    best = space.apply(base, res.best_u)
-    return dict(result=res, final=final, best=best, base=base, study=S, space=space,
+    chosen = choose_final(final)
+    best = space.apply(base, res.best_u) if chosen == "best" else base
+    return dict(result=res, final=final, best=best, base=base, study=S, space=space, chosen=chosen,
                 seconds=dict(solve=t_solve, search=t_search), n_settings=int(len(res.history)))
+
+
+def choose_final(final) -> str:
+    """"best" (the search's best setting) or "base" (the start), whichever has the lower fit loss re-measured at
+    the final size (``final``: rows best, base, column loss): the search ranks settings on few packages, so its
+    best can be noise; the start is always a candidate, and the shipped fit is never worse than it on the fit
+    loss."""
+    lb, lz = float(final.loc["best", "loss"]), float(final.loc["base", "loss"])
+    if not (np.isfinite(lb) and np.isfinite(lz)):
+        raise ValueError(f"calibrate: final fit loss not finite (best {lb}, base {lz})")
+    return "best" if lb <= lz else "base"
 
 
 @engine.register("calibrate", sections=("seed", "calibrate", "solver", "humans", "sim"))
@@ -160,7 +172,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 "GPL-3.0)", fit_cells="checkerboard (p + t even)", loss=f"tv_fit + {cfg.calibrate.w_rank} (1 - "
                 f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"), best_final=fin["best"],
-                base_final=fin["base"], bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
+                base_final=fin["base"], chosen=out["chosen"], humans=_humans_meta(), bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
                base_values={n: float(v) for n, v in zip(space.names, space.values(space.to_unit(out["base"])))},
@@ -172,13 +184,23 @@ def compute(ctx: engine.StageContext) -> dict:
         target = Path(str(fidelity.calibrated_file()))
         write_calibration(target, out["best"], space, meta)
         log.info("calibrate: wrote the package's calibration %s", target)
-    b, z = fin["best"], fin["base"]
-    log.info("calibrate: %d settings; held-out TV %.3f (base %.3f), Spearman all %.2f (base %.2f)",
-             out["n_settings"], b["tv_heldout"], z["tv_heldout"], b["spearman_all"], z["spearman_all"])
+    b, z = fin[out["chosen"]], fin["base"]
+    log.info("calibrate: %d settings; shipped %s; held-out TV %.3f (base %.3f), Spearman all %.2f (base %.2f)",
+             out["n_settings"], out["chosen"], b["tv_heldout"], z["tv_heldout"], b["spearman_all"], z["spearman_all"])
     return {"settings": out["n_settings"], "tv_heldout": round(b["tv_heldout"], 4),
             "tv_heldout_base": round(z["tv_heldout"], 4), "spearman": round(b["spearman_all"], 3),
             "spearman_base": round(z["spearman_all"], 3), "loss": round(b["loss"], 4),
-            "search_s": round(out["seconds"]["search"], 1), "package": bool(cfg.calibrate.write_package)}
+            "search_s": round(out["seconds"]["search"], 1), "package": bool(cfg.calibrate.write_package),
+            "chosen": out["chosen"]}
+
+
+def _humans_meta() -> dict:
+    """The simulation study's humans the fit was made for (``sim.study.simulation_human_config``)."""
+    from fabric_jax.sim import study as st
+
+    h = st.simulation_human_config()
+    return dict(temperature=h.temperature, epsilon=h.epsilon, horizon=h.horizon, leaf=h.leaf,
+                sampler="MC_SAMPLER_RULES", fatigue=h.fatigue)
 
 
 main = entry(("calibrate",))

@@ -186,3 +186,13 @@ def test_calibrate_config_problems_name_the_key():
     msg = " ".join(check(cfg))
     for key in ("calibrate.n_samples=0", "calibrate.shrink=1.5", "calibrate.start='x'", "fidelity.sim_tasks=0"):
         assert key in msg, key
+
+
+def test_the_final_choice_never_ships_a_setting_worse_than_the_start():
+    from pipelines.calibrate import choose_final
+
+    f = pd.DataFrame({"loss": [0.30, 0.35]}, index=["best", "base"])
+    assert choose_final(f) == "best"
+    assert choose_final(f.assign(loss=[0.36, 0.35])) == "base"  # the search's best was noise at the final size
+    with pytest.raises(ValueError, match="not finite"):
+        choose_final(f.assign(loss=[np.nan, 0.35]))

@@ -288,3 +288,20 @@ def test_cell_arrays_with_task_histograms_weigh_tasks_not_steps():
     np.testing.assert_allclose(h_task[0, 0, 0, [5, 33]], [0.75, 0.25])
     with pytest.raises(ValueError, match="go together"):
         cell_arrays(counts, util, pid, tid, 1, 1, task_hist=th)
+
+
+def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
+    """A calibration fitted for other humans (action model) is stale: re-fit it (python -m pipelines.calibrate
+    calibrate.write_package=true) when ``sim.study.simulation_human_config`` changes."""
+    from fabric_jax import fidelity
+    from fabric_jax.sim import study as st
+
+    meta = json.loads(fidelity.calibrated_file().read_text())["meta"]
+    h = st.simulation_human_config()
+    assert "humans" in meta, "the shipped calibration does not say which humans it was fitted for"
+    got = meta["humans"]
+    assert (float(got["temperature"]), float(got["epsilon"]), int(got["horizon"]), got["leaf"]) == \
+        (h.temperature, h.epsilon, h.horizon, h.leaf), (got, h)
+    # the fit never ships a setting worse than its start on the re-measured fit loss
+    shipped = meta["best_final"] if meta.get("chosen", "best") == "best" else meta["base_final"]
+    assert shipped["loss"] <= meta["base_final"]["loss"]

@@ -77,7 +77,8 @@ def test_sampler_humans_plan_with_the_file_tables(types, step):
     cfg, _ = step
     t = types["beginner_tired_noncollaborative"]
     a = M.make_params(t, None, cfg)
-    b = M.make_params(t, None, M.HumanConfig(temperature=cfg.temperature, epsilon=cfg.epsilon))
+    b = M.make_params(t, None, M.HumanConfig(temperature=cfg.temperature, epsilon=cfg.epsilon, horizon=cfg.horizon,
+                                             leaf=cfg.leaf))  # the same planner, without the sampler's rules
     np.testing.assert_allclose(np.asarray(a.Q), np.asarray(b.Q), rtol=1e-6)
     assert not np.allclose(np.asarray(a.T_r[0]), np.asarray(t.T))
 
@@ -114,3 +115,97 @@ def test_simulation_study_types_order_like_the_original_on_a_small_grid(types):
         assert H[distracted, look_idle].min() > H[experts, look_idle].max()
         assert H[beginners, idle].min() > H[experts, idle].max()
     np.testing.assert_allclose(h.sum(-1), 1.0, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- the original's logged human actions
+
+
+def _bench_likelihood():
+    import importlib.util
+    from pathlib import Path
+
+    f = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_human_likelihood.py"
+    spec = importlib.util.spec_from_file_location("bench_human_likelihood", f)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_shipped_human_action_counts_cover_the_study():
+    from fabric_jax.fidelity.human_actions import human_action_counts
+
+    c = human_action_counts()
+    assert c.counts.shape == (len(st.SIM_POLICIES), len(st.SIM_TYPES), 12, 5)
+    assert c.policy_names == st.SIM_POLICIES and c.type_names == st.SIM_TYPES
+    assert c.n_actions_logged == 27592
+    assert (c.counts.sum((2, 3)) > 0).sum() >= 112  # cells with logged actions
+    # the original never draws from the end states, and its sampler carries a warn in TaskHuman out as an idle
+    assert c.counts[:, :, list(M.TERMINAL_STATES)].sum() == 0
+    assert c.counts[:, :, s_("TaskHuman"), a_("warnRobot")].sum() == 0
+
+
+def test_action_loglik_counts_only_the_cells_given_and_refuses_bad_input():
+    from fabric_jax.fidelity.human_actions import action_loglik
+
+    counts = np.zeros((2, 1, 12, 5), np.int64)
+    counts[0, 0, 0, 2] = 3  # cell (0, 0): three idles in TaskHuman
+    counts[1, 0, 0, 0] = 1  # cell (1, 0): one grasp
+    pi = np.full((1, 12, 5), 0.1)
+    pi[0, 0] = [0.5, 0.0, 0.5, 0.0, 0.0]
+    assert action_loglik(pi, counts, np.array([[True], [False]])) == pytest.approx(np.log(0.5))
+    pi[0, 0] = [0.0, 0.0, 1.0, 0.0, 0.0]
+    assert action_loglik(pi, counts, np.array([[True], [False]])) == pytest.approx(0.0)
+    assert action_loglik(pi, counts) == -np.inf  # a logged grasp the model cannot produce
+    with pytest.raises(ValueError, match="shape"):
+        action_loglik(pi[:, :5], counts)
+    with pytest.raises(ValueError, match="no logged action"):
+        action_loglik(pi, counts, np.zeros((2, 1), bool))
+    with pytest.raises(ValueError, match="non-finite"):
+        action_loglik(np.full((1, 12, 5), np.nan), counts)
+
+
+def test_raw_log_parser_counts_each_action_once(tmp_path):
+    head = ("rosbagTimestamp,task_id,step_count,who_reports,update_received_time,secs,nsecs,human_model,"
+            "action_taken_time,secs,nsecs,taken_action,belief_state,real_state,isEstimationCorrect,warnings_count,"
+            "real_obs_received,obs_with_noise,human_observables,task_status,who_succeeded,robot_model,"
+            "immediate_reward,total_disc_reward,robot_belief")
+    q = lambda x: f'"""{x}"""'  # noqa: E731
+    typ, pol = q("expert_tired_collaborative.POMDPx"), q("policy3.pomdpx")
+
+    def row(who, step, a="''", s="''", t=(0, 0), human="''", robot="''"):
+        return (f"1.5E+18,1,{step},{q(who)},,1,2,{human},,{t[0]},{t[1]},{a},{s},{s},True,0,'','',[],'',''"
+                f",{robot},'','',[]")
+
+    lines = [head, row("MANAGER", 0, human=typ, robot=pol),
+             row("HUMAN", 0, q(2), q("TaskHuman"), (10, 1), typ), row("HUMAN", 1, q(0), q("Evaluating"), (11, 5), typ),
+             row("HUMAN", 2, q(0), q("Evaluating"), (11, 5), typ)]  # the repeat after the task's end
+    (tmp_path / "part.csv").write_text("\n".join(lines) + "\n")
+    c = _bench_likelihood().parse_raw_logs(tmp_path)
+    i, j = st.SIM_POLICIES.index("policy3"), st.SIM_TYPES.index("expert_tired_collaborative")
+    assert c.sum() == 2
+    assert c[i, j, s_("TaskHuman"), a_("idle")] == 1 and c[i, j, s_("Evaluating"), a_("graspAttempt")] == 1
+    (tmp_path / "part.csv").write_text("\n".join(lines[:2] + [lines[2].replace("TaskHuman", "Nowhere")]) + "\n")
+    with pytest.raises(ValueError, match="Nowhere"):
+        _bench_likelihood().parse_raw_logs(tmp_path)
+
+
+def test_simulation_humans_explain_the_logged_actions_better_than_the_solved_q():
+    """The study's humans (bounded lookahead) against the solved-Q softmax on the held-out half of the cells."""
+    import dataclasses
+
+    from fabric_jax.abps.library import types_from_files
+    from fabric_jax.fidelity.human_actions import action_loglik, human_action_counts
+    from fabric_jax.fidelity.metrics import cell_split
+
+    _, files = st.simulation_files()
+    humans, _ = types_from_files(files)
+    c = human_action_counts().counts
+    held = ~cell_split(*c.shape[:2])
+    cfg = st.simulation_human_config()
+    ours = M.executed_action_probs(M.make_params_batch(humans, config=cfg).pi, cfg.rules)
+    solved = M.executed_action_probs(
+        M.make_params_batch(humans, config=dataclasses.replace(cfg, horizon=0)).pi, cfg.rules)
+    l_ours, l_solved = action_loglik(np.asarray(ours), c, held), action_loglik(np.asarray(solved), c, held)
+    assert cfg.horizon > 0
+    assert l_ours > l_solved + 0.05, (l_ours, l_solved)
+    assert l_ours > np.log(1 / 5) + 0.5  # far from uniform choice

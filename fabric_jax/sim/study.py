@@ -75,20 +75,18 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
                       rules=(((0,),),), give_up_fails=True)
 
 
-#: The simulation study's human action noise: softmax of the solved Q at this temperature (reward units), with
-#: this share of uniformly random actions, one pair for all 10 types. Its likelihood on the human actions the
-#: original logged in its simulation study (``results/exp4_training/exp4_parts/*/raw_data.csv`` of
-#: cangorur/human_robot_collaboration: 27,592 actions of the 10 types, each with the state it was taken in) is
-#: flat over temperatures 1-3 at epsilon 0.05 (-0.718 nats per action at 1.0, -0.664 at 2.0, -0.710 at 3.0;
-#: the pipeline's (0.5, 0.0) -1.97, uniform choice -1.61): the original's humans planned online with DESPOT,
-#: far noisier than VI's Q and not a softmax of it. 1.0 keeps the types further apart (type separation 0.33 vs
-#: 0.31 at 2.0, the original 0.39; held-out TV 0.248 vs 0.254; CPU, 50 packages x 2 seeds per cell) and lets
-#: EI beat the best fixed policy on tests/test_fidelity_regret.py's grid (at 2.0 it does not: 0.63 vs 0.44).
-SIM_HUMAN_TEMPERATURE = 1.0
-SIM_HUMAN_EPSILON = 0.05
-
-
-SIM_HUMAN_HORIZON = 0
+#: The simulation study's humans act on the Q of an 8-step lookahead from the uniform-random policy's value
+#: (``HumanConfig.horizon``/``leaf``: a bounded planner, as the original's humans planned online with DESPOT
+#: over their POMDPX type) with a softmax at temperature 2.0 (reward units) and no uniform noise (epsilon 0), one
+#: setting for all 10 types. Chosen by the mean log-likelihood per action of the human actions the original
+#: logged in its simulation study (``fidelity.human_actions``: 27,592 actions; ``benchmarks/bench_human_likelihood.py``)
+#: on the fit half of the (policy, type) cells: -0.538 nats (held-out half -0.568) against the solved Q's best
+#: -0.615 (-0.637; temperature 2.0, epsilon 0.05) and the earlier 1.0 / 0.05 -0.673 (-0.717); horizons 7-10 are
+#: within 0.01, a zero leaf scores -0.63 at best (H <= 30); a temperature per type would add 0.026 (held-out) and
+#: is not used; the per-(type, state) empirical frequencies (the ceiling of any state-based model) score -0.380.
+SIM_HUMAN_TEMPERATURE = 2.0
+SIM_HUMAN_EPSILON = 0.0
+SIM_HUMAN_HORIZON = 8
 SIM_HUMAN_LEAF = "random"
 
 

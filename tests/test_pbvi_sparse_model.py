@@ -93,8 +93,9 @@ def test_generator_specs_are_checked():
 
 
 def test_memory_plan_bounds_the_compiled_policy_compaction():
-    """finish() holds (K, K) duplicate masks (K = beliefs + actions): with the backups chunked down to one
-    belief, they are the largest buffer, and the plan must still bound what XLA allocates for them."""
+    """finish()'s duplicate detection over K = beliefs + actions vectors runs in blocks of rows: with the backups
+    chunked down to one belief it is the largest buffer; the plan bounds what XLA allocates for it, and that is
+    below the unblocked (K, K) masks (float compare and bools, ~(4 + 1) K^2: 11.8 MB here)."""
     m = random_sparse(6, 2, 3, seed=0)
     cfg = PBVIConfig(n_beliefs=1536, chunk=1, upper_chunk=1, sweep_chunk=1, n_walkers=2)
     inp = solver_inputs(m, cfg)
@@ -104,7 +105,8 @@ def test_memory_plan_bounds_the_compiled_policy_compaction():
     st = jax.eval_shape(functools.partial(init, config=c), tb, jax.random.PRNGKey(0))
     ma = jax.jit(functools.partial(finish, config=c)).lower(tb, st).compile().memory_analysis()
     measured = ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
-    assert measured > 8 * 2**20  # the (K, K) masks dominate at this size
+    K = c.n_beliefs + 2
+    assert 2**20 < measured < 5 * K * K
     assert plan.terms["policy compaction"] >= ma.temp_size_in_bytes
     assert plan.estimate >= measured
 
@@ -126,3 +128,42 @@ def test_factored_pomdpx_reads_into_the_same_sparse_model():
     bad = text.replace("<Parent>action_robot robot_0 rock0_0</Parent>", "<Parent>action_robot robot_1 rock0_0</Parent>")
     with pytest.raises(ValueError, match=r"rs\.pomdpx:\d+: .*rock0_1 has current-slice parents robot_1"):
         parse_pomdpx(bad, "rs.pomdpx", sparse=True)
+
+
+
+# (model, config, models at once): sparse lists with the sawtooth chunked by a tight limit, a dense T with the
+# Freudenthal grid, a vmapped batch with FIB (the pipeline's library solve)
+_LOOP_CASES = {
+    "sparse-chunked": (lambda: rock_sample(3, 3, sparse=True), PBVIConfig(n_beliefs=64, memory_limit=4e6), 1),
+    "dense-grid": ("user", PBVIConfig(n_beliefs=32, memory_limit=2e9), 1),
+    "batch-fib": (None, PBVIConfig(n_beliefs=32, upper="fib", n_alphas=48, memory_limit=2e9), 2),
+}
+
+LOOP_FACTOR = 2.5  # the estimate may be this many times XLA's figure, no more (measured: 1.35-1.85 on these)
+
+
+@pytest.mark.parametrize("case", sorted(_LOOP_CASES))
+def test_memory_estimate_bounds_the_compiled_solve_loop(case):
+    """The plan's estimate bounds what XLA allocates for the whole compiled solve (prepare, the while-loop of
+    steps with its carried state, finish: solve_anytime's loop chunk is the same loop) and is not loose beyond
+    LOOP_FACTOR. Before, it covered one step only: the loop held ~2.5x that (RockSample(7,8): 1,365 MiB vs an
+    estimate of 526), from the CPU's library fusions materialising the sparse gathers, and (K, K, S) / (N, S, S)
+    blocks in the policy compaction and grid tables."""
+    from fabric_jax.models.library import user_study_apomdp
+    from fabric_jax.models.perturb import perturb_batch
+    from fabric_jax.solvers.pbvi import batch_solver
+
+    make, cfg, n = _LOOP_CASES[case]
+    if n > 1:
+        models = perturb_batch(jax.random.PRNGKey(0), user_study_apomdp(), n)
+        inp = solver_inputs(models, cfg)
+        plan = plan_inputs(cfg, inp, n)
+        compiled = batch_solver(plan.config).lower(inp, jax.random.split(jax.random.PRNGKey(0), n)).compile()
+    else:
+        inp = solver_inputs(user_study_apomdp() if make == "user" else make(), cfg)
+        plan = plan_inputs(cfg, inp)
+        compiled = batch_solver(plan.config, None).lower(inp, jax.random.PRNGKey(0)).compile()
+    ma = compiled.memory_analysis()
+    measured = ma.argument_size_in_bytes + ma.output_size_in_bytes + ma.temp_size_in_bytes
+    assert plan.estimate <= plan.limit
+    assert measured <= plan.estimate <= LOOP_FACTOR * measured, (case, measured, plan.estimate, plan.terms)

@@ -62,7 +62,11 @@ anything compiles when even chunks of one do not fit. Successor beliefs are form
 (``tau = O_z * (b T_a)``), never the (A, S, S', Z) tensor; a sparse T (at most S/4 non-zeros
 per row and column) is kept as successor/predecessor lists; sawtooth anchors of large models
 keep their 64 largest entries (``anchor_support``; an anchor with a wider support is skipped,
-which keeps the bound valid).
+which keeps the bound valid). The estimate covers the whole compiled solve (prepare, the while-loop
+of steps with its carried state, finish), checked against XLA's memory analysis of the compiled
+program (within 2.5x above it on the tested shapes); the solver's programs compile without the CPU's
+library (YNNPACK) fusions (``solver_jit``), which materialised the sparse gathers: RockSample(7,8),
+64 beliefs: the loop held 1,365 MiB (estimate 526) before, 367 MiB now.
 
 Cost per iteration and model: O(B·A·S·s_T + B·A·Z·K·S) for the lower backup (K = B + A, s_T
 the non-zeros of a T row, S with a dense T) and, with the sawtooth, O(B·A·Z·B·k) for the
@@ -89,7 +93,7 @@ from fabric_jax.solvers import upper_bound as ugrid
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
            "solver_inputs", "prepare", "init", "step", "run", "is_finished", "finish", "solve_kernel",
-           "batch_solver", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
+           "batch_solver", "solver_jit", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
            "AnytimeInfo", "solve_anytime", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
 
 _NEG = -1e30
@@ -285,12 +289,21 @@ class _GridTables(NamedTuple):
     init: Any
 
 
+_GRID_ELEMS = 1 << 18  # (rows, S, S) elements of one block of the grid tables' interpolation
+
+
+def _grid_rows(S: int) -> int:
+    """Successors per block of the grid tables' Freudenthal interpolation, whose pairwise order is
+    O(S^2) per successor (S=60, M=2, all at once: 618 MiB by XLA's memory analysis)."""
+    return int(max(1, _GRID_ELEMS // (S * S)))
+
+
 def _grid_tables(inp: SolverInputs, Oz, r, Qf, M: int) -> _GridTables:
     A, S = r.shape
     P = jnp.asarray(ugrid.grid_points(S, M), r.dtype)  # (G, S)
     G, Z = P.shape[0], Oz.shape[1]
     tau = (_pred(inp, P)[:, :, None, :] * Oz[None]).reshape(G * A * Z, S)
-    idx, w = ugrid.interpolation(tau, M)
+    idx, w = _map_rows(lambda t: ugrid.interpolation(t, M), tau, _grid_rows(S))  # (rows, S, S) temporaries
     fib = jnp.max(tau @ Qf.T, axis=-1)
     corner = jnp.asarray(ugrid.corner_indices(S, M))
     return _GridTables(idx=idx.reshape(G, A, Z, S), w=w.reshape(G, A, Z, S), fib=fib.reshape(G, A, Z),
@@ -885,14 +898,26 @@ def solve_kernel(inp: SolverInputs, key, config: PBVIConfig) -> Policy:
     return finish(tb, run(tb, init(tb, key, config), config, config.max_iter), config)
 
 
+_COMPACT_ELEMS = 1 << 22  # elements of one block of duplicate-detection differences (16 MiB in float32)
+
+
+def _compact_rows(K: int, S: int) -> int:
+    """Vectors per block of ``_compact``'s duplicate detection: (rows, K, S) differences at most
+    ``_COMPACT_ELEMS`` (XLA materialises them on the CPU: (K, K, S) was 263 MiB at K=140, S=3328)."""
+    return int(max(1, min(K, _COMPACT_ELEMS // max(1, K * S))))
+
+
 def _compact(al, ac, av, B, bvalid, b0, n_alphas):
     """Drop duplicate vectors; with ``n_alphas`` keep the most-supported ones (b0's best always)."""
     K, S = al.shape
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(jnp.where(av[:, None], al, 0.0))))
-    same = jnp.max(jnp.abs(al[:, None, :] - al[None, :, :]), axis=-1) <= 1e-7 * scale  # (K, K)
-    earlier = jnp.tril(jnp.ones((K, K), bool), k=-1)  # j < i
-    dup = jnp.any(same & earlier & av[None, :], axis=-1)
-    av = av & ~dup
+
+    def dup_rows(x):  # vector i duplicates a valid earlier j: (r, K, S) differences per block of r rows
+        ai, i = x
+        same = jnp.max(jnp.abs(ai[:, None, :] - al[None]), axis=-1) <= 1e-7 * scale  # (r, K)
+        return jnp.any(same & (jnp.arange(K)[None, :] < i[:, None]) & av[None, :], axis=-1)
+
+    av = av & ~_map_rows(dup_rows, (al, jnp.arange(K)), _compact_rows(K, S))
     if n_alphas is None or n_alphas >= K:
         return al, ac, av
     v = jnp.where(av[None, :], B @ al.T, _NEG)  # (NB, K)
@@ -909,7 +934,33 @@ def batch_solver(config: PBVIConfig, map_fn: Callable | None = jax.vmap):
     """Jitted ``fn(inputs, keys) -> Policy`` solving a stacked batch with ``map_fn`` (``jax.vmap``; or e.g.
     a ``lax.map`` to trade speed for memory) over ``solve_kernel``; ``map_fn=None``: one model, one key."""
     kernel = functools.partial(solve_kernel, config=config)
-    return jax.jit(kernel if map_fn is None else map_fn(kernel))
+    return solver_jit(kernel if map_fn is None else map_fn(kernel))
+
+
+_NO_LIBRARY_FUSION = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.lru_cache(maxsize=None)
+def _compiler_options(platform: str) -> tuple:
+    """XLA options for the solver's programs on ``platform``: on the CPU, no library (YNNPACK) fusions.
+
+    Those fusions take materialised inputs, so XLA holds each sparse-T gather (A, S, k, beliefs) beside its
+    broadcast weights, and in the solve's while-loop several such buffers at once: RockSample(5,7), 64
+    beliefs: 262 MiB for the loop (XLA memory analysis) vs 88 MiB without them, and 0.26 vs 0.22 CPU s a
+    step. Empty where this jaxlib does not know the option (probed once)."""
+    if platform != "cpu":
+        return ()
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=_NO_LIBRARY_FUSION).lower(jnp.zeros(())).compile()
+    except Exception:  # noqa: BLE001 - an XLA without the option: its defaults
+        return ()
+    return tuple(_NO_LIBRARY_FUSION.items())
+
+
+def solver_jit(fn, **kw):
+    """``jax.jit`` with the solver's compiler options for the default backend (``_compiler_options``)."""
+    opts = dict(_compiler_options(jax.default_backend()))
+    return jax.jit(fn, compiler_options=opts or None, **kw)
 
 
 # --------------------------------------------------------------------------- memory
@@ -948,6 +999,14 @@ def _fmt(b: float) -> str:
     return f"{b / 2**20:.0f} MiB" if b < 2**30 else f"{b / 2**30:.2f} GiB"
 
 
+def _saw_row_bytes(f, NB, kA, A, S, G) -> int:
+    """Bytes per successor row of a sawtooth chunk: the (NB, kA) ratio terms (XLA materialises them twice,
+    e.g. S = 73; for S = 12 it fuses the minimum and the term is ~10x what it holds), remainders and masks over
+    the NB anchors, FIB's action values; with a grid (G > 0) the Freudenthal interpolation's O(S^2) order.
+    Checked against XLA's memory analysis of the compiled solve (tests/test_pbvi_sparse_model.py)."""
+    return f * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) + (2 * f * S * S if G else 0)
+
+
 def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
     config = config.resolved(S)
     NB, NW = config.n_beliefs, config.n_walkers
@@ -969,12 +1028,13 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
         "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
-        "sawtooth chunk": f * R * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) if saw else 0,
-        "expansion": f * NW * A * Z * S * 2 + (f * R * (2 * NB * kA + 4 * NB) if saw else 0),
-        # finish: duplicate detection over (K, K) (a float compare and bool masks: ~(f + 1) K^2 measured by
-        # XLA's memory analysis) beside copies of the (K, S) vectors, and with n_alphas the (NB, K) support values
-        "grid sweep / grid tables": f * G * A * Z * 4 * S,
-        "policy compaction": (f + 1) * K * K + 2 * f * K * (S + 1) + (f * NB * K if config.n_alphas else 0),
+        "sawtooth chunk": R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0,
+        "expansion": f * NW * A * Z * S * 2 + (R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0),
+        # finish: duplicate detection in blocks of rows (the (rows, K, S) differences, (rows, K) masks) beside
+        # copies of the (K, S) vectors, and with n_alphas the (NB, K) support values
+        "grid sweep / grid tables": f * G * A * Z * 4 * S + (3 * f * min(G * A * Z, _grid_rows(S)) * S * S if G else 0),
+        "policy compaction": (f + 1) * _compact_rows(K, S) * K * (S + 1) + 2 * f * K * (S + 1)
+                             + (f * NB * K if config.n_alphas else 0),
     }
     return t, trans
 
@@ -1016,7 +1076,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     rc = config.resolved(S)
     kA = min(S, rc.anchor_support or S)
     rows_max = max(NB, S if rc.corners else 0) * A * Z
-    per_r = f * (2 * NB * kA + 4 * NB + 2 * A + 2 * S)
+    per_r = _saw_row_bytes(f, NB, kA, A, S, ugrid.grid_size(S, rc.grid) if rc.upper == "sawtooth" and rc.grid else 0)
     R = int(min(rows_max, config.upper_chunk or rows_max, (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
     if C < 1:
         raise need(f"one belief's lower backup needs {_fmt(per_b)}, {_fmt(max(0, avail))} left")
@@ -1068,15 +1128,15 @@ def grow_state(st: PBVIState, n_beliefs: int) -> PBVIState:
 
 @functools.lru_cache(maxsize=None)
 def _anytime_fns(config: PBVIConfig):
-    prep = jax.jit(functools.partial(prepare, config=config))
-    ini = jax.jit(functools.partial(init, config=config))
-    fin = jax.jit(functools.partial(finish, config=config))
+    prep = solver_jit(functools.partial(prepare, config=config))
+    ini = solver_jit(functools.partial(init, config=config))
+    fin = solver_jit(functools.partial(finish, config=config))
 
     def chunk(tb, st, it_limit):
         st = run(tb, st, config, it_limit, stall=False)
         return st, is_finished(st, config, stall=False)
 
-    return prep, ini, jax.jit(chunk), fin
+    return prep, ini, solver_jit(chunk), fin
 
 
 def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float, grow: bool = True,

@@ -46,6 +46,9 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=200)
     ap.add_argument("--upper", default="sawtooth")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--calibration-exact", action="store_true",
+                    help="event_mjx: the calibration's MJX tasks one after another (default: side by side in one "
+                         "round, experiment=paper's library.calibration_one_round)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -58,9 +61,9 @@ def main(argv=None):
     from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp_batch
 
     methods = [m for m in a.methods.split(",") if m]
-    bad = set(methods) - {"seq", "sbs", "event_mjx"}
+    bad = set(methods) - {"seq", "sbs", "event_mjx", "event"}
     if bad:
-        ap.error(f"--methods: unknown {sorted(bad)} (expected seq, sbs, event_mjx)")
+        ap.error(f"--methods: unknown {sorted(bad)} (expected seq, sbs, event_mjx, event)")
     out = dict(device=str(jax.devices()[0].device_kind), backend=a.backend, candidates=a.candidates,
                humans=a.humans, tasks=a.tasks, max_steps=a.max_steps, methods={})
 
@@ -96,13 +99,16 @@ def main(argv=None):
             named = jax.tree_util.tree_map(lambda x: x[np.array([0, len(kinds) - 1])], rps)
             csc = dataclasses.replace(sc, backend="mjx")
             tc = time.perf_counter()
-            world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, csc)
+            world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, csc,
+                                              one_round=not a.calibration_exact)
             rec["calibration_s"] = time.perf_counter() - tc  # compile included
             # the MJX calibration run's depth: its tasks one after another, the pairs' longest step per decision
             rec["calibration_mjx"] = dict(cal, dependent_physics_steps=cal["dependent_ticks"] * nsub)
             te = time.perf_counter()
             u, info = evaluate_entries(k_roll, rps, humans, dataclasses.replace(sc, backend="event"), world)
             rec["event_eval_s"] = time.perf_counter() - te
+        elif m == "event":  # the event backend in the setting's world, uncalibrated (the comparison's control)
+            u, info = evaluate_entries(k_roll, rps, humans, dataclasses.replace(sc, backend="event"))
         else:
             u, info = evaluate_entries(k_roll, rps, humans, sc, side_by_side=(m == "sbs"))
         rec["seconds"] = time.perf_counter() - t0
@@ -110,13 +116,14 @@ def main(argv=None):
         utils[m] = u
         prof = u.mean(-1)
         rec["mean_utility"] = float(prof.mean())
+        rec["entry_mean_utility"] = [round(float(x), 4) for x in prof.mean(1)]
         if "dependent_ticks" in rec:
             rec["dependent_physics_steps"] = rec["dependent_ticks"] * nsub
             rec["useful_over_executed"] = rec["useful_physics_steps"] / max(rec["executed_physics_steps"], 1)
             rec["sequential"]["dependent_physics_steps"] = rec["sequential"]["dependent_ticks"] * nsub
         out["methods"][m] = rec
         print(f"{m}: {rec['seconds']:.1f} s " + json.dumps({k: v for k, v in rec.items() if k not in (
-            "round_s", "tasks_run")}), flush=True)
+            "round_s", "tasks_run", "entry_mean_utility")}), flush=True)
         if a.out:  # after every method: a run stopped by its time limit keeps what finished
             with open(a.out, "w") as f:
                 json.dump(out, f, indent=1, default=float)
@@ -124,13 +131,22 @@ def main(argv=None):
         out["seq_equals_sbs"] = bool(np.array_equal(utils["seq"], utils["sbs"]))
         print(f"seq == sbs utilities: {out['seq_equals_sbs']}", flush=True)
     ref = utils.get("seq", utils.get("sbs"))
-    if ref is not None and "event_mjx" in utils:
+    for m in ("event_mjx", "event"):
+        if ref is None or m not in utils:
+            continue
         from scipy.stats import spearmanr
 
-        a_, b_ = ref.mean((1, 2)), utils["event_mjx"].mean((1, 2))
-        out["event_mjx_vs_sim"] = dict(spearman_mean_utility=float(spearmanr(a_, b_).statistic),
-                                       mean_abs_diff=float(np.abs(a_ - b_).mean()))
-        print(f"event_mjx vs {a.backend} per-entry mean utility: {json.dumps(out['event_mjx_vs_sim'])}", flush=True)
+        a_, b_ = ref.mean((1, 2)), utils[m].mean((1, 2))
+        # the candidates the stage would prune (worst quarter by mean utility; rows 1..n are the candidates)
+        n_prune = int(np.floor(0.25 * a.candidates))
+        worst = lambda v: set(np.argsort(v[1:a.candidates + 1], kind="stable")[:n_prune].tolist())  # noqa: E731
+        wa, wb = worst(a_), worst(b_)
+        out[f"{m}_vs_{a.backend}"] = dict(
+            spearman_mean_utility=float(spearmanr(a_, b_).statistic), mean_diff=float((b_ - a_).mean()),
+            mean_abs_diff=float(np.abs(a_ - b_).mean()),
+            profile_spearman=float(spearmanr(ref.mean(-1).ravel(), utils[m].mean(-1).ravel()).statistic),
+            pruned_jaccard=len(wa & wb) / max(len(wa | wb), 1))
+        print(f"{m} vs {a.backend} per-entry mean utility: {json.dumps(out[f'{m}_vs_{a.backend}'])}", flush=True)
     if a.out:
         with open(a.out, "w") as f:
             json.dump(out, f, indent=1, default=float)

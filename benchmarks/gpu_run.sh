@@ -4,8 +4,8 @@
 #   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
-#   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) in MJX one after another,
-#   side by side, and on the event backend calibrated from MJX: seconds, rounds, dependent steps, < 9 minutes;
+#   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
+#   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
 #   N5: python -m pipelines.train experiment=paper end to end (library.evaluation=event_mjx) with per-stage seconds;
 #   N5c: the same run continued on the same warm machine where N5's 500 s stopped it)
 # Wheels missing on the machine (mujoco, mujoco-mjx, mcap, hydra) are installed from .whl/ when present.
@@ -47,11 +47,13 @@ elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a 
     --trace-dir /tmp/mjx_traces --out "$out/mjx_profile.json"
   grep -E "^width|%" "$out/mjx_profile.log"
 elif [ "$part" = N4 ]; then  # issue 19: the library stage at paper size (< 9 min): the calibrated event evaluation
-  # first (MJX calibration run of base + reactive, then 131k event tasks), then all 131k tasks in MJX side by side,
-  # then one after another (the stage before issue 19's change); the PBVI solve of 1,025 models at paper settings once
-  run mjx_library 500 python3 benchmarks/bench_mjx_library.py --backend mjx --methods event_mjx,sbs,seq \
+  # first (the MJX calibration run of base + reactive, 256 tasks in one round, then 131k event tasks), the uncalibrated
+  # event one, then all 131k tasks in MJX one after another (the stage before issue 19's change; side by side is not
+  # run: on the CPU count it needs 2 full-width rounds, the same depth and twice the executed physics steps); per entry
+  # the mean utilities' rank agreement and the pruned-set overlap of each event evaluation with MJX's
+  run mjx_library 500 python3 benchmarks/bench_mjx_library.py --backend mjx --methods event_mjx,event,seq \
     --out "$out/mjx_library.json"
-  grep -E "^entries|^event_mjx|^sbs|^seq" "$out/mjx_library.log" | cut -c1-600
+  grep -E "^entries|^event_mjx|^event|^seq" "$out/mjx_library.log" | cut -c1-700
 elif [ "$part" = N5 ] || [ "$part" = N5c ]; then  # issue 19's headline: experiment=paper end to end on one GPU,
   # per stage (< 9 min a call). N5 starts afresh; N5c, on the same warm machine, continues the run where the last call
   # stopped (finished stages are reused from outputs/paper_gpu, which stays between calls; each stage's own seconds

@@ -75,6 +75,7 @@ class LibraryConf:
     include_reactive: bool = True
     evaluation: str = "sim"  # sim (sim.backend) | event | event_mjx (event, calibrated from an MJX run of base+reactive)
     side_by_side: bool = False  # the evaluation's tasks side by side (rollout_pairs_parallel): same utilities
+    calibration_one_round: bool = False  # event_mjx: the MJX calibration's tasks side by side in one round
 
 
 @dataclass

@@ -43,6 +43,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 pbvi_config=common.pbvi_config(cfg), scenario=common.scenario(cfg, n_tasks=int(lc.eval_tasks)),
                 include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg),
                 evaluation=str(lc.get("evaluation", "sim")), side_by_side=bool(lc.get("side_by_side", False)),
+                calibration_one_round=bool(lc.get("calibration_one_round", False)),
                 return_info=True)
             lib, ev_info = lib
             bar.update(int(lc.n_candidates) + 1)

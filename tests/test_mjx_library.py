@@ -3,9 +3,9 @@
 the named entries (base, reactive) against the evaluation humans fits the event backend's durations,
 belt wait and placement rates (``mjx_calibrated_world``), and every candidate is evaluated in that world.
 
-Tiny: 3 candidates + base + reactive, 2 humans, 1 task of at most 10 decisions on a short belt; one MJX
-compile (the calibration rollout of 2 entries x 2 humans; ``mjx_calibrated_world`` called again with the
-same shapes reuses it).
+Tiny: 3 candidates + base + reactive, 2 humans, 2 tasks of at most 10 decisions on a short belt; one MJX
+compile (the calibration rollout of 2 entries x 2 humans x 2 tasks side by side in one round, experiment=paper's
+``library.calibration_one_round``; ``mjx_calibrated_world`` called again with the same shapes reuses it).
 """
 
 import dataclasses
@@ -27,15 +27,15 @@ N, K, M = 3, 4, 2
 
 
 def _gen(evaluation, **kw):
-    return generate_library(jax.random.key(4), user_study_apomdp(), n_candidates=N, n_eval_humans=M, eval_tasks=1,
+    return generate_library(jax.random.key(4), user_study_apomdp(), n_candidates=N, n_eval_humans=M, eval_tasks=2,
                             prune_fraction=0.0, k=K, scenario=SC, solve_fn=cheap_solve, evaluation=evaluation,
                             return_info=True, **kw)
 
 
 def test_event_evaluation_calibrated_from_mjx():
-    lib, info = _gen("event_mjx")
+    lib, info = _gen("event_mjx", calibration_one_round=True)
     assert info["evaluation"] == "event_mjx" and info["backend"] == "event" and info["calibration_entries"] == 2
-    assert info["calibration_steps"] > 0 and info["tasks"] == (N + 2) * M
+    assert info["calibration_steps"] > 0 and info["tasks"] == (N + 2) * M * 2
     assert lib.names[0] == "base" and lib.names[-1] == "reactive" and lib.n_policies == K
     assert np.isfinite(lib.report.mean_utility).all()
 
@@ -43,12 +43,14 @@ def test_event_evaluation_calibrated_from_mjx():
     # reactive, then the event evaluation in the fitted world gives the same library
     _, _, k_hum, k_roll, _ = jax.random.split(jax.random.key(4), 5)
     humans = sample_types(k_hum, M).traits
-    sc = dataclasses.replace(SC, n_tasks=1, log_steps=False)
+    sc = dataclasses.replace(SC, n_tasks=2, log_steps=False)
     named = jax.tree_util.tree_map(lambda x: x[np.array([0, K - 1])], lib.robot_policies)
-    world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, sc)
+    world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), named, humans, sc, one_round=True)
     assert cal["steps"] == info["calibration_steps"] and cal == dict(steps=cal["steps"], **info["calibration_mjx"])
-    # the MJX rollout's depth: 1 task of <= 10 decisions of <= 32 ticks, every pair's steps counted
+    # the MJX rollout's depth: one round, the 2 tasks side by side: one task's <= 10 decisions of <= 32 ticks
     assert cal["rounds"] == 1 and 0 < cal["dependent_ticks"] <= 10 * 32
+    # ... as wide as every task of the 2 x M pairs at once
+    assert cal["executed_physics_steps"] == cal["dependent_ticks"] * 2 * M * 2 * SCENE.n_substeps
     assert cal["executed_physics_steps"] >= cal["useful_physics_steps"] > 0
     ev, ev_info = _gen("event", env_params=world)
     assert ev_info["evaluation"] == "event" and "calibration_steps" not in ev_info

@@ -11,6 +11,7 @@ library:
   # the same humans (256 MJX tasks); library.evaluation=sim evaluates all 131k in MJX (2.7 G executed physics steps)
   evaluation: event_mjx
   side_by_side: false
+  calibration_one_round: true  # the calibration's 256 MJX tasks at once: 1 task's depth (64 decisions), not 2
 abps:
   n_tasks: 90
 scenario:

@@ -10,3 +10,4 @@ cluster: kmedoids
 # against the same humans and tasks); side_by_side: a pair's tasks side by side (the same utilities, fewer rounds)
 evaluation: sim
 side_by_side: false
+calibration_one_round: false  # event_mjx: the calibration's MJX tasks all at once (later ones from a guessed history)

@@ -237,24 +237,28 @@ def evaluate_entries(key, robot_policies: ctl.RobotPolicy, humans, scenario: Sce
 
 
 def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario: Scenario, env_params=None,
-                         side_by_side: bool = False):
+                         side_by_side: bool = False, one_round: bool = False):
     """The world ``env_params`` (default: the scenario's setting's) with the event backend's durations,
     belt wait and placement rates fitted (``event.calibrate``) to an MJX rollout of every (entry, human)
-    pair over ``scenario.n_tasks`` tasks. Returns (EnvParams, info): info has ``steps`` (decision steps fitted
-    on), ``dependent_ticks`` and ``executed_physics_steps`` of the MJX rollout (``sequential_tick_counts``, or
-    the side-by-side rounds' counts)."""
+    pair over ``scenario.n_tasks`` tasks: one after another (``rollout``), side by side (``side_by_side``:
+    the same logs), or side by side in one round (``one_round``: every task at once, a later task from the
+    history ``rollout_pairs_parallel`` guesses, the robot having interfered in every earlier one; a sample of
+    MJX steps for the fit at one task's depth, not ``rollout``'s exact chain where the guess was wrong).
+    Returns (EnvParams, info): info has ``steps`` (decision steps fitted on), ``rounds``, ``dependent_ticks``,
+    ``executed_physics_steps`` and ``useful_physics_steps`` of the MJX rollout."""
     from fabric_jax.sim.event import calibrate, calibration_table
     from fabric_jax.sim.params import as_env_params
     from fabric_jax.sim.rollout import pair_grid
 
     sc = dataclasses.replace(scenario, backend="mjx", log_steps=True, log_poses=False)
     world = as_env_params(sc, env_params)
-    if side_by_side:
+    if side_by_side or one_round:
         from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
         from fabric_jax.sim.rollout import n_humans
 
         pid, tid, _ = pair_grid(int(np.shape(robot_policies.kind)[0]), n_humans(humans))
-        steps, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, sc, world)
+        rounds = dict(max_rounds=1, check_fixed_point=False) if one_round else {}
+        steps, tasks, par = rollout_pairs_parallel(key, robot_policies, humans, pid, tid, sc, world, **rounds)
         counts = {k: par[k] for k in ("rounds", "dependent_ticks", "executed_physics_steps", "useful_physics_steps")}
     else:
         from fabric_jax.sim.mjx_backend import sequential_tick_counts
@@ -274,7 +278,8 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
                      scenario: Scenario | None = None, include_reactive: bool = True,
                      reactive_time_limit: float = 8.0,
                      solve_fn: Callable[[POMDP, Any], Policy] | None = None, env_params=None,
-                     evaluation: str = "sim", side_by_side: bool = False, return_info: bool = False):
+                     evaluation: str = "sim", side_by_side: bool = False, calibration_one_round: bool = False,
+                     return_info: bool = False):
     """A K-entry library from ``n_candidates`` perturbations of ``base`` (see module docstring).
 
     k: final size, including the named entries ("base", and "reactive" if include_reactive);
@@ -286,7 +291,9 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     ``"event_mjx"`` the event backend with its durations, belt wait and placement rates calibrated
     (``mjx_calibrated_world``) from an MJX rollout of the named entries (base, reactive) against the
     same humans and tasks (the candidates' 131k MJX tasks at paper size are what the event backend
-    saves). side_by_side: the rollouts' tasks side by side (``evaluate_entries``; the same utilities).
+    saves). side_by_side: the rollouts' tasks side by side (``evaluate_entries``; the same utilities);
+    calibration_one_round: the ``event_mjx`` calibration's MJX tasks side by side in one round
+    (``mjx_calibrated_world(one_round=True)``: one task's depth instead of eval_tasks').
     return_info: also return a dict of how the evaluation ran (backend, rounds, tick counts, calibration).
     Returns the ``Library`` (and the info dict with ``return_info``).
     """
@@ -338,7 +345,7 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
         named = [0] + ([len(kinds) - 1] if include_reactive else [])
         t0 = time.perf_counter()
         world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
-                                          env_params, side_by_side)
+                                          env_params, side_by_side, calibration_one_round)
         info.update(calibration_steps=cal["steps"], calibration_entries=len(named),
                     calibration_s=time.perf_counter() - t0,
                     calibration_mjx={k: v for k, v in cal.items() if k != "steps"})

@@ -332,6 +332,11 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
+def _take_host(tree, i):
+    """Entry ``i`` of a stacked pytree, indexed on the host (no eager gather to compile); numpy leaves."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)
+
+
 def _whole_task(k_run, rps, pol, human, hist, ev, st: _Static, obs, lb):
     hist, steps, tl = run_task(k_run, _take(rps, pol), human, hist, ev, st.sim_sc, 0)
     lb, info = type_belief_update(obs, lb, pol, getattr(steps, st.code_field), steps.valid, 0.0)
@@ -566,21 +571,27 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
                  within=bool(cfg.within_task), code_field=_code_field(obs), sim_sc=sim_sc, seg_sc=seg_sc)
     S, K, reps = int(n_seeds), library.n_policies, int(cfg.oracle_reps)
     seed_keys = jax.random.split(k_s, S)
-    # rows are padded to n_rows (the method and common-random-number sessions: equal for every kind and method
-    # subset) or, for the oracle table's K * S * reps fixed-policy sessions, to their own count: two compiles,
-    # not one, and no call pays for the largest one's padding
+    seed_kd = np.asarray(jax.random.key_data(seed_keys))  # (S, 2) uint32: rows picked on the host, no gather compile
+    # every call runs blocks of n_rows rows (the method and common-random-number sessions: equal for every kind
+    # and method subset; the oracle table's K * S * reps fixed-policy sessions in several blocks, the last one
+    # padded): one program to trace, lower and load per process, not one per row count (rows are independent)
     n_rows = max(len(EVAL_METHODS) * S, K * S)
     pm = jax.tree_util.tree_map(jnp.asarray, perf)
     sw = jnp.asarray(switch)
 
-    def run(mids, fps, sids, keys, tab):
+    def run(mids, fps, sids, kd, tab):
+        """Sessions of rows (method id, fixed policy, seed index, key data (n, 2) uint32) against the oracle table."""
         n = len(mids)
-        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], max(n, n_rows) - n, 0)])  # noqa: E731
-        kd = jax.random.key_data(keys)
-        out = _rows(jnp.asarray(pad(np.asarray(mids, np.int32))), jnp.asarray(pad(np.asarray(fps, np.int32))),
-                    jnp.asarray(pad(np.asarray(sids, np.int32))), jax.random.wrap_key_data(pad(np.asarray(kd))),
-                    humans, sw, jnp.asarray(tab, jnp.float32), library.robot_policies, pm, obs, ev, dyn, st)
-        return {k: np.asarray(v)[:n] for k, v in out.items()}
+        n_pad = -(-n // n_rows) * n_rows
+        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], n_pad - n, 0)])  # noqa: E731
+        mids, fps, sids = (pad(np.asarray(a, np.int32)) for a in (mids, fps, sids))
+        kd = pad(np.asarray(kd))
+        tab = jnp.asarray(tab, jnp.float32)
+        blocks = [_rows(jnp.asarray(mids[i:i + n_rows]), jnp.asarray(fps[i:i + n_rows]),
+                        jnp.asarray(sids[i:i + n_rows]), jax.random.wrap_key_data(kd[i:i + n_rows]),
+                        humans, sw, tab, library.robot_policies, pm, obs, ev, dyn, st)
+                  for i in range(0, n_pad, n_rows)]
+        return {k: np.concatenate([np.asarray(b[k]) for b in blocks])[:n] for k in blocks[0]}
 
     fixed_id = EVAL_METHODS.index("fixed")
     no_tab = np.zeros((S, cfg.n_tasks, K))
@@ -588,18 +599,19 @@ def evaluate_log(key, library: Library, perf: PerformanceModel, obs: Observation
         tab = mu.T[:, tt].transpose(1, 2, 0)  # (n_seeds, n_tasks, K): mu[true_type]
     else:  # fixed-policy sessions against the same humans, independent keys
         p, sd, r = (x.ravel() for x in np.meshgrid(np.arange(K), np.arange(S), np.arange(reps), indexing="ij"))
-        keys = jax.vmap(lambda k, i: jax.random.fold_in(k, 10_000 + i))(seed_keys[sd], jnp.asarray(r))
-        fix = run(np.full(p.size, fixed_id), p, sd, keys, no_tab)
+        keys = jax.vmap(lambda k, i: jax.random.fold_in(k, 10_000 + i))(
+            jax.random.wrap_key_data(jnp.asarray(seed_kd[sd])), jnp.asarray(r))
+        fix = run(np.full(p.size, fixed_id), p, sd, jax.random.key_data(keys), no_tab)
         tab = _oracle_from_sessions(fix["utility"].astype(np.float64).reshape(K, S, reps, -1), cfg)
     realised = None
     if cfg.oracle == "realised":  # every policy on the evaluated seeds' own keys (common random numbers)
         p, sd = (x.ravel() for x in np.meshgrid(np.arange(K), np.arange(S), indexing="ij"))
-        crn = run(np.full(p.size, fixed_id), p, sd, seed_keys[sd], no_tab)
+        crn = run(np.full(p.size, fixed_id), p, sd, seed_kd[sd], no_tab)
         realised = _oracle_from_sessions(crn["utility"].astype(np.float64).reshape(K, S, 1, -1), cfg)
     mids = np.repeat([EVAL_METHODS.index(m) for m in run_methods], S)
     sids = np.tile(np.arange(S), len(run_methods))
     # only the oracle method reads the table: with the realised oracle it ranks by the realised segment means
-    log = run(mids, np.full(mids.size, fixed), sids, seed_keys[sids], tab if realised is None else realised)
+    log = run(mids, np.full(mids.size, fixed), sids, seed_kd[sids], tab if realised is None else realised)
     log = {k: v.reshape((len(run_methods), S) + v.shape[1:]) for k, v in log.items()}
     log = EvalLog(**{k: np.asarray(v) for k, v in log.items()})
     info = dict(methods=run_methods, requested=methods, true_type=tt, switch=switch, position=pos,
@@ -729,14 +741,14 @@ def short_term(key, library: Library, types, type_names, n_tasks: int = 10, n_se
     i = library.index(proactive)
     if int(np.asarray(library.kinds)[i]) != ctl.APOMDP:
         raise EvalError(f"short_term: entry {proactive!r} is not an A-POMDP")
-    base = _take(library.robot_policies, i)
+    base = _take_host(library.robot_policies, i)
     react = base.__class__(kind=jnp.int32(ctl.REACTIVE), model=base.model, policy=base.policy,
                            reactive_time_limit=base.reactive_time_limit)
     if "reactive" in library.names:
-        react = _take(library.robot_policies, library.index("reactive"))
+        react = _take_host(library.robot_policies, library.index("reactive"))
     alone = base.__class__(kind=jnp.int32(ctl.NONE), model=base.model, policy=base.policy,
                            reactive_time_limit=base.reactive_time_limit)
-    rps = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), base, react, alone)
+    rps = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), base, react, alone)
     ctrl = np.asarray(["proactive", "reactive", "alone"], object)
     p, t, s = np.meshgrid(np.arange(3), np.arange(n_t), np.arange(n_seeds), indexing="ij")
     p, t, s = (x.ravel().astype(np.int32) for x in (p, t, s))

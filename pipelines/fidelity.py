@@ -78,7 +78,8 @@ def compute(ctx: engine.StageContext) -> dict:
         doc["simulation_study"]["env_params"] = src
         np.savez(ctx.out / "simulation_cells.npz", histograms=sim["histograms"], mu=sim["mu"])
     lib = load_library(ctx.inputs["library"] / "library.npz")
-    take = lambda i: jax.tree_util.tree_map(lambda x: x[i], lib.robot_policies)  # noqa: E731
+    # entries indexed on the host: no eager gather per leaf to compile
+    take = lambda i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], lib.robot_policies)  # noqa: E731
     if "base" not in lib.names:
         raise ValueError(f"fidelity: the library has no 'base' entry (entries: {list(lib.names)})")
     reactive = take(lib.index("reactive")) if "reactive" in lib.names else None

@@ -59,7 +59,8 @@ def stack_controllers(proactive: ctl.RobotPolicy, reactive: ctl.RobotPolicy | No
     if int(np.asarray(react.kind)) != ctl.REACTIVE:
         raise ValueError(f"stack_controllers: the reactive controller has kind {int(np.asarray(react.kind))}, "
                          f"expected {ctl.REACTIVE}")
-    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), proactive, react,
+    # stacked on the host (one device array per leaf, no eager stack to compile)
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), proactive, react,
                                   mk(ctl.NONE))
 
 

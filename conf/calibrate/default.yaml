@@ -3,7 +3,10 @@
 # of the (policy, type) cells; the other half is reported held out. calibrate.write_package=true also writes the
 # result (its fitted fields) as the package's shipped calibration (fabric_jax/fidelity/data/calibrated_env_params.json),
 # which both study settings load on top of their own world. (One storage tray in the simulation study: the human's
-# placement accuracy is not identifiable there and is not fitted.)
+# placement accuracy is not identifiable there and is not fitted.) The fit is for the simulation study's humans
+# (fabric_jax.sim.study.simulation_human_config, recorded in the file's meta.humans): re-fit when they change. The
+# start is always a candidate, and the start is shipped instead of the search's best when the best re-measures
+# worse on the fit loss at final_tasks x final_seeds (meta.chosen).
 n_samples: 256
 n_rounds: 3
 shrink: 0.5

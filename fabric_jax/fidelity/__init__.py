@@ -5,6 +5,7 @@
 - ``measure``: a (policy, type) grid rolled out and reduced to those quantities;
 - ``short_term``: proactive / reactive / alone with paired tests and the user-study targets;
 - ``calibration``: parameter spaces over pytrees, the fit loss, batched search and an optax surrogate.
+- ``human_actions``: the original's logged human actions per cell and a human action model's likelihood on them.
 
 ``calibrated_env_params(base)`` reads the calibrated environment parameters shipped with the package
 (``data/calibrated_env_params.json``, written by ``python -m pipelines.calibrate``).

@@ -50,6 +50,12 @@ grasp puts the human in RobotInterfered and the next state is drawn from that ro
 Evaluating; a warnRobot while the robot idles or cancels lands in RobotIsWarned. graspPlanning has no effect.
 The human plans (``Q``, ``pi``) with the file's tables as they are.
 
+Planning horizon (``HumanConfig.horizon``, ``leaf``): by default a human acts on the solved infinite-horizon Q
+(the user study's humans); with ``horizon`` H > 0 on the Q of an H-step lookahead whose leaves hold ``leaf``'s
+value (default the uniform-random policy's, an uninformed rollout), a bounded planner such as the original's
+online-DESPOT humans (the simulation study's, ``sim.study.simulation_human_config``, chosen by likelihood on the
+original's logged actions: ``benchmarks/bench_human_likelihood.py``).
+
 Responsive dynamics (per type, across the tasks of a scenario; ``HumanConfig``): after
 ``k_t`` tasks the stamina trait is scaled by ``1 - min(1, k_t / fatigue_tasks)``; with
 ``n_r`` tasks in which the robot interfered (grasped), collaborativeness is scaled by
@@ -479,7 +485,8 @@ def make_params(human, history: HumanState | None = None, config: HumanConfig = 
     """Params of ONE type (``HumanType`` with traits (4,), a (4,) array, or a ``TableType``).
 
     history: the human's counters (k_t, n_r) for the responsive blend (None: a fresh human).
-    Pure jax: jit/vmap it (or use ``make_params_batch``). Q is solved by value iteration.
+    Pure jax: jit/vmap it (or use ``make_params_batch``). Q is solved by value iteration, or with
+    ``config.horizon`` > 0 is an H-step lookahead (``lookahead_q``).
     """
     if isinstance(human, TableType):
         T = jnp.asarray(human.T, jnp.float32)

@@ -63,7 +63,6 @@ def compute(ctx: engine.StageContext) -> dict:
 def _behaviour_and_likelihood(ctx, params, traits, names, kinds, bar) -> pd.DataFrame:
     """Write types.parquet, humans.npz, behaviour.parquet and likelihood.parquet; returns the likelihood table."""
     from fabric_jax.models.library import base_apomdp
-    from fabric_jax.models.pomdp import stack
     from fabric_jax.sim import controllers as ctl
     from fabric_jax.sim.rollout import rollout
     from fabric_jax.abps.tables import task_table
@@ -77,12 +76,15 @@ def _behaviour_and_likelihood(ctx, params, traits, names, kinds, bar) -> pd.Data
     common.save_npz(ctx.out / "humans.npz", traits=traits, names=np.array(names), kinds=np.array(kinds))
     # behaviour of each type working alone (no robot)
     base = base_apomdp("user_study")
-    from fabric_jax.solvers.policy import Policy
-    import jax.numpy as jnp
+    import jax
 
-    dummy = Policy(alphas=jnp.zeros((1, base.n_states)), actions=jnp.zeros((1,), jnp.int32), valid=jnp.ones((1,), bool),
-                   lower=jnp.float32(0), upper=jnp.float32(0), iterations=jnp.int32(0), converged=jnp.bool_(True))
-    alone = stack([ctl.make_robot_policy(ctl.NONE, base, dummy)])
+    from fabric_jax.solvers.policy import Policy
+
+    # built and stacked on the host: no eager zeros/stack programs to compile for a one-entry batch
+    dummy = Policy(alphas=np.zeros((1, base.n_states), np.float32), actions=np.zeros((1,), np.int32),
+                   valid=np.ones((1,), bool), lower=np.float32(0), upper=np.float32(0), iterations=np.int32(0),
+                   converged=np.bool_(True))
+    alone = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], ctl.make_robot_policy(ctl.NONE, base, dummy))
     sc = common.scenario(cfg, n_tasks=2)
     bar.set_postfix_str("behaviour rollouts")
     steps, tasks, ids = rollout(common.stage_key(cfg, "humans/behaviour"), alone, traits, sc, n_seeds=4,

@@ -116,6 +116,18 @@ def _config_text(config) -> str:
     return yaml.safe_dump(config, sort_keys=False, default_flow_style=False)
 
 
+def save_png(fig, path, dpi: int = 100) -> None:
+    """``fig.savefig(path, dpi=dpi)`` with the layout engine run once: ``savefig`` draws a figure with a layout
+    engine twice (a draw with rendering off to place the layout, then the rendering draw); here the constrained
+    layout is placed at ``dpi`` first and the figure saved without its engine: the same pixels, one draw less."""
+    engine = fig.get_layout_engine()
+    if engine is not None:
+        fig.set_dpi(dpi)
+        engine.execute(fig)
+        fig.set_layout_engine("none")
+    fig.savefig(path, dpi=dpi)
+
+
 def _table_html(df, cls: str = "table") -> str:
     return df.to_html(index=False, float_format=lambda v: f"{v:.4g}", na_rep="n/a", classes=cls, border=0)
 
@@ -159,7 +171,7 @@ def write_report(run, out: Path, title: str = "fabric_jax run report", dpi: int 
     for name, fig in figs.items():
         path = out / f"{name}.png"
         bar.set_postfix_str(path.name)
-        fig.savefig(path, dpi=dpi)
+        save_png(fig, path, dpi=dpi)
         bar.update(1)
         png = path.read_bytes()
         files.append(path.name)

@@ -173,6 +173,24 @@ def test_moving_average_and_bands_match_pandas_rolling_and_mean_ci():
         F.moving_average(df, "v", 0)
 
 
+def test_report_png_saving_gives_savefig_pixels(run):
+    """pipelines.report.save_png places the constrained layout once and saves without the engine: the pixels of a
+    plain savefig (a figure with a colour bar, an outside legend and rotated labels)."""
+    import io
+
+    from PIL import Image
+
+    from pipelines.report import save_png
+
+    a, b = io.BytesIO(), io.BytesIO()
+    F.library_heatmap(run.tasks).savefig(a, dpi=72)
+    fig = F.library_heatmap(run.tasks)
+    save_png(fig, b, dpi=72)
+    assert fig.get_layout_engine() is None or fig.get_layout_engine().__class__.__name__ == "PlaceHolderLayoutEngine"
+    pa, pb = (np.asarray(Image.open(x)) for x in (a, b))
+    assert pa.shape == pb.shape and np.array_equal(pa, pb)
+
+
 def test_figures_label_their_axes_and_have_legends(run):
     figs, tables = F.all_figures(run)
     assert set(figs) == set(F.FIGURES) and set(tables) == {"regret_by_method", "short_term_tests"}

@@ -1039,9 +1039,17 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
     return t, trans
 
 
+# Chunk working sets where the config leaves the chunks to the plan: blocks that stay near the CPU's caches are
+# faster than one block as large as the memory allows (RockSample(5,7), 256 beliefs, CPU s per lower / sawtooth
+# backup: 256 beliefs at once 0.84, 8 (16 MiB) 0.34; 9,216 successor rows at once 0.90, 64 (8 MiB) 0.26)
+_LOWER_WORKING_SET = 16 << 20
+_UPPER_WORKING_SET = 8 << 20
+
+
 def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None,
                 dense_t: bool = True) -> MemoryPlan:
-    """Chunk sizes that keep one call's peak memory under the limit, and the estimate.
+    """Chunk sizes that keep one call's peak memory under the limit (and, unless the config fixes them, each
+    chunk's working set near ``_LOWER_WORKING_SET`` / ``_UPPER_WORKING_SET``), and the estimate.
 
     shape: (A, S, Z); n_models: models solved at once (a vmapped batch multiplies the memory);
     sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
@@ -1071,13 +1079,14 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
     per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
-    C = int(min(NB, config.chunk or NB, (avail - f * K * S) // per_b))
+    C = int(min(NB, config.chunk or max(1, _LOWER_WORKING_SET // per_b), (avail - f * K * S) // per_b))
     W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
     rc = config.resolved(S)
     kA = min(S, rc.anchor_support or S)
     rows_max = max(NB, S if rc.corners else 0) * A * Z
     per_r = _saw_row_bytes(f, NB, kA, A, S, ugrid.grid_size(S, rc.grid) if rc.upper == "sawtooth" and rc.grid else 0)
-    R = int(min(rows_max, config.upper_chunk or rows_max, (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
+    R = int(min(rows_max, config.upper_chunk or max(1, _UPPER_WORKING_SET // per_r),
+                (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
     if C < 1:
         raise need(f"one belief's lower backup needs {_fmt(per_b)}, {_fmt(max(0, avail))} left")
     if config.upper == "sawtooth" and R < 1:

@@ -14,9 +14,10 @@ Writes into ``<run dir>/calibrate/``: ``calibration.parquet`` (every setting tri
 values, round, loss and metrics), ``calibration.json`` (bounds, best values, fit and held-out metrics of the
 best and of the base setting) and ``env_params.json`` (the fitted fields of the best setting, ``load_env_params``
 on top of a setting's world). With ``calibrate.write_package=true`` they are also written as the package's
-shipped calibration (``fabric_jax/fidelity/data/calibrated_env_params.json``), which both study settings load on
-top of their own world (``fabric_jax.sim.study.setting_env_params``). The search starts from the simulation
-study's world without a calibration (the defaults and its hand-set departures).
+shipped calibration (``fabric_jax/fidelity/data/calibrated_env_params.json``) as the simulation study's own fields
+(``settings.simulation_study``, ``write_package_calibration``); the file's shared fields, which the user study
+loads on top of its world, are kept (``fabric_jax.sim.study.setting_env_params``). The search starts from the
+simulation study's world without a calibration (the defaults and its hand-set departures).
 """
 
 from __future__ import annotations
@@ -101,6 +102,42 @@ def write_calibration(path, params, space, meta, setting: str = "simulation_stud
     tmp.replace(path)
 
 
+def write_package_calibration(path, params, space, meta, setting: str = "simulation_study") -> None:
+    """The package's shipped calibration after a fit of ``setting``: every fitted field goes under
+    ``settings[setting]``, and the file's shared ``params`` (the other setting's world, the user study's) and its
+    other settings stay as they were, their fit's meta kept as ``meta.shared_params_fit``. A fit of the simulation
+    study's world is then that setting's own: re-fitting it for new simulation humans leaves the user study's world
+    (and what was measured in it) unchanged. A missing file starts empty."""
+    from pathlib import Path
+
+    from fabric_jax.sim.params import SCHEMA
+
+    path = Path(path)
+    old = json.loads(path.read_text()) if path.is_file() else {"schema": SCHEMA, "meta": {}, "params": {}}
+    if old.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: schema {old.get('schema')!r} (expected {SCHEMA!r})")
+    own = fitted_fields(params, space)
+    stray = sorted(_leaf_paths(old.get("params", {})) - _leaf_paths(own))
+    if stray:
+        raise ValueError(f"{path}: shared fields {stray} are not fitted here: {setting} would load them on top of "
+                         f"the fitted world (fit them too, or remove them from the file's params)")
+    prev = old.get("meta", {})
+    shared_meta = prev.get("shared_params_fit", prev) if old.get("params") else None
+    blob = {"schema": SCHEMA, "meta": dict(meta, fitted_setting=setting, shared_params_fit=shared_meta),
+            "params": old.get("params", {}),
+            "settings": dict(old.get("settings", {}), **{setting: own})}
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(blob, indent=1, default=float) + "\n")
+    tmp.replace(path)
+
+
+def _leaf_paths(d: dict, prefix: str = "") -> set:
+    out = set()
+    for k, v in d.items():
+        out |= _leaf_paths(v, f"{prefix}{k}.") if isinstance(v, dict) else {prefix + k}
+    return out
+
+
 def run_calibration(cfg, key, log_fn=None) -> dict:
     """The calibration of ``cfg.calibrate`` (see the module doc). Returns dict(result, final, best, base, study)."""
     import jax
@@ -182,7 +219,7 @@ def compute(ctx: engine.StageContext) -> dict:
         from pathlib import Path
 
         target = Path(str(fidelity.calibrated_file()))
-        write_calibration(target, out["best"], space, meta)
+        write_package_calibration(target, out["best"], space, meta)
         log.info("calibrate: wrote the package's calibration %s", target)
     b, z = fin[out["chosen"]], fin["base"]
     log.info("calibrate: %d settings; shipped %s; held-out TV %.3f (base %.3f), Spearman all %.2f (base %.2f)",

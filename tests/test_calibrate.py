@@ -196,3 +196,29 @@ def test_the_final_choice_never_ships_a_setting_worse_than_the_start():
     assert choose_final(f.assign(loss=[0.36, 0.35])) == "base"  # the search's best was noise at the final size
     with pytest.raises(ValueError, match="not finite"):
         choose_final(f.assign(loss=[np.nan, 0.35]))
+
+
+def test_the_package_write_keeps_the_shared_fields_and_puts_the_fit_under_its_setting(tmp_path):
+    from fabric_jax.sim.params import default_env_params, load_env_params
+    from pipelines.calibrate import write_package_calibration
+
+    base = default_env_params()
+    sp = cal.ParamSpace.from_bounds({"event.wait_time": (5, 40), "p_miss[2]": (0, 0.3)})
+    f = tmp_path / "pkg.json"
+    f.write_text(json.dumps({"schema": "fabric_jax.sim.env_params/1", "meta": {"fit": "earlier", "date": "old"},
+                             "params": {"p_miss": [0.01, 0.02, 0.03, 0.04, 0.05]},
+                             "settings": {"user_study": {"gamma": 0.9}}}))
+    write_package_calibration(f, sp.apply(base, np.array([1.0, 0.5])), sp, {"fit": "new"})
+    d = json.loads(f.read_text())
+    assert d["params"] == {"p_miss": [0.01, 0.02, 0.03, 0.04, 0.05]}  # the user study's world as it was
+    assert d["settings"]["user_study"] == {"gamma": 0.9}
+    assert d["settings"]["simulation_study"]["p_miss"][2] == pytest.approx(0.15)
+    assert d["meta"]["fit"] == "new" and d["meta"]["shared_params_fit"]["date"] == "old"
+    assert float(load_env_params(f, base=base).p_miss[2]) == pytest.approx(0.03)
+    # a shared field the fit does not set would leak into the fitted setting's world: refused, named
+    sp2 = cal.ParamSpace.from_bounds({"event.wait_time": (5, 40)})
+    with pytest.raises(ValueError, match="p_miss"):
+        write_package_calibration(f, base, sp2, {"fit": "new"})
+    g = tmp_path / "none.json"  # no file yet: the fit alone
+    write_package_calibration(g, base, sp2, {"fit": "first"})
+    assert json.loads(g.read_text())["params"] == {} and "simulation_study" in json.loads(g.read_text())["settings"]

@@ -268,8 +268,11 @@ def test_shipped_calibration_loads_with_its_setting_specific_fields():
     shared = fidelity.calibrated_env_params(base)
     sim = fidelity.calibrated_env_params(base, setting="simulation_study")
     assert float(shared.event.wait_time) == 30.0  # the user study keeps its belt
-    assert float(sim.event.wait_time) == pytest.approx(d["settings"]["simulation_study"]["event"]["wait_time"])
-    np.testing.assert_allclose(np.asarray(sim.p_miss), d["params"]["p_miss"], rtol=1e-6)
+    own = d["settings"]["simulation_study"]
+    assert float(sim.event.wait_time) == pytest.approx(own["event"]["wait_time"])
+    # the simulation study's own fields over the shared ones, which the user study keeps
+    np.testing.assert_allclose(np.asarray(sim.p_miss), own.get("p_miss", d["params"]["p_miss"]), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(shared.p_miss), d["params"]["p_miss"], rtol=1e-6)
 
 
 def test_cell_arrays_with_task_histograms_weigh_tasks_not_steps():

@@ -1,8 +1,9 @@
 # python -m pipelines.calibrate: fit EnvParams so the simulation study (14 published policies x 10 published
 # types) matches the original's trained models (fabric_jax/fidelity/data/sim_exp4_7000t.json) on the fit half
 # of the (policy, type) cells; the other half is reported held out. calibrate.write_package=true also writes the
-# result (its fitted fields) as the package's shipped calibration (fabric_jax/fidelity/data/calibrated_env_params.json),
-# which both study settings load on top of their own world. (One storage tray in the simulation study: the human's
+# result (its fitted fields) into the package's shipped calibration (fabric_jax/fidelity/data/calibrated_env_params.json)
+# as the simulation study's own fields (settings.simulation_study); the file's shared fields, the user study's
+# world, are kept. (One storage tray in the simulation study: the human's
 # placement accuracy is not identifiable there and is not fitted.) The fit is for the simulation study's humans
 # (fabric_jax.sim.study.simulation_human_config, recorded in the file's meta.humans): re-fit when they change. The
 # start is always a candidate, and the start is shipped instead of the search's best when the best re-measures

@@ -2,6 +2,8 @@
 what each baseline picks, switching schedules, hazard, unknown/drift humans, within-task switching,
 the short-term table, bad input."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -12,6 +14,7 @@ from fabric_jax.abps.observation_model import ObservationModel
 from fabric_jax.abps.performance import gaussian_model
 from fabric_jax.abps.tables import EVALUATION_COLUMNS, SHORT_TERM_COLUMNS
 from fabric_jax.humans.model import known_types
+from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario
 from test_abps_library import cheap_solve
 
@@ -167,6 +170,16 @@ def test_short_term_table(setup):
     alone = st[st.controller == "alone"]
     # no robot: every success is the human's
     assert (alone[alone.success_rate > 0].human_contribution == 1).all()
+    assert st.task_success.dtype == bool and st.warnings.dtype == np.int64
+    # one implementation with the fidelity stage's comparison: common random numbers across the controllers
+    from fabric_jax.fidelity.short_term import short_term_rollouts
+
+    take = lambda i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], lib.robot_policies)  # noqa: E731
+    react = take(lib.index("reactive"))
+    react = react if int(np.asarray(react.kind)) == ctl.REACTIVE else None
+    ref = short_term_rollouts(jax.random.key(0), take(lib.index("base")), react, traits,
+                              dataclasses.replace(SIM, n_tasks=2, obs_model=lib.obs_model), n_seeds=2, type_names=names)
+    np.testing.assert_array_equal(st.utility.to_numpy(), ref.utility.to_numpy())
 
 
 @pytest.mark.parametrize("change, msg", [

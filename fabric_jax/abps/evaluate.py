@@ -725,8 +725,11 @@ def short_term(key, library: Library, types, type_names, n_tasks: int = 10, n_se
     """Short-term adaptation: the proactive A-POMDP (library entry ``proactive``), the reactive
     baseline and no robot ("alone"), each against every type for ``n_tasks`` sequential tasks
     and ``n_seeds`` seeds. One row per (controller, type, seed, task), columns
-    ``tables.SHORT_TERM_COLUMNS``.
+    ``tables.SHORT_TERM_COLUMNS``. The rollouts are ``fidelity.short_term.short_term_rollouts``'s: the pair
+    (type, seed) sees the same random numbers under each controller (paired units).
     """
+    from fabric_jax.fidelity.short_term import short_term_rollouts
+
     check_library(library)
     types = _traits(types) if isinstance(types, HumanType) else types
     n_t = n_humans(types)
@@ -742,27 +745,14 @@ def short_term(key, library: Library, types, type_names, n_tasks: int = 10, n_se
     if int(np.asarray(library.kinds)[i]) != ctl.APOMDP:
         raise EvalError(f"short_term: entry {proactive!r} is not an A-POMDP")
     base = _take_host(library.robot_policies, i)
-    react = base.__class__(kind=jnp.int32(ctl.REACTIVE), model=base.model, policy=base.policy,
-                           reactive_time_limit=base.reactive_time_limit)
-    if "reactive" in library.names:
-        react = _take_host(library.robot_policies, library.index("reactive"))
-    alone = base.__class__(kind=jnp.int32(ctl.NONE), model=base.model, policy=base.policy,
-                           reactive_time_limit=base.reactive_time_limit)
-    rps = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), base, react, alone)
-    ctrl = np.asarray(["proactive", "reactive", "alone"], object)
-    p, t, s = np.meshgrid(np.arange(3), np.arange(n_t), np.arange(n_seeds), indexing="ij")
-    p, t, s = (x.ravel().astype(np.int32) for x in (p, t, s))
+    react = _take_host(library.robot_policies, library.index("reactive")) if "reactive" in library.names else None
+    if react is not None and int(np.asarray(react.kind)) != ctl.REACTIVE:
+        react = None  # stack_controllers' default: the reactive controller on the base entry's model
     sc = dataclasses.replace(Scenario() if sim_scenario is None else sim_scenario, n_tasks=int(n_tasks),
-                             obs_model=library.obs_model, log_steps=False)
-    _, tl = rollout_pairs(key, rps, types, p, t, sc, event_params)
-    n = int(n_tasks)
-    names = np.asarray(type_names, object) if type_names else np.arange(n_t).astype(str).astype(object)
-    f = lambda x, dt: np.asarray(x).ravel().astype(dt)  # noqa: E731
-    df = pd.DataFrame(dict(
-        controller=np.repeat(ctrl[p], n), type_id=np.repeat(t, n).astype(np.int64), type=np.repeat(names[t], n),
-        seed=np.repeat(s, n).astype(np.int64), task=np.tile(np.arange(n), len(p)),
-        task_success=f(tl.task_success, bool), success_rate=f(tl.success_rate, np.float64),
-        human_success_rate=f(tl.human_success_rate, np.float64),
-        human_contribution=f(tl.human_contribution, np.float64), efficiency=f(tl.efficiency, np.float64),
-        warnings=f(tl.warnings, np.int64), utility=f(tl.utility, np.float64), duration=f(tl.duration, np.float64)))
+                             obs_model=library.obs_model)
+    # the fidelity stage's comparison (one implementation): common random numbers across the three controllers,
+    # and the same compiled rollout as that stage's (one trace per process for both)
+    df = short_term_rollouts(key, base, react, types, sc, n_seeds=int(n_seeds),
+                             type_names=type_names if type_names else None, env_params=event_params)
+    df = df.astype({"task_success": bool, "warnings": np.int64})
     return df[list(SHORT_TERM_COLUMNS)]

@@ -102,7 +102,14 @@ def test_memory_plan_fits_tag_under_2_gb_and_refuses_clearly():
     assert plan.estimate <= 2e9 and plan.limit == int(2e9)
     assert 1 <= plan.config.chunk <= 256 and plan.config.upper_chunk >= 1
     tight = plan_inputs(cfg.replace(memory_limit=3e8), inp)
-    assert tight.config.chunk < plan.config.chunk and tight.estimate <= 3e8
+    assert tight.estimate <= 3e8
+    # on the CPU the open chunks are capped at a cache-sized working set; without that cap the limit sizes them
+    free = plan_memory(cfg, (5, 870, 30), 1, (5, 30), limit=int(2e9), dense_t=True, working_set=False)
+    free_tight = plan_memory(cfg, (5, 870, 30), 1, (5, 30), limit=int(3e8), dense_t=True, working_set=False)
+    assert free_tight.config.chunk < free.config.chunk and free_tight.estimate <= 3e8 < free.estimate
+    assert plan.config.chunk <= free.config.chunk and plan.estimate <= free.estimate
+    with pytest.raises(MemoryLimitError, match="policy-graph sweeps"):  # a term no chunk bounds: refused, not run
+        plan_inputs(cfg.replace(memory_limit=1e8), inp)
     with pytest.raises(MemoryLimitError, match=r"memory limit 48 MiB.*S=870.*belief-points"):
         plan_inputs(cfg.replace(memory_limit=48 * 2**20), inp)
     # dense, the sweeps gather whole (S, S) transition matrices per vector

@@ -1039,7 +1039,7 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
     return t, trans
 
 
-# Chunk working sets where the config leaves the chunks to the plan: blocks that stay near the CPU's caches are
+# Chunk working sets on the CPU where the config leaves the chunks to the plan: blocks that stay near the caches are
 # faster than one block as large as the memory allows (RockSample(5,7), 256 beliefs, CPU s per lower / sawtooth
 # backup: 256 beliefs at once 0.84, 8 (16 MiB) 0.34; 9,216 successor rows at once 0.90, 64 (8 MiB) 0.26)
 _LOWER_WORKING_SET = 16 << 20
@@ -1047,14 +1047,16 @@ _UPPER_WORKING_SET = 8 << 20
 
 
 def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None,
-                dense_t: bool = True) -> MemoryPlan:
+                dense_t: bool = True, working_set: bool | None = None) -> MemoryPlan:
     """Chunk sizes that keep one call's peak memory under the limit (and, unless the config fixes them, each
-    chunk's working set near ``_LOWER_WORKING_SET`` / ``_UPPER_WORKING_SET``), and the estimate.
+    chunk's working set near ``_LOWER_WORKING_SET`` / ``_UPPER_WORKING_SET`` on the CPU), and the estimate.
 
     shape: (A, S, Z); n_models: models solved at once (a vmapped batch multiplies the memory);
     sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
     or ``default_memory_limit()``); dense_t: False where T is held as lists only (a ``SparsePOMDP``: no
-    (A, S, S) array, blind policies iterated). Raises ``MemoryLimitError`` when even chunks of one do not fit.
+    (A, S, S) array, blind policies iterated); working_set: cap the open chunks at the working sets (None: on
+    the CPU backend). Raises ``MemoryLimitError`` when even chunks of one do not fit, or when the estimate
+    (with terms no chunk bounds, e.g. the policy-graph sweeps over all beliefs) exceeds the limit.
     """
     A, S, Z = (int(x) for x in shape)
     k_s, k_p = (int(x) for x in sparse_k)
@@ -1079,13 +1081,16 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
     per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
-    C = int(min(NB, config.chunk or max(1, _LOWER_WORKING_SET // per_b), (avail - f * K * S) // per_b))
+    # an accelerator wants the largest blocks (parallel width, few sequential steps)
+    cpu = jax.default_backend() == "cpu" if working_set is None else working_set
+    ws_c = max(1, _LOWER_WORKING_SET // per_b) if cpu else NB
+    C = int(min(NB, config.chunk or ws_c, (avail - f * K * S) // per_b))
     W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
     rc = config.resolved(S)
     kA = min(S, rc.anchor_support or S)
     rows_max = max(NB, S if rc.corners else 0) * A * Z
     per_r = _saw_row_bytes(f, NB, kA, A, S, ugrid.grid_size(S, rc.grid) if rc.upper == "sawtooth" and rc.grid else 0)
-    R = int(min(rows_max, config.upper_chunk or max(1, _UPPER_WORKING_SET // per_r),
+    R = int(min(rows_max, config.upper_chunk or (max(1, _UPPER_WORKING_SET // per_r) if cpu else rows_max),
                 (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
     if C < 1:
         raise need(f"one belief's lower backup needs {_fmt(per_b)}, {_fmt(max(0, avail))} left")
@@ -1095,6 +1100,9 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     cfg = config.replace(chunk=C, sweep_chunk=W, upper_chunk=R)
     fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W, dense_t)
     est = int(n_models * (sum(fixed.values()) + max(trans.values())))
+    if est > limit:
+        top = max(trans, key=trans.get)
+        raise need(f"an estimated {_fmt(est)} ({top} {_fmt(trans[top])} per model, not bounded by chunks)")
     return MemoryPlan(config=cfg, estimate=est, limit=limit, terms={**fixed, **trans})
 
 
@@ -1164,6 +1172,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     st = ini(tb, key)
     tl = time.perf_counter()
     chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
+    fin_c = fin.lower(tb, st).compile()  # ahead of time: compiling it after the last chunk overran the limit
     compile_s = time.perf_counter() - tc  # compiles and the initial bounds (blind policies, FIB)
     t0 = time.perf_counter()
     it, n, grown, last_compile, told = 0, 1, 0, t0 - tl, False
@@ -1195,6 +1204,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
                 prep, ini, chunk, fin = _anytime_fns(cfg)
                 st = grow_state(st, cfg.n_beliefs)
                 chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
+                fin_c = fin.lower(tb, st).compile()
                 last_compile = time.perf_counter() - tg
                 grown += 1
                 if log:
@@ -1204,7 +1214,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
                 if left <= dt_it:
                     break
         n = int(max(1, min(left / dt_it * 0.95, max(1.0, 1.0 / dt_it), cfg.max_iter - it)))
-    pol = fin(tb, st)
+    pol = fin_c(tb, st)
     return pol, AnytimeInfo(compile_s=compile_s, solve_s=time.perf_counter() - t0, n_beliefs=cfg.n_beliefs,
                             grown=grown, plan=plan)
 

@@ -40,11 +40,15 @@ def pbvi_config(cfg: DictConfig):
 
 
 def human_config(cfg: DictConfig):
-    from fabric_jax.humans.model import HumanConfig
+    """The humans' ``HumanConfig`` from ``cfg.humans``; the simulation study's humans follow the original
+    simulator's sampler (``MC_SAMPLER_RULES``, as ``fabric_jax.sim.study.simulation_scenario`` gives them)."""
+    from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig, Rules
 
     h = cfg.humans
-    return HumanConfig(temperature=float(h.temperature), epsilon=float(h.epsilon), fatigue=bool(h.responsive),
-                       annoyance=bool(h.responsive))
+    sampler = str(cfg.sim.get("setting", "user_study")) == "simulation_study"
+    return HumanConfig(rules=MC_SAMPLER_RULES if sampler else Rules(), temperature=float(h.temperature),
+                       epsilon=float(h.epsilon), fatigue=bool(h.responsive), annoyance=bool(h.responsive),
+                       horizon=int(h.get("horizon", 0)), leaf=str(h.get("leaf", "random")))
 
 
 def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):

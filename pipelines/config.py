@@ -38,6 +38,8 @@ class HumansConf:
     beta_b: float = 2.0
     temperature: float = 0.5  # softmax temperature over the type's Q values
     epsilon: float = 0.0
+    horizon: int = 0  # 0: act on the solved Q; H > 0: on an H-step lookahead's Q (HumanConfig.horizon)
+    leaf: str = "random"  # the lookahead's leaf value: random | zero | optimal (HumanConfig.leaf)
     responsive: bool = True  # tiredness (k_t) and annoyance (n_r) dynamics
     reference_types: list[str] = field(default_factory=list)  # POMDPX human MDPs used as extra types
     likelihood_episodes: int = 32
@@ -181,6 +183,7 @@ FILE_KEYS = ("model.path", "model.fitted", "fit.inputs", "sim.calibration", "sim
 _CHOICES = {
     "model.name": ("user_study", "simulation"),
     "humans.distribution": ("beta", "uniform"),
+    "humans.leaf": ("random", "zero", "optimal"),  # fabric_jax.humans.model.LOOKAHEAD_LEAVES
     "library.cluster": ("kmedoids", "agglomerative"),
     "library.evaluation": ("sim", "event", "event_mjx"),  # fabric_jax.abps.library.EVALUATIONS
     "solver.upper": ("fib", "sawtooth"),
@@ -200,6 +203,7 @@ _RANGES = {
     "humans.beta_b": (0, None, False, True),
     "humans.temperature": (0, None, False, True),
     "humans.epsilon": (0, 1, True, True),
+    "humans.horizon": (0, None, True, True),
     "humans.likelihood_episodes": (1, None, True, True),
     "solver.n_beliefs": (1, None, True, True),
     "solver.n_alphas": (1, None, True, True),

@@ -173,3 +173,25 @@ def test_a_warning_stops_the_robots_take_over_in_the_event_backend(library):
     assert int(r2.placed_by) == 0 and float(r2.env["rcarry"]) == 0.0  # the warning stopped it
     r3 = EventBackend.resolve(keys, ctx, r1.env, ctl.IDLE, idle, hs, hs, sc, True)
     assert int(r3.placed_by) == 2  # without a warning the robot finishes and places the cube
+
+
+def test_simulation_study_experiment_builds_the_studys_humans():
+    """experiment=simulation_study's humans are sim.study.simulation_human_config() (the calibrated ones: the same
+    temperature, epsilon, horizon, leaf, sampler rules and no fatigue); the default run keeps the solved-Q humans."""
+    from hydra import compose, initialize_config_dir
+
+    from fabric_jax.humans.model import Rules
+    from pipelines import common
+    from pipelines.app import CONF_DIR
+    from pipelines.config import ConfigError, check_config
+
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        sim = compose(config_name="config", overrides=["experiment=simulation_study"])
+        default = compose(config_name="config")
+    assert common.human_config(sim) == st.simulation_human_config()
+    hc = common.human_config(default)
+    assert (hc.horizon, hc.rules) == (0, Rules())
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        bad = compose(config_name="config", overrides=["experiment=simulation_study", "humans.leaf=last"])
+    with pytest.raises(ConfigError, match="humans.leaf='last'"):
+        check_config(bad)

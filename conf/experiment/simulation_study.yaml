@@ -6,12 +6,16 @@
 # The abps_models stage trains on the 10 POMDPX types; later stages see their traits (from the names).
 defaults:
   - override /model: simulation
-# The humans: the original simulator's sampler (fabric_jax.sim.study.simulation_human_config) with its action
-# noise (softmax temperature 1.0, epsilon 0.05, from the original's logged human actions) and no fatigue
-# or annoyance across tasks (the original trained its models with useTransitionFunction off).
+# The humans: fabric_jax.sim.study.simulation_human_config() (tests/test_study_settings.py holds these equal to
+# its SIM_HUMAN_* constants): the original simulator's sampler (pipelines.common.human_config gives the simulation
+# study MC_SAMPLER_RULES), an 8-step lookahead from the random policy's value with a softmax at temperature 2.0 and
+# no uniform noise (chosen by likelihood on the original's logged human actions), and no fatigue or annoyance
+# across tasks (the original trained its models with useTransitionFunction off).
 humans:
-  temperature: 1.0
-  epsilon: 0.05
+  temperature: 2.0
+  epsilon: 0.0
+  horizon: 8
+  leaf: random
   responsive: false
 sim:
   setting: simulation_study

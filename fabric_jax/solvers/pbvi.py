@@ -65,8 +65,9 @@ keep their 64 largest entries (``anchor_support``; an anchor with a wider suppor
 which keeps the bound valid). The estimate covers the whole compiled solve (prepare, the while-loop
 of steps with its carried state, finish), checked against XLA's memory analysis of the compiled
 program (within 2.5x above it on the tested shapes); the solver's programs compile without the CPU's
-library (YNNPACK) fusions (``solver_jit``), which materialised the sparse gathers: RockSample(7,8),
-64 beliefs: the loop held 1,365 MiB (estimate 526) before, 367 MiB now.
+library (YNNPACK) fusions (``solver_jit``), which materialised the sparse gathers, and on the CPU the
+chunks the config leaves open are capped at a cache-sized working set (faster too): RockSample(7,8),
+64 beliefs: the loop held 1,396 MiB (estimate 526) before, 103 MiB (estimate 108) now.
 
 Cost per iteration and model: O(B·A·S·s_T + B·A·Z·K·S) for the lower backup (K = B + A, s_T
 the non-zeros of a T row, S with a dense T) and, with the sawtooth, O(B·A·Z·B·k) for the

@@ -195,3 +195,36 @@ def test_simulation_study_experiment_builds_the_studys_humans():
         bad = compose(config_name="config", overrides=["experiment=simulation_study", "humans.leaf=last"])
     with pytest.raises(ConfigError, match="humans.leaf='last'"):
         check_config(bad)
+
+
+def test_event_sensing_of_the_original_sampler_keeps_a_walked_away_human_out_of_range_while_it_idles():
+    """The original's observation agent (human in range / object visible / not acting): a walkAway reads as
+    looking around alone, idling while away as nothing at all, and the grasp, look around or warning that brings
+    the human back as detected (the look around facing the station: detected + idle). At the station a look around
+    is detected + looking around + idle. Without the sampler (user study) Recovery is out of range."""
+    from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
+    from fabric_jax.sim.event import true_observables
+
+    a = {n: jnp.int32(HUMAN_ACTIONS.index(n)) for n in HUMAN_ACTIONS}
+    rec, task = jnp.int32(HUMAN_STATES.index("Recovery")), jnp.int32(HUMAN_STATES.index("TaskHuman"))
+
+    def code(act, s, away, sampler=True):
+        t5, nxt = true_observables(a[act], s, jnp.bool_(away), sampler)
+        names = "DLGWI"
+        return "".join(n if b else "." for n, b in zip(names, np.asarray(t5))), bool(nxt)
+
+    assert code("lookAround", task, False) == ("DL..I", False)
+    assert code("idle", task, False) == ("D...I", False)
+    assert code("graspAttempt", task, False) == ("D.G..", False)
+    assert code("warnRobot", task, False) == ("D..W.", False)
+    assert code("walkAway", task, False) == (".L...", True)
+    assert code("walkAway", rec, True) == (".L...", True)
+    assert code("idle", rec, True) == (".....", True)
+    assert code("lookAround", rec, True) == ("D...I", False)
+    assert code("graspAttempt", rec, True) == ("D.G..", False)
+    assert code("warnRobot", rec, True) == ("D..W.", False)
+    assert code("idle", rec, False) == ("D...I", False)  # in Recovery without having walked away: at the station
+    # the user study's rules: Recovery is out of range whatever the action, a walk-away too
+    assert code("idle", rec, False, sampler=False) == (".....", False)
+    assert code("lookAround", task, False, sampler=False) == ("DL..I", False)
+    assert code("walkAway", task, False, sampler=False) == (".....", False)

@@ -7,6 +7,7 @@ runs, ``calibrate``); the step ends when the action is done or after the
 same-action timeout, plus the decision latency. A placement lands in the right tray
 with a probability that follows expertise and fatigue (human) or ``robot_accuracy``.
 
+``true_observables`` is the event backend's sensing (what the human's action shows before recognition).
 ``EventParams`` is a pytree (vmappable); ``calibrate(step_table)`` fits its duration
 and outcome parameters and the belt wait from a step table of MJX rollouts
 (``calibration_table``), in the world the runs used (its hand-speed law), and ``save_calibration`` /
@@ -29,7 +30,7 @@ from fabric_jax import struct
 from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
 __all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
-           "calibration_table", "save_calibration", "load_calibration", "CalibrationError"]
+           "calibration_table", "save_calibration", "load_calibration", "CalibrationError", "true_observables"]
 
 N_H = len(HUMAN_ACTIONS)
 
@@ -125,6 +126,37 @@ def human_accuracy(params: EventParams, expertise, fatigue):
     """Probability that a human placement lands in the right tray."""
     acc = params.acc_lo + (params.acc_hi - params.acc_lo) * expertise - params.fatigue_penalty * fatigue
     return jnp.clip(acc, 0.0, 1.0)
+
+
+def true_observables(h, s, away, sampler: bool):
+    """The event backend's sensing before recognition: ((5,) bool detected / looking around / grasp attempt /
+    warning / idle, away after the step (bool)).
+
+    h: the human action carried out (``HUMAN_ACTIONS`` index); s: the human's state after the step; away: the
+    human walked away earlier in the subtask and has not come back (bool); sampler: the original simulator's
+    humans (``Rules.mc_sampler``, static).
+
+    A gesture at the station is detected; looking around is not acting on the task, so it reads as idle too
+    (detected + looking around + idle); a grasp attempt and a warning are detected and not idle. With the
+    sampler, as the original's simulated human and observation agent recorded its observables: a walkAway takes
+    the human out of range with its head turned away (looking around alone), and it stays out of range while
+    it idles (no observable at all) until a grasp attempt, a look around or a warning brings it back; the
+    look around that brings it back faces the station (detected + idle, not looking around). Without the
+    sampler a human in Recovery, or walking away, is not detected and nothing else is reported.
+    """
+    ga, look, idle, walk, warn = (HUMAN_ACTIONS.index(a) for a in ("graspAttempt", "lookAround", "idle",
+                                                                   "walkAway", "warnRobot"))
+    if sampler:
+        away_next = (h == walk) | (away & (h == idle))
+        detected = ~away_next
+        looking = (h == walk) | ((h == look) & ~away)
+    else:
+        away_next = jnp.zeros_like(away)
+        detected = (h != walk) & (s != HUMAN_STATES.index("Recovery"))
+        looking = h == look
+    true5 = jnp.stack([detected, looking, detected & (h == ga), detected & (h == warn),
+                       detected & ((h == idle) | (h == look))])
+    return true5, away_next
 
 
 # --------------------------------------------------------------------------- calibration

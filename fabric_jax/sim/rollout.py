@@ -68,6 +68,7 @@ from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.event import true_observables as event_true_observables
 from fabric_jax.sim.params import EnvParams, as_env_params
 from fabric_jax.sim.scene import SceneConfig
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
@@ -276,7 +277,8 @@ class EventBackend:
     """Durations and outcomes drawn from ``EventParams`` (see ``fabric_jax.sim.event``).
 
     bparams: ``EnvParams``. State: dict(wait = s the current cube has waited, carry = s the human
-    still needs to finish a placement in progress, 0 when not carrying). A human grasp that
+    still needs to finish a placement in progress, 0 when not carrying, away = the human walked away and is
+    still out of range: ``fabric_jax.sim.event.true_observables``). A human grasp that
     reaches GlobalSuccess takes the cube; the placement completes when the grasp action's
     duration is over: a placement longer than the same-action timeout spans several decision
     steps, during which the human goes on carrying (sensed: detected + grasp; the robot cannot
@@ -296,7 +298,7 @@ class EventBackend:
 
     @staticmethod
     def init(key, ctx, scenario, task_index):
-        return dict(wait=jnp.float32(0), carry=jnp.float32(0), rcarry=jnp.float32(0))
+        return dict(wait=jnp.float32(0), carry=jnp.float32(0), rcarry=jnp.float32(0), away=jnp.bool_(False))
 
     @staticmethod
     def human_busy(env):
@@ -343,19 +345,16 @@ class EventBackend:
         human_fail = (hs.s == _FAIL) & ~placed & ~held & scenario.task_config.give_up_fails
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
-        # the original simulator's humans (MC_SAMPLER_RULES) act at the station after a walk-away: only the
-        # walk itself is out of range, its head turned away (not detected + looking around)
-        sampler = scenario.human_config.rules.mc_sampler
-        detected = (h != _WALK) & ((hs.s != _RECOVERY) | sampler)
-        true5 = jnp.stack([detected, (h == _LOOK) | ((h == _WALK) & sampler), detected & (h == _GA), detected & warned,
-                           detected & ((h == _IDLE) | (h == _LOOK))])
+        # sensing (fabric_jax.sim.event.true_observables): with the original's sampler a walked-away human
+        # stays out of range while it idles
+        true5, away = event_true_observables(h, hs.s, env["away"], scenario.human_config.rules.mc_sampler)
         obs5 = sense_flip(k_conf, true5, envp.p_miss, envp.p_false)
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
         grasp_failed = (h == _GA) & (hs.s == _FAILED)
         end = sub_success | sub_fail
         zero = jnp.float32(0.0)
         return Resolution(env=dict(wait=jnp.where(end, zero, elapsed), carry=jnp.where(end, zero, carry_next),
-                                   rcarry=jnp.where(end, zero, r_next)),
+                                   rcarry=jnp.where(end, zero, r_next), away=away & ~end),
                           duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
                           action_duration=jnp.where((d_raw < timeout) & ~carrying & ~gave_up, d_raw, 0.0),

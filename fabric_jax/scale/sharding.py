@@ -148,8 +148,8 @@ def element_keys(key, n: int, keys=None):
 
 
 @functools.lru_cache(maxsize=None)
-def _compiled_map(fn: Callable, mesh: Mesh, chunk: int | None, n_bcast: int):
-    """jit(shard_map(fn over device blocks [, lax.map over chunks])) for one (fn, mesh, chunk)."""
+def _compiled_map(fn: Callable, mesh: Mesh, chunk: int | None, n_bcast: int, jit: Callable = jax.jit):
+    """jit(shard_map(fn over device blocks [, lax.map over chunks])) for one (fn, mesh, chunk, jit)."""
 
     def local(batched, *bcast):
         if chunk is None:
@@ -161,7 +161,7 @@ def _compiled_map(fn: Callable, mesh: Mesh, chunk: int | None, n_bcast: int):
         return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:]), out)
 
     in_specs = (P(AXIS),) + (P(),) * n_bcast
-    return jax.jit(_shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False))
+    return jit(_shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=P(AXIS), check_vma=False))
 
 
 def _put(tree, sharding):
@@ -169,7 +169,7 @@ def _put(tree, sharding):
 
 
 def shard_map_batch(fn: Callable, batched, *broadcast, mesh: Mesh | int | None = None, chunk: int | None = None,
-                    gather: bool = True):
+                    gather: bool = True, jit: Callable = jax.jit):
     """Run ``fn(batched, *broadcast)`` with ``batched``'s leading axis sharded over ``mesh``.
 
     fn: a traceable function whose outputs all have the input's leading axis and whose element i
@@ -177,7 +177,8 @@ def shard_map_batch(fn: Callable, batched, *broadcast, mesh: Mesh | int | None =
     (a module-level function or a cached partial) so its compile is reused.
     batched: a pytree of arrays with a common leading size n (keys included);
     broadcast: pytrees replicated on every device; chunk: elements per ``lax.map`` step on each
-    device (None: the device's whole block at once).
+    device (None: the device's whole block at once); jit: the compiling wrapper (``jax.jit``, or e.g.
+    ``pbvi.solver_jit`` with the solver's compiler options).
     Returns the outputs with the padding stripped: host numpy arrays (``gather=True``), or
     ``(outputs sharded on the mesh, n_pad, mask)`` with ``gather=False``.
     """
@@ -185,7 +186,7 @@ def shard_map_batch(fn: Callable, batched, *broadcast, mesh: Mesh | int | None =
     n = int(np.shape(jax.tree_util.tree_leaves(batched)[0])[0])
     n_pad, c = padded_size(n, _n_devices(mesh), chunk)
     padded, mask = pad_batch(batched, n_pad)
-    f = _compiled_map(fn, mesh, None if chunk is None else c, len(broadcast))
+    f = _compiled_map(fn, mesh, None if chunk is None else c, len(broadcast), jit)
     out = f(_put(padded, NamedSharding(mesh, P(AXIS))), *_put(broadcast, NamedSharding(mesh, P())))
     if not gather:
         return out, n_pad, mask
@@ -226,7 +227,8 @@ def sharded_solve(models: POMDP, config: PBVIConfig | None = None, key=None, mes
     mesh = make_mesh(mesh)
     at_once = chunk or -(-n // _n_devices(mesh))
     plan = pbvi.plan_inputs(config, inp, at_once)
-    pol = shard_map_batch(_solve_kernel(plan.config), (inp, ks), mesh=mesh, chunk=chunk)
+    # the solver's compiler options, under which its memory plan holds (pbvi.solver_jit)
+    pol = shard_map_batch(_solve_kernel(plan.config), (inp, ks), mesh=mesh, chunk=chunk, jit=pbvi.solver_jit)
     return pol.replace(action_names=tuple(models.actions))
 
 

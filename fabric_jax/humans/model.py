@@ -422,9 +422,6 @@ def action_probs(Q, temperature, epsilon):
 def _solve(T, R, gamma, config):
     from fabric_jax.solvers.value_iteration import value_iteration
 
-    if config.episodic:
-        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
-
     mdp = MDP(T=T, R=R, gamma=gamma, b0=jnp.zeros(T.shape[-1], T.dtype).at[0].set(1.0))
     return value_iteration(mdp, tol=config.vi_tol, max_iter=config.vi_max_iter, validate=False)
 
@@ -452,13 +449,13 @@ def lookahead_q(T, R, gamma, horizon: int, leaf):
 
 def _planning_q(T, R, gamma, config):
     """(Q (A, S), converged ()) the human's action values under ``config`` (solved, or a bounded lookahead)."""
+    if config.episodic:  # one reward for the solve and the lookahead alike
+        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
     if config.horizon == 0 or config.leaf == "optimal":
         sol = _solve(T, R, gamma, config)
         if config.horizon == 0:
             return sol.Q, sol.converged
         return lookahead_q(T, R, gamma, config.horizon, sol.V), sol.converged
-    if config.episodic:
-        R = R.at[:, jnp.asarray(TERMINAL_STATES), :].set(0.0)
     g = jnp.asarray(gamma, jnp.float32)
     leaf = random_policy_value(T, R, g) if config.leaf == "random" else jnp.zeros(T.shape[-1], T.dtype)
     return lookahead_q(T, R, g, config.horizon, leaf), jnp.bool_(True)

@@ -89,7 +89,7 @@ def load_library(path, report=None):
     import pandas as pd
 
     from fabric_jax.abps.library import Library, LibraryError, check_library
-    from fabric_jax.models.pomdp import POMDP
+    from fabric_jax.models.pomdp import POMDP, stack
     from fabric_jax.sim import controllers as ctl
     from fabric_jax.solvers.policy import Policy
 
@@ -116,9 +116,8 @@ def load_library(path, report=None):
         rtl = np.asarray(z["reactive_time_limit"], np.float32)
         # entries sliced and stacked on the host (numpy): no eager gather / stack programs to compile per leaf
         take = lambda tree, i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
-        entries = [ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]))
-                   for i in range(n)]
-        rps = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *entries)
+        rps = stack([ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]))
+                     for i in range(n)], host=True)
         lib = Library(names=names, robot_policies=rps, models=models, policies=policies, kinds=kinds,
                       obs_model=str(z["obs_model"]), report=pd.DataFrame() if report is None else report)
         check_library(lib)

@@ -17,12 +17,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import scipy.stats
 
+from fabric_jax.models.pomdp import stack
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs
 
@@ -59,9 +59,7 @@ def stack_controllers(proactive: ctl.RobotPolicy, reactive: ctl.RobotPolicy | No
     if int(np.asarray(react.kind)) != ctl.REACTIVE:
         raise ValueError(f"stack_controllers: the reactive controller has kind {int(np.asarray(react.kind))}, "
                          f"expected {ctl.REACTIVE}")
-    # stacked on the host (one device array per leaf, no eager stack to compile)
-    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), proactive, react,
-                                  mk(ctl.NONE))
+    return stack([proactive, react, mk(ctl.NONE)], host=True)
 
 
 def short_term_rollouts(key, proactive: ctl.RobotPolicy, reactive: ctl.RobotPolicy | None, types, scenario: Scenario,

@@ -439,8 +439,10 @@ def normalise_rows(model: POMDP | MDP, atol: float = DEFAULT_ATOL):
 # --------------------------------------------------------------------------- batching
 
 
-def stack(models: Sequence[POMDP | MDP]):
-    """Stack models of equal shapes and names into one pytree with a leading axis."""
+def stack(models: Sequence[POMDP | MDP], host: bool = False):
+    """Stack models (or other pytrees, e.g. robot policies) of equal shapes and names into one pytree with a
+    leading axis. host=True: stack with numpy on the host and give device arrays (one transfer per leaf instead
+    of an eager ``jnp.stack`` program per leaf shape to compile)."""
     if not models:
         raise ValueError("stack: no models given")
     first = models[0]
@@ -453,6 +455,8 @@ def stack(models: Sequence[POMDP | MDP]):
             if np.shape(a) != np.shape(b):
                 field = [f.name for f in dataclasses.fields(first)][j]
                 raise ValueError(f"stack: model {i} field {field} has shape {np.shape(b)}, model 0 has {np.shape(a)}")
+    if host:
+        return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *models)
     xp = jnp if any(isinstance(x, jax.Array) for x in leaves0) else np
     return jax.tree_util.tree_map(lambda *xs: xp.stack(xs), *models)
 

@@ -1,7 +1,7 @@
 """The paper's training grid with the MJX backend: wall time and where the physics steps go.
 
     python benchmarks/bench_mjx_grid.py [--policies 20] [--types 16] [--tasks 90] [--max-steps 64]
-        [--mode parallel|sequential|both] [--unroll 1] [--substeps N --timestep DT] [--alphas 200]
+        [--mode parallel|sequential|both] [--unroll 1] [--substeps N --timestep DT] [--solver CG] [--alphas 200]
         [--no-warm] [--out results.json]
 
 Policies and types as ``bench_physics.py --grid``: 18 A-POMDP entries (alpha sets of --alphas
@@ -90,6 +90,8 @@ def main(argv=None):
     ap.add_argument("--substeps", type=int, default=None,
                     help="SceneConfig.n_substeps (with --timestep: the control tick stays 0.1 s; default the scene's)")
     ap.add_argument("--timestep", type=float, default=None, help="SceneConfig.timestep (default the scene's)")
+    ap.add_argument("--solver", choices=("Newton", "CG"), default=None,
+                    help="SceneConfig.solver, MuJoCo's constraint solver (default the scene's)")
     ap.add_argument("--mode", default="parallel", choices=("parallel", "sequential", "both"))
     ap.add_argument("--small-fraction", type=float, default=0.125, help="rerun width of the parallel mode")
     ap.add_argument("--no-warm", action="store_true", help="one run only (the parallel mode reports it less its compiles)")
@@ -112,7 +114,8 @@ def main(argv=None):
         ap.error("--policies must be in 1..20 and --types in 1..16")
     dev = jax.devices()[0]
     card = _card(dev)
-    extra = {k: v for k, v in (("n_substeps", args.substeps), ("timestep", args.timestep)) if v is not None}
+    extra = {k: v for k, v in (("n_substeps", args.substeps), ("timestep", args.timestep),
+                               ("solver", args.solver)) if v is not None}
     scene = SceneConfig(substep_unroll=args.unroll, **extra)
     sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend="mjx", scene=scene, log_steps=False,
                   log_poses=False, task_ids=tuple(range(29)))

@@ -3,6 +3,7 @@
 #   bash benchmarks/gpu_run.sh A|B|C|D|M|N OUT_DIR   (M: the MJX paper grid alone, bench_mjx_grid.py;
 #   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
+#   N6: the grid with the CG constraint solver (SceneConfig.solver), at 10 x 0.01 s and 5 x 0.02 s substeps;
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
 #   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
@@ -41,6 +42,15 @@ elif [ "$part" = N2 ]; then  # issue 19's depth lever, not the default physics: 
   run mjx_grid_5x002 300 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
     --substeps 5 --timestep 0.02 --out "$out/mjx_grid_5x002.json"
   grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_5x002.log"
+elif [ "$part" = N6 ]; then  # issue 19's solver lever (about 3 minutes): the grid with MuJoCo's CG constraint
+  # solver (no batched Cholesky: potrf + trsm were ~38 % of a dependent step at width 28,800 in N3's profile),
+  # at the default 10 x 0.01 s substeps and at N2's 5 x 0.02 s
+  run mjx_grid_cg 200 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --solver CG --out "$out/mjx_grid_cg.json"
+  grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_cg.log"
+  run mjx_grid_cg_5x002 200 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_cg_5x002.json"
+  grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_cg_5x002.log"
 elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
   # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \

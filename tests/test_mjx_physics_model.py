@@ -31,7 +31,7 @@ def test_physics_model_keeps_the_cube_its_contact_and_options(cfg):
     col_f, col_s = full.geom("cube_collider").id, slim.geom("cube_collider").id
     np.testing.assert_array_equal(full.geom_size[col_f], slim.geom_size[col_s])
     np.testing.assert_array_equal(full.geom_size[full.geom("table").id], slim.geom_size[slim.geom("table").id])
-    for f in ("timestep", "gravity", "iterations", "ls_iterations", "integrator", "cone", "disableflags"):
+    for f in ("timestep", "gravity", "iterations", "ls_iterations", "integrator", "cone", "disableflags", "solver"):
         np.testing.assert_array_equal(getattr(full.opt, f), getattr(slim.opt, f), err_msg=f)
 
 
@@ -58,3 +58,29 @@ def test_physics_model_steps_like_the_full_scene(cfg):
             moved = max(moved, float(np.abs(ds.qpos - np.asarray(qpos)).max()))
         assert moved > 1e-3  # the cube fell or slid: the comparison saw dynamics, not a resting state
         assert ds.qpos[2] == pytest.approx(h, abs=0.005)  # and came to rest on the table
+
+
+def test_cg_solver_lands_and_slides_the_cube_like_newton():
+    """``SceneConfig.solver="CG"`` (no Cholesky per iteration: the GPU lever of issue 19) sets MuJoCo's CG
+    solver and moves the cube as Newton does at the scene's 2 iterations: a drop onto a tray, a throw onto
+    the table and a slide at belt speed end within 1 mm of Newton's, and every step within 5 mm."""
+    newton = mujoco.MjModel.from_xml_string(physics_mjcf(SceneConfig()))
+    cg = mujoco.MjModel.from_xml_string(physics_mjcf(SceneConfig(solver="CG")))
+    assert newton.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON and cg.opt.solver == mujoco.mjtSolver.mjSOL_CG
+    cfg = SceneConfig()
+    h = cfg.cube_half
+    starts = [((cfg.tray_x[0], cfg.tray_y, cfg.carry_height + h), (0.0, 0.0, 0.0)),
+              ((0.5, -0.5, 0.3), (0.1, -0.2, 0.5)),
+              ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
+    for qpos, qvel in starts:
+        dn, dc = mujoco.MjData(newton), mujoco.MjData(cg)
+        for d in (dn, dc):
+            d.qpos[:], d.qvel[:] = qpos, qvel
+        worst = 0.0
+        for _ in range(150):
+            mujoco.mj_step(newton, dn)
+            mujoco.mj_step(cg, dc)
+            worst = max(worst, float(np.abs(dn.qpos - dc.qpos).max()))
+        assert worst < 5e-3, (qpos, worst)
+        np.testing.assert_allclose(dc.qpos, dn.qpos, atol=1e-3, err_msg=str(qpos))
+        assert dc.qpos[2] == pytest.approx(h, abs=0.005)  # CG's cube comes to rest on the table too

@@ -254,6 +254,7 @@ def test_json_rules_naming_unknown_colour_or_tray_fail_with_path(reference_dir, 
     (dict(stop_x=2.0), "stop_x"),
     (dict(tray_x=(0.0, 0.1)), "tray_x"),
     (dict(timestep=float("nan")), "timestep"),
+    (dict(solver="PGS"), "solver"),
 ])
 def test_scene_config_errors_name_the_field(change, field):
     with pytest.raises(SceneConfigError, match=re.escape(field)):

@@ -61,6 +61,7 @@ __all__ = [
 # Action names and their integer codes (human MDP order; A-POMDP order).
 HUMAN_ACTIONS = ("graspAttempt", "lookAround", "idle", "walkAway", "warnRobot")
 ROBOT_ACTIONS = ("idle", "grasp", "cancel", "point", "graspPlanning")
+SOLVERS = ("Newton", "CG")  # the MuJoCo constraint solvers the scene may use (MJX has both)
 
 
 class SceneConfigError(ValueError):
@@ -84,6 +85,9 @@ class SceneConfig:
     timestep: float = 0.01
     n_substeps: int = 10
     solver_iterations: int = 2
+    # MuJoCo's constraint solver: "Newton" (a Cholesky of the nv x nv Hessian per iteration: on a GPU at width
+    # 28,800 the batched 3x3 potrf/trsm kernels are ~38 % of a physics step) or "CG" (no factorisation)
+    solver: str = "Newton"
     # substeps of a control tick unrolled in the compiled program (1 = a loop; n_substeps = no loop):
     # the same computation (XLA may fuse across substeps: floats can differ in the last bits),
     # fewer dependent loop iterations on a GPU, a longer compile
@@ -166,6 +170,8 @@ class SceneConfig:
             v = getattr(self, f)
             if not all(finite(x) for x in v):
                 bad(f, f"must hold finite numbers, got {v!r}")
+        if self.solver not in SOLVERS:
+            bad("solver", f"must be one of {SOLVERS}, got {self.solver!r}")
         if not isinstance(self.substep_unroll, int) or isinstance(self.substep_unroll, bool) or not (
                 1 <= self.substep_unroll <= self.n_substeps):
             bad("substep_unroll", f"must be an integer in [1, n_substeps={self.n_substeps}], got {self.substep_unroll!r}")
@@ -261,7 +267,7 @@ class SceneParams:
 
 def _option_xml(cfg: SceneConfig) -> str:
     return f"""  <compiler angle="radian"/>
-  <option timestep="{_f(cfg.timestep)}" integrator="Euler" cone="pyramidal"
+  <option timestep="{_f(cfg.timestep)}" integrator="Euler" cone="pyramidal" solver="{cfg.solver}"
           iterations="{cfg.solver_iterations}" ls_iterations="{cfg.solver_iterations}">
     <flag eulerdamp="disable"/>
   </option>"""

@@ -17,6 +17,7 @@ defaults:
 
 seed: 0
 run_name: default
+jit_cache: true   # traced programs cached on disk beside the compile cache ($FABRIC_JAX_CACHE/traced)
 
 hydra:
   run:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+from contextlib import contextmanager
 from pathlib import Path
 
 import hydra
@@ -30,18 +31,39 @@ def load_stages() -> None:
                 raise
 
 
-def enable_compilation_cache() -> None:
-    """Persist XLA compilations across runs (``$FABRIC_JAX_CACHE``, default ~/.cache/fabric_jax/jax;
-    empty: off): a rerun or a resumed run skips the compiles, which dominate small runs on a CPU."""
+def compilation_cache_dir() -> str:
+    """``$FABRIC_JAX_CACHE`` (default ~/.cache/fabric_jax/jax; empty: no caches)."""
     import os
 
-    path = os.environ.get("FABRIC_JAX_CACHE", str(Path.home() / ".cache" / "fabric_jax" / "jax"))
+    return os.environ.get("FABRIC_JAX_CACHE", str(Path.home() / ".cache" / "fabric_jax" / "jax"))
+
+
+def enable_compilation_cache() -> None:
+    """Persist XLA compilations across runs (``compilation_cache_dir``): a rerun or a resumed run skips the
+    compiles, which dominate small runs on a CPU. Every program is kept (none is too fast to compile): a warm
+    run of the default pipeline otherwise compiled ~200 small ones again (eager operations among them)."""
+    path = compilation_cache_dir()
     if not path:
         return
     import jax
 
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+@contextmanager
+def traced_program_cache(enabled: bool):
+    """``fabric_jax.jitcache`` on under ``compilation_cache_dir()/traced`` while the stages run (``jit_cache``
+    config key; off with an empty ``$FABRIC_JAX_CACHE``), restored afterwards."""
+    from fabric_jax import jitcache
+
+    before = jitcache.directory()
+    path = compilation_cache_dir()
+    jitcache.configure(Path(path) / "traced" if enabled and path else None)
+    try:
+        yield
+    finally:
+        jitcache.configure(before)
 
 
 def run_dir() -> Path:
@@ -75,7 +97,8 @@ def entry(targets: tuple[str, ...]):
             from fabric_jax.scale.distributed import init_distributed
 
             init_distributed(cfg.distributed)  # no-op for one process; before any other JAX work
-            keys = run_stages(cfg, targets)
+            with traced_program_cache(bool(cfg.get("jit_cache", True))):
+                keys = run_stages(cfg, targets)
         rd = run_dir()
         from pipelines.summary import print_summary
 

@@ -167,6 +167,9 @@ class Config:
     run_name: str = "default"
     export_dir: Optional[str] = None  # default: <run dir>/export
     progress: bool = True
+    # a disk cache of traced programs (fabric_jax.jitcache) beside the compile cache ($FABRIC_JAX_CACHE/traced):
+    # a warm run skips tracing and lowering; the results are the same programs' (off: plain jax.jit)
+    jit_cache: bool = True
 
 
 # --------------------------------------------------------------------------- checks at start

@@ -86,7 +86,7 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
-from fabric_jax import vocab
+from fabric_jax import jitcache, vocab
 from fabric_jax.abps.library import Library, _key_seed, check_library
 from fabric_jax.abps.observation_model import ObservationModel, check_models
 from fabric_jax.abps.performance import PerformanceModel
@@ -470,7 +470,7 @@ def _rows_impl(method_ids, fixed_pols, seed_idx, keys, humans, switch, orow, rps
     return jax.vmap(one)(method_ids, fixed_pols, seed_idx, keys)
 
 
-_rows = jax.jit(_rows_impl, static_argnames=("st",))
+_rows = jitcache.jit(_rows_impl, static_argnames=("st",))  # traced programs cached on disk
 
 
 def _oracle_from_sessions(u, cfg: EvalScenario):

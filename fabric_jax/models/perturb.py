@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import jitcache
 from fabric_jax.models.pomdp import POMDP
 
 __all__ = ["perturb", "perturb_batch", "perturb_rows", "DEFAULT_MIN_PROB"]
@@ -101,7 +102,7 @@ def _perturb_tables(key, T, O, concentration, perturb_T, perturb_O, min_prob):
     return T, O
 
 
-@functools.partial(jax.jit, static_argnames=("n", "perturb_T", "perturb_O", "min_prob"))
+@jitcache.jit(static_argnames=("n", "perturb_T", "perturb_O", "min_prob"))  # traced programs cached on disk
 def _perturb_batch(key, model, concentration, n, perturb_T, perturb_O, min_prob):
     keys = jax.random.split(key, n)
     return jax.vmap(lambda k: perturb(k, model, concentration, perturb_T, perturb_O, min_prob))(keys)

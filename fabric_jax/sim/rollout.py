@@ -62,6 +62,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import jitcache
 from fabric_jax.humans import spec as hspec
 from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_truth, human_step, initial_state,
                                      make_params, next_task)
@@ -591,7 +592,7 @@ def rollout_traced(keys, robot_policies, traits, policy_ids, type_ids, ev, scena
     return jax.vmap(one)(keys, policy_ids, type_ids)
 
 
-_rollout_jit = jax.jit(rollout_traced, static_argnames=("scenario",))
+_rollout_jit = jitcache.jit(rollout_traced, static_argnames=("scenario",))  # traced programs cached on disk
 
 
 def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenario, n_seeds: int = 1,

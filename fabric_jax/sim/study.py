@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fabric_jax import jitcache
 from fabric_jax.sim import rollout as ro
 from fabric_jax.sim.params import EnvParams, check_env_params
 from fabric_jax.sim.tasks import TaskConfig, default_task_config
@@ -264,7 +265,7 @@ def summarise(steps: ro.StepLog, tasks: ro.TaskLog):
                 n_recorded_tasks=(n_rec[..., 0] > 0).sum(-1).astype(jnp.int32))
 
 
-@functools.partial(jax.jit, static_argnames=("scenario",))
+@jitcache.jit(static_argnames=("scenario",))  # traced programs cached on disk
 def _study_chunk(keys, robot_policies, humans, policy_ids, type_ids, env_batch, scenario):
     def one(env):
         steps, tasks = ro.rollout_traced(keys, robot_policies, humans, policy_ids, type_ids, env, scenario)

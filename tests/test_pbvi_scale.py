@@ -3,6 +3,7 @@
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -175,15 +176,100 @@ def test_random_sparse_generator_has_the_asked_sparsity():
 
 
 def test_anytime_solve_grows_a_full_belief_set_and_converges(bench_dir):
-    """Under a time limit there is no stall stop: a full belief set doubles (recompiled) and the solve goes on
-    (here until the gap closes; the limit is far)."""
+    """Under a time limit there is no stall stop: a full belief set doubles (compiled beside the iterations) and
+    the solve goes on (here until the gap closes, which 2 beliefs cannot do; the limit is far)."""
     from fabric_jax.models.io import load_model
     from fabric_jax.solvers.pbvi import solve_anytime
 
     m = load_model(bench_dir / "Tiger.pomdp")
-    cfg = PBVIConfig(n_beliefs=4, max_iter=400, tol=1e-3, n_walkers=4, stall_iter=1)
+    cfg = PBVIConfig(n_beliefs=2, max_iter=2**31 - 1, tol=1e-3, n_walkers=4, stall_iter=1)
     pol, info = solve_anytime(solver_inputs(m, cfg), cfg, jax.random.PRNGKey(0), time_limit=600.0)
-    assert info.grown >= 1 and info.n_beliefs == 4 * 2 ** info.grown
+    assert info.grown >= 1 and info.n_beliefs == 2 * 2 ** info.grown
     assert int(pol.iterations) > cfg.stall_iter  # a stall stop would have ended it at once
     assert bool(pol.converged)  # stopped by the gap, not by the clock or a stall
     assert abs(float(pol.lower) - 19.3711) <= 0.01 * 19.3711
+
+
+class _StubClock:
+    """A clock that advances ``tick`` seconds per reading, plus ``jumps[k]`` at its k-th reading: the solve's
+    own readings are then its only time, so the deadline logic is tested without timing anything."""
+
+    def __init__(self, tick=1.0, jumps=None):
+        self.t, self.n, self.tick, self.jumps = 0.0, 0, tick, jumps or {}
+
+    def __call__(self):
+        self.t += self.tick + self.jumps.get(self.n, 0.0)
+        self.n += 1
+        return self.t
+
+
+def test_anytime_deadline_counts_compiles_and_finish_on_a_stub_clock(rs21):
+    """The time limit covers the whole call (compile, iterations, finish): on a clock that only the solve reads,
+    the reported seconds stay within the limit plus the one reading after the last check, a longer limit runs
+    more iterations, and a compile that alone takes longer than the limit leaves exactly one iteration."""
+    from fabric_jax.solvers.pbvi import solve_anytime
+
+    cfg = SMALL.replace(max_iter=10_000, tol=0.0, atol=0.0)
+    inp = solver_inputs(rs21, cfg)
+    iters = []
+    for limit in (30.0, 60.0):
+        pol, info = solve_anytime(inp, cfg, jax.random.PRNGKey(0), limit, grow=False, clock=_StubClock())
+        assert info.compile_s + info.solve_s <= limit + 2.0
+        assert not bool(pol.converged) and 1 <= int(pol.iterations) < cfg.max_iter
+        iters.append(int(pol.iterations))
+    assert iters[1] > iters[0]
+    slow = _StubClock(jumps={2: 100.0})  # the compile readings span 100 s
+    pol, info = solve_anytime(inp, cfg, jax.random.PRNGKey(0), 30.0, grow=False, clock=slow)
+    assert int(pol.iterations) == 1 and info.compile_s > 30.0
+
+
+def test_duplicate_detection_prefilter_gives_the_full_comparison(monkeypatch):
+    """finish()'s duplicate detection for large K^2 S (candidates by 8 entries, the earliest 8 checked, every pair
+    where that is not conclusive) marks the same vectors as comparing every pair: exact and near copies, groups
+    larger than the candidates checked, invalid vectors, near misses."""
+    from fabric_jax.solvers import pbvi
+
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(12, 40)).astype(np.float32) * 5
+    al = base[rng.integers(0, 12, 90)]  # groups of ~7, some above 8
+    al[::5] += 1e-8 * rng.normal(size=al[::5].shape).astype(np.float32)
+    al[1::9, 3] += 1e-3  # near but no duplicate
+    twins = np.repeat(base[:1], 10, axis=0)
+    twins[:, 7] = 0.01 * np.arange(10)  # alike but at an entry of narrow spread: 9 candidates, none a duplicate
+    al = np.concatenate([al, np.repeat(base[:1], 12, axis=0), twins])  # a group of 12+ copies; the fallback
+    al[:, 7] = np.clip(al[:, 7], 0.0, 0.1)
+    av = jnp.asarray(rng.random(al.shape[0]) > 0.1)
+    al = jnp.asarray(al)
+    monkeypatch.setattr(pbvi, "_COMPACT_ELEMS", 1 << 40)
+    full = np.asarray(jax.jit(pbvi._duplicates)(al, av))
+    monkeypatch.setattr(pbvi, "_COMPACT_ELEMS", 64)
+    fast = np.asarray(jax.jit(pbvi._duplicates)(al, av))
+    np.testing.assert_array_equal(fast, full)
+    assert 40 < full.sum() < al.shape[0]
+
+
+def test_local_backups_keep_bounds_ordered_and_deterministic(rs21):
+    """backup_beliefs below the set size backs up b0, the walkers' slots and random slots only: the bounds stay
+    ordered against the full solve's, and a seed gives the same result."""
+    cfg = SMALL.replace(max_iter=12, backup_beliefs=6)
+    inp = solver_inputs(rs21, cfg)
+    run = jax.jit(functools.partial(solve_kernel, config=cfg))
+    a, b = run(inp, jax.random.PRNGKey(3)), run(inp, jax.random.PRNGKey(3))
+    ref = jax.jit(functools.partial(solve_kernel, config=SMALL.replace(max_iter=12)))(inp, jax.random.PRNGKey(3))
+    assert float(a.lower) == float(b.lower) and float(a.upper) == float(b.upper)
+    assert float(a.lower) <= float(ref.upper) + 1e-4 and float(ref.lower) <= float(a.upper) + 1e-4
+    assert float(a.lower) <= float(a.upper) + 1e-4
+
+
+def test_observation_lists_give_the_dense_sweeps():
+    """Above 256 states, O rows with at most Z/4 non-zeros are kept as lists, and the lower backup and the
+    policy-graph sweeps sum over those only: the same solve as the dense sums over every observation."""
+    m = random_sparse(300, 2, 8, nnz_t=3, nnz_o=2, seed=5, sparse=True)
+    cfg = PBVIConfig(n_beliefs=8, max_iter=3, n_walkers=2, sweeps=3, upper="fib", stall_iter=100)
+    inp = solver_inputs(m, cfg)
+    assert inp.obs_idx.shape == (2, 300, 2)
+    run = jax.jit(functools.partial(solve_kernel, config=cfg))
+    a = run(inp, jax.random.PRNGKey(0))
+    b = run(inp._replace(obs_idx=None, obs_val=None, obs_state=None, obs_prob=None), jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(a.alphas), np.asarray(b.alphas), rtol=1e-6, atol=1e-6)
+    assert float(a.lower) == pytest.approx(float(b.lower), abs=1e-6)

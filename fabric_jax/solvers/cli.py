@@ -3,8 +3,8 @@
 Usage (like APPL's ``pomdpsol``; PATH may be ``generator:NAME[:key=value,...]``, a generated
 benchmark such as ``generator:rock_sample:n=7,k=8``, solved from its sparse lists)::
 
-    fabric-solve PATH [--time-limit S] [--belief-points N] [--max-belief-points N] [--out POLICY]
-                      [--memory-limit BYTES]
+    fabric-solve PATH [--time-limit S] [--clock wall|cpu] [--belief-points N] [--max-belief-points N]
+                      [--out POLICY] [--memory-limit BYTES]
                       [--max-iter N] [--precision P] [--alphas K] [--seed N]
 
 Prints exactly one JSON line on stdout::
@@ -14,17 +14,20 @@ Prints exactly one JSON line on stdout::
 
 ``lower``/``upper`` bound the optimal value at the model's ``b0``; ``seconds`` is
 the wall time of the solve (compilation included; ``compile_seconds`` is its
-compilation part under ``--time-limit``, with the initial bounds (blind policies, FIB)
-computed before the clock starts; null otherwise); ``policy_verified`` says the
-written file was read back and gives the same value at ``b0``. The default output
-is ``<model stem>.policy`` in the current directory.
+compilation part under ``--time-limit``, with the initial bounds (blind policies, FIB);
+null otherwise); ``policy_verified`` says the written file was read back and gives the
+same value at ``b0``. The default output is ``<model stem>.policy`` in the current directory.
 
-Time limit: the solver iterates in chunks and stops when the time is spent (counted
-after the first compilation, at least one iteration), when the gap at ``b0`` is within
+Time limit: the limit counts the whole solve (compiles, initial bounds, iterations and
+the policy's compaction; not reading the model or writing the policy file). The solver
+iterates in chunks sized to end before it (at least one iteration, so a compile longer
+than the limit overruns it by one iteration) and stops then, when the gap at ``b0`` is within
 ``--precision``, or after ``--max-iter`` iterations (default: no cap); it does not stop
 on a stall: when the belief set (``--belief-points``, the initial capacity) is full and
-the time left allows a compile, the set doubles. The JSON line says how it ended through
-``converged`` and ``iterations``. Compilations persist in ``$FABRIC_JAX_CACHE`` (default
+the time left allows a compile, the set doubles (compiled beside the iterations). The
+JSON line says how it ended through ``converged`` and ``iterations``. ``--clock cpu``
+counts the limit in CPU seconds of the process (all its threads), as SARSOP's
+``--timeout`` does, for comparisons on a shared machine; default wall seconds. Compilations persist in ``$FABRIC_JAX_CACHE`` (default
 ~/.cache/fabric_jax/jax, shared with the pipelines; empty: off), so a rerun on a model of
 the same shape skips them.
 
@@ -89,7 +92,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("path", metavar="PATH", help="model file (.pomdp or .pomdpx), or generator:NAME[:key=value,...] "
                                                 "(NAME: tag, rock_sample, random_sparse; e.g. generator:rock_sample:n=7,k=8)")
     p.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="wall-clock limit for the solve, seconds (default: none, run --max-iter iterations)")
+                   help="wall-clock limit for the solve, seconds, compilation included (default: none, run --max-iter "
+                        "iterations)")
+    p.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                   help="what --time-limit counts: wall seconds (default) or CPU seconds of the process (all threads)")
     p.add_argument("--belief-points", type=int, default=256, metavar="N", help="belief-set capacity (default 256)")
     p.add_argument("--out", default=None, metavar="POLICY", help="output policy file (default: <model stem>.policy)")
     p.add_argument("--max-iter", type=int, default=None, metavar="N",
@@ -146,11 +152,12 @@ def _finite(x: float):
 
 
 def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, precision=1e-3, alphas=None, seed=0,
-               memory_limit=None, max_belief_points=None, log=None):
+               memory_limit=None, max_belief_points=None, log=None, clock="wall"):
     """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
-    under ``time_limit`` compilation is timed apart and not counted against the limit, and the solve
+    under ``time_limit`` compilation counts against the limit (and is reported apart), and the solve
     is anytime (``pbvi.solve_anytime``: no stall stop, the belief set grows when full, no iteration
-    cap unless ``max_iter``). ``log`` (a callable) gets the memory estimate before the solve.
+    cap unless ``max_iter``). ``clock``: "wall" or "cpu" (process CPU seconds) for the limit. ``log`` (a callable)
+    gets the memory estimate before the solve.
     Raises ``pbvi.MemoryLimitError`` when the model cannot fit ``memory_limit`` bytes."""
     import jax
 
@@ -188,7 +195,8 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
         policy = jax.block_until_ready(batch_solver(plan.config, None)(inp, key))
         compile_s = None
     else:
-        policy, info = solve_anytime(inp, cfg, key, float(time_limit), max_beliefs=max_belief_points, log=log)
+        policy, info = solve_anytime(inp, cfg, key, float(time_limit), max_beliefs=max_belief_points, log=log,
+                                     clock=time.process_time if clock == "cpu" else time.perf_counter)
         policy = jax.block_until_ready(policy)
         compile_s = info.compile_s
     return model, policy.replace(action_names=tuple(model.actions)), time.perf_counter() - t0, compile_s
@@ -243,7 +251,7 @@ def main(argv=None) -> int:
         model, policy, seconds, compile_s = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
             precision=args.precision, alphas=args.alphas, seed=args.seed, memory_limit=args.memory_limit,
-            max_belief_points=args.max_belief_points,
+            max_belief_points=args.max_belief_points, clock=args.clock,
             log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
         )
     except MemoryLimitError as e:

@@ -51,9 +51,10 @@ Kernels (pure, jit/vmap-able, one model; a batch is a ``map_fn`` over them)::
 
 ``solve_kernel`` chains them; ``batch_solver(config, map_fn)`` jits it under ``jax.vmap`` (or
 any map, e.g. the device-sharded map of ``fabric_jax.scale.sharding``); ``solve_pomdp_batch``
-is that with validation. ``solve_anytime`` runs ``run`` in chunks under a wall-clock limit
-(compile timed apart) with no stall stop: when the belief set is full and the time left allows
-a compile, ``grow_state`` doubles its capacity and the solve continues from its state.
+is that with validation. ``solve_anytime`` runs ``run`` in chunks until a deadline (the limit
+counts the whole call: compiles, initial bounds, iterations and ``finish``) with no stall stop:
+when the belief set is full and the time left allows a compile, ``grow_state`` doubles its
+capacity (compiled in a thread beside the iterations) and the solve continues from its state.
 
 Memory: ``plan_memory`` sizes the chunks (lower backup: beliefs; sawtooth: successor beliefs;
 dense sweeps: vectors) so the estimated peak stays under ``config.memory_limit`` (default half
@@ -120,6 +121,10 @@ class PBVIConfig:
         the bound gap at the successor, plus a small share of P(z | b, a): SARSOP/HSVI-style
         sampling toward the beliefs where the bounds disagree).
     min_dist: L1 distance under which a new belief counts as already in the set.
+    backup_beliefs: beliefs backed up per iteration (both bounds); None: every belief of the set. A number:
+        b0, the walkers' current beliefs (their slot, or the nearest one where not added) and random filled
+        slots up to that many (HSVI/SARSOP-style local backups: an iteration then costs about the same at any
+        set size, and the policy-graph sweeps, which stay over the whole set, carry the improvements).
     chunk: beliefs per lower-backup chunk; upper_chunk: successor beliefs per sawtooth
         chunk; sweep_chunk: vectors per dense policy-graph sweep chunk. None: chosen by
         ``plan_memory`` from ``memory_limit``.
@@ -156,6 +161,7 @@ class PBVIConfig:
     ub_greedy: float = 0.5
     obs_sampling: str = "prob"
     min_dist: float = 1e-3
+    backup_beliefs: int | None = None
     chunk: int | None = None
     upper_chunk: int | None = None
     sweep_chunk: int | None = None
@@ -188,7 +194,7 @@ class PBVIConfig:
             errs.append(f"explore={self.explore}, ub_greedy={self.ub_greedy} (expected probabilities summing to <= 1)")
         if self.n_walkers < 1 or self.horizon < 1:
             errs.append(f"n_walkers={self.n_walkers}, horizon={self.horizon} (expected >= 1)")
-        for f in ("chunk", "upper_chunk", "sweep_chunk"):
+        for f in ("chunk", "upper_chunk", "sweep_chunk", "backup_beliefs"):
             v = getattr(self, f)
             if v is not None and v < 1:
                 errs.append(f"{f}={v} (expected >= 1 or None)")
@@ -241,6 +247,11 @@ class SolverInputs(NamedTuple):
     (A, S', kP) the non-zero predecessors of each column.
     r: (A, S) expected rewards, or None (computed from T and R). Inputs of a ``SparsePOMDP``
     have r and the sparse form only (T = R = None): nothing (A, S, S) is ever held.
+    obs_idx, obs_val (A, S', kO): the non-zero observations of each O row, or None (kept for models of more
+    than 256 states whose rows have at most Z/4 non-zeros, e.g. Tag: one of 30; the policy-graph sweeps then
+    cost O(NB S kO) instead of O(NB S Z) each); with them obs_state, obs_prob (A, Z, L): per (a, z) the
+    states s' with O[a, s', z] > 0 and that probability (padding: state 0, probability 0), so the lower backup
+    costs O(A Z L K) = O(A S kO K) per belief instead of O(A Z S K).
     """
 
     T: Any
@@ -253,6 +264,10 @@ class SolverInputs(NamedTuple):
     pred_idx: Any = None
     pred_val: Any = None
     r: Any = None
+    obs_idx: Any = None
+    obs_val: Any = None
+    obs_state: Any = None
+    obs_prob: Any = None
 
     @property
     def sparse(self) -> bool:
@@ -321,7 +336,8 @@ class PBVIState:
     with per observation (index into alphas ++ blind, blind a at NB + a);
     upper_points: (NB,) upper values at the beliefs; upper_corners: (S,) upper values at the
     corners; upper_grid: (G,) upper values at the Freudenthal grid's points ((0,) without a grid);
-    walkers: (NW, S) expansion beliefs; walker_steps: (NW,) int32 steps since b0;
+    walkers: (NW, S) expansion beliefs; walker_steps: (NW,) int32 steps since b0; walker_slots: (NW,) int32
+    the slot of each walker's last belief (where added, else the nearest slot);
     lower, upper: () bounds at b0; stall_lower, stall_upper: () the bounds when they last
     moved, at iteration stall_since (() int32); iteration: () int32; key: PRNG key.
     """
@@ -337,6 +353,7 @@ class PBVIState:
     upper_grid: jax.Array
     walkers: jax.Array
     walker_steps: jax.Array
+    walker_slots: jax.Array
     lower: jax.Array
     upper: jax.Array
     stall_lower: jax.Array
@@ -388,6 +405,20 @@ def _sparse_inputs(models: SparsePOMDP, dt) -> SolverInputs:
                         r=np.asarray(models.r, dt))
 
 
+def _obs_lists(inp: SolverInputs) -> SolverInputs:
+    """``inp`` with O's non-zero lists (``SolverInputs.obs_*``) where the model has more than 256 states and O rows
+    at most Z/4 non-zeros (the lower backup's and the sweeps' sums over observations; smaller models, e.g. the
+    A-POMDPs, keep the dense sums)."""
+    O = np.asarray(inp.O)
+    S, Z = O.shape[-2:]
+    k = max(1, int((O != 0).sum(-1).max()))
+    if S <= 256 or 4 * k > Z:
+        return inp
+    idx, val = _nnz_lists(O, k)
+    st, pr = _nnz_lists(np.swapaxes(O, -1, -2), max(1, int((O != 0).sum(-2).max())))  # (..., A, Z, L)
+    return inp._replace(obs_idx=idx, obs_val=val, obs_state=st, obs_prob=pr)
+
+
 def solver_inputs(models: POMDP | SparsePOMDP, config: PBVIConfig | None = None) -> SolverInputs:
     """Host arrays of a model (or a stacked batch) for the kernels, with T's sparse form when
     ``config.sparse`` asks for it ("auto": at most S/4 non-zeros in every row and column).
@@ -395,10 +426,11 @@ def solver_inputs(models: POMDP | SparsePOMDP, config: PBVIConfig | None = None)
     config = config or PBVIConfig()
     dt = jnp.result_type(float)
     if isinstance(models, SparsePOMDP):
-        return _sparse_inputs(models, dt)
+        return _obs_lists(_sparse_inputs(models, dt))
     T = np.asarray(models.T, dt)
     base = SolverInputs(T=T, O=np.asarray(models.O, dt), R=np.asarray(models.R, dt),
                         gamma=np.asarray(models.gamma, dt), b0=np.asarray(models.b0, dt))
+    base = _obs_lists(base)
     if config.sparse is False:
         return base
     S = T.shape[-1]
@@ -508,8 +540,9 @@ def _blind_sparse(inp: SolverInputs, r, gamma, max_iter, tol):
 def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     """Tables of one model: expected rewards, blind-policy lower bounds, FIB upper bound."""
     dt = jnp.result_type(float)
-    inp = inp._replace(**{f: jnp.asarray(getattr(inp, f), dt) for f in ("T", "O", "R", "gamma", "b0", "r")
-                          + (("succ_val", "pred_val") if inp.sparse else ()) if getattr(inp, f) is not None})
+    floats = ("T", "O", "R", "gamma", "b0", "r", "obs_val", "obs_prob") + (("succ_val", "pred_val") if inp.sparse
+                                                                           else ())
+    inp = inp._replace(**{f: jnp.asarray(getattr(inp, f), dt) for f in floats if getattr(inp, f) is not None})
     r = inp.r if inp.r is not None else jnp.sum(inp.T * inp.R, axis=-1)  # (A, S)
     if inp.T is None:
         blind = _blind_sparse(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
@@ -653,18 +686,40 @@ def _best_index(beliefs, al, av):
     return jnp.argmax(v, axis=-1), jnp.max(v, axis=-1)
 
 
-def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
-    """Full point-based backup at every belief of the set (chunks of ``chunk`` beliefs); a slot keeps its
-    vector where the backup is not better at its belief. Returns (alphas, actions, successors)."""
+def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
+    """Full point-based backup at every belief of the set, or at the slots ``sel`` (n,) int32 (chunks of
+    ``chunk`` beliefs); a slot keeps its vector where the backup is not better at its belief. Returns (alphas,
+    actions, successors)."""
     A, S, Z, NB = _dims(tb, st)
     al, ac, av, sc = _all_alphas(tb, st)
     gamma = tb.inp.gamma
 
+    inp = tb.inp
+    if inp.obs_idx is not None:  # O as lists: sums over each (a, s')'s non-zero observations only, O(S kO) not O(S Z)
+        kO = inp.obs_idx.shape[-1]
+        col = jnp.arange(S)[None, None, :, None]
+        al_z = al[:, inp.obs_state]  # (K, A, Z, L): each vector at the states that can give z after a
+
+        def succ_values(Bc):  # (C, A, Z, K): sum_s' P(s' | b, a) O[a, s', z] alpha_k(s')
+            p = _pred(inp, Bc)  # (C, A, S')
+            pz = jnp.take_along_axis(p, inp.obs_state.reshape(1, A, -1), axis=2).reshape((-1,) + inp.obs_state.shape)
+            return jnp.einsum("cazl,kazl->cazk", pz * inp.obs_prob[None], al_z)
+
+        def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s')
+            vz = jnp.take_along_axis(idx, inp.obs_idx.reshape(1, A, S * kO), axis=2).reshape(idx.shape[0], A, S, kO)
+            return jnp.sum(al[vz, col] * inp.obs_val[None], axis=-1)
+    else:
+        def succ_values(Bc):
+            tau = _pred(inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
+            return jnp.einsum("cazt,kt->cazk", tau, al)
+
+        def obs_sum(idx):
+            return jnp.sum(al[idx] * tb.Oz[None], axis=2)
+
     def chunk_fn(Bc):
-        tau = _pred(tb.inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
-        vals = jnp.where(av, jnp.einsum("cazt,kt->cazk", tau, al), _NEG)
+        vals = jnp.where(av, succ_values(Bc), _NEG)
         idx = jnp.argmax(vals, axis=-1)  # (C, A, Z)
-        W = jnp.sum(al[idx] * tb.Oz[None], axis=2)  # (C, A, S'): sum_z O[a,s',z] alpha_idx(s')
+        W = obs_sum(idx)  # (C, A, S'): sum_z O[a,s',z] alpha_idx(s')
         alpha_ca = tb.r[None] + gamma * _back(tb.inp, W)  # (C, A, S)
         q = jnp.einsum("cas,cs->ca", alpha_ca, Bc)
         a_new = jnp.argmax(q, axis=-1)
@@ -677,9 +732,16 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
                 jnp.where(keep, ac[k_old], a_new.astype(jnp.int32)),
                 jnp.where(keep[:, None], sc[k_old], new_succ))
 
-    na, nc, ns = _map_rows(chunk_fn, st.beliefs, config.chunk or NB)
-    v = st.belief_valid
-    return (jnp.where(v[:, None], na, st.alphas), jnp.where(v, nc, st.actions), jnp.where(v[:, None], ns, st.successors))
+    if sel is None:
+        na, nc, ns = _map_rows(chunk_fn, st.beliefs, config.chunk or NB)
+        v = st.belief_valid
+        return (jnp.where(v[:, None], na, st.alphas), jnp.where(v, nc, st.actions),
+                jnp.where(v[:, None], ns, st.successors))
+    na, nc, ns = _map_rows(chunk_fn, st.beliefs[sel], config.chunk or sel.shape[0])
+    v = st.belief_valid[sel]  # a slot twice in sel gets the same backup twice
+    return (st.alphas.at[sel].set(jnp.where(v[:, None], na, st.alphas[sel])),
+            st.actions.at[sel].set(jnp.where(v, nc, st.actions[sel])),
+            st.successors.at[sel].set(jnp.where(v[:, None], ns, st.successors[sel])))
 
 
 def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
@@ -700,9 +762,22 @@ def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
             return _map_rows(lambda x: jnp.einsum("kst,kt->ks", inp.T[x[0]], x[1]), (acts, G),
                              config.sweep_chunk or NB)
 
+    if inp.obs_idx is not None:  # sum over the non-zero observations of each (action, s') only
+        S = Oa.shape[1]
+        kO = inp.obs_idx.shape[-1]
+        oz, ov = inp.obs_idx[acts], inp.obs_val[acts]  # (NB, S', kO)
+        vec = jnp.take_along_axis(succ, oz.reshape(NB, S * kO), axis=1).reshape(NB, S, kO)
+        col = jnp.arange(S)[None, :, None]
+
+        def obs_sum(al):
+            return jnp.sum(al[vec, col] * ov, axis=-1)
+    else:
+        def obs_sum(al):
+            return jnp.einsum("kzt,ktz->kt", al[succ], Oa)
+
     def sweep(_, al_nb):
         al = jnp.concatenate([al_nb, tb.blind])
-        G = jnp.einsum("kzt,ktz->kt", al[succ], Oa)  # (NB, S')
+        G = obs_sum(al)  # (NB, S')
         cand = ra + gamma * tdot(G)
         better = bvalid & (jnp.sum(cand * B, -1) >= jnp.sum(al_nb * B, -1))
         return jnp.where(better[:, None], cand, al_nb)
@@ -710,10 +785,11 @@ def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
     return jax.lax.fori_loop(0, config.sweeps, sweep, st.alphas)
 
 
-def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
+def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
     """With a grid, first its backups (``_grid_backup``; its corners lower the corner values); then the
     sawtooth backup at the beliefs (choosing each successor's anchor), ``sweeps`` cheap sweeps reusing those
-    anchors, then (``corners``) a backup of the corner values. Returns (ub, vc, grid values or None)."""
+    anchors, then (``corners``) a backup of the corner values. ``sel`` (n,) int32: back up those slots only
+    (every slot stays an anchor). Returns (ub, vc, grid values or None)."""
     A, S, Z, NB = _dims(tb, st)
     B, bvalid, vc = st.beliefs, st.belief_valid, st.upper_corners
     gv = None
@@ -721,13 +797,16 @@ def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig):
         gv = _grid_backup(tb, st.upper_grid, config)
         vc = jnp.minimum(vc, gv[tb.grid.corner])
     an = _anchors(tb, B, bvalid, st.upper_points, vc, config, gv)
-    fib, cor, tq, j, rj = _saw_structure(tb, B, an, config)
-    rb, gamma = B @ tb.r.T, tb.inp.gamma
+    Bs = B if sel is None else B[sel]
+    fib, cor, tq, j, rj = _saw_structure(tb, Bs, an, config)
+    rb, gamma = Bs @ tb.r.T, tb.inp.gamma
 
     def sweep(_, ub):
         coef = jnp.where(bvalid, ub - B @ vc, 0.0)
         q = rb + gamma * jnp.sum(_saw_value(fib, cor, tq, j, rj, ub, coef, an.bq), axis=-1)
-        return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
+        if sel is None:
+            return jnp.where(bvalid, jnp.minimum(ub, jnp.max(q, axis=-1)), ub)
+        return ub.at[sel].min(jnp.where(bvalid[sel], jnp.max(q, axis=-1), jnp.inf))
 
     ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, st.upper_points)
     if not config.resolved(S).corners:
@@ -788,10 +867,12 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
     nb_ub = _u_hom(tb, nb, an, config)  # FIB alone without the sawtooth
 
     def add(i, c):
-        B, bvalid, nfill, alphas, acts, succ, ub = c
-        d = jnp.min(jnp.where(bvalid, jnp.sum(jnp.abs(B - nb[i]), axis=-1), jnp.inf))
+        B, bvalid, nfill, alphas, acts, succ, ub, wslot = c
+        dist = jnp.where(bvalid, jnp.sum(jnp.abs(B - nb[i]), axis=-1), jnp.inf)
+        d = jnp.min(dist)
         ok = (d > config.min_dist) & (nfill < NB)
         slot = jnp.minimum(nfill, NB - 1)
+        wslot = wslot.at[i].set(jnp.where(ok, slot, jnp.argmin(dist)).astype(jnp.int32))
         k = nb_k[i]
         B = jnp.where(ok, B.at[slot].set(nb[i]), B)
         bvalid = jnp.where(ok, bvalid.at[slot].set(True), bvalid)
@@ -799,17 +880,18 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
         acts = jnp.where(ok, acts.at[slot].set(ac[k]), acts)
         succ = jnp.where(ok, succ.at[slot].set(sc[k]), succ)
         ub = jnp.where(ok, ub.at[slot].set(nb_ub[i]), ub)
-        return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, succ, ub
+        return B, bvalid, nfill + ok.astype(jnp.int32), alphas, acts, succ, ub, wslot
 
-    B, bvalid, nfill, alphas, acts, succ, ub = jax.lax.fori_loop(
-        0, NW, add, (st.beliefs, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors, st.upper_points))
+    B, bvalid, nfill, alphas, acts, succ, ub, wslot = jax.lax.fori_loop(
+        0, NW, add, (st.beliefs, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors, st.upper_points,
+                     st.walker_slots))
     wt = st.walker_steps + 1
     # restart after ``horizon`` steps, or where the bounds already agree (HSVI's trial end: nothing to learn
     # below, e.g. an absorbing goal), so walkers keep reaching beliefs where the gap is
     restart = (wt >= config.horizon) | _converged(nb_lb, nb_ub, config)
     return st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
                       upper_points=ub, walkers=jnp.where(restart[:, None], tb.inp.b0[None], nb),
-                      walker_steps=jnp.where(restart, 0, wt))
+                      walker_steps=jnp.where(restart, 0, wt), walker_slots=wslot)
 
 
 def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
@@ -843,21 +925,33 @@ def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
         upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0),
         upper_grid=tb.grid.init if tb.grid is not None else jnp.zeros((0,), dt),
         walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
+        walker_slots=jnp.zeros((config.n_walkers,), jnp.int32),
         lower=jnp.zeros((), dt), upper=up0, stall_lower=jnp.zeros((), dt), stall_upper=up0,
         stall_since=jnp.int32(0), iteration=jnp.int32(0), key=key)
     lo, up = _bounds(tb, st, config)
     return st.replace(lower=lo, upper=up, stall_lower=lo, stall_upper=up)
 
 
+def _backup_slots(st: PBVIState, key, n: int):
+    """The slots of a local backup (n,) int32: b0 (slot 0), the walkers' slots, then random filled slots."""
+    rand = jax.random.randint(key, (max(0, n - 1 - st.walker_slots.shape[0]),), 0, st.n_filled, dtype=jnp.int32)
+    return jnp.concatenate([jnp.zeros((1,), jnp.int32), st.walker_slots, rand])[:n]
+
+
 def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     """One iteration: lower backup (+ sweeps), upper backup, expansion, bounds at b0, stall bookkeeping."""
-    key, k_e = jax.random.split(st.key)
-    alphas, acts, succ = _lower_backup(tb, st, config)
+    if config.backup_beliefs is None or config.backup_beliefs >= st.beliefs.shape[0]:
+        key, k_e = jax.random.split(st.key)
+        sel = None
+    else:
+        key, k_e, k_b = jax.random.split(st.key, 3)
+        sel = _backup_slots(st, k_b, config.backup_beliefs)
+    alphas, acts, succ = _lower_backup(tb, st, config, sel)
     st = st.replace(alphas=alphas, actions=acts, successors=succ, key=key)
     if config.sweeps > 0:
         st = st.replace(alphas=_lower_sweeps(tb, st, config))
     if config.upper == "sawtooth":
-        ub, vc, gv = _upper_backup(tb, st, config)
+        ub, vc, gv = _upper_backup(tb, st, config, sel)
         st = st.replace(upper_points=ub, upper_corners=vc, **({} if gv is None else {"upper_grid": gv}))
     st = _expand(tb, st, k_e, config)
     lo, up = _bounds(tb, st, config)
@@ -908,17 +1002,54 @@ def _compact_rows(K: int, S: int) -> int:
     return int(max(1, min(K, _COMPACT_ELEMS // max(1, K * S))))
 
 
-def _compact(al, ac, av, B, bvalid, b0, n_alphas):
-    """Drop duplicate vectors; with ``n_alphas`` keep the most-supported ones (b0's best always)."""
+_DUP_CANDIDATES = 8  # earlier vectors checked exactly per vector when the projections prefilter them
+
+
+def _duplicates(al, av):
+    """(K,) bool: vector i is within 1e-7 * scale (max norm) of a valid earlier vector j < i.
+
+    Small sets compare every pair ((rows, K, S) differences per block). Large ones (K^2 S above
+    ``_COMPACT_ELEMS``: 12 s at K = 1,036, S = 3,328 on the CPU) first keep the pairs that agree within the
+    tolerance at the 8 entries of widest spread over the vectors (the same comparison as the full one, so a
+    necessary condition), compare the ``_DUP_CANDIDATES`` earliest such j per i exactly, and fall back to
+    every pair (``lax.cond``) only where an i has more candidates and none of those was a duplicate: the same
+    answer, O(K^2 + K S) instead of O(K^2 S)."""
     K, S = al.shape
     scale = jnp.maximum(1.0, jnp.max(jnp.abs(jnp.where(av[:, None], al, 0.0))))
+    tol = 1e-7 * scale
 
     def dup_rows(x):  # vector i duplicates a valid earlier j: (r, K, S) differences per block of r rows
         ai, i = x
-        same = jnp.max(jnp.abs(ai[:, None, :] - al[None]), axis=-1) <= 1e-7 * scale  # (r, K)
+        same = jnp.max(jnp.abs(ai[:, None, :] - al[None]), axis=-1) <= tol  # (r, K)
         return jnp.any(same & (jnp.arange(K)[None, :] < i[:, None]) & av[None, :], axis=-1)
 
-    av = av & ~_map_rows(dup_rows, (al, jnp.arange(K)), _compact_rows(K, S))
+    def full():
+        return _map_rows(dup_rows, (al, jnp.arange(K)), _compact_rows(K, S))
+
+    if K * K * S <= _COMPACT_ELEMS:
+        return full()
+    big, small = jnp.where(av[:, None], al, -jnp.inf), jnp.where(av[:, None], al, jnp.inf)
+    spread = jnp.max(big, axis=0) - jnp.min(small, axis=0)  # (S,)
+    x = al[:, jax.lax.top_k(jnp.where(jnp.isfinite(spread), spread, 0.0), min(8, S))[1]]  # (K, 8)
+    m = min(_DUP_CANDIDATES, K)
+
+    def cand_rows(c):  # per block of rows i: the earliest m candidates j, checked exactly; the candidate count
+        xi, ai, i = c
+        cand = (jnp.all(jnp.abs(xi[:, None, :] - x[None]) <= tol, axis=-1)
+                & (jnp.arange(K)[None, :] < i[:, None]) & av[None, :])  # (r, K)
+        key, j = jax.lax.top_k(jnp.where(cand, K - jnp.arange(K)[None, :], 0), m)  # (r, m)
+        same = jnp.max(jnp.abs(ai[:, None, :] - al[j]), axis=-1) <= tol
+        return jnp.any(same & (key > 0), axis=-1), jnp.sum(cand, axis=-1)
+
+    dup, n_cand = _map_rows(cand_rows, (x, al, jnp.arange(K)), max(1, _COMPACT_ELEMS // (K * x.shape[1] + m * S)))
+    unsure = jnp.any((n_cand > m) & ~dup)
+    return jax.lax.cond(unsure, full, lambda: dup)
+
+
+def _compact(al, ac, av, B, bvalid, b0, n_alphas):
+    """Drop duplicate vectors; with ``n_alphas`` keep the most-supported ones (b0's best always)."""
+    K, S = al.shape
+    av = av & ~_duplicates(al, av)
     if n_alphas is None or n_alphas >= K:
         return al, ac, av
     v = jnp.where(av[None, :], B @ al.T, _NEG)  # (NB, K)
@@ -1008,9 +1139,10 @@ def _saw_row_bytes(f, NB, kA, A, S, G) -> int:
     return f * (2 * NB * kA + 4 * NB + 2 * A + 2 * S) + (2 * f * S * S if G else 0)
 
 
-def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
+def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_l=0):
     config = config.resolved(S)
     NB, NW = config.n_beliefs, config.n_walkers
+    NU = min(NB, config.backup_beliefs or NB)  # beliefs backed up per iteration
     kA = min(S, config.anchor_support or S)
     K = NB + A
     saw = config.upper == "sawtooth"
@@ -1021,13 +1153,13 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True):
                            + (4 + f) * A * S * (k_s + k_p),
         "state (beliefs, vectors, bounds; x2 loop buffers)": 2 * (f * (2 * NB * S + NB + NW * S + S + 3 * A * S)
                                                                    + 4 * (NB * Z + NB)),
-        "sawtooth structure": (NB + (S if config.corners else 0)) * A * Z * (3 * f + 4 + f * A) if saw else 0,
+        "sawtooth structure": (NU + (S if config.corners else 0)) * A * Z * (3 * f + 4 + f * A) if saw else 0,
         "upper grid (vertices, weights; values x2)": G * A * Z * ((4 + f) * S + f) + f * G * (A + 3),
     }
     trans = {
         "blind policies (LU)" if dense_t else "blind policies (iterated)": f * (2 * A * S * S if dense_t else 3 * A * S),
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
-        "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S),
+        "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S + K * A * Z * obs_l),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
         "sawtooth chunk": R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0,
         "expansion": f * NW * A * Z * S * 2 + (R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0),
@@ -1048,7 +1180,7 @@ _UPPER_WORKING_SET = 8 << 20
 
 
 def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), limit: int | None = None,
-                dense_t: bool = True, working_set: bool | None = None) -> MemoryPlan:
+                dense_t: bool = True, working_set: bool | None = None, obs_l: int = 0) -> MemoryPlan:
     """Chunk sizes that keep one call's peak memory under the limit (and, unless the config fixes them, each
     chunk's working set near ``_LOWER_WORKING_SET`` / ``_UPPER_WORKING_SET`` on the CPU), and the estimate.
 
@@ -1056,7 +1188,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
     or ``default_memory_limit()``); dense_t: False where T is held as lists only (a ``SparsePOMDP``: no
     (A, S, S) array, blind policies iterated); working_set: cap the open chunks at the working sets (None: on
-    the CPU backend). Raises ``MemoryLimitError`` when even chunks of one do not fit, or when the estimate
+    the CPU backend); obs_l: L of the inputs' (A, Z, L) observation lists (0: none). Raises ``MemoryLimitError`` when even chunks of one do not fit, or when the estimate
     (with terms no chunk bounds, e.g. the policy-graph sweeps over all beliefs) exceeds the limit.
     """
     A, S, Z = (int(x) for x in shape)
@@ -1065,7 +1197,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     limit = int(limit or config.memory_limit or default_memory_limit())
     budget = limit / max(1, n_models)
     NB, K = config.n_beliefs, config.n_beliefs + A
-    fixed, trans = _terms(config, A, S, Z, k_s, k_p, f, 1, 1, 1, dense_t)
+    fixed, trans = _terms(config, A, S, Z, k_s, k_p, f, 1, 1, 1, dense_t, obs_l)
     persistent = sum(fixed.values())
     avail = budget - persistent
 
@@ -1085,11 +1217,12 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     # an accelerator wants the largest blocks (parallel width, few sequential steps)
     cpu = jax.default_backend() == "cpu" if working_set is None else working_set
     ws_c = max(1, _LOWER_WORKING_SET // per_b) if cpu else NB
-    C = int(min(NB, config.chunk or ws_c, (avail - f * K * S) // per_b))
+    NU = min(NB, config.backup_beliefs or NB)
+    C = int(min(NU, config.chunk or ws_c, (avail - f * K * S - f * K * A * Z * obs_l) // per_b))
     W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
     rc = config.resolved(S)
     kA = min(S, rc.anchor_support or S)
-    rows_max = max(NB, S if rc.corners else 0) * A * Z
+    rows_max = max(NU, S if rc.corners else 0) * A * Z
     per_r = _saw_row_bytes(f, NB, kA, A, S, ugrid.grid_size(S, rc.grid) if rc.upper == "sawtooth" and rc.grid else 0)
     R = int(min(rows_max, config.upper_chunk or (max(1, _UPPER_WORKING_SET // per_r) if cpu else rows_max),
                 (avail - f * config.n_walkers * A * Z * S * 2) // per_r))
@@ -1099,7 +1232,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
         raise need(f"one successor's sawtooth needs {_fmt(per_r)}, {_fmt(max(0, avail))} left")
     R = max(R, 1)
     cfg = config.replace(chunk=C, sweep_chunk=W, upper_chunk=R)
-    fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W, dense_t)
+    fixed, trans = _terms(cfg, A, S, Z, k_s, k_p, f, C, R, W, dense_t, obs_l)
     est = int(n_models * (sum(fixed.values()) + max(trans.values())))
     if est > limit:
         top = max(trans, key=trans.get)
@@ -1110,22 +1243,25 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
 def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> MemoryPlan:
     """``plan_memory`` for the shapes (dense or sparse) of ``solver_inputs``."""
     sparse_k = (inp.succ_idx.shape[-1], inp.pred_idx.shape[-1]) if inp.sparse else (0, 0)
-    return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k, dense_t=inp.T is not None)
+    return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k, dense_t=inp.T is not None,
+                       obs_l=0 if inp.obs_state is None else int(np.shape(inp.obs_state)[-1]))
 
 
 # --------------------------------------------------------------------------- anytime solving
 
 
 class AnytimeInfo(NamedTuple):
-    """What ``solve_anytime`` did: compile seconds (the first compiles and the initial bounds: blind
-    policies and FIB), solve seconds, the belief capacity at the end, how often it grew, the memory plan
-    of the last capacity."""
+    """What ``solve_anytime`` did, in seconds of its clock: compile_s (the first compiles, the initial bounds:
+    blind policies and FIB, and the first timing of ``finish``), solve_s (the iterations and the final
+    ``finish``: compile_s + solve_s is the whole call), finish_s (the last ``finish`` alone), the belief
+    capacity at the end, how often it grew, the memory plan of the last capacity."""
 
     compile_s: float
     solve_s: float
     n_beliefs: int
     grown: int
     plan: MemoryPlan
+    finish_s: float = 0.0
 
 
 def grow_state(st: PBVIState, n_beliefs: int) -> PBVIState:
@@ -1157,67 +1293,109 @@ def _anytime_fns(config: PBVIConfig):
     return prep, ini, solver_jit(chunk), fin
 
 
+def _compile_beside(config: PBVIConfig, tb: Tables, shapes, clock):
+    """Compile ``solve_anytime``'s loop chunk and ``finish`` for a state of ``shapes`` in a thread (XLA compiles
+    outside the GIL): (thread, box); box gets "fns" (chunk, finish) and "seconds", or "error". Not a daemon: a
+    compile still running when the solve returns is joined at interpreter exit (a daemon thread inside XLA
+    aborted the process at exit)."""
+    import threading
+
+    box: dict = {}
+
+    def work():
+        t = clock()
+        try:
+            _, _, chunk, fin = _anytime_fns(config)
+            box["fns"] = (chunk.lower(tb, shapes, jnp.int32(1)).compile(), fin.lower(tb, shapes).compile())
+        except Exception as e:  # noqa: BLE001 - raised in the solve's thread
+            box["error"] = e
+        box["seconds"] = clock() - t
+
+    thread = threading.Thread(target=work, name="pbvi-grow-compile", daemon=False)
+    thread.start()
+    return thread, box
+
+
 def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float, grow: bool = True,
-                  max_beliefs: int | None = None, log: Callable[[str], None] | None = None):
-    """Iterate until converged, ``max_iter`` or ``time_limit`` seconds of solving (the clock starts after the
-    first compilation; at least one iteration). No stall stop: when the belief set is full and time is left,
-    its capacity doubles (``grow``; up to ``max_beliefs`` and what the memory limit allows; the new shape
-    compiles once, through the persistent cache where enabled) and the solve continues from its state.
-    Chunks of iterations last about a second, so the time per iteration is re-measured as the set grows;
-    the last chunk is sized to end at the limit. Returns (policy, ``AnytimeInfo``)."""
+                  max_beliefs: int | None = None, log: Callable[[str], None] | None = None,
+                  clock: Callable[[], float] = time.perf_counter):
+    """Iterate until converged, ``max_iter`` or the deadline ``time_limit`` seconds after the call (compiles,
+    initial bounds and the final ``finish`` included; at least one iteration, so a compile longer than the
+    limit overruns it by that iteration and ``finish``). No stall stop: when the belief set is full and the
+    time left allows a compile and ~8 iterations, its capacity doubles (``grow``; up to ``max_beliefs`` and what
+    the memory limit allows): the new shape compiles in a thread beside the iterations (through the persistent
+    cache where enabled; a compile still running at the deadline is not waited for: the process joins it at
+    exit) and the solve continues from its state once it is ready. Chunks of iterations last about a second,
+    so the time per iteration is re-measured as the set grows; a chunk is sized to end, with the time ``finish``
+    takes (timed once after the first compile on the initial state, same shapes, and scaled by the squared
+    vector count after a growth), before the deadline. ``clock``: seconds (``time.perf_counter``; e.g. ``time.process_time`` for a CPU-time
+    limit). Returns (policy, ``AnytimeInfo``)."""
+    tc = clock()
+    deadline = tc + float(time_limit)
     plan = plan_inputs(config, inp, 1)
     cfg = plan.config
-    tc = time.perf_counter()
     prep, ini, chunk, fin = _anytime_fns(cfg)
     tb = jax.block_until_ready(prep(inp))
     st = ini(tb, key)
-    tl = time.perf_counter()
+    tl = clock()
     chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
     fin_c = fin.lower(tb, st).compile()  # ahead of time: compiling it after the last chunk overran the limit
-    compile_s = time.perf_counter() - tc  # compiles and the initial bounds (blind policies, FIB)
-    t0 = time.perf_counter()
-    it, n, grown, last_compile, told = 0, 1, 0, t0 - tl, False
+    last_compile = clock() - tl
+    tf = clock()
+    jax.block_until_ready(fin_c(tb, st))  # same shapes as at the end: what to keep free for it
+    finish_est = clock() - tf
+    compile_s = clock() - tc
+    t0 = clock()
+    it, n, grown, told, pending = 0, 1, 0, False, None
     while it < cfg.max_iter:
-        ts = time.perf_counter()
+        if pending is not None and not pending[0].is_alive():  # the grown shape is compiled: continue in it
+            thread, box, new_plan, tg = pending
+            pending = None
+            if "error" in box:
+                raise box["error"]
+            k_old = st.beliefs.shape[0] + tb.r.shape[0]
+            cfg, plan = new_plan.config, new_plan
+            chunk_c, fin_c = box["fns"]
+            st = grow_state(st, cfg.n_beliefs)
+            last_compile = box["seconds"]
+            finish_est *= ((cfg.n_beliefs + tb.r.shape[0]) / k_old) ** 2  # duplicate detection: O(K^2 S) at most
+            grown += 1
+            n = 1  # re-measure the time per iteration at the new size
+            if log:
+                log(f"belief set grown to {cfg.n_beliefs} (compiled beside the solve in {last_compile:.1f} s)")
+        ts = clock()
         st, fin_ = chunk_c(tb, st, jnp.int32(it + n))
         fin_ = bool(fin_)
         done_it = max(1, int(st.iteration) - it)
-        dt_it = (time.perf_counter() - ts) / done_it
+        dt_it = max((clock() - ts) / done_it, 1e-9)
         it = int(st.iteration)
-        left = time_limit - (time.perf_counter() - t0)
+        left = deadline - clock() - finish_est
         if fin_ or left <= dt_it:
             break
         NB = st.beliefs.shape[0]
-        full = grow and int(st.n_filled) >= NB and (max_beliefs is None or 2 * NB <= max_beliefs)
+        full = (grow and pending is None and int(st.n_filled) >= NB
+                and (max_beliefs is None or 2 * NB <= max_beliefs))
         if full and not left > 1.5 * last_compile + 20 * dt_it:  # room to compile and ~8 iterations at 2x
             if log and not told:
                 log(f"belief set full at {NB}: not grown ({left:.0f} s left, a compile took {last_compile:.0f} s)")
             told = True
-        elif full:
+        elif full and not told:
             try:
                 new_plan = plan_inputs(cfg.replace(n_beliefs=2 * NB, chunk=config.chunk, upper_chunk=config.upper_chunk,
                                              sweep_chunk=config.sweep_chunk), inp, 1)
             except MemoryLimitError:
-                new_plan = None
-            if new_plan is not None:
-                tg = time.perf_counter()
-                cfg, plan = new_plan.config, new_plan
-                prep, ini, chunk, fin = _anytime_fns(cfg)
-                st = grow_state(st, cfg.n_beliefs)
-                chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
-                fin_c = fin.lower(tb, st).compile()
-                last_compile = time.perf_counter() - tg
-                grown += 1
+                new_plan, told = None, True
+            if new_plan is not None:  # compile the grown shape in a thread; iterate at this size meanwhile
+                shapes = jax.eval_shape(functools.partial(grow_state, n_beliefs=2 * NB), st)
+                pending = (*_compile_beside(new_plan.config, tb, shapes, clock), new_plan, clock())
                 if log:
-                    log(f"belief set full at {NB}: grown to {cfg.n_beliefs} (compiled in {last_compile:.1f} s)")
-                dt_it *= 2.5
-                left = time_limit - (time.perf_counter() - t0)
-                if left <= dt_it:
-                    break
+                    log(f"belief set full at {NB}: compiling {2 * NB} beside the solve")
         n = int(max(1, min(left / dt_it * 0.95, max(1.0, 1.0 / dt_it), cfg.max_iter - it)))
-    pol = fin_c(tb, st)
-    return pol, AnytimeInfo(compile_s=compile_s, solve_s=time.perf_counter() - t0, n_beliefs=cfg.n_beliefs,
-                            grown=grown, plan=plan)
+    tf = clock()
+    pol = jax.block_until_ready(fin_c(tb, st))
+    tend = clock()
+    return pol, AnytimeInfo(compile_s=compile_s, solve_s=tend - t0, n_beliefs=cfg.n_beliefs, grown=grown, plan=plan,
+                            finish_s=tend - tf)
 
 
 # --------------------------------------------------------------------------- public API
@@ -1249,7 +1427,7 @@ def solve_pomdp(model: POMDP | SparsePOMDP, config: PBVIConfig | None = None, ke
     The model is validated first (``models.pomdp.check``; ``ModelError`` on wrong shapes,
     non-stochastic rows or ``gamma >= 1``); ``MemoryLimitError`` when it cannot fit
     ``config.memory_limit``. ``key`` (default ``PRNGKey(0)``) drives expansion.
-    ``time_limit`` (seconds of solving, compilation not counted): ``solve_anytime`` (no stall
+    ``time_limit`` (wall seconds of the whole solve, compilation included): ``solve_anytime`` (no stall
     stop, the belief set grows when full) until it is spent (at least one iteration).
     """
     config = config or PBVIConfig()

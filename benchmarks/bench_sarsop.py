@@ -4,11 +4,13 @@
     python benchmarks/bench_sarsop.py [--models tag rs44 rs57 rs78 user_study simulation hallway hallway2]
                                       [--time-limits 10 100] [--long-models rs57 user_study]
                                       [--belief-points 64] [--memory-limit 4GB] [--out result.json]
+                                      [--solvers ours sarsop] [--clock wall|cpu]
 
 Every (model, time limit) runs both solvers one after the other in fresh processes:
 
 - ours: ``python -m fabric_jax.solvers.cli MODEL --time-limit T --memory-limit M --belief-points N`` (the anytime
-  solve; the limit counts solving after the first compile, which is reported apart as ``compile_s``);
+  solve; since 2026-12-19b the limit counts the whole solve, compiles included (reported apart as ``compile_s``),
+  not the process start or the model's generation; before, it counted solving after the first compile);
 - SARSOP: ``pomdpsol MODEL --timeout T`` (its ``Time`` column counts solving after parsing/initial bounds).
 
 The models and their files (both solvers read the same model):
@@ -20,8 +22,9 @@ The models and their files (both solvers read the same model):
 - ``user_study``, ``simulation``: the shipped A-POMDPs (``models.library``) written as ``.pomdp``;
 - ``hallway``, ``hallway2``: SARSOP's own ``examples/POMDP/Hallway{,2}.pomdp`` (from its source tree).
 
-Clocks: ours' limit is wall-clock seconds; SARSOP's is CPU seconds (``std::clock``), so on a loaded CPU its
-10 s take longer in wall time. Both are recorded (``wall_s``; ``cpu_s`` user + system of the process).
+Clocks: ours' limit is wall-clock seconds (``--clock cpu``: CPU seconds of the process, all threads, as
+``fabric-solve --clock cpu``); SARSOP's is CPU seconds (``std::clock``), so on a loaded CPU its 10 s take longer
+in wall time. Both are recorded (``wall_s``; ``cpu_s`` user + system of the process).
 
 Recorded per run: lower and upper bound at b0, wall and CPU seconds of the process, peak RSS of that process
 (GNU time's maximum resident set size: Python and XLA included for ours), the 1-minute load average before and after
@@ -90,7 +93,8 @@ def _run(cmd, cwd):
 
 def run_ours(arg, limit, args, workdir):
     cmd = [sys.executable, "-m", "fabric_jax.solvers.cli", arg, "--time-limit", str(limit), "--belief-points",
-           str(args.belief_points), "--memory-limit", args.memory_limit, "--out", str(workdir / "ours.policy")]
+           str(args.belief_points), "--memory-limit", args.memory_limit, "--out", str(workdir / "ours.policy"),
+           "--clock", args.clock]
     rc, out, err, wall, rss, cpu, l0, l1 = _run(cmd, workdir)
     row = {"solver": "fabric-solve", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
            "cpu_s": cpu,
@@ -145,6 +149,9 @@ def main(argv=None):
     p.add_argument("--memory-limit", default="4GB")
     p.add_argument("--sarsop-dir", default=str(ROOT / "build" / "sarsop"))
     p.add_argument("--out", default=None)
+    p.add_argument("--clock", choices=["wall", "cpu"], default="wall", help="what ours' --time-limit counts")
+    p.add_argument("--solvers", nargs="+", default=["ours", "sarsop"], choices=["ours", "sarsop"],
+                   help="which side(s) to run (default both; one side alone where the CPU is shared)")
     args = p.parse_args(argv)
     exe = Path(args.sarsop_dir) / "src" / "pomdpsol"
     if not exe.is_file():
@@ -154,7 +161,7 @@ def main(argv=None):
     result = {"benchmark": "bench_sarsop", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "command": " ".join([Path(sys.executable).name, *sys.argv]), "host": platform.processor() or platform.machine(),
               "cpu_count": os.cpu_count(), "sarsop_commit": commit, "belief_points": args.belief_points,
-              "memory_limit": args.memory_limit, "rows": rows}
+              "memory_limit": args.memory_limit, "clock": args.clock, "rows": rows}
     print("| model | S / A / Z | limit s | solver | lower | upper | wall s | peak RSS MiB | load |", flush=True)
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     with tempfile.TemporaryDirectory() as td:
@@ -163,7 +170,9 @@ def main(argv=None):
             names = args.models if i == 0 or args.long_models is None else [m for m in args.models if m in args.long_models]
             for name in names:
                 ours_arg, sarsop_path, shape = model_files(name, work, Path(args.sarsop_dir))
-                for row in (run_ours(ours_arg, limit, args, work), run_sarsop(sarsop_path, limit, args, work)):
+                runs = {"ours": lambda: run_ours(ours_arg, limit, args, work),
+                        "sarsop": lambda: run_sarsop(sarsop_path, limit, args, work)}
+                for row in (runs[s]() for s in args.solvers):
                     row.update(model=name, shape=list(shape), time_limit=limit)
                     rows.append(row)
                     lo, up = row.get("lower"), row.get("upper")

@@ -119,12 +119,17 @@ def _config_text(config) -> str:
 def save_png(fig, path, dpi: int = 100) -> None:
     """``fig.savefig(path, dpi=dpi)`` with the layout engine run once: ``savefig`` draws a figure with a layout
     engine twice (a draw with rendering off to place the layout, then the rendering draw); here the constrained
-    layout is placed at ``dpi`` first and the figure saved without its engine: the same pixels, one draw less."""
+    layout is placed at ``dpi`` first and the figure saved without any engine: the same bytes, one draw less.
+    (``set_layout_engine("none")`` leaves a placeholder engine, for which ``savefig`` still makes the extra draw:
+    the engine is removed instead, with the rc keys that would make ``None`` mean a layout held off.)"""
+    import matplotlib
+
     engine = fig.get_layout_engine()
     if engine is not None:
         fig.set_dpi(dpi)
         engine.execute(fig)
-        fig.set_layout_engine("none")
+        with matplotlib.rc_context({"figure.autolayout": False, "figure.constrained_layout.use": False}):
+            fig.set_layout_engine(None)
     fig.savefig(path, dpi=dpi)
 
 

@@ -92,6 +92,8 @@ def main(argv=None):
     ap.add_argument("--human-temperature", type=float, default=None)
     ap.add_argument("--human-epsilon", type=float, default=None)
     ap.add_argument("--human-leaf", default=None, help="random | zero | optimal")
+    ap.add_argument("--human-belief-weight", type=float, default=None,
+                    help="simulation study humans: weight off the known state (HumanConfig.belief_weight)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -117,10 +119,11 @@ def main(argv=None):
     if not a.no_sim:
         t = time.perf_counter()
         over = {k: v for k, v in dict(horizon=a.human_horizon, temperature=a.human_temperature,
-                                      epsilon=a.human_epsilon, leaf=a.human_leaf).items() if v is not None}
+                                      epsilon=a.human_epsilon, leaf=a.human_leaf,
+                                      belief_weight=a.human_belief_weight).items() if v is not None}
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
         res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
-                                        leaf=shc.leaf)
+                                        leaf=shc.leaf, belief_weight=shc.belief_weight)
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                                 human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t

@@ -6,10 +6,13 @@ value (``leaf``), a softmax at ``temperature`` and ``epsilon`` uniform noise. Th
 mean log-likelihood per action of the 27,592 actions the original logged (``fidelity.human_actions``), fitted on
 the fit half of the (policy, type) cells (``fidelity.metrics.cell_split``) and reported on the held-out half.
 Also: a temperature per type on the best structure (10 more parameters), the per-(type, state) empirical
-frequencies (the ceiling of any state-based model) and uniform choice.
+frequencies (the ceiling of any state-based model) and uniform choice; and humans acting on a belief
+(``HumanConfig.belief_weight``: 1 - w on the known state, w on their own model's prediction, as the original's
+DESPOT humans' particle filter kept 0.4 off it), scored on the logged sequences (``fidelity.human_actions.
+sequence_loglik``; their action depends on their history, which the per-state counts cannot score).
 
     python benchmarks/bench_human_likelihood.py [--out benchmarks/results/human_likelihood_cpu_<date>.json]
-    python benchmarks/bench_human_likelihood.py --raw-dir DIR --write   # rebuild the shipped counts from the logs
+    python benchmarks/bench_human_likelihood.py --raw-dir DIR --write   # rebuild the shipped counts and sequences
 
 ``--raw-dir``: a folder of the original's ``raw_data.csv`` files (one per ``exp4_parts/<part>/``, named e.g.
 ``<part>.csv`` or ``<part>/raw_data.csv``), e.g. extracted from github:cangorur/human_robot_collaboration
@@ -33,23 +36,26 @@ TEMPERATURES = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
 EPSILONS = (0.0, 0.01, 0.02, 0.05, 0.1)
 HORIZONS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 12, 15, 20, 30)
 LEAVES = ("random", "zero")
+BELIEF_WEIGHTS = (0.2, 0.25, 0.3, 0.35, 0.4, 0.6)
+BELIEF_HORIZONS = (5, 6, 7, 8, 10)
+BELIEF_TEMPERATURES = (0.9, 1.0, 1.1, 1.25, 1.5, 2.0)
 
 
-def parse_raw_logs(raw_dir: Path):
-    """Counts (14, 10, S, A) of the human actions in the original's per-step logs.
+def parse_raw_sequences(raw_dir: Path):
+    """The human actions in the original's per-step logs, in order: a list of (policy, type, [(s, a), ...]) per task.
 
     A HUMAN row gives the action (``taken_action``, an index in the type's action list) and the state it was
-    taken in (``belief_state``; the human knows its state); the row logged again after a task's end with the
-    same ``action_taken_time`` is the same action and is counted once. The cell is the task's MANAGER row's
-    ``robot_model`` and the row's ``human_model``.
+    taken in (``belief_state``; the human knows its state: it equals ``real_state`` in 99.3 % of the rows); the
+    row logged again after a task's end with the same ``action_taken_time`` is the same action and is counted
+    once. The cell is the task's MANAGER row's ``robot_model`` and the row's ``human_model``.
     """
-    from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
+    from fabric_jax.humans.spec import HUMAN_STATES
     from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
 
     files = sorted(list(raw_dir.glob("*.csv")) + list(raw_dir.glob("*/raw_data.csv")))
     if not files:
         raise FileNotFoundError(f"{raw_dir}: no *.csv or */raw_data.csv")
-    counts = np.zeros((len(SIM_POLICIES), len(SIM_TYPES), len(HUMAN_STATES), len(HUMAN_ACTIONS)), np.int64)
+    tasks = []
     strip = lambda x: x.strip("\"'")  # noqa: E731
     for f in files:
         with open(f, newline="") as fh:
@@ -62,7 +68,7 @@ def parse_raw_logs(raw_dir: Path):
         if missing:
             raise ValueError(f"{f}: columns {missing} missing")
         t_secs = rows[0].index("action_taken_time") + 1  # its secs, nsecs follow
-        policy, last = None, None
+        policy, last, cur = None, None, None
         for n, r in enumerate(rows[1:], 2):
             who = strip(r[col["who_reports"]])
             if who == "MANAGER":
@@ -80,17 +86,50 @@ def parse_raw_logs(raw_dir: Path):
                 a = int(strip(r[col["taken_action"]]))
             except ValueError as e:
                 raise ValueError(f"{f}:{n}: policy {policy!r} type {typ!r} state {state!r}: {e}") from None
-            counts[i, j, s, a] += 1
-    return counts
+            if cur is None or cur[0] != (f, r[col["task_id"]]):
+                cur = ((f, r[col["task_id"]]), i, j, [])
+                tasks.append(cur)
+            cur[3].append((s, a))
+    return [(i, j, sa) for _, i, j, sa in tasks]
+
+
+def sequences_object(tasks):
+    """``fidelity.human_actions.HumanActionSequences`` of parsed tasks (via its file format)."""
+    import tempfile
+
+    from fabric_jax.fidelity.human_actions import load_human_action_sequences
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "seq.json"
+        write_sequences(tasks, p)
+        return load_human_action_sequences(p)
+
+
+def parse_raw_logs(raw_dir: Path):
+    """Counts (14, 10, S, A) of the human actions in the original's per-step logs (``parse_raw_sequences``)."""
+    return sequences_object(parse_raw_sequences(raw_dir)).counts()
+
+
+_SOURCE = ("cangorur/human_robot_collaboration (GPL-3.0), code/results/exp4_training/exp4_parts/*/raw_data.csv: "
+           "HUMAN rows, one per action (the repeat after a task's end dropped)")
+
+
+def write_sequences(tasks, out: Path):
+    from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    rows = [[int(i), int(j)] + [int(x) for sa in seq for x in sa] for i, j, seq in tasks]
+    doc = dict(source=_SOURCE + "; one row per task: [policy, type, state, action, state, action, ...]",
+               tasks=rows, policy_names=list(SIM_POLICIES), type_names=list(SIM_TYPES),
+               state_names=list(HUMAN_STATES), action_names=list(HUMAN_ACTIONS))
+    out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
 
 
 def write_counts(counts, out: Path):
     from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
     from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
 
-    doc = dict(source="cangorur/human_robot_collaboration (GPL-3.0), code/results/exp4_training/exp4_parts/"
-                      "*/raw_data.csv: HUMAN rows, one per action (the repeat after a task's end dropped)",
-               counts=counts.tolist(), policy_names=list(SIM_POLICIES), type_names=list(SIM_TYPES),
+    doc = dict(source=_SOURCE, counts=counts.tolist(), policy_names=list(SIM_POLICIES), type_names=list(SIM_TYPES),
                state_names=list(HUMAN_STATES), action_names=list(HUMAN_ACTIONS))
     out.write_text(json.dumps(doc, separators=(",", ":")) + "\n")
 
@@ -119,22 +158,27 @@ def executed(Q, temperature, epsilon):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--raw-dir", type=Path, default=None)
-    ap.add_argument("--write", action="store_true", help="with --raw-dir: overwrite the shipped counts")
+    ap.add_argument("--write", action="store_true", help="with --raw-dir: overwrite the shipped counts and sequences")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
 
-    from fabric_jax.fidelity.human_actions import HUMAN_ACTIONS_FILE, action_loglik, human_action_counts
+    from fabric_jax.fidelity.human_actions import (HUMAN_ACTIONS_FILE, HUMAN_SEQUENCES_FILE, action_loglik,
+                                                   human_action_counts, human_action_sequences, sequence_loglik)
     from fabric_jax.fidelity.metrics import cell_split
 
     if args.raw_dir is not None:
-        counts = parse_raw_logs(args.raw_dir)
-        print(f"parsed {counts.sum()} actions from {args.raw_dir}")
+        tasks = parse_raw_sequences(args.raw_dir)
+        seqs = sequences_object(tasks)
+        counts = seqs.counts()
+        print(f"parsed {counts.sum()} actions in {len(tasks)} tasks from {args.raw_dir}")
         if args.write:
-            out = Path(__file__).resolve().parents[1] / "fabric_jax" / "fidelity" / "data" / HUMAN_ACTIONS_FILE
-            write_counts(counts, out)
-            print(f"wrote {out}")
+            data = Path(__file__).resolve().parents[1] / "fabric_jax" / "fidelity" / "data"
+            write_counts(counts, data / HUMAN_ACTIONS_FILE)
+            write_sequences(tasks, data / HUMAN_SEQUENCES_FILE)
+            print(f"wrote {data / HUMAN_ACTIONS_FILE}, {data / HUMAN_SEQUENCES_FILE}")
     else:
         counts = human_action_counts().counts
+        seqs = human_action_sequences()
     fit = cell_split(counts.shape[0], counts.shape[1])
     held = ~fit
     t0, c0 = time.time(), time.process_time()
@@ -168,6 +212,28 @@ def main():
         pi_t[j] = executed(Q, t, best["epsilon"])[j]
     per_type = dict(temperatures=per_tau, fit=action_loglik(pi_t, counts, fit),
                     heldout=action_loglik(pi_t, counts, held))
+    # humans acting on a belief (HumanConfig.belief_weight; 0.4 is the original's DESPOT filter's constant): their
+    # action depends on their history, so they are scored on the whole sequences
+    from fabric_jax.abps.library import types_from_files
+    from fabric_jax.sim.study import simulation_files
+
+    T_own = np.asarray(types_from_files(simulation_files()[1])[0].T)
+    brows = []
+    for w in BELIEF_WEIGHTS:
+        for H in BELIEF_HORIZONS:
+            Q = qs.get((H, LEAVES[0]))
+            Q = planning_q(H, LEAVES[0]) if Q is None else Q
+            for tau in BELIEF_TEMPERATURES:
+                for eps in (0.0, 0.01):
+                    brows.append(dict(belief_weight=w, horizon=H, leaf=LEAVES[0], temperature=tau, epsilon=eps,
+                                      fit=sequence_loglik(Q, T_own, tau, eps, w, seqs, fit),
+                                      heldout=sequence_loglik(Q, T_own, tau, eps, w, seqs, held)))
+    brows.sort(key=lambda r: -r["fit"])
+    belief = dict(best=brows[0], best_original_weight=next(r for r in brows if r["belief_weight"] == 0.4),
+                  best_per_weight={str(w): next(r for r in brows if r["belief_weight"] == w) for w in BELIEF_WEIGHTS},
+                  state_only_on_sequences=dict(best, fit_seq=sequence_loglik(
+                      qs[(best["horizon"], best["leaf"] if best["horizon"] else LEAVES[0])], T_own, best["temperature"],
+                      best["epsilon"], 0.0, seqs, fit)), rows=brows)
     tot = counts.sum(0).astype(np.float64)
     emp = tot / np.maximum(tot.sum(-1, keepdims=True), 1)
     emp = np.where(tot.sum(-1, keepdims=True) > 0, emp, 1.0 / counts.shape[-1])
@@ -175,11 +241,14 @@ def main():
                loadavg=os.getloadavg(), wall_s=time.time() - t0, cpu_s=time.process_time() - c0,
                n_actions=int(counts.sum()), n_fit=int((counts * fit[:, :, None, None]).sum()),
                best=best, best_infinite_horizon=best_inf, shipped_before=base, per_type_temperature=per_type,
+               belief=belief,
                empirical_per_type_state=action_loglik(emp, counts),
                uniform=action_loglik(np.full(counts.shape[1:], 1.0 / counts.shape[-1]), counts), top=rows[:20],
                all_rows=rows)
     for k in ("best", "best_infinite_horizon", "shipped_before", "per_type_temperature"):
         print(k, json.dumps(doc[k]))
+    for k in ("best", "best_original_weight", "best_per_weight"):
+        print("belief", k, json.dumps(belief[k]))
     print("empirical (ceiling)", round(doc["empirical_per_type_state"], 4), "uniform", round(doc["uniform"], 4))
     print("top 8:")
     for r in rows[:8]:

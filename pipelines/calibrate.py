@@ -7,8 +7,9 @@ of the (policy, type) cells (a checkerboard, ``fabric_jax.fidelity.metrics.cell_
 ``sim_exp4_7000t.mat`` models: mean TV distance of the 6-bit code histograms + ``w_rank`` (1 - Spearman of the
 performance means) / 2 + ``w_mu`` |mu - mu_ref| / sd(mu_ref). The search (``calibration.calibrate``): rounds of
 ``n_samples`` Sobol points in a box shrinking around the best point, plus each round the minimiser of a
-quadratic surrogate (optax). The best and the base settings are then re-measured with ``final_tasks`` x
-``final_seeds`` and reported on the held-out half.
+quadratic surrogate (optax). The search's ``final_top`` best settings and the base setting are then re-measured
+with ``final_tasks`` x ``final_seeds``; the one shipped meets the ranking targets where one does, with the lowest
+fit loss (``choose_final``), and is reported on the held-out half.
 
 Writes into ``<run dir>/calibrate/``: ``calibration.parquet`` (every setting tried: its point, parameter
 values, round, loss and metrics), ``calibration.json`` (bounds, best values, fit and held-out metrics of the
@@ -53,7 +54,7 @@ def base_params(cfg, scenario):
     if cfg.calibrate.start == "calibrated":
         if not has_calibration():
             raise ValueError("calibrate.start=calibrated: the package ships no calibration yet")
-        base = calibrated_env_params(base)
+        base = calibrated_env_params(base, setting="simulation_study")  # its own fitted fields too
     return base
 
 
@@ -172,23 +173,71 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
     S_final = dataclasses.replace(S, scenario=dataclasses.replace(S.scenario, n_tasks=int(c.final_tasks)))
     fin = study_evaluator(k_final, S_final, ref, space, base, n_seeds=int(c.final_seeds), chunk=2,
                           w_rank=float(c.w_rank), w_mu=float(c.w_mu))
-    final = fin(np.stack([res.best_u, space.to_unit(base)]))
-    final.index = ["best", "base"]
+    cands = _top_points(res, space, int(c.get("final_top", 1)))
+    final = fin(np.stack(cands + [space.to_unit(base)]))
+    final.index = ["best"] + [f"top{i}" for i in range(2, len(cands) + 1)] + ["base"]
     chosen = choose_final(final)
-    best = space.apply(base, res.best_u) if chosen == "best" else base
+    best = base if chosen == "base" else space.apply(base, cands[list(final.index).index(chosen)])
     return dict(result=res, final=final, best=best, base=base, study=S, space=space, chosen=chosen,
                 seconds=dict(solve=t_solve, search=t_search), n_settings=int(len(res.history)))
 
 
+def _top_points(res, space, k: int) -> list:
+    """The search's ``k`` best distinct unit points by loss, its best first."""
+    cols = [f"u_{i}" for i in range(space.dim)]
+    out = [np.asarray(res.best_u, float)]
+    for u in res.history.sort_values("loss")[cols].to_numpy(float):
+        if len(out) >= k:
+            break
+        if not any(np.allclose(u, v) for v in out):
+            out.append(u)
+    return out
+
+
+#: The final re-measure's columns of the simulation study's ranking targets (``fidelity.metrics.TARGETS_SIMULATION``
+#: but the held-out TV, which the split keeps out of every choice): metric -> column.
+RANKING_COLUMNS = {"spearman": "spearman_all", "reactive_best_types": "reactive_best_types",
+                   "base_minus_random": "base_minus_random", "type_separation": "type_separation"}
+
+
+def ranking_targets_met(final):
+    """Int per row of ``final``: how many ranking targets of the simulation study it meets (a target whose column
+    is absent counts as met)."""
+    import operator
+
+    from fabric_jax.fidelity.metrics import TARGETS_SIMULATION
+
+    n = np.zeros(len(final), int)
+    ops = {"<=": operator.le, ">=": operator.ge}
+    for key, op, thr in TARGETS_SIMULATION:
+        col = RANKING_COLUMNS.get(key)
+        if col is None:
+            continue
+        n += ops[op](final[col].to_numpy(float), float(thr)) if col in final.columns else 1
+    return n
+
+
+def meets_ranking_targets(final):
+    """Bool per row of ``final``: every ranking target of the simulation study met (``ranking_targets_met``)."""
+    from fabric_jax.fidelity.metrics import TARGETS_SIMULATION
+
+    return ranking_targets_met(final) == sum(k in RANKING_COLUMNS for k, _, _ in TARGETS_SIMULATION)
+
+
 def choose_final(final) -> str:
-    """"best" (the search's best setting) or "base" (the start), whichever has the lower fit loss re-measured at
-    the final size (``final``: rows best, base, column loss): the search ranks settings on few packages, so its
-    best can be noise; the start is always a candidate, and the shipped fit is never worse than it on the fit
-    loss."""
-    lb, lz = float(final.loc["best", "loss"]), float(final.loc["base", "loss"])
-    if not (np.isfinite(lb) and np.isfinite(lz)):
-        raise ValueError(f"calibrate: final fit loss not finite (best {lb}, base {lz})")
-    return "best" if lb <= lz else "base"
+    """The row of ``final`` (rows: the search's best candidates and "base", the start; columns: loss and the final
+    metrics) to ship: the one meeting the most ranking targets of the simulation study (``ranking_targets_met``:
+    Spearman of the 10 x 14 means, reactive-best types, base - random, type separation; never the held-out TV),
+    then the lowest fit loss re-measured at the final size (the search ranks settings on few packages, so its
+    best can be noise, and its loss does not hold the rankings). The start is always a candidate: the shipped fit
+    is never worse than it on the fit loss unless it meets more ranking targets."""
+    loss = final["loss"].to_numpy(float)
+    if not np.all(np.isfinite(loss)):
+        raise ValueError(f"calibrate: final fit loss not finite ({dict(zip(final.index, loss))})")
+    met = ranking_targets_met(final)
+    names = list(final.index)
+    i = min(range(len(names)), key=lambda j: (-met[j], loss[j], names[j] == "base"))  # a tie ships the search's
+    return str(names[i])
 
 
 @engine.register("calibrate", sections=("seed", "calibrate", "solver", "humans", "sim"))
@@ -208,8 +257,9 @@ def compute(ctx: engine.StageContext) -> dict:
     meta = dict(fit="python -m pipelines.calibrate", reference="sim_exp4_7000t (cangorur/human_robot_collaboration, "
                 "GPL-3.0)", fit_cells="checkerboard (p + t even)", loss=f"tv_fit + {cfg.calibrate.w_rank} (1 - "
                 f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
-                backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"), best_final=fin["best"],
-                base_final=fin["base"], chosen=out["chosen"], humans=_humans_meta(), bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
+                backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
+                best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
+                base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(), bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
                base_values={n: float(v) for n, v in zip(space.names, space.values(space.to_unit(out["base"])))},
@@ -237,7 +287,7 @@ def _humans_meta() -> dict:
 
     h = st.simulation_human_config()
     return dict(temperature=h.temperature, epsilon=h.epsilon, horizon=h.horizon, leaf=h.leaf,
-                sampler="MC_SAMPLER_RULES", fatigue=h.fatigue)
+                belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue)
 
 
 main = entry(("calibrate",))

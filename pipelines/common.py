@@ -48,7 +48,8 @@ def human_config(cfg: DictConfig):
     sampler = str(cfg.sim.get("setting", "user_study")) == "simulation_study"
     return HumanConfig(rules=MC_SAMPLER_RULES if sampler else Rules(), temperature=float(h.temperature),
                        epsilon=float(h.epsilon), fatigue=bool(h.responsive), annoyance=bool(h.responsive),
-                       horizon=int(h.get("horizon", 0)), leaf=str(h.get("leaf", "random")))
+                       horizon=int(h.get("horizon", 0)), leaf=str(h.get("leaf", "random")),
+                       belief_weight=float(h.get("belief_weight", 0.0)))
 
 
 def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):

@@ -46,6 +46,7 @@ class CalibrateConf:
     n_seeds: int = 2
     final_tasks: int = 60  # packages per (policy, type, seed) when the best and the base settings are re-measured
     final_seeds: int = 4
+    final_top: int = 4  # the search's best settings re-measured at the final size (with the base)
     max_steps: int = 24  # decision steps per package
     chunk: int = 64  # settings per jitted call
     w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
@@ -73,7 +74,8 @@ def check(cfg) -> list[str]:
     out = []
     c, f = cfg.get("calibrate"), cfg.get("fidelity")
     if c is not None:
-        for k in ("n_samples", "n_rounds", "n_tasks", "n_seeds", "final_tasks", "final_seeds", "max_steps", "chunk"):
+        for k in ("n_samples", "n_rounds", "n_tasks", "n_seeds", "final_tasks", "final_seeds", "final_top", "max_steps",
+                  "chunk"):
             if int(c[k]) < 1:
                 out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 1)")
         if not 0 < float(c.shrink) <= 1:

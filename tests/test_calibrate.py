@@ -196,6 +196,14 @@ def test_the_final_choice_never_ships_a_setting_worse_than_the_start():
     assert choose_final(f.assign(loss=[0.36, 0.35])) == "base"  # the search's best was noise at the final size
     with pytest.raises(ValueError, match="not finite"):
         choose_final(f.assign(loss=[np.nan, 0.35]))
+    # a candidate breaking a ranking target the others meet is not shipped, however low its loss
+    g = pd.DataFrame({"loss": [0.18, 0.19, 0.20], "spearman_all": [0.79, 0.81, 0.82],
+                      "reactive_best_types": [2, 0, 0], "base_minus_random": [-0.1, 0.02, 0.05],
+                      "type_separation": [0.31, 0.31, 0.31]}, index=["best", "top2", "base"])
+    assert choose_final(g) == "top2"
+    assert choose_final(g.assign(type_separation=[0.31, 0.29, 0.31])) == "base"
+    assert choose_final(g.assign(spearman_all=0.5)) == "top2"  # none meets them all: the most met, then the loss
+    assert choose_final(g.assign(spearman_all=0.5, base_minus_random=[-0.1, -0.1, 0.05])) == "base"
 
 
 def test_the_package_write_keeps_the_shared_fields_and_puts_the_fit_under_its_setting(tmp_path):

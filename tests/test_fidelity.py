@@ -303,8 +303,15 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     h = st.simulation_human_config()
     assert "humans" in meta, "the shipped calibration does not say which humans it was fitted for"
     got = meta["humans"]
-    assert (float(got["temperature"]), float(got["epsilon"]), int(got["horizon"]), got["leaf"]) == \
-        (h.temperature, h.epsilon, h.horizon, h.leaf), (got, h)
-    # the fit never ships a setting worse than its start on the re-measured fit loss
-    shipped = meta["best_final"] if meta.get("chosen", "best") == "best" else meta["base_final"]
-    assert shipped["loss"] <= meta["base_final"]["loss"]
+    assert (float(got["temperature"]), float(got["epsilon"]), int(got["horizon"]), got["leaf"],
+            float(got.get("belief_weight", 0.0))) == (h.temperature, h.epsilon, h.horizon, h.leaf, h.belief_weight), \
+        (got, h)
+    # the fit never ships a setting worse than its start on the re-measured fit loss, unless it meets the ranking
+    # targets the start misses (pipelines.calibrate.choose_final)
+    import pandas as pd
+
+    from pipelines.calibrate import meets_ranking_targets
+
+    shipped = meta["base_final"] if meta.get("chosen") == "base" else meta["best_final"]
+    ok = meets_ranking_targets(pd.DataFrame([shipped, meta["base_final"]]))
+    assert shipped["loss"] <= meta["base_final"]["loss"] or (ok[0] and not ok[1])

@@ -6,8 +6,9 @@
 # world, are kept. (One storage tray in the simulation study: the human's
 # placement accuracy is not identifiable there and is not fitted.) The fit is for the simulation study's humans
 # (fabric_jax.sim.study.simulation_human_config, recorded in the file's meta.humans): re-fit when they change. The
-# start is always a candidate, and the start is shipped instead of the search's best when the best re-measures
-# worse on the fit loss at final_tasks x final_seeds (meta.chosen).
+# start is always a candidate: of the search's final_top best settings and the start, re-measured at final_tasks x
+# final_seeds, the one shipped meets the ranking targets (Spearman, reactive-best, base - random, type separation)
+# where one does, with the lowest fit loss (meta.chosen; every candidate's figures in meta.final_candidates).
 n_samples: 256
 n_rounds: 3
 shrink: 0.5
@@ -16,6 +17,7 @@ n_tasks: 20
 n_seeds: 2
 final_tasks: 60
 final_seeds: 4
+final_top: 4     # the search's best settings re-measured at the final size beside the start
 max_steps: 24
 chunk: 64
 w_rank: 0.5

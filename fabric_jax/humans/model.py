@@ -56,6 +56,16 @@ value (default the uniform-random policy's, an uninformed rollout), a bounded pl
 online-DESPOT humans (the simulation study's, ``sim.study.simulation_human_config``, chosen by likelihood on the
 original's logged actions: ``benchmarks/bench_human_likelihood.py``).
 
+Belief (``HumanConfig.belief_weight``, the original's sampler only): the original's humans planned with DESPOT
+over their POMDPX type, which has no observation variable, so their particle filter never removed a particle
+and gave the particles in the reported state 0.6 of the weight, the rest 0.4 (``despot_MDP_human``'s
+``ParticleBelief::Update``). With ``belief_weight`` w > 0 the human acts on ``human_belief``: 1 - w on its true
+state, w on where its own model predicts it is (``HumanState.belief``, moved by the type's T and the chosen
+action each step, reset to TaskHuman at a task's start by ``start_task``), by the softmax of the belief's
+expected Q (``belief_action_probs``). ``sim.study.SIM_BELIEF_HUMANS``: w = 0.3, the best by likelihood on the
+original's logged sequences (the filter's nominal 0.4 scores lower, its per-particle split being approximated
+here); not the simulation study's default (see there).
+
 Responsive dynamics (per type, across the tasks of a scenario; ``HumanConfig``): after
 ``k_t`` tasks the stamina trait is scaled by ``1 - min(1, k_t / fatigue_tasks)``; with
 ``n_r`` tasks in which the robot interfered (grasped), collaborativeness is scaled by
@@ -87,6 +97,7 @@ __all__ = [
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
     "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "sampler_tables",
     "lookahead_q", "random_policy_value", "LOOKAHEAD_LEAVES", "WARN_AS_IDLE_STATES", "executed_action_probs",
+    "human_belief", "predict_belief", "belief_action_probs", "start_task",
 ]
 
 _s = spec.state
@@ -136,7 +147,11 @@ class HumanConfig:
     lookahead (``lookahead_q``: H backups from ``leaf``), a bounded planner like the original simulator's
     humans (online DESPOT search) rather than a converged one;
     leaf: the value at the lookahead's leaves: "random" (the discounted value of the uniform-random policy, the
-    rollout value of an uninformed default policy), "zero", or "optimal" (V*; any H then gives the solved Q).
+    rollout value of an uninformed default policy), "zero", or "optimal" (V*; any H then gives the solved Q);
+    belief_weight: 0 (default) = the human acts knowing its state; w in (0, 1) = it acts on a belief that puts
+    1 - w on its true state and w on where its own model predicts it is (``human_belief``; the original
+    simulator's humans, whose DESPOT belief kept 0.4 off the true state; ``sim.study.SIM_BELIEF_HUMANS`` fits
+    0.3). Only with the original's sampler (``Rules(mc_sampler=True)``).
     """
 
     rules: Rules = Rules()
@@ -150,12 +165,19 @@ class HumanConfig:
     vi_max_iter: int = 5000
     horizon: int = 0
     leaf: str = "random"
+    belief_weight: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 0:
             raise ValueError(f"HumanConfig.horizon: {self.horizon!r} (expected an int >= 0; 0 = infinite horizon)")
         if self.leaf not in LOOKAHEAD_LEAVES:
             raise ValueError(f"HumanConfig.leaf: {self.leaf!r} (expected one of {LOOKAHEAD_LEAVES})")
+        w = self.belief_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float, np.floating)) or not 0.0 <= float(w) < 1.0:
+            raise ValueError(f"HumanConfig.belief_weight: {w!r} (expected a number in [0, 1))")
+        if float(w) > 0 and not self.rules.mc_sampler:
+            raise ValueError(f"HumanConfig.belief_weight: {w!r} needs the original's sampler rules "
+                             "(Rules(mc_sampler=True)); the other rules act on the known state only")
 
 
 @struct.dataclass
@@ -227,7 +249,7 @@ class HumanParams:
     acts in; pre: (R_A, S) int32 state the human acts in after the robot's action;
     Q: (A, S) the action values the human acts on (solved, or a bounded lookahead: ``HumanConfig.horizon``);
     pi: (S, A) action distribution; vi_converged: ();
-    temperature, epsilon: () noise; rules: static.
+    temperature, epsilon: () noise; rules: static; belief_weight: static, ``HumanConfig.belief_weight``.
     """
 
     traits: Any  # (..., 4) float32
@@ -243,6 +265,7 @@ class HumanParams:
     temperature: Any  # (...,) float32
     epsilon: Any  # (...,) float32
     rules: Rules = struct.static_field(default=Rules())  # metadata (hashable)
+    belief_weight: float = struct.static_field(default=0.0)  # metadata
 
 
 @struct.dataclass
@@ -251,7 +274,9 @@ class HumanState:
 
     s: human state index; k_t: tasks handled; n_r: tasks in which the robot interfered;
     interfered: the robot grasped in the current task; n_fail: failed grasps in the current
-    subtask; t: decision steps in the current task.
+    subtask; t: decision steps in the current task; belief: (..., S) float32 where the human's own model
+    predicts it is after its last action (``human_belief``), or None: not tracked (a human of
+    ``HumanConfig.belief_weight`` 0); ``start_task`` sets it at a task's start.
     """
 
     s: Any  # (...,) int32
@@ -260,6 +285,7 @@ class HumanState:
     interfered: Any  # (...,) int32
     n_fail: Any  # (...,) int32
     t: Any  # (...,) int32
+    belief: Any = None  # (..., S) float32 or None
 
 
 # --------------------------------------------------------------------------- types
@@ -474,7 +500,8 @@ def _params(traits, eff, T, R, gamma, config):
     eps = jnp.float32(config.epsilon)
     return HumanParams(traits=traits, eff_traits=eff, T=T, R=R, gamma=jnp.asarray(gamma, jnp.float32), T_r=T_r,
                        pre=pre, Q=Q, pi=action_probs(Q, temp, eps), vi_converged=converged,
-                       temperature=temp, epsilon=eps, rules=config.rules)
+                       temperature=temp, epsilon=eps, rules=config.rules,
+                       belief_weight=float(config.belief_weight) if config.rules.mc_sampler else 0.0)
 
 
 def make_params(human, history: HumanState | None = None, config: HumanConfig = HumanConfig(),
@@ -606,11 +633,64 @@ def executed_action_probs(pi, rules: Rules = MC_SAMPLER_RULES):
     return pi.at[..., _a("idle")].add(warn).at[..., _a("warnRobot")].add(-warn)
 
 
+def human_belief(predicted, s, weight: float):
+    """(S,) the belief a human of ``HumanConfig.belief_weight`` acts on: ``1 - weight`` on its true state ``s``
+    and ``weight`` on the states its own model predicts (``predicted`` (S,), renormalised without ``s``); all on
+    ``s`` when the prediction has no mass elsewhere.
+
+    The original simulator's humans planned with DESPOT over their POMDPX type, which has no observation
+    variable: its particle filter (``ParticleBelief::Update`` of the original's ``despot_MDP_human``) moves every
+    particle by the type's own tables and no observation removes any, then gives the particles in the state the
+    world reports 0.6 of the weight and the others 0.4 (``weight`` 0.4). The prediction here is the particles'
+    distribution (``predict_belief``); the filter's per-particle split and resampling are not modelled.
+    """
+    s = jnp.asarray(s, jnp.int32)
+    pred = jnp.asarray(predicted, jnp.float32)
+    true = jax.nn.one_hot(s, pred.shape[-1], dtype=pred.dtype)
+    off = pred * (1.0 - true)
+    tot = off.sum(-1, keepdims=True)
+    return jnp.where(tot > 1e-12, (1.0 - weight) * true + weight * off / jnp.where(tot > 1e-12, tot, 1.0), true)
+
+
+def predict_belief(belief, T, a):
+    """(S,) where a human's own model predicts it is after action ``a`` from ``belief`` (S,): belief @ T[a]."""
+    return jnp.asarray(belief) @ jnp.asarray(T)[a]
+
+
+def belief_action_probs(Q, belief, temperature, epsilon):
+    """(A,) the action distribution of a human acting on ``belief`` (S,): ``action_probs`` of the belief's
+    expected action values Q @ belief (Q (A, S))."""
+    return action_probs((jnp.asarray(Q) @ jnp.asarray(belief))[:, None], temperature, epsilon)[0]
+
+
+def start_task(state: HumanState, config: HumanConfig) -> HumanState:
+    """The human at a task's start: in TaskHuman; a human of ``config.belief_weight`` > 0 (the original's
+    sampler) also believes it is there (the original restarted its humans' planner per task)."""
+    state = state.replace(s=jnp.full_like(jnp.asarray(state.s, jnp.int32), _s("TaskHuman")))
+    if config.rules.mc_sampler and config.belief_weight > 0:
+        b = jax.nn.one_hot(jnp.asarray(state.s), S, dtype=jnp.float32)
+        state = state.replace(belief=b)
+    return state
+
+
+def _chosen_action(key, params: HumanParams, state: HumanState, s):
+    """(action, belief acted on or None) of a sampler human in its state ``s``."""
+    if params.belief_weight > 0:
+        if state.belief is None:
+            raise ValueError("human_step: a human of belief_weight > 0 needs HumanState.belief (humans.model."
+                             "start_task sets it at a task's start)")
+        b = human_belief(state.belief, s, params.belief_weight)
+        p = belief_action_probs(params.Q, b, params.temperature, params.epsilon)
+        return jax.random.categorical(key, jnp.log(p)).astype(jnp.int32), b
+    return jax.random.categorical(key, jnp.log(params.pi[s])).astype(jnp.int32), None
+
+
 def _sampler_step(keys, params: HumanParams, state: HumanState, s, n_fail, r, fires):
     """``human_step`` under the original simulator's sampler (``Rules(mc_sampler=True)``, module docstring)."""
     k_a, k_s, k_g = keys
     W = params.T_r[0]  # (A, S, S) the world's tables (sampler_tables)
-    a = jax.random.categorical(k_a, jnp.log(params.pi[s])).astype(jnp.int32)
+    a, b = _chosen_action(k_a, params, state, s)
+    belief = state.belief if b is None else predict_belief(b, params.T, a)  # the planner moved by the chosen one
     a = jnp.where((a == _a("warnRobot")) & jnp.asarray(_WARN_AS_IDLE_MASK)[s], _a("idle"), a)
     grasp = a == _a("graspAttempt")
     outcome = jax.random.categorical(k_g, jnp.log(W[_a("graspAttempt"), s])).astype(jnp.int32)
@@ -629,7 +709,8 @@ def _sampler_step(keys, params: HumanParams, state: HumanState, s, n_fail, r, fi
                                                           drawn))))))
     failed = grasp & (s_next == _s("FailedToGrasp"))
     new = state.replace(s=s_next.astype(jnp.int32), interfered=state.interfered | (r == _r("grasp")),
-                        n_fail=jnp.where(failed, n_fail + 1, n_fail).astype(jnp.int32), t=state.t + 1)
+                        n_fail=jnp.where(failed, n_fail + 1, n_fail).astype(jnp.int32), t=state.t + 1,
+                        belief=belief)
     return new, a
 
 

@@ -65,7 +65,7 @@ import numpy as np
 from fabric_jax import jitcache
 from fabric_jax.humans import spec as hspec
 from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_truth, human_step, initial_state,
-                                     make_params, next_task)
+                                     make_params, next_task, start_task)
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, human_accuracy, sample_duration, sample_robot_duration
@@ -388,7 +388,7 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
     apomdp_states = rp.model.states if rp.model.states else hspec.APOMDP_STATES
 
     rs0 = ctl.robot_reset(rp)
-    init = _Step(hs=hs0.replace(s=jnp.int32(_TASKHUMAN)), rs=rs0,
+    init = _Step(hs=start_task(hs0, scenario.human_config), rs=rs0,
                  env=backend.init(key, ctx, scenario, task_index), subtask=jnp.int32(0), n_succ=jnp.int32(0),
                  n_fail=jnp.int32(0), h_attempts=jnp.int32(0), h_succ=jnp.int32(0), warnings=jnp.int32(0),
                  t_total=jnp.float32(0), utility=jnp.float32(0), disc=jnp.float32(1),

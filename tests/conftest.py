@@ -18,6 +18,28 @@ REFERENCE = SHARED / "reference"
 BENCH = SHARED / "benchmarks"
 
 
+def pytest_configure(config):
+    """Persist XLA compilations from the session's start, in every worker, where the pipeline keeps them
+    (``$FABRIC_JAX_CACHE``, default ~/.cache/fabric_jax/jax; empty: off): test modules that compile the same
+    program (the same solve or rollout shapes) compile it once, and a second run of the suite starts warm."""
+    from pipelines.app import compilation_cache_dir
+
+    path = compilation_cache_dir()
+    if path:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto`` (pyproject's addopts): one worker per core the process may use, at most 4. The suite is
+    mostly XLA compiles, one core each; a test module stays on one worker (``--dist loadfile``), so its
+    module fixtures are built once. Each worker peaks near 2 GB, hence the cap."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(cores, 4))
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     """The directory holding ``reference/`` and ``benchmarks/`` (tests/data unless FABRIC_SHARED)."""

@@ -40,5 +40,7 @@ fi
 # g++/gcc >= 10 (-fno-common by default) refuse to link. Default target: libappl, pomdpsol, pomdpsim,
 # pomdpeval, polgraph, pomdpconvert.
 make -C "$out/src" -j"$jobs" CFLAGS='-g -w -O3 $(INCDIR) -msse2 -mfpmath=sse -fcommon'
-"$out/src/pomdpsol" --help > /dev/null || { echo "pomdpsol does not run" >&2; exit 1; }
+# pomdpsol --help prints its usage and exits 255: check the usage line, not the exit status
+usage=$("$out/src/pomdpsol" --help 2>&1 || true)
+grep -q "^Usage: .*pomdpsol" <<< "$usage" || { echo "pomdpsol does not run: $usage" >&2; exit 1; }
 echo "built SARSOP $(cat "$out/COMMIT") into $out/src"

@@ -33,7 +33,6 @@ import inspect
 import logging
 import os
 import pickle
-import tempfile
 import threading
 from dataclasses import fields, is_dataclass
 from enum import Enum
@@ -42,6 +41,8 @@ from typing import Any, Callable
 
 import jax
 import numpy as np
+
+from fabric_jax.fileio import atomic_write_bytes
 
 __all__ = ["jit", "configure", "directory", "package_hash", "stats", "CacheError"]
 
@@ -138,18 +139,7 @@ def _leaf_token(x: Any) -> str:
 
 
 def _write(path: Path, payload: bytes) -> None:
-    blob = MAGIC + hashlib.sha256(payload).digest() + payload
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    atomic_write_bytes(path, MAGIC + hashlib.sha256(payload).digest() + payload)
 
 
 def read_entry(path: Path, key_text: str) -> tuple[bytes, Any]:

@@ -12,6 +12,14 @@ from fabric_jax.sim.scene import SceneConfig, build_mjcf, physics_mjcf
 CFGS = [SceneConfig(), SceneConfig(tray_x=(0.0,), cube_half=0.03, cube_mass=0.2, timestep=0.005, n_substeps=20)]
 
 
+def _starts(cfg):
+    """(qpos, qvel) of a drop onto a tray, a throw onto the table and a slide at belt speed."""
+    h = cfg.cube_half
+    return [((cfg.tray_x[0], cfg.tray_y, cfg.carry_height + h), (0.0, 0.0, 0.0)),
+            ((0.5, -0.5, 0.3), (0.1, -0.2, 0.5)),
+            ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
+
+
 def _models(cfg):
     return (mujoco.MjModel.from_xml_string(build_mjcf(cfg)), mujoco.MjModel.from_xml_string(physics_mjcf(cfg)))
 
@@ -41,10 +49,7 @@ def test_physics_model_steps_like_the_full_scene(cfg):
     step by step, with the mocap bodies moving in the full scene meanwhile."""
     full, slim = _models(cfg)
     h = cfg.cube_half
-    starts = [((cfg.tray_x[0], cfg.tray_y, cfg.carry_height + h), (0.0, 0.0, 0.0)),
-              ((0.5, -0.5, 0.3), (0.1, -0.2, 0.5)),
-              ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
-    for qpos, qvel in starts:
+    for qpos, qvel in _starts(cfg):
         df, ds = mujoco.MjData(full), mujoco.MjData(slim)
         for d in (df, ds):
             d.qpos[:], d.qvel[:] = qpos, qvel
@@ -69,10 +74,7 @@ def test_cg_solver_lands_and_slides_the_cube_like_newton():
     assert newton.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON and cg.opt.solver == mujoco.mjtSolver.mjSOL_CG
     cfg = SceneConfig()
     h = cfg.cube_half
-    starts = [((cfg.tray_x[0], cfg.tray_y, cfg.carry_height + h), (0.0, 0.0, 0.0)),
-              ((0.5, -0.5, 0.3), (0.1, -0.2, 0.5)),
-              ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
-    for qpos, qvel in starts:
+    for qpos, qvel in _starts(cfg):
         dn, dc = mujoco.MjData(newton), mujoco.MjData(cg)
         for d in (dn, dc):
             d.qpos[:], d.qvel[:] = qpos, qvel

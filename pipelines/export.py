@@ -38,11 +38,10 @@ def coding(obs_model: str, obs_code: str) -> dict:
 
 @engine.register("export", sections=("export_dir",), upstream=("library", "abps_models"))
 def compute(ctx: engine.StageContext) -> dict:
-    import jax
-
     from fabric_jax.abps.store import load_abps_models, load_library
     from fabric_jax.artifacts.export import export_artifacts, load_artifacts
     from fabric_jax.sim import controllers as ctl
+    from fabric_jax.struct import take
 
     cfg = ctx.cfg
     lib = load_library(ctx.inputs["library"] / "library.npz")
@@ -50,7 +49,6 @@ def compute(ctx: engine.StageContext) -> dict:
     keep = [i for i in range(lib.n_policies) if int(lib.kinds[i]) == ctl.APOMDP]
     if not keep:
         raise ValueError("export: the library has no A-POMDP entry (only reactive/none baselines)")
-    take = lambda tree, i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
     entries = [(lib.names[i], take(lib.models, i), take(lib.policies, i)) for i in keep]
     abps = {"mu": m.mu[:, keep], "sigma": m.sigma[:, keep], "obs_log_probs": m.obs_log_probs[keep],
             "type_names": list(m.type_names), "policy_names": [lib.names[i] for i in keep],

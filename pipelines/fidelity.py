@@ -56,6 +56,7 @@ def compute(ctx: engine.StageContext) -> dict:
     from fabric_jax.humans.model import known_types
     from fabric_jax.sim import controllers as ctl
     from fabric_jax.sim import study as st
+    from fabric_jax.struct import take
     from pipelines.fidelity_conf import check
 
     cfg, f = ctx.cfg, ctx.cfg.fidelity
@@ -78,18 +79,16 @@ def compute(ctx: engine.StageContext) -> dict:
         doc["simulation_study"]["env_params"] = src
         np.savez(ctx.out / "simulation_cells.npz", histograms=sim["histograms"], mu=sim["mu"])
     lib = load_library(ctx.inputs["library"] / "library.npz")
-    # entries indexed on the host: no eager gather per leaf to compile
-    take = lambda i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], lib.robot_policies)  # noqa: E731
     if "base" not in lib.names:
         raise ValueError(f"fidelity: the library has no 'base' entry (entries: {list(lib.names)})")
-    reactive = take(lib.index("reactive")) if "reactive" in lib.names else None
+    reactive = take(lib.robot_policies, lib.index("reactive")) if "reactive" in lib.names else None
     if reactive is not None and int(np.asarray(reactive.kind)) != ctl.REACTIVE:
         reactive = None
     sc = common.scenario(cfg, n_tasks=int(f.short_term_tasks))
     env_u, src_u = env_params_for(cfg, sc, getattr(sc, "setting", "user_study"))
     kt = known_types()
-    table = short_term_rollouts(k_user, take(lib.index("base")), reactive, np.asarray(kt.traits), sc,
-                                n_seeds=int(f.short_term_seeds), type_names=kt.names, env_params=env_u)
+    base = take(lib.robot_policies, lib.index("base"))  # indexed on the host: no eager gather per leaf
+    table = short_term_rollouts(k_user, base, reactive, np.asarray(kt.traits), sc, n_seeds=int(f.short_term_seeds), type_names=kt.names, env_params=env_u)
     table.to_parquet(ctx.out / "short_term.parquet")
     pairs = [paired_tests(table, "proactive", "reactive"), paired_tests(table, "proactive", "alone"),
              paired_tests(table, "reactive", "alone")]

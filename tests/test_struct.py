@@ -70,3 +70,18 @@ def test_jitted_belief_update_over_models_compiles_once():
         step(m, m.b0)
     with pytest.raises(AssertionError):
         step(m.replace(name="renamed"), m.b0)  # a new treedef traces again, past the limit
+
+
+def test_take_indexes_every_leaf_on_the_host_and_optionally_gives_device_arrays():
+    import jax
+    import numpy as np
+
+    from fabric_jax.struct import take
+
+    tree = {"a": jax.numpy.arange(12.0).reshape(4, 3), "b": (np.arange(4), jax.numpy.ones((4, 2, 2)))}
+    one = take(tree, 2)
+    assert isinstance(one["a"], np.ndarray) and one["a"].tolist() == [6.0, 7.0, 8.0] and one["b"][0] == 2
+    some = take(tree, [3, 0], device=True)
+    assert all(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(some))
+    assert some["a"].shape == (2, 3) and some["b"][0].tolist() == [3, 0] and some["b"][1].shape == (2, 2, 2)
+    np.testing.assert_array_equal(some["a"], np.asarray(tree["a"])[[3, 0]])

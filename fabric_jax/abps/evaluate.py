@@ -98,6 +98,7 @@ from fabric_jax.humans.model import HumanState, HumanType, TableType, initial_st
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, default_event_params
 from fabric_jax.sim.rollout import Scenario, n_humans, rollout_pairs, run_task
+from fabric_jax.struct import take
 
 __all__ = ["EvalScenario", "EvalError", "EvalLog", "EVAL_METHODS", "ORACLES", "evaluate", "evaluate_log", "short_term",
            "recovery_curve", "tasks_to_within", "session_humans"]
@@ -330,11 +331,6 @@ def _all_scores(method_idx, methods, key, belief, pm, orow, dyn):
 
 def _take(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
-
-
-def _take_host(tree, i):
-    """Entry ``i`` of a stacked pytree, indexed on the host (no eager gather to compile); numpy leaves."""
-    return jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)
 
 
 def _whole_task(k_run, rps, pol, human, hist, ev, st: _Static, obs, lb):
@@ -744,8 +740,8 @@ def short_term(key, library: Library, types, type_names, n_tasks: int = 10, n_se
     i = library.index(proactive)
     if int(np.asarray(library.kinds)[i]) != ctl.APOMDP:
         raise EvalError(f"short_term: entry {proactive!r} is not an A-POMDP")
-    base = _take_host(library.robot_policies, i)
-    react = _take_host(library.robot_policies, library.index("reactive")) if "reactive" in library.names else None
+    base = take(library.robot_policies, i)
+    react = take(library.robot_policies, library.index("reactive")) if "reactive" in library.names else None
     if react is not None and int(np.asarray(react.kind)) != ctl.REACTIVE:
         react = None  # stack_controllers' default: the reactive controller on the base entry's model
     sc = dataclasses.replace(Scenario() if sim_scenario is None else sim_scenario, n_tasks=int(n_tasks),

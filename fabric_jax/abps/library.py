@@ -46,6 +46,7 @@ from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.rollout import Scenario, rollout
 from fabric_jax.solvers.pbvi import PBVIConfig, solve_pomdp_batch
 from fabric_jax.solvers.policy import Policy
+from fabric_jax.struct import take
 from fabric_jax.vocab import REACTIVE_ACTIONS
 
 __all__ = ["Library", "LibraryError", "generate_library", "library_from_files", "types_from_files",
@@ -196,11 +197,6 @@ def _entries(models: POMDP, policies: Policy, kinds, reactive_time_limit):
         jnp.asarray(kinds, jnp.int32), models, policies, jnp.float32(reactive_time_limit))
 
 
-def _take(tree, idx):
-    idx = np.asarray(idx)
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x)[idx], tree)
-
-
 def evaluate_entries(key, robot_policies: ctl.RobotPolicy, humans, scenario: Scenario, env_params=None,
                      side_by_side: bool = False) -> tuple[np.ndarray, dict]:
     """Utilities (n_entries, n_humans, n_tasks) of every (entry, human) pair over ``scenario.n_tasks`` tasks.
@@ -332,8 +328,8 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     models_e, pols_e = allm, pols
     if include_reactive:
         kinds[-1] = ctl.REACTIVE
-        models_e = _take(allm, np.r_[np.arange(n_all), 0])
-        pols_e = _take(pols, np.r_[np.arange(n_all), 0])
+        models_e = take(allm, np.r_[np.arange(n_all), 0], device=True)
+        pols_e = take(pols, np.r_[np.arange(n_all), 0], device=True)
     rps = _entries(models_e, pols_e, kinds, reactive_time_limit)
 
     sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(eval_tasks),
@@ -344,8 +340,8 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     if evaluation == "event_mjx":
         named = [0] + ([len(kinds) - 1] if include_reactive else [])
         t0 = time.perf_counter()
-        world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), _take(rps, named), humans, sc,
-                                          env_params, side_by_side, calibration_one_round)
+        world, cal = mjx_calibrated_world(jax.random.fold_in(k_roll, 1), take(rps, named, device=True), humans,
+                                          sc, env_params, side_by_side, calibration_one_round)
         info.update(calibration_steps=cal["steps"], calibration_entries=len(named),
                     calibration_s=time.perf_counter() - t0,
                     calibration_mjx={k: v for k, v in cal.items() if k != "steps"})
@@ -403,8 +399,9 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
     report = pd.DataFrame(rows)
     keep = [0] + sorted(medoids) + ([len(kinds) - 1] if include_reactive else [])
     names = tuple(report.name[keep])
-    lib = Library(names=names, robot_policies=_take(rps, keep), models=_take(models_e, keep),
-                  policies=_take(pols_e, keep), kinds=kinds[keep], obs_model=obs_alpha, report=report)
+    lib = Library(names=names, robot_policies=take(rps, keep, device=True),
+                  models=take(models_e, keep, device=True), policies=take(pols_e, keep, device=True),
+                  kinds=kinds[keep], obs_model=obs_alpha, report=report)
     check_library(lib)
     return (lib, info) if return_info else lib
 
@@ -459,7 +456,7 @@ def library_from_files(paths: Sequence, pbvi_config: PBVIConfig | None = None, k
         else:  # pragma: no cover
             raise LibraryError(f"{p}: unsupported model type {type(m).__name__}")
     kinds = np.asarray(kinds, np.int32)
-    models_e, pols_e = _take(models, idx), _take(pols, idx)
+    models_e, pols_e = take(models, idx, device=True), take(pols, idx, device=True)
     rps = _entries(models_e, pols_e, kinds, reactive_time_limit)
     names = tuple(p.stem for p in paths)
     for i, (p, kd) in enumerate(zip(paths, kinds)):

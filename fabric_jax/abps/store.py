@@ -84,7 +84,6 @@ def save_library(path, library) -> None:
 
 def load_library(path, report=None):
     """Inverse of ``save_library``: a validated ``Library`` (controllers rebuilt from models, policies, kinds)."""
-    import jax
     import jax.numpy as jnp
     import pandas as pd
 
@@ -92,6 +91,7 @@ def load_library(path, report=None):
     from fabric_jax.models.pomdp import POMDP, stack
     from fabric_jax.sim import controllers as ctl
     from fabric_jax.solvers.policy import Policy
+    from fabric_jax.struct import take
 
     path = Path(path)
     z = _read(path, "library", LIBRARY_SCHEMA)
@@ -115,7 +115,6 @@ def load_library(path, report=None):
         policies = Policy(**{f: jnp.asarray(z[f"policy.{f}"]) for f in _POLICY_FIELDS})
         rtl = np.asarray(z["reactive_time_limit"], np.float32)
         # entries sliced and stacked on the host (numpy): no eager gather / stack programs to compile per leaf
-        take = lambda tree, i: jax.tree_util.tree_map(lambda x: np.asarray(x)[i], tree)  # noqa: E731
         rps = stack([ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]))
                      for i in range(n)], host=True)
         lib = Library(names=names, robot_policies=rps, models=models, policies=policies, kinds=kinds,

@@ -20,6 +20,20 @@ def _starts(cfg):
             ((cfg.stop_x, 0.0, h), (cfg.belt_speed, 0.0, 0.0))]
 
 
+def _side_by_side(m1, m2, qpos, qvel, steps=150, move_mocap=False):
+    """Step ``m1`` and ``m2`` from the same (qpos, qvel) with MuJoCo's C stepper; yields (step, data1, data2)
+    after each step. ``move_mocap``: ``m1``'s mocap bodies move meanwhile (they touch nothing)."""
+    d1, d2 = mujoco.MjData(m1), mujoco.MjData(m2)
+    for d in (d1, d2):
+        d.qpos[:], d.qvel[:] = qpos, qvel
+    for i in range(steps):
+        if move_mocap:
+            d1.mocap_pos[:] = d1.mocap_pos + 0.001 * np.array([1.0, -1.0, 0.5])
+        mujoco.mj_step(m1, d1)
+        mujoco.mj_step(m2, d2)
+        yield i, d1, d2
+
+
 def _models(cfg):
     return (mujoco.MjModel.from_xml_string(build_mjcf(cfg)), mujoco.MjModel.from_xml_string(physics_mjcf(cfg)))
 
@@ -50,14 +64,8 @@ def test_physics_model_steps_like_the_full_scene(cfg):
     full, slim = _models(cfg)
     h = cfg.cube_half
     for qpos, qvel in _starts(cfg):
-        df, ds = mujoco.MjData(full), mujoco.MjData(slim)
-        for d in (df, ds):
-            d.qpos[:], d.qvel[:] = qpos, qvel
         moved = 0.0
-        for i in range(150):
-            df.mocap_pos[:] = df.mocap_pos + 0.001 * np.array([1.0, -1.0, 0.5])  # the bodies move, touching nothing
-            mujoco.mj_step(full, df)
-            mujoco.mj_step(slim, ds)
+        for i, df, ds in _side_by_side(full, slim, qpos, qvel, move_mocap=True):
             np.testing.assert_array_equal(df.qpos, ds.qpos, err_msg=f"step {i} from {qpos}")
             np.testing.assert_array_equal(df.qvel, ds.qvel, err_msg=f"step {i} from {qpos}")
             moved = max(moved, float(np.abs(ds.qpos - np.asarray(qpos)).max()))
@@ -75,13 +83,8 @@ def test_cg_solver_lands_and_slides_the_cube_like_newton():
     cfg = SceneConfig()
     h = cfg.cube_half
     for qpos, qvel in _starts(cfg):
-        dn, dc = mujoco.MjData(newton), mujoco.MjData(cg)
-        for d in (dn, dc):
-            d.qpos[:], d.qvel[:] = qpos, qvel
         worst = 0.0
-        for _ in range(150):
-            mujoco.mj_step(newton, dn)
-            mujoco.mj_step(cg, dc)
+        for _, dn, dc in _side_by_side(newton, cg, qpos, qvel):
             worst = max(worst, float(np.abs(dn.qpos - dc.qpos).max()))
         assert worst < 5e-3, (qpos, worst)
         np.testing.assert_allclose(dc.qpos, dn.qpos, atol=1e-3, err_msg=str(qpos))

@@ -1061,12 +1061,38 @@ def _compact(al, ac, av, B, bvalid, b0, n_alphas):
     return al[keep], ac[keep], av[keep]
 
 
+def solve_kernel_batch(inp: SolverInputs, keys, config: PBVIConfig) -> Policy:
+    """``solve_kernel`` vmapped over a stacked batch of inputs and keys (leading axis N)."""
+    return jax.vmap(functools.partial(solve_kernel, config=config))(inp, keys)
+
+
 @functools.lru_cache(maxsize=None)
 def batch_solver(config: PBVIConfig, map_fn: Callable | None = jax.vmap):
     """Jitted ``fn(inputs, keys) -> Policy`` solving a stacked batch with ``map_fn`` (``jax.vmap``; or e.g.
-    a ``lax.map`` to trade speed for memory) over ``solve_kernel``; ``map_fn=None``: one model, one key."""
-    kernel = functools.partial(solve_kernel, config=config)
-    return solver_jit(kernel if map_fn is None else map_fn(kernel))
+    a ``lax.map`` to trade speed for memory) over ``solve_kernel``; ``map_fn=None``: one model, one key.
+    The vmapped and the single solve go through ``fabric_jax.jitcache`` (a traced-program cache while one is
+    configured, e.g. in the pipeline; plain ``jax.jit`` otherwise)."""
+    if map_fn is None or map_fn is jax.vmap:
+        from fabric_jax import jitcache
+
+        fn = solve_kernel if map_fn is None else solve_kernel_batch
+        opts = dict(_compiler_options(jax.default_backend()))
+        return _ConfiguredSolve(jitcache.jit(fn, static_argnames=("config",), compiler_options=opts or None),
+                                config)
+    return solver_jit(map_fn(functools.partial(solve_kernel, config=config)))
+
+
+class _ConfiguredSolve(NamedTuple):
+    """A jitted solve with its static ``config`` bound: ``fn(inputs, keys)`` and ``fn.lower(inputs, keys)``."""
+
+    fn: Callable
+    config: PBVIConfig
+
+    def __call__(self, inp, keys):
+        return self.fn(inp, keys, config=self.config)
+
+    def lower(self, inp, keys):
+        return self.fn.lower(inp, keys, config=self.config)
 
 
 _NO_LIBRARY_FUSION = {"xla_cpu_experimental_ynn_fusion_type": ""}

@@ -24,6 +24,7 @@ import dataclasses
 from typing import Any, TypeVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["dataclass", "static_field", "field", "is_static", "take"]
@@ -73,14 +74,11 @@ def dataclass(cls: type[_T] | None = None, *, eq: bool = False, repr: bool = Tru
     return wrap(cls)
 
 
-
 def take(tree, idx, device: bool = False):
     """Entries ``idx`` (an int or an index array into the leading axis) of every leaf of a stacked pytree,
     indexed with numpy on the host: no eager gather program to compile per leaf shape and index. Leaves come
     back as numpy arrays, or as device arrays with ``device=True`` (one transfer per leaf)."""
-    idx = np.asarray(idx) if not isinstance(idx, (int, np.integer)) else idx
+    idx = np.asarray(idx)
     if device:
-        import jax.numpy as jnp
-
         return jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[idx]), tree)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], tree)

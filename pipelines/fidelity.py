@@ -88,7 +88,8 @@ def compute(ctx: engine.StageContext) -> dict:
     env_u, src_u = env_params_for(cfg, sc, getattr(sc, "setting", "user_study"))
     kt = known_types()
     base = take(lib.robot_policies, lib.index("base"))  # indexed on the host: no eager gather per leaf
-    table = short_term_rollouts(k_user, base, reactive, np.asarray(kt.traits), sc, n_seeds=int(f.short_term_seeds), type_names=kt.names, env_params=env_u)
+    table = short_term_rollouts(k_user, base, reactive, np.asarray(kt.traits), sc, n_seeds=int(f.short_term_seeds),
+                                type_names=kt.names, env_params=env_u)
     table.to_parquet(ctx.out / "short_term.parquet")
     pairs = [paired_tests(table, "proactive", "reactive"), paired_tests(table, "proactive", "alone"),
              paired_tests(table, "reactive", "alone")]

@@ -1,8 +1,9 @@
 """A tiny end-to-end pipeline run, shared by the report and notebook tests.
 
 ``tiny_run`` runs ``python -m pipelines.train experiment=tiny hydra.run.dir=<tmp>`` once per
-test session and returns the run directory: the first module that asks for it runs it, the others reuse the
-directory, on every xdist worker (the run lies in the workers' common temporary root, under a file lock). Import the fixture into a test module with
+test session and returns the run directory: the first module that asks for it runs it, the others reuse
+the directory, on every xdist worker (the run lies in the workers' common temporary root, under a file
+lock). Import the fixture into a test module with
 ``from tests.fixtures_tiny_run import tiny_run  # noqa: F401``.
 """
 

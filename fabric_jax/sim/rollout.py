@@ -69,7 +69,7 @@ from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, human_accuracy, sample_duration, sample_robot_duration
-from fabric_jax.sim.event import true_observables as event_true_observables
+from fabric_jax.sim.event import true_observables as event_true_observables  # sensing.true_observables: MJX's
 from fabric_jax.sim.params import EnvParams, as_env_params
 from fabric_jax.sim.scene import SceneConfig
 from fabric_jax.sim.tasks import TaskConfig, default_task_config

@@ -27,9 +27,9 @@ on a stall: when the belief set (``--belief-points``, the initial capacity) is f
 the time left allows a compile, the set doubles (compiled beside the iterations). The
 JSON line says how it ended through ``converged`` and ``iterations``. ``--clock cpu``
 counts the limit in CPU seconds of the process (all its threads), as SARSOP's
-``--timeout`` does, for comparisons on a shared machine; default wall seconds. Compilations persist in ``$FABRIC_JAX_CACHE`` (default
-~/.cache/fabric_jax/jax, shared with the pipelines; empty: off), so a rerun on a model of
-the same shape skips them.
+``--timeout`` does, for comparisons on a shared machine; default wall seconds. Compilations
+persist in ``$FABRIC_JAX_CACHE`` (default ~/.cache/fabric_jax/jax, shared with the pipelines;
+empty: off), so a rerun on a model of the same shape skips them.
 
 Memory: the backups are chunked so the estimated peak stays under ``--memory-limit``
 (default half the device's memory); the estimate is printed on stderr before the solve,

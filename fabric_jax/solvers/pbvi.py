@@ -1076,9 +1076,7 @@ def batch_solver(config: PBVIConfig, map_fn: Callable | None = jax.vmap):
         from fabric_jax import jitcache
 
         fn = solve_kernel if map_fn is None else solve_kernel_batch
-        opts = dict(_compiler_options(jax.default_backend()))
-        return _ConfiguredSolve(jitcache.jit(fn, static_argnames=("config",), compiler_options=opts or None),
-                                config)
+        return _ConfiguredSolve(solver_jit(fn, jit=jitcache.jit, static_argnames=("config",)), config)
     return solver_jit(map_fn(functools.partial(solve_kernel, config=config)))
 
 
@@ -1115,10 +1113,11 @@ def _compiler_options(platform: str) -> tuple:
     return tuple(_NO_LIBRARY_FUSION.items())
 
 
-def solver_jit(fn, **kw):
-    """``jax.jit`` with the solver's compiler options for the default backend (``_compiler_options``)."""
+def solver_jit(fn, jit: Callable = jax.jit, **kw):
+    """``jit`` (``jax.jit``, or e.g. ``fabric_jax.jitcache.jit``) with the solver's compiler options for the
+    default backend (``_compiler_options``)."""
     opts = dict(_compiler_options(jax.default_backend()))
-    return jax.jit(fn, compiler_options=opts or None, **kw)
+    return jit(fn, compiler_options=opts or None, **kw)
 
 
 # --------------------------------------------------------------------------- memory
@@ -1214,8 +1213,9 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     sparse_k: (kS, kP) of the sparse T, or (0, 0) dense; limit: bytes (default ``config.memory_limit``
     or ``default_memory_limit()``); dense_t: False where T is held as lists only (a ``SparsePOMDP``: no
     (A, S, S) array, blind policies iterated); working_set: cap the open chunks at the working sets (None: on
-    the CPU backend); obs_l: L of the inputs' (A, Z, L) observation lists (0: none). Raises ``MemoryLimitError`` when even chunks of one do not fit, or when the estimate
-    (with terms no chunk bounds, e.g. the policy-graph sweeps over all beliefs) exceeds the limit.
+    the CPU backend); obs_l: L of the inputs' (A, Z, L) observation lists (0: none). Raises
+    ``MemoryLimitError`` when even chunks of one do not fit, or when the estimate (with terms no chunk bounds,
+    e.g. the policy-graph sweeps over all beliefs) exceeds the limit.
     """
     A, S, Z = (int(x) for x in shape)
     k_s, k_p = (int(x) for x in sparse_k)
@@ -1354,8 +1354,8 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     exit) and the solve continues from its state once it is ready. Chunks of iterations last about a second,
     so the time per iteration is re-measured as the set grows; a chunk is sized to end, with the time ``finish``
     takes (timed once after the first compile on the initial state, same shapes, and scaled by the squared
-    vector count after a growth), before the deadline. ``clock``: seconds (``time.perf_counter``; e.g. ``time.process_time`` for a CPU-time
-    limit). Returns (policy, ``AnytimeInfo``)."""
+    vector count after a growth), before the deadline. ``clock``: seconds (``time.perf_counter``; e.g.
+    ``time.process_time`` for a CPU-time limit). Returns (policy, ``AnytimeInfo``)."""
     tc = clock()
     deadline = tc + float(time_limit)
     plan = plan_inputs(config, inp, 1)
@@ -1375,7 +1375,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     it, n, grown, told, pending = 0, 1, 0, False, None
     while it < cfg.max_iter:
         if pending is not None and not pending[0].is_alive():  # the grown shape is compiled: continue in it
-            thread, box, new_plan, tg = pending
+            _, box, new_plan = pending
             pending = None
             if "error" in box:
                 raise box["error"]
@@ -1413,7 +1413,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
                 new_plan, told = None, True
             if new_plan is not None:  # compile the grown shape in a thread; iterate at this size meanwhile
                 shapes = jax.eval_shape(functools.partial(grow_state, n_beliefs=2 * NB), st)
-                pending = (*_compile_beside(new_plan.config, tb, shapes, clock), new_plan, clock())
+                pending = (*_compile_beside(new_plan.config, tb, shapes, clock), new_plan)
                 if log:
                     log(f"belief set full at {NB}: compiling {2 * NB} beside the solve")
         n = int(max(1, min(left / dt_it * 0.95, max(1.0, 1.0 / dt_it), cfg.max_iter - it)))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 from importlib import resources
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -49,23 +50,30 @@ class HumanActionCounts:
         return int(self.counts.sum())
 
 
-def load_human_action_counts(path) -> HumanActionCounts:
-    """Read and check a counts file (see the module docstring); errors name the file and field."""
+def _read_logged(path, data_field: str) -> dict:
+    """The JSON document of a shipped log file (counts or sequences): ``data_field`` and the four name lists
+    present, the state and action names those of ``humans.spec``; errors name the file and field."""
     from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
-    doc = json.loads(open(path).read()) if not hasattr(path, "read_text") else json.loads(path.read_text())
-    for k in ("counts", "policy_names", "type_names", "state_names", "action_names"):
+    doc = json.loads(path.read_text() if hasattr(path, "read_text") else Path(path).read_text())
+    for k in (data_field, "policy_names", "type_names", "state_names", "action_names"):
         if k not in doc:
             raise ValueError(f"{path}: field {k!r} missing")
+    if tuple(doc["state_names"]) != HUMAN_STATES or tuple(doc["action_names"]) != HUMAN_ACTIONS:
+        raise ValueError(f"{path}: state_names/action_names {doc['state_names']}/{doc['action_names']} differ from "
+                         f"humans.spec ({list(HUMAN_STATES)}/{list(HUMAN_ACTIONS)})")
+    return doc
+
+
+def load_human_action_counts(path) -> HumanActionCounts:
+    """Read and check a counts file (see the module docstring); errors name the file and field."""
+    doc = _read_logged(path, "counts")
     c = np.asarray(doc["counts"])
     want = (len(doc["policy_names"]), len(doc["type_names"]), len(doc["state_names"]), len(doc["action_names"]))
     if c.shape != want:
         raise ValueError(f"{path}: counts of shape {c.shape} (expected {want} from the name lists)")
     if not np.issubdtype(c.dtype, np.integer) or (c < 0).any():
         raise ValueError(f"{path}: counts must be non-negative integers")
-    if tuple(doc["state_names"]) != HUMAN_STATES or tuple(doc["action_names"]) != HUMAN_ACTIONS:
-        raise ValueError(f"{path}: state_names/action_names {doc['state_names']}/{doc['action_names']} differ from "
-                         f"humans.spec ({list(HUMAN_STATES)}/{list(HUMAN_ACTIONS)})")
     return HumanActionCounts(c, doc["policy_names"], doc["type_names"], doc["state_names"], doc["action_names"])
 
 
@@ -138,12 +146,7 @@ def load_human_action_sequences(path) -> HumanActionSequences:
     the name lists); errors name the file, field and task."""
     from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
-    doc = json.loads(open(path).read()) if not hasattr(path, "read_text") else json.loads(path.read_text())
-    for k in ("tasks", "policy_names", "type_names", "state_names", "action_names"):
-        if k not in doc:
-            raise ValueError(f"{path}: field {k!r} missing")
-    if tuple(doc["state_names"]) != HUMAN_STATES or tuple(doc["action_names"]) != HUMAN_ACTIONS:
-        raise ValueError(f"{path}: state_names/action_names differ from humans.spec")
+    doc = _read_logged(path, "tasks")
     tasks = doc["tasks"]
     if not tasks:
         raise ValueError(f"{path}: field 'tasks' is empty")

@@ -259,7 +259,8 @@ def compute(ctx: engine.StageContext) -> dict:
                 f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
-                base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(), bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
+                base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(),
+                bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
                base_values={n: float(v) for n, v in zip(space.names, space.values(space.to_unit(out["base"])))},

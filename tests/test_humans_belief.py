@@ -1,4 +1,5 @@
-"""Humans acting on a belief (``HumanConfig.belief_weight``): the original's DESPOT humans' 0.6 / 0.4 particle filter."""
+"""Humans acting on a belief (``HumanConfig.belief_weight``): the original's DESPOT humans' 0.6 / 0.4
+particle filter."""
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +10,6 @@ from fabric_jax.fidelity.human_actions import HumanActionSequences, human_action
     sequence_loglik
 from fabric_jax.humans import model as M
 from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
-from fabric_jax.humans.spec import action as a_
 from fabric_jax.humans.spec import state as s_
 from fabric_jax.sim import study as st
 

@@ -4,6 +4,7 @@
 #   N: issue 19, the MJX paper grid with its rounds and device times, then the MJX paper pipeline's stages;
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
 #   N6: the grid with the CG constraint solver (SceneConfig.solver), at 10 x 0.01 s and 5 x 0.02 s substeps;
+#   N7: the grid with XLA command buffers (CUDA graphs) over while-loops and conditionals, Newton and CG 5 x 0.02 s;
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
 #   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
@@ -51,6 +52,16 @@ elif [ "$part" = N6 ]; then  # issue 19's solver lever (about 3 minutes): the gr
   run mjx_grid_cg_5x002 200 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
     --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_cg_5x002.json"
   grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_cg_5x002.log"
+elif [ "$part" = N7 ]; then  # issue 19's launch lever (about 5 minutes): the grid with XLA's command buffers (CUDA
+  # graphs) extended to while-loops and conditionals, so a dependent step's ~260 kernels launch as one graph
+  cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
+  XLA_FLAGS="$cb" timeout 60 python3 -c 'import jax, jax.numpy as jnp; print(jax.devices(), jax.jit(lambda x: jax.lax.fori_loop(0, 9, lambda i, y: y * 2 + 1, x))(jnp.ones(3)))' 2>&1 | tail -3
+  XLA_FLAGS="$cb" run mjx_grid_cb 200 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --out "$out/mjx_grid_cb.json"
+  grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_cb.log"
+  XLA_FLAGS="$cb" run mjx_grid_cb_cg_5x002 200 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 \
+    --no-warm --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_cb_cg_5x002.json"
+  grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_cb_cg_5x002.log"
 elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
   # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \

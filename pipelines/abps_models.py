@@ -7,7 +7,10 @@ Writes ``models.npz`` (``fabric_jax.abps.store.ABPSModels``: mu, sigma [n_types,
 [n_policies, n_types, n_codes], optional ECDF samples/counts, type and policy names), ``performance.parquet``,
 ``tasks.parquet`` (one row per (pair, task)) and ``steps.parquet`` (the step table of
 the first ``STEP_PAIRS`` pairs, the input of ``pipelines.fit``) and ``rollouts.mcap`` (the first
-``sim.record_pairs`` pairs, step by step, for Foxglove; ``sim.recording.read_recording`` reads it back).
+``sim.record_pairs`` pairs, step by step, for Foxglove; ``sim.recording.read_recording`` reads it back);
+with ``sim.backend=mjx`` also ``event_world.json`` (``EVENT_WORLD``: the world's EnvParams with the event
+backend's durations, belt wait and placement rates fitted to this grid's MJX logs, ``sim.params.fit_event_world``),
+the world of ``abps.evaluation=event_mjx``.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pipelines.app import entry
 log = logging.getLogger("fabric_jax.pipeline")
 
 STEP_PAIRS = 64  # pairs whose full step table is kept
+EVENT_WORLD = "event_world.json"  # with sim.backend=mjx: the event backend's world fitted to this grid's MJX logs
 
 
 @engine.register("abps_models", sections=("abps", "sim", "humans.temperature", "humans.epsilon",
@@ -48,12 +52,19 @@ def compute(ctx: engine.StageContext) -> dict:
     n_pairs = lib.n_policies * len(names)
     sc = common.scenario(cfg, n_tasks=int(ac.n_tasks))
     with common.progress(ctx, n_pairs * int(ac.n_tasks), "abps_models: tasks simulated") as bar:
-        perf, obs, tt, (steps, _) = common.train_fn()(
+        perf, obs, tt, (steps, tasks) = common.train_fn()(
             common.stage_key(cfg, "abps_models"), lib, humans, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
             return_logs=True, type_names=names)
         bar.update(n_pairs * int(ac.n_tasks))
     tt.to_parquet(ctx.out / "tasks.parquet")
+    if sc.backend == "mjx":  # the event backend's stand-in for this MJX world (evaluate's abps.evaluation=event_mjx)
+        from fabric_jax.sim.params import as_env_params, fit_event_world, save_env_params
+
+        world, n_fit = fit_event_world(as_env_params(sc), steps, tasks)
+        save_env_params(world, ctx.out / EVENT_WORLD, meta={
+            "fit": "fabric_jax.sim.params.fit_event_world", "source": "abps_models MJX grid",
+            "pairs": n_pairs, "tasks_per_pair": int(ac.n_tasks), "decision_steps": n_fit})
 
     mu, sigma = np.asarray(perf.mu), np.asarray(perf.sigma)
     ti, pi = np.meshgrid(np.arange(len(names)), np.arange(lib.n_policies), indexing="ij")

@@ -109,6 +109,9 @@ class AbpsConf:
     )
     hazard: float = 0.1  # per-task belief forgetting toward uniform (switch-aware selection)
     within_task: bool = False
+    # the evaluate stage's world: sim (sim.backend) | event_mjx (the event backend with its durations, belt wait and
+    # placement rates fitted to the abps_models stage's MJX grid, its event_world.json; needs sim.backend=mjx)
+    evaluation: str = "sim"
 
 
 @dataclass
@@ -190,6 +193,7 @@ _CHOICES = {
     "humans.leaf": ("random", "zero", "optimal"),  # fabric_jax.humans.model.LOOKAHEAD_LEAVES
     "library.cluster": ("kmedoids", "agglomerative"),
     "library.evaluation": ("sim", "event", "event_mjx"),  # fabric_jax.abps.library.EVALUATIONS
+    "abps.evaluation": ("sim", "event_mjx"),
     "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
     "sim.setting": ("user_study", "simulation_study"),

@@ -40,6 +40,25 @@ def scenarios(cfg) -> list[tuple[str, dict]]:
     return out
 
 
+def world(cfg, abps_models_dir):
+    """(simulation Scenario, EnvParams) the evaluation runs in: ``sim`` as configured, or with
+    ``abps.evaluation=event_mjx`` the event backend in the world the abps_models stage fitted to its MJX grid."""
+    import dataclasses
+
+    from fabric_jax.sim.params import load_env_params
+    from pipelines.abps_models import EVENT_WORLD
+
+    sim = common.scenario(cfg, n_tasks=1)
+    ev = common.event_params(cfg)
+    if str(cfg.abps.get("evaluation", "sim")) == "event_mjx":
+        path = abps_models_dir / EVENT_WORLD
+        if not path.exists():
+            raise ValueError(f"abps.evaluation=event_mjx: {path} is missing (the abps_models stage writes it only "
+                             f"with sim.backend=mjx; this run has sim.backend={cfg.sim.backend})")
+        sim, ev = dataclasses.replace(sim, backend="event"), load_env_params(path, base=ev)
+    return sim, ev
+
+
 @engine.register("evaluate", sections=("scenario", "abps", "sim", "humans.temperature", "humans.epsilon",
                                        "humans.responsive", "seed"), upstream=("humans", "library", "abps_models"))
 def compute(ctx: engine.StageContext) -> dict:
@@ -55,8 +74,7 @@ def compute(ctx: engine.StageContext) -> dict:
     m = load_abps_models(ctx.inputs["abps_models"] / "models.npz")
     perf, obs = m.performance(), m.observation()
     traits, names = m.traits, list(m.type_names)
-    sim = common.scenario(cfg, n_tasks=1)
-    ev = common.event_params(cfg)
+    sim, ev = world(cfg, ctx.inputs["abps_models"])
     methods = list(cfg.abps.methods)
     n_seeds = int(cfg.scenario.n_seeds)
     key = common.stage_key(cfg, "evaluate")

@@ -9,14 +9,15 @@
   human alone against the 16 known types, ``fidelity.short_term_tasks`` x ``fidelity.short_term_seeds``, common
   random numbers, paired Wilcoxon / t tests per (type, seed).
 
-The world is ``fidelity.env_params`` (an EnvParams JSON) if given, else the package's shipped calibration if any,
-else the defaults. Writes ``fidelity.parquet`` (one row per target: ours, original, threshold, met),
+Both run on ``fidelity.backend`` (default ``sim.backend``). The world is ``fidelity.env_params`` (an EnvParams
+JSON) if given, else the package's shipped calibration if any, else the defaults. Writes ``fidelity.parquet`` (one row per target: ours, original, threshold, met),
 ``fidelity.json`` (the same plus every metric), ``per_type.parquet`` (simulation study per type),
 ``short_term.parquet`` (per controller, type, seed, task) and ``paired.parquet`` (the paired tests).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -66,8 +67,9 @@ def compute(ctx: engine.StageContext) -> dict:
     key = jax.random.PRNGKey(int(cfg.seed))
     k_sim, k_user = jax.random.split(key)
     doc, sim = {}, None
+    backend = str(f.get("backend") or cfg.sim.backend)
     if bool(f.simulation):
-        S = st.simulation_study(n_tasks=int(f.sim_tasks), max_steps=int(f.max_steps), backend=str(cfg.sim.backend),
+        S = st.simulation_study(n_tasks=int(f.sim_tasks), max_steps=int(f.max_steps), backend=backend,
                                 pbvi_config=common.pbvi_config(cfg),
                                 # the study's own humans (the original's sampler and noise) unless this run is it
                                 human_config=common.human_config(cfg)
@@ -84,7 +86,7 @@ def compute(ctx: engine.StageContext) -> dict:
     reactive = take(lib.robot_policies, lib.index("reactive")) if "reactive" in lib.names else None
     if reactive is not None and int(np.asarray(reactive.kind)) != ctl.REACTIVE:
         reactive = None
-    sc = common.scenario(cfg, n_tasks=int(f.short_term_tasks))
+    sc = dataclasses.replace(common.scenario(cfg, n_tasks=int(f.short_term_tasks)), backend=backend)
     env_u, src_u = env_params_for(cfg, sc, getattr(sc, "setting", "user_study"))
     kt = known_types()
     base = take(lib.robot_policies, lib.index("base"))  # indexed on the host: no eager gather per leaf

@@ -67,6 +67,8 @@ class FidelityConf:
     short_term_tasks: int = 6  # user study: tasks per (controller, type, seed)
     short_term_seeds: int = 4
     env_params: Optional[str] = None  # an EnvParams JSON; default: the shipped calibration if any, else defaults
+    # the backend both studies run on: event | mjx; None: sim.backend (the calibration is the event backend's)
+    backend: Optional[str] = None
 
 
 def check(cfg) -> list[str]:
@@ -91,4 +93,6 @@ def check(cfg) -> list[str]:
         for k in ("sim_tasks", "sim_seeds", "max_steps", "short_term_tasks", "short_term_seeds"):
             if int(f[k]) < 1:
                 out.append(f"fidelity.{k}={f[k]!r}: out of range (expected >= 1)")
+        if f.get("backend") not in (None, "event", "mjx"):
+            out.append(f"fidelity.backend={f.backend!r}: unknown (expected one of event, mjx, or null: sim.backend)")
     return out

@@ -185,3 +185,53 @@ def test_collect_builds_one_row_per_job_with_overrides_and_summaries(tmp_path):
 def test_collect_refuses_a_directory_without_jobs(tmp_path):
     with pytest.raises(FileNotFoundError, match="no sweep jobs"):
         collect(tmp_path)
+
+
+def test_paper_experiment_evaluates_in_the_world_fitted_to_its_mjx_grid():
+    cfg = _compose(["experiment=paper"])
+    assert cfg.abps.evaluation == "event_mjx" and cfg.sim.backend == "mjx"
+    assert cfg.fidelity.backend == "event"  # the calibrated backend the fidelity targets are measured on
+    assert _compose().fidelity.backend is None  # elsewhere: sim.backend
+
+
+def test_fidelity_backend_is_checked_at_start():
+    from pipelines.fidelity_conf import check
+
+    assert any("fidelity.backend" in p for p in check(_compose(["fidelity.backend=physx"])))
+    assert not check(_compose(["fidelity.backend=mjx"]))
+
+
+def test_evaluate_event_mjx_runs_the_event_backend_in_the_abps_models_world(tmp_path):
+    from fabric_jax.sim.params import load_env_params, save_env_params
+    from pipelines import common
+    from pipelines.abps_models import EVENT_WORLD
+    from pipelines.evaluate import world
+
+    cfg = _compose(["sim=mjx", "abps.evaluation=event_mjx"])
+    base = common.event_params(cfg)
+    fitted = base.replace(event=base.event.replace(wait_time=base.event.wait_time + 7.0),
+                          decision_latency=base.decision_latency + 0.05)
+    save_env_params(fitted, tmp_path / EVENT_WORLD)
+    sim, ev = world(cfg, tmp_path)
+    assert sim.backend == "event"
+    assert float(ev.event.wait_time) == pytest.approx(float(base.event.wait_time) + 7.0)
+    assert float(ev.decision_latency) == pytest.approx(float(base.decision_latency) + 0.05)
+    assert float(load_env_params(tmp_path / EVENT_WORLD).event.wait_time) == pytest.approx(float(ev.event.wait_time))
+    # sim: the configured backend and world, whatever the abps_models stage wrote
+    sim2, ev2 = world(_compose(["sim=mjx"]), tmp_path)
+    assert sim2.backend == "mjx" and float(ev2.event.wait_time) == pytest.approx(float(base.event.wait_time))
+
+
+def test_evaluate_event_mjx_without_an_mjx_grid_names_the_missing_file(tmp_path):
+    from pipelines.evaluate import world
+
+    with pytest.raises(ValueError, match="event_world.json.*sim.backend=event"):
+        world(_compose(["abps.evaluation=event_mjx"]), tmp_path)
+
+
+def test_abps_evaluation_choices_are_checked_at_start():
+    from pipelines.config import config_problems
+
+    problems = config_problems(_compose(["abps.evaluation=mjx"]))
+    assert any("abps.evaluation" in p and "mjx" in p for p in problems), problems
+    assert not any("abps.evaluation" in p for p in config_problems(_compose(["experiment=paper"])))

@@ -14,11 +14,18 @@ library:
   calibration_one_round: true  # the calibration's 256 MJX tasks at once: 1 task's depth (64 decisions), not 2
 abps:
   n_tasks: 90
+  # the closed-loop evaluation (each task's policy chosen from the last task's outcome: a session's 90 tasks one
+  # after another, ~5.65 M dependent MJX steps) runs on the event backend in the world fitted to this grid's MJX logs
+  # (abps_models/event_world.json); abps.evaluation=sim runs it in MJX
+  evaluation: event_mjx
 scenario:
   n_tasks: 90
   switch_every: 10
   n_seeds: 16
 run_name: paper
+fidelity:
+  # the fidelity targets are the event backend's (its calibration); both studies in MJX are ~0.5 M dependent steps
+  backend: event
 solver:
   n_beliefs: 128
   n_alphas: 256

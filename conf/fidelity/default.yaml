@@ -7,3 +7,4 @@ max_steps: 24
 short_term_tasks: 6
 short_term_seeds: 4
 env_params: null
+backend: null  # event | mjx; null: sim.backend

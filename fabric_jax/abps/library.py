@@ -242,8 +242,7 @@ def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario:
     MJX steps for the fit at one task's depth, not ``rollout``'s exact chain where the guess was wrong).
     Returns (EnvParams, info): info has ``steps`` (decision steps fitted on), ``rounds``, ``dependent_ticks``,
     ``executed_physics_steps`` and ``useful_physics_steps`` of the MJX rollout."""
-    from fabric_jax.sim.event import calibrate, calibration_table
-    from fabric_jax.sim.params import as_env_params
+    from fabric_jax.sim.params import as_env_params, fit_event_world
     from fabric_jax.sim.rollout import pair_grid
 
     sc = dataclasses.replace(scenario, backend="mjx", log_steps=True, log_poses=False)
@@ -262,10 +261,8 @@ def mjx_calibrated_world(key, robot_policies: ctl.RobotPolicy, humans, scenario:
         steps, tasks, _ = rollout(key, robot_policies, humans, sc, env_params=world)
         seq = sequential_tick_counts(steps, sc.scene.control_dt, sc.scene.n_substeps)
         counts = {k: seq[k] for k in ("rounds", "dependent_ticks", "executed_physics_steps", "useful_physics_steps")}
-    tab = calibration_table(steps, tasks)
-    ev = calibrate(tab, base=world.event, fatigue_slowdown=float(world.fatigue_slowdown),
-                   timeout=float(world.same_action_timeout))
-    return world.replace(event=ev), dict(steps=int(len(tab)), **counts)
+    world, n_steps = fit_event_world(world, steps, tasks)
+    return world, dict(steps=n_steps, **counts)
 
 
 def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: float = 50.0,

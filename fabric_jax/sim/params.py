@@ -58,7 +58,7 @@ from fabric_jax.vocab import OBSERVABLES
 
 __all__ = ["EnvParams", "EnvParamsError", "SENSED", "default_env_params", "as_env_params", "check_env_params",
            "stack_env_params", "env_params_to_dict", "env_params_from_dict", "save_env_params", "load_env_params",
-           "SCHEMA"]
+           "fit_event_world", "SCHEMA"]
 
 #: The sensed observables that ``p_miss`` / ``p_false`` index (the first five of the 9).
 SENSED: tuple[str, ...] = OBSERVABLES[:5]
@@ -260,3 +260,19 @@ def load_env_params(path, base: EnvParams | None = None) -> EnvParams:
         got = blob.get("schema") if isinstance(blob, dict) else None
         raise EnvParamsError(f"{path}: field 'schema': {got!r} (expected {SCHEMA})")
     return env_params_from_dict(blob.get("params", {}), base=base, source=str(path))
+
+
+def fit_event_world(world: EnvParams, steps, tasks) -> tuple[EnvParams, int]:
+    """``world`` with its event model (durations, belt wait, placement rates) fitted to a rollout.
+
+    steps/tasks: the full-log ``StepLog`` / ``TaskLog`` (n_pairs, n_tasks[, max_steps]) of a rollout
+    run in ``world`` (an MJX run, for the event backend to stand in for it); the fit is
+    ``fabric_jax.sim.event.calibrate`` with the world's own fatigue slowdown and timeout.
+    Returns (EnvParams, number of decision steps fitted on).
+    """
+    from fabric_jax.sim.event import calibrate, calibration_table
+
+    tab = calibration_table(steps, tasks)
+    ev = calibrate(tab, base=world.event, fatigue_slowdown=float(world.fatigue_slowdown),
+                   timeout=float(world.same_action_timeout))
+    return world.replace(event=ev), int(len(tab))

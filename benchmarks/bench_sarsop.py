@@ -94,7 +94,7 @@ def _run(cmd, cwd):
 def run_ours(arg, limit, args, workdir):
     cmd = [sys.executable, "-m", "fabric_jax.solvers.cli", arg, "--time-limit", str(limit), "--belief-points",
            str(args.belief_points), "--memory-limit", args.memory_limit, "--out", str(workdir / "ours.policy"),
-           "--clock", args.clock]
+           "--clock", args.clock, *args.ours_args]
     rc, out, err, wall, rss, cpu, l0, l1 = _run(cmd, workdir)
     row = {"solver": "fabric-solve", "rc": rc, "wall_s": round(wall, 2), "peak_rss_mib": None if rss is None else round(rss, 1),
            "cpu_s": cpu,
@@ -152,7 +152,10 @@ def main(argv=None):
     p.add_argument("--clock", choices=["wall", "cpu"], default="wall", help="what ours' --time-limit counts")
     p.add_argument("--solvers", nargs="+", default=["ours", "sarsop"], choices=["ours", "sarsop"],
                    help="which side(s) to run (default both; one side alone where the CPU is shared)")
+    p.add_argument("--ours-args", default="", help="further fabric-solve options, one string, e.g. "
+                   "'--expansion trials --trials 8'")
     args = p.parse_args(argv)
+    args.ours_args = args.ours_args.split()
     exe = Path(args.sarsop_dir) / "src" / "pomdpsol"
     if not exe.is_file():
         sys.exit(f"bench_sarsop: {exe} not found: run tools/build_sarsop.sh first")
@@ -161,7 +164,7 @@ def main(argv=None):
     result = {"benchmark": "bench_sarsop", "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "command": " ".join([Path(sys.executable).name, *sys.argv]), "host": platform.processor() or platform.machine(),
               "cpu_count": os.cpu_count(), "sarsop_commit": commit, "belief_points": args.belief_points,
-              "memory_limit": args.memory_limit, "clock": args.clock, "rows": rows}
+              "memory_limit": args.memory_limit, "clock": args.clock, "ours_args": args.ours_args, "rows": rows}
     print("| model | S / A / Z | limit s | solver | lower | upper | wall s | peak RSS MiB | load |", flush=True)
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |", flush=True)
     with tempfile.TemporaryDirectory() as td:

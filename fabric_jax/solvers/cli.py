@@ -107,6 +107,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-belief-points", type=int, default=None, metavar="N",
                    help="under --time-limit, the belief set doubles when full up to N (default: what the memory "
                         "limit and the time left allow; N = --belief-points: never)")
+    p.add_argument("--expansion", choices=("walkers", "trials"), default="walkers",
+                   help="where iterations back up: walkers (the whole belief set, one step of each walker; default) "
+                        "or trials (HSVI/SARSOP-style deep trials from b0, backups along their paths, deepest first)")
+    p.add_argument("--trials", type=int, default=None, metavar="N", help="trials side by side per iteration "
+                   "(--expansion trials; default 4)")
+    p.add_argument("--trial-depth", type=int, default=None, metavar="D", help="a trial's step cap (default 60)")
+    p.add_argument("--trial-gap", type=float, default=None, metavar="F",
+                   help="a trial's target gap at b0 as a fraction of the gap there (default 0.1), growing as 1/gamma^t")
+    p.add_argument("--sweeps", type=int, default=None, metavar="N",
+                   help="policy-graph evaluation sweeps per iteration (default 30)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
@@ -152,12 +162,12 @@ def _finite(x: float):
 
 
 def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, precision=1e-3, alphas=None, seed=0,
-               memory_limit=None, max_belief_points=None, log=None, clock="wall"):
+               memory_limit=None, max_belief_points=None, log=None, clock="wall", options=None):
     """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
     under ``time_limit`` compilation counts against the limit (and is reported apart), and the solve
     is anytime (``pbvi.solve_anytime``: no stall stop, the belief set grows when full, no iteration
     cap unless ``max_iter``). ``clock``: "wall" or "cpu" (process CPU seconds) for the limit. ``log`` (a callable)
-    gets the memory estimate before the solve.
+    gets the memory estimate before the solve. ``options``: further ``PBVIConfig`` fields (e.g. expansion).
     Raises ``pbvi.MemoryLimitError`` when the model cannot fit ``memory_limit`` bytes."""
     import jax
 
@@ -175,7 +185,7 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
     if max_iter is None:
         max_iter = 300 if time_limit is None else 2**31 - 1
     cfg = PBVIConfig(n_beliefs=belief_points, n_alphas=alphas, max_iter=max_iter, tol=precision,
-                     memory_limit=memory_limit)
+                     memory_limit=memory_limit, **(options or {}))
     inp = solver_inputs(model, cfg)
     plan = plan_inputs(cfg, inp)  # MemoryLimitError here, before any compile
     if plan.estimate > plan.limit:  # even the chunked solve would not fit: refuse instead of asking XLA
@@ -222,6 +232,13 @@ def main(argv=None) -> int:
         errors.append(f"--precision {args.precision} (expected >= 0)")
     if args.alphas is not None and args.alphas < 1:
         errors.append(f"--alphas {args.alphas} (expected >= 1)")
+    for flag, v in (("--trials", args.trials), ("--trial-depth", args.trial_depth)):
+        if v is not None and v < 1:
+            errors.append(f"{flag} {v} (expected >= 1)")
+    if args.trial_gap is not None and not args.trial_gap > 0:
+        errors.append(f"--trial-gap {args.trial_gap} (expected > 0)")
+    if args.sweeps is not None and args.sweeps < 0:
+        errors.append(f"--sweeps {args.sweeps} (expected >= 0)")
     if errors:
         for e in errors:
             print(f"fabric-solve: error: {e}", file=sys.stderr)
@@ -252,6 +269,9 @@ def main(argv=None) -> int:
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
             precision=args.precision, alphas=args.alphas, seed=args.seed, memory_limit=args.memory_limit,
             max_belief_points=args.max_belief_points, clock=args.clock,
+            options={k: v for k, v in (("expansion", args.expansion), ("n_trials", args.trials),
+                                       ("trial_depth", args.trial_depth), ("trial_gap", args.trial_gap),
+                                       ("sweeps", args.sweeps)) if v is not None},
             log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
         )
     except MemoryLimitError as e:

@@ -146,6 +146,19 @@ class PBVIConfig:
         up to ``grid_sweeps`` times per iteration (fewer once no value falls by ``grid_tol`` relative) and
         used wherever the upper bound is read (min with the sawtooth); 0: off; "auto": the largest
         M >= 2 with at most ``grid_points`` points (off when none: S > 63 at the default 2048).
+    backup_support: with T as successor lists, the lower backup chooses each (a, z)'s continuation vector on
+        the backed-up belief's ``backup_support`` largest entries only (their successors gathered: O(A Z k kS K)
+        instead of O(A Z S K) per belief; exact where the belief has at most that many non-zeros, e.g. a
+        RockSample belief: 2^k; any choice gives a valid vector, and Perseus' rule keeps the better), used where
+        k kS <= S / 4; None: every entry; "auto": 256 when S > 256, else None.
+    expansion: how an iteration chooses where to back up. "walkers": the whole set (or ``backup_beliefs``
+        slots) is backed up, then ``n_walkers`` walkers take one step each (above). "trials": HSVI/SARSOP-style
+        deep search (``_trial_step``): ``n_trials`` trials side by side descend from b0 up to ``trial_depth``
+        steps, action greedy on the upper bound, observation by weighted excess gap
+        P(z | b, a) (gap(b_az) - eps gamma^-(t+1)) (trial 0 its argmax, the others sampled in proportion to the
+        positive excess), eps = ``trial_gap`` times the gap at b0; a trial ends where no observation's excess is
+        positive. Its beliefs join the set, then both bounds are backed up at the beliefs on the paths only,
+        deepest first, so a value found at the end of a path reaches b0 in one iteration.
     """
 
     n_beliefs: int = 256
@@ -177,6 +190,11 @@ class PBVIConfig:
     grid_points: int = 2048
     grid_sweeps: int = 30
     grid_tol: float = 1e-6
+    backup_support: Any = "auto"
+    expansion: str = "walkers"
+    n_trials: int = 4
+    trial_depth: int = 60
+    trial_gap: float = 0.1
 
     def __post_init__(self):
         errs = []
@@ -205,6 +223,9 @@ class PBVIConfig:
         if self.anchor_support not in ("auto", None) and not (isinstance(self.anchor_support, int)
                                                               and self.anchor_support >= 1):
             errs.append(f"anchor_support={self.anchor_support} (expected >= 1 or None)")
+        if self.backup_support not in ("auto", None) and not (isinstance(self.backup_support, int)
+                                                              and self.backup_support >= 1):
+            errs.append(f"backup_support={self.backup_support} (expected >= 1, None or 'auto')")
         if self.sparse not in ("auto", True, False):
             errs.append(f"sparse={self.sparse!r} (expected 'auto', True or False)")
         if self.stall_iter < 1 or self.stall_tol < 0:
@@ -215,6 +236,11 @@ class PBVIConfig:
         if self.grid_points < 1 or self.grid_sweeps < 1 or self.grid_tol < 0:
             errs.append(f"grid_points={self.grid_points}, grid_sweeps={self.grid_sweeps}, grid_tol={self.grid_tol} "
                         "(expected >= 1, >= 1, >= 0)")
+        if self.expansion not in ("walkers", "trials"):
+            errs.append(f"expansion={self.expansion!r} (expected 'walkers' or 'trials')")
+        if self.n_trials < 1 or self.trial_depth < 1 or not self.trial_gap > 0:
+            errs.append(f"n_trials={self.n_trials}, trial_depth={self.trial_depth}, trial_gap={self.trial_gap} "
+                        "(expected >= 1, >= 1, > 0)")
         if self.sweeps < 0:
             errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
@@ -231,6 +257,8 @@ class PBVIConfig:
         return self.replace(corners=(not big) if self.corners == "auto" else self.corners,
                             anchor_support=(64 if big else None) if self.anchor_support == "auto"
                             else self.anchor_support,
+                            backup_support=(256 if big else None) if self.backup_support == "auto"
+                            else self.backup_support,
                             grid=0 if self.upper != "sawtooth" else ugrid.grid_resolution(n_states, self.grid_points)
                             if self.grid == "auto" else self.grid)
 
@@ -695,10 +723,11 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
     gamma = tb.inp.gamma
 
     inp = tb.inp
+    kb = _support(config, S, inp.succ_idx.shape[-1] if inp.sparse else 0)
     if inp.obs_idx is not None:  # O as lists: sums over each (a, s')'s non-zero observations only, O(S kO) not O(S Z)
         kO = inp.obs_idx.shape[-1]
         col = jnp.arange(S)[None, None, :, None]
-        al_z = al[:, inp.obs_state]  # (K, A, Z, L): each vector at the states that can give z after a
+        al_z = al[:, inp.obs_state] if not kb else None  # (K, A, Z, L): each vector at the states that can give z
 
         def succ_values(Bc):  # (C, A, Z, K): sum_s' P(s' | b, a) O[a, s', z] alpha_k(s')
             p = _pred(inp, Bc)  # (C, A, S')
@@ -715,6 +744,15 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
 
         def obs_sum(idx):
             return jnp.sum(al[idx] * tb.Oz[None], axis=2)
+
+    if kb:  # the continuation choice on the belief's kb largest entries and their successors only
+        alT, ar = al.T, jnp.arange(A)[:, None, None]
+
+        def succ_values(Bc):  # (C, A, Z, K): sum over the support's successors s' of P(s', z | b, a) alpha_k(s')
+            bv, bi = jax.lax.top_k(Bc, kb)  # (C, kb)
+            si = inp.succ_idx[:, bi].reshape(A, Bc.shape[0], -1)  # (A, C, m = kb kS)
+            w = (inp.succ_val[:, bi] * bv[None, :, :, None]).reshape(si.shape)
+            return jnp.einsum("acmz,acmk->cazk", w[..., None] * inp.O[ar, si], alT[si])
 
     def chunk_fn(Bc):
         vals = jnp.where(av, succ_values(Bc), _NEG)
@@ -809,13 +847,20 @@ def _upper_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
         return ub.at[sel].min(jnp.where(bvalid[sel], jnp.max(q, axis=-1), jnp.inf))
 
     ub = jax.lax.fori_loop(0, max(1, config.sweeps), sweep, st.upper_points)
+    return ub, _corner_backup(tb, B, bvalid, ub, vc, config, gv), gv
+
+
+def _corner_backup(tb: Tables, B, bvalid, ub, vc, config: PBVIConfig, gv=None):
+    """With ``corners`` (resolved), one backup of the corner values vc (S,) through the sawtooth of the
+    point set (B, ub); vc unchanged otherwise."""
+    S = B.shape[-1]
     if not config.resolved(S).corners:
-        return ub, vc, gv
+        return vc
     an = _anchors(tb, B, bvalid, ub, vc, config, gv)
     eye = jnp.eye(S, dtype=B.dtype)
     cterms = _saw_structure(tb, eye, an, config)  # the corners are beliefs too
-    qc = tb.r.T + gamma * jnp.sum(_saw_value(*cterms, ub, an.coef, an.bq), axis=-1)
-    return ub, jnp.minimum(vc, jnp.max(qc, axis=-1)), gv
+    qc = tb.r.T + tb.inp.gamma * jnp.sum(_saw_value(*cterms, ub, an.coef, an.bq), axis=-1)
+    return jnp.minimum(vc, jnp.max(qc, axis=-1))
 
 
 def _grid_backup(tb: Tables, gv, config: PBVIConfig):
@@ -938,8 +983,115 @@ def _backup_slots(st: PBVIState, key, n: int):
     return jnp.concatenate([jnp.zeros((1,), jnp.int32), st.walker_slots, rand])[:n]
 
 
+def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
+    """``expansion="trials"``: ``n_trials`` trials descend from b0 side by side (a ``while_loop`` over depth, at
+    most ``trial_depth``, while any trial is alive), their beliefs join the set (``_insert``), then a
+    ``fori_loop`` from the deepest level up backs up both bounds at the level's slots only (lower: the full
+    point-based backup with Perseus' keep rule; upper: one sawtooth backup of the point values); then the
+    policy-graph sweeps, the grid and the corner values as in ``step``. Paths (D+1, NT, S), alive (D+1, NT)."""
+    A, S, Z, NB = _dims(tb, st)
+    NT, D = config.n_trials, config.trial_depth
+    key, k_d = jax.random.split(st.key)
+    gamma, b0 = tb.inp.gamma, tb.inp.b0
+    al, ac, av, sc = _all_alphas(tb, st)
+    gv = st.upper_grid if tb.grid is not None else None
+    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config, gv)
+    eps = config.trial_gap * jnp.maximum(st.upper - st.lower, 0.0)
+    rows = jnp.arange(NT)
+
+    def descend(c):
+        d, path, alive, k = c
+        b, live = path[d], alive[d]
+        a = jnp.argmax(_upper_q(tb, b, an, config), axis=-1)
+        tau = _pred(tb.inp, b)[rows, a][:, None, :] * tb.Oz[a]  # (NT, Z, S) unnormalised successors
+        pz = jnp.sum(tau, axis=-1)
+        flat = tau.reshape(NT * Z, S)
+        gap = (_u_hom(tb, flat, an, config) - jnp.max(jnp.where(av, flat @ al.T, _NEG), axis=-1)).reshape(NT, Z)
+        excess = jnp.where(pz > 0, gap - pz * eps * gamma ** -(d + 1.0), -jnp.inf)  # P(z) (gap - target)
+        k, kz = jax.random.split(k)
+        zs = jax.random.categorical(kz, jnp.log(jnp.maximum(excess, 0.0)), axis=-1)
+        z = jnp.where(rows == 0, jnp.argmax(excess, axis=-1), zs)
+        ok = live & (excess[rows, z] > 0)
+        nb = tau[rows, z] / jnp.maximum(pz[rows, z], 1e-30)[:, None]
+        return (d + 1, path.at[d + 1].set(jnp.where(ok[:, None], nb, b0[None])), alive.at[d + 1].set(ok), k)
+
+    path = jnp.broadcast_to(b0, (D + 1, NT, S)).astype(b0.dtype)
+    alive = jnp.zeros((D + 1, NT), bool).at[0].set(True)
+    depth, path, alive, _ = jax.lax.while_loop(lambda c: (c[0] < D) & jnp.any(c[2][c[0]]), descend,
+                                               (jnp.int32(0), path, alive, k_d))
+    st, slots = _insert(tb, st, path[1:].reshape(D * NT, S), alive[1:].reshape(-1), al, ac, av, sc, an, config)
+    slots = jnp.concatenate([jnp.zeros((1, NT), jnp.int32), slots.reshape(D, NT)])
+    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config, gv)
+    base = st.beliefs @ an.vc
+
+    def level(i, s):
+        d = depth - i  # depth, depth - 1, ..., 0
+        sel, live = slots[d], alive[d]
+
+        def backup(s):
+            alphas, acts, succ = _lower_backup(tb, s, config, sel)
+            s = s.replace(alphas=alphas, actions=acts, successors=succ)
+            if config.upper != "sawtooth":
+                return s
+            ub = s.upper_points
+            Bs = s.beliefs[sel]
+            terms = _saw_structure(tb, Bs, an._replace(ub=ub, coef=jnp.where(an.valid, ub - base, 0.0)), config)
+            q = Bs @ tb.r.T + gamma * jnp.sum(_saw_value(*terms, ub, jnp.where(an.valid, ub - base, 0.0), an.bq),
+                                              axis=-1)
+            return s.replace(upper_points=ub.at[sel].min(jnp.where(live, jnp.max(q, axis=-1), jnp.inf)))
+
+        return jax.lax.cond(jnp.any(live), backup, lambda s: s, s)
+
+    st = jax.lax.fori_loop(0, depth + 1, level, st.replace(key=key))
+    if config.sweeps > 0:
+        st = st.replace(alphas=_lower_sweeps(tb, st, config))
+    if config.upper == "sawtooth":
+        vc = st.upper_corners
+        if tb.grid is not None:
+            gv = _grid_backup(tb, st.upper_grid, config)
+            vc = jnp.minimum(vc, gv[tb.grid.corner])
+            st = st.replace(upper_grid=gv)
+        st = st.replace(upper_corners=_corner_backup(tb, st.beliefs, st.belief_valid, st.upper_points, vc, config,
+                                                     gv))
+    return st
+
+
+def _insert(tb: Tables, st: PBVIState, items, ok, al, ac, av, sc, an: _Anchors, config: PBVIConfig):
+    """Add beliefs items (P, S) where ``ok`` (P,) to the set: an item within ``min_dist`` (L1) of its nearest
+    slot by a random projection (8 columns) takes that slot; else a free slot, initialised with the best vector
+    of (al, ac, av, sc) at it and the upper bound ``an`` gives it; a full set: the nearest slot. Returns (state,
+    slots (P,) int32; 0 where not ok)."""
+    NB, S = st.beliefs.shape
+    proj = jax.random.normal(jax.random.PRNGKey(17), (S, 8), items.dtype)
+    k_new = _best_index(items, al, av)[0]
+    ub_new = _u_hom(tb, items, an, config)
+    sig_new = items @ proj
+
+    def add(i, c):
+        B, sig, bvalid, nfill, alphas, acts, succ, ub, slots = c
+        j = jnp.argmin(jnp.where(bvalid, jnp.sum(jnp.abs(sig - sig_new[i]), axis=-1), jnp.inf))
+        same = jnp.sum(jnp.abs(B[j] - items[i])) <= config.min_dist
+        new = ok[i] & ~same & (nfill < NB)
+        slot = jnp.where(new, nfill, j)
+        k = k_new[i]
+        put = lambda x, v: x.at[slot].set(jnp.where(new, v, x[slot]))  # noqa: E731 - in place, no copy of x
+        B, sig, bvalid = put(B, items[i]), put(sig, sig_new[i]), put(bvalid, True)
+        alphas, acts, succ, ub = put(alphas, al[k]), put(acts, ac[k]), put(succ, sc[k]), put(ub, ub_new[i])
+        return (B, sig, bvalid, nfill + new.astype(jnp.int32), alphas, acts, succ, ub,
+                slots.at[i].set(jnp.where(ok[i], slot, 0).astype(jnp.int32)))
+
+    c = (st.beliefs, st.beliefs @ proj, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors,
+         st.upper_points, jnp.zeros((items.shape[0],), jnp.int32))
+    B, _, bvalid, nfill, alphas, acts, succ, ub, slots = jax.lax.fori_loop(0, items.shape[0], add, c)
+    return st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
+                      upper_points=ub), slots
+
+
 def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
-    """One iteration: lower backup (+ sweeps), upper backup, expansion, bounds at b0, stall bookkeeping."""
+    """One iteration: lower backup (+ sweeps), upper backup, expansion, bounds at b0, stall bookkeeping
+    (``expansion="trials"``: ``_trial_step`` in place of the first three)."""
+    if config.expansion == "trials":
+        return _step_end(tb, _trial_step(tb, st, config), config)
     if config.backup_beliefs is None or config.backup_beliefs >= st.beliefs.shape[0]:
         key, k_e = jax.random.split(st.key)
         sel = None
@@ -953,7 +1105,11 @@ def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     if config.upper == "sawtooth":
         ub, vc, gv = _upper_backup(tb, st, config, sel)
         st = st.replace(upper_points=ub, upper_corners=vc, **({} if gv is None else {"upper_grid": gv}))
-    st = _expand(tb, st, k_e, config)
+    return _step_end(tb, _expand(tb, st, k_e, config), config)
+
+
+def _step_end(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
+    """Bounds at b0, iteration count and stall bookkeeping after an iteration's backups and expansion."""
     lo, up = _bounds(tb, st, config)
     # stall detection: reference bounds move on when either bound moved by more than stall_tol
     moved = (jnp.abs(lo - st.stall_lower) + jnp.abs(up - st.stall_upper)) > config.stall_tol * jnp.maximum(
@@ -1167,7 +1323,7 @@ def _saw_row_bytes(f, NB, kA, A, S, G) -> int:
 def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_l=0):
     config = config.resolved(S)
     NB, NW = config.n_beliefs, config.n_walkers
-    NU = min(NB, config.backup_beliefs or NB)  # beliefs backed up per iteration
+    NU = _backed_up(config)  # beliefs backed up per call
     kA = min(S, config.anchor_support or S)
     K = NB + A
     saw = config.upper == "sawtooth"
@@ -1184,10 +1340,15 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_
     trans = {
         "blind policies (LU)" if dense_t else "blind policies (iterated)": f * (2 * A * S * S if dense_t else 3 * A * S),
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
-        "lower backup chunk": f * (C * (3 * A * Z * S + A * Z * K + 3 * A * S) + K * S + K * A * Z * obs_l),
+        "lower backup chunk": C * _per_belief(config, f, A, S, Z, K, k_s) + f * (K * S + K * A * Z * obs_l),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
         "sawtooth chunk": R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0,
-        "expansion": f * NW * A * Z * S * 2 + (R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0),
+        # trials: the paths and their copy as items (P, S), the items' values (P, K) and projections (P, 8), the
+        # set's projections (NB, 8), one level's successors (NT, A | Z, S) and their values (NT Z, K)
+        "expansion": (f * NW * A * Z * S * 2 if config.expansion == "walkers" else
+                      f * (_trial_items(config) * (2 * S + K + 8) + NB * 8
+                           + config.n_trials * ((A + Z) * S + Z * K)))
+                     + (R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0),
         # finish: duplicate detection in blocks of rows (the (rows, K, S) differences, (rows, K) masks) beside
         # copies of the (K, S) vectors, and with n_alphas the (NB, K) support values
         "grid sweep / grid tables": f * G * A * Z * 4 * S + (3 * f * min(G * A * Z, _grid_rows(S)) * S * S if G else 0),
@@ -1195,6 +1356,33 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_
                              + (f * NB * K if config.n_alphas else 0),
     }
     return t, trans
+
+
+def _support(config: PBVIConfig, S: int, k_s: int) -> int:
+    """Entries of a belief the lower backup's continuation choice reads (``backup_support``), 0: all (dense T,
+    or no saving: k kS > S / 4)."""
+    k = config.resolved(S).backup_support
+    return int(k) if k and k_s and 4 * k * k_s <= S else 0
+
+
+def _per_belief(config: PBVIConfig, f, A, S, Z, K, k_s) -> int:
+    """Bytes per belief of a lower-backup chunk: successors, their values, the new vectors; with
+    ``backup_support`` the gathered support's weights and vector entries (A, kb kS, Z + K)."""
+    m = _support(config, S, k_s) * k_s
+    return f * (3 * A * Z * S + A * Z * K + 3 * A * S + A * m * (K + 2 * Z + 2))
+
+
+def _trial_items(config: PBVIConfig) -> int:
+    """Beliefs on the paths of one iteration's trials (without b0)."""
+    return config.n_trials * (config.trial_depth + 1)
+
+
+def _backed_up(config: PBVIConfig) -> int:
+    """Beliefs one lower / upper backup call covers: the whole set, ``backup_beliefs``, or a trial level."""
+    NB = config.n_beliefs
+    if config.expansion == "trials":
+        return min(NB, config.n_trials)
+    return min(NB, config.backup_beliefs or NB)
 
 
 # Chunk working sets on the CPU where the config leaves the chunks to the plan: blocks that stay near the caches are
@@ -1239,11 +1427,11 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
                trans["policy compaction"])
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
-    per_b = f * (3 * A * Z * S + A * Z * K + 3 * A * S)
+    per_b = _per_belief(config, f, A, S, Z, K, k_s)
     # an accelerator wants the largest blocks (parallel width, few sequential steps)
     cpu = jax.default_backend() == "cpu" if working_set is None else working_set
     ws_c = max(1, _LOWER_WORKING_SET // per_b) if cpu else NB
-    NU = min(NB, config.backup_beliefs or NB)
+    NU = _backed_up(config)
     C = int(min(NU, config.chunk or ws_c, (avail - f * K * S - f * K * A * Z * obs_l) // per_b))
     W = int(min(NB, config.sweep_chunk or NB, max(1, (avail - f * NB * (3 * Z * S + 3 * S)) // (f * S * S))))
     rc = config.resolved(S)

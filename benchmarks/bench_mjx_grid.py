@@ -79,6 +79,28 @@ def _counts(info, tasks, steps, n_substeps, n_tasks):
         truncated=float(np.asarray(tasks.truncated).mean()))
 
 
+def models_agreement(s0, t0, s1, t1, n_pol, n_typ, n_tasks) -> dict:
+    """How ABPS models fitted from two runs of the grid differ: per (policy, type) cell the utility means'
+    difference in units of its standard error (the exact run's spread over the cell's tasks), the code-6
+    histograms' total-variation distance, and the fraction of tasks whose logs differ."""
+    u0 = np.asarray(t0.utility, np.float64).reshape(n_pol, n_typ, n_tasks)
+    u1 = np.asarray(t1.utility, np.float64).reshape(n_pol, n_typ, n_tasks)
+    se = np.maximum(u0.std(-1, ddof=1), 1e-9) / np.sqrt(n_tasks)
+    z = (u1.mean(-1) - u0.mean(-1)) / se
+
+    def hist(s):
+        c = np.where(np.asarray(s.valid), np.asarray(s.code6), -1).reshape(n_pol, n_typ, -1)
+        h = np.stack([(c == k).sum(-1) for k in range(64)], -1).astype(np.float64)
+        return h / np.maximum(h.sum(-1, keepdims=True), 1)
+
+    tv = 0.5 * np.abs(hist(s0) - hist(s1)).sum(-1)
+    differ = ~np.isclose(np.asarray(t0.utility), np.asarray(t1.utility))
+    best0, best1 = u0.mean(-1).argmax(0), u1.mean(-1).argmax(0)
+    return dict(tasks_differing=float(differ.mean()), mean_abs_z=float(np.abs(z).mean()), max_abs_z=float(np.abs(z).max()),
+                mean_z=float(z.mean()), code6_tv_mean=float(tv.mean()), code6_tv_max=float(tv.max()),
+                best_policy_same=float((best0 == best1).mean()))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", type=int, default=20)
@@ -98,6 +120,13 @@ def main(argv=None):
     ap.add_argument("--warm-if-under", type=float, default=60.0,
                     help="parallel mode: run a second (warm) time only if the first took at most this many s "
                          "besides compiling (else the headline is the first run less its compile)")
+    ap.add_argument("--max-rounds", type=int, default=None,
+                    help="parallel mode: at most this many rounds; tasks unsettled then keep their latest run "
+                         "(their history the last round implied: the logs agree with the exact run statistically)")
+    ap.add_argument("--compare-exact", action="store_true",
+                    help="with --max-rounds: also run to the fixed point and compare the ABPS models fitted from each")
+    ap.add_argument("--backend", choices=("mjx", "event"), default="mjx",
+                    help="event: the same rounds on the event backend (CPU statistics of the rounds, no physics)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -117,7 +146,7 @@ def main(argv=None):
     extra = {k: v for k, v in (("n_substeps", args.substeps), ("timestep", args.timestep),
                                ("solver", args.solver)) if v is not None}
     scene = SceneConfig(substep_unroll=args.unroll, **extra)
-    sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend="mjx", scene=scene, log_steps=False,
+    sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend=args.backend, scene=scene, log_steps=False,
                   log_poses=False, task_ids=tuple(range(29)))
     lib = library(18, args.alphas)
     # a smaller grid keeps the reactive and no-robot entries (the last two) beside A-POMDP ones
@@ -136,10 +165,12 @@ def main(argv=None):
     key = jax.random.key(args.seed)
     outs = {}
 
-    def run(mode):
+    rounds = {} if args.max_rounds is None else dict(max_rounds=args.max_rounds, check_fixed_point=False)
+
+    def run(mode, **kw):
         if mode == "parallel":
             s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, sc, small_fraction=args.small_fraction,
-                                                verbose=True)
+                                                verbose=True, **(rounds if not kw.get("exact") else {}))
             return s, t, info
         steps, tasks = rollout_pairs(key, lib, types, pid, tid, dataclasses.replace(sc, log_steps=True))
         steps, tasks = jax.block_until_ready((steps, tasks))
@@ -188,6 +219,15 @@ def main(argv=None):
             code6=bool(np.array_equal(np.where(s0.valid, s0.code6, -1), np.where(s1.valid, s1.code6, -1))))
         res["agree"] = same
         print(f"  sequential vs parallel: {same}")
+    if args.compare_exact and args.mode == "parallel" and args.max_rounds is not None:
+        s1, t1 = outs["parallel"]
+        t0 = time.perf_counter()
+        s0, t0_, info0 = run("parallel", exact=True)
+        res["exact"] = dict(wall_s=time.perf_counter() - t0 - info0["compile_s"], rounds=info0["rounds"],
+                            settled_after_round=info0["settled"])
+        res["agreement"] = models_agreement(s0, t0_, s1, t1, args.policies, args.types, args.tasks)
+        print(f"  exact run: {info0['rounds']} rounds; at most {args.max_rounds} rounds vs exact: "
+              + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res["agreement"].items()}))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

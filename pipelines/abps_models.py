@@ -55,7 +55,8 @@ def compute(ctx: engine.StageContext) -> dict:
         perf, obs, tt, (steps, tasks) = common.train_fn()(
             common.stage_key(cfg, "abps_models"), lib, humans, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
-            return_logs=True, type_names=names)
+            return_logs=True, type_names=names,
+            **({"max_rounds": int(ac.mjx_rounds)} if int(ac.get("mjx_rounds", 0)) > 0 and sc.backend == "mjx" else {}))
         bar.update(n_pairs * int(ac.n_tasks))
     tt.to_parquet(ctx.out / "tasks.parquet")
     if sc.backend == "mjx":  # the event backend's stand-in for this MJX world (evaluate's abps.evaluation=event_mjx)

@@ -54,6 +54,7 @@ def human_config(cfg: DictConfig):
 
 def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):
     from fabric_jax.sim.rollout import Scenario
+    from fabric_jax.sim.scene import SceneConfig
     from fabric_jax.sim.tasks import default_task_config
 
     setting = str(cfg.sim.get("setting", "user_study"))
@@ -65,15 +66,15 @@ def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):
     tc = base.replace(same_action_timeout=float(cfg.sim.same_action_timeout),
                       decision_latency=float(cfg.sim.decision_latency))
     obs_model = "simulation" if cfg.model.name == "simulation" else "user_study"
-    extra = {}
+    n_sub = int(cfg.sim.get("physics_substeps", 10))
+    physics = dict(solver=str(cfg.sim.get("physics_solver", "Newton")), n_substeps=n_sub,
+                   timestep=SceneConfig().control_dt / n_sub)
     if setting == "simulation_study":
-        from fabric_jax.sim.scene import SceneConfig
-
-        extra["scene"] = SceneConfig(tray_x=(0.0,))  # one storage tray
-    return Scenario(n_tasks=int(n_tasks), max_steps=int(cfg.sim.max_steps_per_task),
+        physics["tray_x"] = (0.0,)  # one storage tray
+    return Scenario(scene=SceneConfig(**physics), n_tasks=int(n_tasks), max_steps=int(cfg.sim.max_steps_per_task),
                     recognition_accuracy=float(cfg.sim.recognition_accuracy), task_config=tc,
                     obs_model=obs_model, backend=str(cfg.sim.backend), human_config=human_config(cfg),
-                    log_steps=log_steps, setting=setting, **extra)
+                    log_steps=log_steps, setting=setting)
 
 
 def event_params(cfg: DictConfig):

@@ -94,6 +94,10 @@ class SimConf:
     record_pairs: int = 2  # (policy, type) pairs of the ABPS training grid recorded to MCAP (Foxglove)
     setting: str = "user_study"  # user_study (10 cubes, colour rules) | simulation_study (one package per task)
     env_params: Optional[str] = None  # an EnvParams JSON; default: the setting's (shipped calibration, else hand-set)
+    # the MJX scene's physics (fabric_jax.sim.scene.SceneConfig): MuJoCo's constraint solver (Newton | CG) and the
+    # physics steps per 0.1 s control tick (timestep 0.1 s / physics_substeps; 5..100: at most 0.02 s a step)
+    physics_solver: str = "Newton"
+    physics_substeps: int = 10
 
 
 @dataclass
@@ -112,6 +116,10 @@ class AbpsConf:
     # the evaluate stage's world: sim (sim.backend) | event_mjx (the event backend with its durations, belt wait and
     # placement rates fitted to the abps_models stage's MJX grid, its event_world.json; needs sim.backend=mjx)
     evaluation: str = "sim"
+    # the MJX grid's rounds (sim.mjx_backend.rollout_pairs_parallel): 0 runs to the fixed point of the humans'
+    # histories (the logs of the tasks one after another, exactly); N >= 1 stops after N rounds, a task still
+    # unsettled keeping its run at the history the last round implied (the models agree statistically)
+    mjx_rounds: int = 0
 
 
 @dataclass
@@ -196,6 +204,7 @@ _CHOICES = {
     "abps.evaluation": ("sim", "event_mjx"),
     "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
+    "sim.physics_solver": ("Newton", "CG"),  # fabric_jax.sim.scene.SOLVERS
     "sim.setting": ("user_study", "simulation_study"),
     "abps.performance": ("gaussian", "ecdf"),
     "abps.obs_code": ("code6", "code9"),
@@ -230,6 +239,8 @@ _RANGES = {
     "sim.same_action_timeout": (0, None, False, True),
     "sim.max_steps_per_task": (1, None, True, True),
     "sim.record_pairs": (0, None, True, True),
+    "sim.physics_substeps": (5, 100, True, True),
+    "abps.mjx_rounds": (0, None, True, True),
     "abps.n_tasks": (1, None, True, True),
     "abps.smoothing": (0, None, True, True),
     "abps.hazard": (0, 1, True, False),

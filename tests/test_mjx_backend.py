@@ -241,6 +241,55 @@ def test_tasks_side_by_side_equal_the_sequential_rollout(library):
     assert info_r["converged"] and info_r["rounds"] <= sc.n_tasks
 
 
+def test_bounded_rounds_keep_every_settled_task_exact(library):
+    """rollout_pairs_parallel(max_rounds=N, check_fixed_point=False): the tasks whose chain of histories
+    settled within N rounds have exactly the sequential logs; the others keep their run at the history the
+    last round implied (so at least the settled tasks, and usually more, agree). Event backend."""
+    from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+    sc = Scenario(n_tasks=5, max_steps=16, log_steps=False)
+    pid, tid = np.repeat(np.arange(3, dtype=np.int32), 4), np.tile(np.array([0, 5, 10, 15], np.int32), 3)
+    _, exact, info_x = rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc,
+                                              small_fraction=1.0, guess="none")
+    assert info_x["rounds"] >= 2  # the bound below cuts real rounds
+    _, bounded, info = rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc,
+                                              small_fraction=1.0, guess="none", max_rounds=1,
+                                              check_fixed_point=False)
+    assert info["rounds"] == 1 and not info["converged"]
+    n_settled = info["settled"][-1]
+    assert 0 < n_settled < len(pid) * sc.n_tasks
+    same = np.asarray(bounded.utility) == np.asarray(exact.utility)
+    assert same.sum() >= n_settled
+    assert same[:, 0].all()  # every pair's first task starts from a fresh history: always settled
+    with pytest.raises(RuntimeError, match="not settled after 1 rounds"):
+        rollout_pairs_parallel(jax.random.key(3), library, known_types().traits, pid, tid, sc, small_fraction=1.0,
+                               guess="none", max_rounds=1)
+
+
+def test_two_rounds_give_the_exact_runs_models_within_sampling_error(library):
+    """abps.mjx_rounds=2 (the paper run's): stopped after 2 rounds, the per-(policy, type) utility means
+    differ from the fixed point's by well under one standard error in every cell (the few unsettled tasks
+    run at nearly their history), while stopping after 1 round (every later task at the guessed history)
+    shifts some cell by more than that. Event backend, 3 x 16 x 40 (the fixed point needs 3 rounds)."""
+    from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+    n_p, n_t, n = 3, 16, 40
+    sc = Scenario(n_tasks=n, max_steps=32, log_steps=False, task_ids=tuple(range(29)))
+    pid, tid = np.repeat(np.arange(n_p, dtype=np.int32), n_t), np.tile(np.arange(n_t, dtype=np.int32), n_p)
+
+    def run(**kw):
+        _, tasks, info = rollout_pairs_parallel(jax.random.key(0), library, known_types().traits, pid, tid, sc, **kw)
+        return np.asarray(tasks.utility, np.float64).reshape(n_p, n_t, n), info
+
+    exact, info = run()
+    assert info["rounds"] == 3 and info["converged"]
+    se = exact.std(-1, ddof=1) / np.sqrt(n)
+    z = {r: np.abs(run(max_rounds=r, check_fixed_point=False)[0].mean(-1) - exact.mean(-1)) / np.maximum(se, 1e-9)
+         for r in (1, 2)}
+    assert z[2].max() < 0.5, z[2].max()
+    assert z[1].max() > 0.5, z[1].max()  # one round is not enough: the check can tell
+
+
 def test_calibrate_fits_durations_truncated_at_the_timeout():
     """Both backends record an action's duration only when it ends before the same-action timeout:
     calibrate recovers a log-normal's median and spread from such truncated records (their plain

@@ -90,3 +90,27 @@ def test_train_abps_with_mjx_rolls_the_tasks_out_side_by_side(lib, traits, grid,
     u = np.asarray(side_by_side[1].utility).reshape(lib.n_policies, len(TYPE_IDS), N_TASKS)
     np.testing.assert_allclose(np.asarray(perf.mu), u.mean(-1).T, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.sort(tt.utility.to_numpy()), np.sort(u.ravel()))
+
+
+def test_train_abps_bounded_rounds_fit_the_models_from_that_run(lib, traits, grid, monkeypatch):
+    """train_abps(max_rounds=N) (``abps.mjx_rounds``) stops the side-by-side rounds after N, unsettled
+    tasks kept at their latest run, and fits the models from exactly those logs; other backends refuse it."""
+    calls = []
+    real = mjx_backend.rollout_pairs_parallel
+
+    def recorder(*args, **kw):
+        calls.append(kw)
+        out = real(*args, **{**kw, "small_fraction": 1.0})
+        calls.append(out)
+        return out
+
+    monkeypatch.setattr(mjx_backend, "rollout_pairs_parallel", recorder)
+    perf, _, _ = train_abps(jax.random.key(7), lib, traits, scenario=SC, n_tasks=N_TASKS, max_rounds=1)
+    assert calls[0]["max_rounds"] == 1 and calls[0]["check_fixed_point"] is False
+    _, tasks, info = calls[1]
+    assert info["rounds"] == 1
+    u = np.asarray(tasks.utility).reshape(lib.n_policies, len(TYPE_IDS), N_TASKS)
+    np.testing.assert_allclose(np.asarray(perf.mu), u.mean(-1).T, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="max_rounds"):
+        train_abps(jax.random.key(7), lib, traits, scenario=dataclasses.replace(SC, backend="event"),
+                   n_tasks=N_TASKS, max_rounds=1)

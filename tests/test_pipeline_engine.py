@@ -235,3 +235,26 @@ def test_abps_evaluation_choices_are_checked_at_start():
     problems = config_problems(_compose(["abps.evaluation=mjx"]))
     assert any("abps.evaluation" in p and "mjx" in p for p in problems), problems
     assert not any("abps.evaluation" in p for p in config_problems(_compose(["experiment=paper"])))
+
+
+def test_sim_physics_config_sets_the_mjx_scene_keeping_the_control_tick():
+    from pipelines import common
+
+    sc = common.scenario(_compose(["sim=mjx", "sim.physics_solver=CG", "sim.physics_substeps=5"]), n_tasks=1)
+    assert (sc.scene.solver, sc.scene.n_substeps, sc.scene.timestep) == ("CG", 5, 0.02)
+    assert sc.scene.control_dt == pytest.approx(0.1)
+    default = common.scenario(_compose(), n_tasks=1).scene
+    from fabric_jax.sim.scene import SceneConfig
+
+    assert default == SceneConfig()  # the default physics: the scene every calibration was measured in
+    study = common.scenario(_compose(["sim.setting=simulation_study", "sim.physics_substeps=5"]), n_tasks=1).scene
+    assert study.tray_x == (0.0,) and study.n_substeps == 5
+
+
+@pytest.mark.parametrize("override, needle", [("sim.physics_substeps=4", "sim.physics_substeps"),
+                                              ("sim.physics_solver=PGS", "sim.physics_solver"),
+                                              ("abps.mjx_rounds=-1", "abps.mjx_rounds")])
+def test_sim_physics_and_rounds_are_checked_at_start(override, needle):
+    from pipelines.config import config_problems
+
+    assert any(needle in p for p in config_problems(_compose([override])))

@@ -94,10 +94,14 @@ def fit_grid(library: Library, n_types: int, type_names, tasks, obs: Observation
 
 def train_abps(key, library: Library, types, scenario: Scenario | None = None, n_tasks: int = 90,
                perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
-               sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None):
+               sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None,
+               max_rounds: int | None = None):
     """Roll out every (policy, type) pair for ``n_tasks`` tasks and fit both ABPS models.
 
     type_names: names of the types (default: ``types.names`` if it has them, else the ids).
+    max_rounds (MJX only): None runs the side-by-side rounds to the fixed point (the logs of the tasks
+    one after another); N stops after N rounds, tasks still unsettled keeping their run at the history
+    the last round implied (``rollout_pairs_parallel(check_fixed_point=False)``: statistically the same).
     Returns (PerformanceModel [n_types, n_policies], ObservationModel [n_policies, n_types,
     n_codes], task table DataFrame with the contract's ``TASK_COLUMNS``); with
     ``return_logs`` also the raw (StepLog, TaskLog), leading axis the pairs (policy-major).
@@ -105,11 +109,15 @@ def train_abps(key, library: Library, types, scenario: Scenario | None = None, n
     humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, return_logs,
                                        type_names)
     n_t, n_p = n_humans(humans), library.n_policies
+    if max_rounds is not None and (sc.backend != "mjx" or int(max_rounds) < 1):
+        raise ValueError(f"train_abps: max_rounds={max_rounds!r} needs the mjx backend and N >= 1 (the {sc.backend} "
+                         "backend runs each pair's tasks one after another)")
     if sc.backend == "mjx":  # the tasks of every pair side by side: the same logs, a few rounds deep
         from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
 
         pid, tid, _ = pair_grid(n_p, n_t)
-        steps, tasks, _ = rollout_pairs_parallel(key, library.robot_policies, humans, pid, tid, sc)
+        rounds = {} if max_rounds is None else dict(max_rounds=int(max_rounds), check_fixed_point=False)
+        steps, tasks, _ = rollout_pairs_parallel(key, library.robot_policies, humans, pid, tid, sc, **rounds)
     else:
         steps, tasks, _ = rollout(key, library.robot_policies, humans, sc)
     # grid order is policy-major: reshape to [n_policies, n_types, ...]

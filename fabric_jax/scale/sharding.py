@@ -329,7 +329,7 @@ def fit_from_rollouts(library, n_types: int, tasks, counts, n_tasks: int, perf_k
 def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_tasks: int = 90,
                        perf_kind: str = "gaussian", obs_code: str = "code6", smoothing: float = 1.0,
                        sigma_floor: float = 1e-3, return_logs: bool = False, type_names=None,
-                       mesh: Mesh | int | None = None, chunk: int | None = None):
+                       mesh: Mesh | int | None = None, chunk: int | None = None, max_rounds: int | None = None):
     """``train_abps`` with the (policy, type) pairs sharded over the mesh's devices.
 
     The grid is rolled out sharded (same per-pair keys as ``train_abps``); the observation
@@ -338,6 +338,9 @@ def sharded_train_abps(key, library, types, scenario: Scenario | None = None, n_
     (PerformanceModel, ObservationModel, task table) [+ (StepLog, TaskLog) with ``return_logs``],
     equal to ``train_abps``'s.
     """
+    if max_rounds is not None:
+        raise ValueError(f"sharded_train_abps: max_rounds={max_rounds!r}: the sharded grid runs each pair's tasks one "
+                         "after another (no rounds); bounded rounds need one device (train_abps)")
     humans, names, sc = training_setup(library, types, scenario, n_tasks, perf_kind, obs_code, return_logs,
                                        type_names, caller="sharded_train_abps")
     mesh = make_mesh(mesh)

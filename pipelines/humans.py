@@ -87,8 +87,9 @@ def _behaviour_and_likelihood(ctx, params, traits, names, kinds, bar) -> pd.Data
     alone = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], ctl.make_robot_policy(ctl.NONE, base, dummy))
     sc = common.scenario(cfg, n_tasks=2)
     bar.set_postfix_str("behaviour rollouts")
+    # in MJX the tasks side by side: no robot interferes, so one task's depth (the same logs)
     steps, tasks, ids = rollout(common.stage_key(cfg, "humans/behaviour"), alone, traits, sc, n_seeds=4,
-                                event_params=common.event_params(cfg))
+                                event_params=common.event_params(cfg), side_by_side=sc.backend == "mjx")
     tt = task_table(tasks, {"policy_id": ids[0], "type_id": ids[1], "seed": ids[2]})
     ha = np.asarray(steps.human_action)
     valid = np.asarray(steps.valid)

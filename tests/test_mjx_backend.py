@@ -16,7 +16,7 @@ from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import calibrate, calibration_table
 from fabric_jax.sim.params import as_env_params
 from fabric_jax.sim.mjx_backend import BODIES, step_ticks
-from fabric_jax.sim.rollout import Scenario, ScenarioError, StepLog, TaskLog, rollout_pairs
+from fabric_jax.sim.rollout import Scenario, ScenarioError, StepLog, TaskLog, rollout, rollout_pairs
 from fabric_jax.sim.scene import SceneConfig
 from tests.cheap_policy import controller_library
 
@@ -239,6 +239,20 @@ def test_tasks_side_by_side_equal_the_sequential_rollout(library):
                                                     small_fraction=1.0, guess="robot")
     np.testing.assert_array_equal(robot_guess.utility, seq_tasks.utility)
     assert info_r["converged"] and info_r["rounds"] <= sc.n_tasks
+
+
+def test_rollout_side_by_side_gives_the_same_logs(library):
+    """rollout(side_by_side=True) (the humans stage's MJX behaviour runs) returns rollout's logs and ids."""
+    sc = Scenario(n_tasks=3, max_steps=12)
+    traits = known_types().traits[:3]
+    s0, t0, ids0 = rollout(jax.random.key(5), library, traits, sc, n_seeds=2)
+    s1, t1, ids1 = rollout(jax.random.key(5), library, traits, sc, n_seeds=2, side_by_side=True)
+    for a, b in zip(ids0, ids1):
+        np.testing.assert_array_equal(a, b)
+    for f in ("utility", "task_success", "n_steps"):
+        np.testing.assert_array_equal(np.asarray(getattr(t0, f)), getattr(t1, f), err_msg=f)
+    for f in ("valid", "code6", "human_action", "robot_action"):
+        np.testing.assert_array_equal(np.asarray(getattr(s0, f)), getattr(s1, f), err_msg=f)
 
 
 def test_bounded_rounds_keep_every_settled_task_exact(library):

@@ -596,9 +596,21 @@ _rollout_jit = jitcache.jit(rollout_traced, static_argnames=("scenario",))  # tr
 
 
 def rollout(key, robot_policies: ctl.RobotPolicy, human_traits, scenario: Scenario, n_seeds: int = 1,
-            event_params: EventParams | EnvParams | None = None, env_params: EnvParams | None = None):
-    """Every (policy, type, seed) of the grid. Returns (StepLog, TaskLog, (policy_ids, type_ids, seeds))."""
+            event_params: EventParams | EnvParams | None = None, env_params: EnvParams | None = None,
+            side_by_side: bool = False):
+    """Every (policy, type, seed) of the grid. Returns (StepLog, TaskLog, (policy_ids, type_ids, seeds)).
+
+    side_by_side: every task of every pair at once (``mjx_backend.rollout_pairs_parallel``, rounds to the
+    fixed point of the humans' histories): the same logs as numpy arrays, a few tasks' depth instead of
+    ``n_tasks``' (one round where no robot can interfere)."""
     n_pol = int(np.shape(robot_policies.kind)[0])
     pid, tid, seed = pair_grid(n_pol, n_humans(human_traits), n_seeds)
+    if side_by_side:
+        from fabric_jax.sim.mjx_backend import rollout_pairs_parallel
+
+        world = env_params if env_params is not None else event_params
+        steps, tasks, _ = rollout_pairs_parallel(key, robot_policies, human_traits, pid, tid, scenario, world,
+                                                 count=False)
+        return steps, tasks, (pid, tid, seed)
     steps, tasks = rollout_pairs(key, robot_policies, human_traits, pid, tid, scenario, event_params, env_params)
     return steps, tasks, (pid, tid, seed)

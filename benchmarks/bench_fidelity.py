@@ -94,6 +94,9 @@ def main(argv=None):
     ap.add_argument("--human-leaf", default=None, help="random | zero | optimal")
     ap.add_argument("--human-belief-weight", type=float, default=None,
                     help="simulation study humans: weight off the known state (HumanConfig.belief_weight)")
+    ap.add_argument("--sampler-min-without-taskrobot", action="store_true",
+                    help="simulation study: the world's tables as the original's sampler read them "
+                         "(humans.model.Rules.sampler_min_without_taskrobot; default the study's)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
 
@@ -121,9 +124,12 @@ def main(argv=None):
         over = {k: v for k, v in dict(horizon=a.human_horizon, temperature=a.human_temperature,
                                       epsilon=a.human_epsilon, leaf=a.human_leaf,
                                       belief_weight=a.human_belief_weight).items() if v is not None}
+        if a.sampler_min_without_taskrobot:
+            over["sampler_min_without_taskrobot"] = True
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
         res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
-                                        leaf=shc.leaf, belief_weight=shc.belief_weight)
+                                        leaf=shc.leaf, belief_weight=shc.belief_weight,
+                                        sampler_min_without_taskrobot=shc.rules.sampler_min_without_taskrobot)
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                                 human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t

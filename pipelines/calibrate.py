@@ -149,9 +149,10 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
 
     c = cfg.calibrate
     t0 = time.perf_counter()
-    # the original's humans (its sampler and action noise, st.simulation_human_config), whatever cfg.humans says
+    # the original's humans (its sampler and action noise, st.simulation_human_config with calibrate.humans'
+    # overrides), whatever cfg.humans says
     S = st.simulation_study(n_tasks=int(c.n_tasks), max_steps=int(c.max_steps), backend=str(cfg.sim.backend),
-                            pbvi_config=common.pbvi_config(cfg), human_config=st.simulation_human_config())
+                            pbvi_config=common.pbvi_config(cfg), human_config=fit_humans(c))
     t_solve = time.perf_counter() - t0
     ref = reference_models()
     base = base_params(cfg, S.scenario)
@@ -259,7 +260,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
-                base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(),
+                base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(cfg.calibrate),
                 bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
@@ -282,13 +283,24 @@ def compute(ctx: engine.StageContext) -> dict:
             "chosen": out["chosen"]}
 
 
-def _humans_meta() -> dict:
-    """The simulation study's humans the fit was made for (``sim.study.simulation_human_config``)."""
+def fit_humans(c):
+    """The humans a calibration is fitted for: ``sim.study.simulation_human_config`` with ``c.humans``' overrides
+    (``calibrate.humans``; keys ``pipelines.fidelity_conf.HUMAN_KEYS``)."""
+    from omegaconf import OmegaConf
+
     from fabric_jax.sim import study as st
 
-    h = st.simulation_human_config()
+    over = c.get("humans") or {}
+    over = OmegaConf.to_container(over, resolve=True) if OmegaConf.is_config(over) else dict(over)
+    return st.simulation_human_config(**over)
+
+
+def _humans_meta(c) -> dict:
+    """The simulation study's humans the fit was made for (``fit_humans``)."""
+    h = fit_humans(c)
     return dict(temperature=h.temperature, epsilon=h.epsilon, horizon=h.horizon, leaf=h.leaf,
-                belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue)
+                belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue,
+                sampler_min_without_taskrobot=h.rules.sampler_min_without_taskrobot)
 
 
 main = entry(("calibrate",))

@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
-__all__ = ["CalibrateConf", "FidelityConf", "check", "DEFAULT_BOUNDS"]
+__all__ = ["CalibrateConf", "FidelityConf", "check", "DEFAULT_BOUNDS", "HUMAN_KEYS"]
 
 #: Free parameters of the default calibration: EnvParams paths (``fabric_jax.fidelity.calibration.ParamSpace``)
 DEFAULT_BOUNDS = {
@@ -54,6 +54,12 @@ class CalibrateConf:
     start: str = "default"  # default | calibrated (the shipped calibration as the base setting)
     write_package: bool = False  # also write the result as the package's shipped calibration
     bounds: dict = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
+    # the humans fitted for: overrides of sim.study.simulation_human_config (keys HUMAN_KEYS); {} = the study's
+    humans: dict = field(default_factory=dict)
+
+
+#: The keys ``calibrate.humans`` may override (``fabric_jax.sim.study.simulation_human_config``'s arguments).
+HUMAN_KEYS = ("temperature", "epsilon", "horizon", "leaf", "belief_weight", "sampler_min_without_taskrobot")
 
 
 @dataclass
@@ -89,6 +95,9 @@ def check(cfg) -> list[str]:
             out.append(f"calibrate.start={c.start!r}: unknown (expected one of default, calibrated)")
         if not c.bounds:
             out.append("calibrate.bounds: empty (expected {path: [lo, hi]})")
+        for k in (c.get("humans") or {}):
+            if k not in HUMAN_KEYS:
+                out.append(f"calibrate.humans.{k}: unknown (expected one of {', '.join(HUMAN_KEYS)})")
     if f is not None:
         for k in ("sim_tasks", "sim_seeds", "max_steps", "short_term_tasks", "short_term_seeds"):
             if int(f[k]) < 1:

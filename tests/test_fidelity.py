@@ -306,6 +306,8 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     assert (float(got["temperature"]), float(got["epsilon"]), int(got["horizon"]), got["leaf"],
             float(got.get("belief_weight", 0.0))) == (h.temperature, h.epsilon, h.horizon, h.leaf, h.belief_weight), \
         (got, h)
+    # and for the study's world tables (a calibration from before the flag was fitted with it off)
+    assert bool(got.get("sampler_min_without_taskrobot", False)) == h.rules.sampler_min_without_taskrobot, (got, h)
     # the fit never ships a setting worse than its start on the re-measured fit loss, unless it meets the ranking
     # targets the start misses (pipelines.calibrate.choose_final)
     import pandas as pd
@@ -315,3 +317,24 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     shipped = meta["base_final"] if meta.get("chosen") == "base" else meta["best_final"]
     ok = meets_ranking_targets(pd.DataFrame([shipped, meta["base_final"]]))
     assert shipped["loss"] <= meta["base_final"]["loss"] or (ok[0] and not ok[1])
+
+
+def test_calibrate_humans_overrides_the_study_humans_and_refuses_unknown_keys():
+    """calibrate.humans: the humans a calibration is fitted for (sim.study.simulation_human_config's arguments),
+    recorded in the meta; an unknown key is refused by name."""
+    from omegaconf import OmegaConf
+
+    from fabric_jax.sim import study as st
+    from pipelines.calibrate import _humans_meta, fit_humans
+    from pipelines.fidelity_conf import CalibrateConf, FidelityConf, check
+
+    c = OmegaConf.structured(CalibrateConf(humans=dict(belief_weight=0.3, sampler_min_without_taskrobot=True)))
+    h = fit_humans(c)
+    assert h == st.simulation_human_config(belief_weight=0.3, sampler_min_without_taskrobot=True)
+    assert h.rules.sampler_min_without_taskrobot and not st.simulation_human_config().rules.sampler_min_without_taskrobot
+    meta = _humans_meta(c)
+    assert meta["belief_weight"] == 0.3 and meta["sampler_min_without_taskrobot"] is True
+    assert fit_humans(OmegaConf.structured(CalibrateConf())) == st.simulation_human_config()
+    bad = OmegaConf.create(dict(calibrate=OmegaConf.structured(CalibrateConf(humans=dict(tempreature=1.0))),
+                                fidelity=OmegaConf.structured(FidelityConf())))
+    assert any("calibrate.humans.tempreature" in p for p in check(bad))

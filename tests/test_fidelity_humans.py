@@ -41,10 +41,33 @@ def test_sampler_tables_move_the_impossible_mass_and_drop_what_the_original_redr
     rows = [s for s in live if s != s_("RobotInterfered")]
     assert np.all(W[:, rows, s_("RobotInterfered")] == 0)
     assert np.all(W[[a for a in range(W.shape[0]) if a != a_("graspAttempt")]][:, live, s_("GlobalSuccess")] == 0)
-    # Evaluating under graspAttempt: the 0.01 entries are gone, the success keeps its lead
+    # Evaluating under graspAttempt: the success keeps its lead
     row, w = T[a_("graspAttempt"), s_("Evaluating")], W[a_("graspAttempt"), s_("Evaluating")]
-    assert np.all(w[row <= row.min() + 1e-7] == 0)
     assert w[s_("GlobalSuccess")] > row[s_("GlobalSuccess")]
+    # the default keeps the files' 0.01 entries possible (the smallest entry is TaskRobot's 0)
+    assert np.all(W[a_("idle"), s_("TaskHuman"), [s_("NoAttention"), s_("Tired")]] > 0)
+
+
+def test_sampler_tables_without_taskrobot_drop_every_001_entry_as_the_original(types):
+    """Rules.sampler_min_without_taskrobot: the original read the table without TaskRobot, so a row's smallest
+    entries are its 0.01 ones: all gone, TaskRobot never drawn."""
+    T = np.asarray(types["expert_nontired_collaborative"].T)
+    W = np.asarray(M.sampler_tables(T, without_taskrobot=True))
+    np.testing.assert_allclose(W.sum(-1), 1.0, atol=1e-6)
+    own = [s for s in range(T.shape[-1]) if s != s_("TaskRobot")]
+    for a in range(T.shape[0]):
+        for s in own:
+            row = T[a, s, own]
+            if row.min() < row.max():
+                assert np.all(W[a, s, np.asarray(own)[row <= row.min() + 1e-7]] == 0), (a, s)
+    assert np.all(W[:, own, s_("TaskRobot")] == 0)
+    # an expert idling in TaskHuman stays there or evaluates, nothing else (the original's logs: 0.14 / 0.86 of 557)
+    assert set(np.flatnonzero(W[a_("idle"), s_("TaskHuman")]).tolist()) == {s_("TaskHuman"), s_("Evaluating")}
+    rules = M.Rules(mc_sampler=True, sampler_min_without_taskrobot=True)
+    p = M.make_params(types["expert_nontired_collaborative"], None, M.HumanConfig(rules=rules))
+    np.testing.assert_array_equal(np.asarray(p.T_r[0]), W)
+    with pytest.raises(ValueError, match="sampler_min_without_taskrobot"):
+        M.Rules(sampler_min_without_taskrobot=True)
 
 
 def test_sampler_step_follows_the_original_rules(types, step):

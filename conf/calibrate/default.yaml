@@ -44,3 +44,6 @@ bounds:
   event.log_median[0]: [0.0, 2.5]   # graspAttempt: log of the median duration (s) at the reference speed
   event.log_median[1]: [-0.5, 2.0]  # lookAround
   event.log_median[3]: [-0.5, 2.5]  # walkAway
+# the humans fitted for: overrides of fabric_jax.sim.study.simulation_human_config (temperature, epsilon, horizon,
+# leaf, belief_weight, sampler_min_without_taskrobot); {} = the study's own
+humans: {}

@@ -110,7 +110,13 @@ TERMINAL_STATES = (_s("GlobalSuccess"), _s("GlobalFail"))  # indices of the abso
 
 @dataclasses.dataclass(frozen=True)
 class Rules:
-    """Which robot-action rules apply (static; see the module docstring)."""
+    """Which robot-action rules apply (static; see the module docstring).
+
+    sampler_min_without_taskrobot (with ``mc_sampler``): the world's tables as the original's sampler built them,
+    a row's smallest entry taken without TaskRobot, so the files' 0.01 entries are impossible (``sampler_tables``;
+    closer to the original's logged transitions). Off by default: the shipped calibration and every pinned
+    fidelity figure were measured with the smallest entry taken over all 12 states (the 0.01 entries possible).
+    """
 
     robot_effects: bool = True
     warn_received: bool = True
@@ -121,6 +127,12 @@ class Rules:
     drop_impossible: bool = False
     impossible_eps: float = 0.01
     mc_sampler: bool = False
+    sampler_min_without_taskrobot: bool = False
+
+    def __post_init__(self):
+        if self.sampler_min_without_taskrobot and not self.mc_sampler:
+            raise ValueError("Rules.sampler_min_without_taskrobot: True needs mc_sampler=True (it shapes the "
+                             "original sampler's world tables only)")
 
 
 #: The original simulator's sampler (see the module docstring), the simulation study's humans.
@@ -410,25 +422,37 @@ def robot_tables(T, rules: Rules = Rules()):
     return Tr, jnp.asarray(pre)
 
 
-def sampler_tables(T):
+def sampler_tables(T, without_taskrobot: bool = False):
     """The original sampler's world tables from a file's T (A, S, S) (``Rules(mc_sampler=True)``).
 
-    Per row: the entries equal to the row's smallest (when it is below the largest) are set to 0 and their sum
+    Per row the entries equal to the row's smallest (when it is below the largest) are set to 0 and their sum
     added to the largest entry; then GlobalFail, RobotInterfered (except from RobotInterfered) and GlobalSuccess
     (except after graspAttempt) are removed and the row renormalised, as the original's redraws do. A row left
     without mass keeps the first step's result (the original would redraw forever).
+
+    without_taskrobot (``Rules.sampler_min_without_taskrobot``): as the original's sampler (``human_mc_sampler.py``)
+    reads a file's table, without its last state (TaskRobot, ``[:-1, :-1]``; its simulated humans are never in
+    it), so the smallest entry is taken over the other 11 states: the files' 0.01 "practically impossible" entries
+    go, and TaskRobot is never drawn. False (the default, what the shipped calibration was fitted with): over all
+    12 states, where TaskRobot's 0 is the smallest and the 0.01 entries stay possible. The original's logs (exp4
+    ``raw_data.csv``, 7,859 look-around / idle steps beside an idle robot, outside Recovery) never show a 0.01
+    transition: -0.696 nats per transition with it, -0.756 without (e.g. an expert idling in TaskHuman:
+    TaskHuman 0.14, Evaluating 0.86 and nothing else in 557 steps).
     """
     T = jnp.asarray(T)
-    lo = T.min(-1, keepdims=True)
-    hi = T.max(-1, keepdims=True)
-    small = (T <= lo + 1e-7) & (lo < hi - 1e-7)
-    first_max = jax.nn.one_hot(jnp.argmax(T, -1), T.shape[-1], dtype=T.dtype)
+    tr = _s("TaskRobot")
+    col = jnp.arange(T.shape[-1]) != tr if without_taskrobot else jnp.ones(T.shape[-1], bool)
+    big = jnp.asarray(jnp.finfo(T.dtype).max, T.dtype)
+    lo = jnp.where(col, T, big).min(-1, keepdims=True)
+    hi = jnp.where(col, T, -big).max(-1, keepdims=True)
+    small = (T <= lo + 1e-7) & (lo < hi - 1e-7) & col
+    first_max = jax.nn.one_hot(jnp.argmax(jnp.where(col, T, -big), -1), T.shape[-1], dtype=T.dtype)
     moved = jnp.where(small, 0.0, T) + first_max * jnp.where(small, T, 0.0).sum(-1, keepdims=True)
     aa = jnp.arange(T.shape[0])[:, None, None]
     ss = jnp.arange(T.shape[1])[None, :, None]
     tt = jnp.arange(T.shape[2])[None, None, :]
     banned = ((tt == _s("GlobalFail")) | ((tt == _s("RobotInterfered")) & (ss != _s("RobotInterfered")))
-              | ((tt == _s("GlobalSuccess")) & (aa != _a("graspAttempt"))))
+              | ((tt == _s("GlobalSuccess")) & (aa != _a("graspAttempt"))) | ((tt == tr) & (ss != tr) & ~col[tr]))
     cut = jnp.where(banned, 0.0, moved)
     tot = cut.sum(-1, keepdims=True)
     return jnp.where(tot > 0, cut / jnp.where(tot > 0, tot, 1.0), moved)
@@ -492,7 +516,7 @@ def _params(traits, eff, T, R, gamma, config):
         T = drop_impossible_transitions(T, config.rules.impossible_eps)
     Q, converged = _planning_q(T, R, gamma, config)
     if config.rules.mc_sampler:  # the world's tables; the robot's effects are applied in human_step
-        T_r = jnp.broadcast_to(sampler_tables(T), (R_A,) + T.shape)
+        T_r = jnp.broadcast_to(sampler_tables(T, config.rules.sampler_min_without_taskrobot), (R_A,) + T.shape)
         pre = jnp.tile(jnp.arange(S, dtype=jnp.int32), (R_A, 1))
     else:
         T_r, pre = robot_tables(T, config.rules)

@@ -41,7 +41,8 @@ from fabric_jax.sim.tasks import TaskConfig, default_task_config
 __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SIM_POLICIES", "SIM_TYPES",
            "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
-           "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS"]
+           "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS",
+           "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -104,16 +105,29 @@ SIM_HUMAN_BELIEF_WEIGHT = 0.0
 SIM_BELIEF_HUMANS = dict(temperature=1.1, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.3)
 
 
+#: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``):
+#: False (the files' 0.01 entries stay possible) is what the shipped calibration was fitted with. True is the
+#: original's reading (closer to its logged transitions); with the shipped calibrations it gives held-out TV 0.224
+#: (default humans; was 0.217) and EI regret 0.315 vs the best fixed policy's 0.294 on tests/test_fidelity_regret.py's
+#: grid, so it needs a calibration re-fitted for it before it can be the default (2026-12-20).
+SIM_SAMPLER_MIN_WITHOUT_TASKROBOT = False
+
+
 def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON,
                             horizon: int = SIM_HUMAN_HORIZON, leaf: str = SIM_HUMAN_LEAF,
-                            belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT):
+                            belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT,
+                            sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
-    (``humans.model.MC_SAMPLER_RULES``), its action noise and planning horizon (``HumanConfig.horizon``,
+    (``humans.model.MC_SAMPLER_RULES``; ``sampler_min_without_taskrobot``: its world tables as the original read
+    them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``), its action noise and planning horizon (``HumanConfig.horizon``,
     ``leaf``), and no fatigue or annoyance across tasks (the original trained its models with
     ``useTransitionFunction`` off)."""
+    import dataclasses as dc
+
     from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
 
-    return HumanConfig(rules=MC_SAMPLER_RULES, temperature=temperature, epsilon=epsilon, fatigue=False,
+    rules = dc.replace(MC_SAMPLER_RULES, sampler_min_without_taskrobot=bool(sampler_min_without_taskrobot))
+    return HumanConfig(rules=rules, temperature=temperature, epsilon=epsilon, fatigue=False,
                        annoyance=False, horizon=horizon, leaf=leaf, belief_weight=belief_weight)
 
 

@@ -89,3 +89,30 @@ def test_cg_solver_lands_and_slides_the_cube_like_newton():
         assert worst < 5e-3, (qpos, worst)
         np.testing.assert_allclose(dc.qpos, dn.qpos, atol=1e-3, err_msg=str(qpos))
         assert dc.qpos[2] == pytest.approx(h, abs=0.005)  # CG's cube comes to rest on the table too
+
+
+def test_cg_at_five_substeps_rests_a_released_cube_at_most_two_ticks_later():
+    """The paper run's physics (``sim.physics_solver=CG``, ``sim.physics_substeps=5``: 5 steps of 0.02 s per
+    0.1 s control tick) against the default (Newton, 10 x 0.01 s) on a cube released from rest above a tray
+    (how both actors place). At 0.02 s MuJoCo softens the contact (its time constant is kept >= 2 steps), so
+    the cube sinks deeper on impact and comes to rest later: at most 2 control ticks (0.2 s), within 1 mm of
+    the same place; CG alone changes nothing here (test_cg_solver_lands_and_slides_the_cube_like_newton)."""
+    ref = mujoco.MjModel.from_xml_string(physics_mjcf(SceneConfig()))
+    fast = mujoco.MjModel.from_xml_string(physics_mjcf(SceneConfig(solver="CG", n_substeps=5, timestep=0.02)))
+    cfg = SceneConfig()
+    h = cfg.cube_half
+    for x in cfg.tray_x:
+        d1, d2 = mujoco.MjData(ref), mujoco.MjData(fast)
+        for d in (d1, d2):
+            d.qpos[:] = (x, cfg.tray_y, cfg.carry_height + h)
+        rest = [None, None]  # the first control tick at rest on the tray (the simulator's landing test)
+        for tick in range(10):
+            for _ in range(10):
+                mujoco.mj_step(ref, d1)
+            for _ in range(5):
+                mujoco.mj_step(fast, d2)
+            for i, d in enumerate((d1, d2)):
+                if rest[i] is None and d.qpos[2] < h + 0.004 and np.linalg.norm(d.qvel) < 0.01:
+                    rest[i] = tick
+        assert None not in rest and 0 <= rest[1] - rest[0] <= 2, rest
+        np.testing.assert_allclose(d2.qpos, d1.qpos, atol=1e-3)

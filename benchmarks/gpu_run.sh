@@ -21,6 +21,16 @@ part=${1:-A}; out=${2:-/tmp/bench_out}; mkdir -p "$out"
 . benchmarks/gpu/env.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 run() { local name=$1 limit=$2; shift 2; echo "=== $name ($(date -u +%H:%M:%S))"; timeout "$limit" "$@" > "$out/$name.log" 2>&1; echo "rc=$? $name"; tail -n 4 "$out/$name.log"; }
+# a paper run's stages: their log lines, one JSON of every finished stage's record (at most 8 files come back from a
+# lent machine) and the per-stage seconds with their sum. paper_stages NAME RUN_DIR (the log is $out/NAME.log)
+paper_stages() { local name=$1 d=$2
+  grep -E "stage .* (done in|reused)|candidates evaluated|Error|error" "$out/$name.log" | head -24
+  python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
+    for f in sorted(glob.glob(sys.argv[2] + "/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' \
+    "$out/${name}_stages.json" "$d"
+  python3 -c 'import json, sys; d = json.load(open(sys.argv[1])); print({k: v.get("seconds") for k, v in d.items()},
+    "sum", round(sum(v.get("seconds", 0) for v in d.values()), 1))' "$out/${name}_stages.json"
+}
 if [ "$part" = M ]; then  # the MJX paper grid, tasks side by side (about 3-4 minutes, compile included)
   run mjx_grid 290 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --out "$out/mjx_grid.json"
 elif [ "$part" = N ]; then  # issue 19 in one call (< 8 min): the MJX paper grid, then the MJX paper pipeline
@@ -85,12 +95,7 @@ elif [ "$part" = N8 ] || [ "$part" = N8b ]; then  # issue 19 (< 9 min): bounded 
   run "paper_$part" 270 python3 -m pipelines.train experiment=paper hydra.run.dir="$d" progress=false \
     abps.mjx_rounds=2 sim.physics_solver=CG sim.physics_substeps=5
   echo "paper pipeline wall s: $SECONDS (limit 270; goal 120 end to end)"
-  grep -E "stage .* (done in|reused)|candidates evaluated|Error|error" "$out/paper_$part.log" | head -24
-  python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
-    for f in sorted(glob.glob(sys.argv[2] + "/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' \
-    "$out/paper_${part}_stages.json" "$d"
-  python3 -c 'import json, sys; d = json.load(open(sys.argv[1])); print({k: v.get("seconds") for k, v in d.items()},
-    "sum", round(sum(v.get("seconds", 0) for v in d.values()), 1))' "$out/paper_${part}_stages.json"
+  paper_stages "paper_$part" "$d"
 elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
   # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \
@@ -113,12 +118,7 @@ elif [ "$part" = N5 ] || [ "$part" = N5c ]; then  # issue 19's headline: experim
   SECONDS=0
   run "paper_$part" 500 python3 -m pipelines.train experiment=paper hydra.run.dir="$d" progress=false
   echo "paper pipeline wall s this call: $SECONDS (limit 500; goal 120 end to end)"
-  grep -E "stage .* (done in|reused)|candidates evaluated|Error|error" "$out/paper_$part.log" | head -24
-  python3 -c 'import glob, json, os, sys; json.dump({os.path.basename(os.path.dirname(f)): json.load(open(f))
-    for f in sorted(glob.glob(sys.argv[2] + "/*/stage.json"))}, open(sys.argv[1], "w"), indent=1)' \
-    "$out/paper_${part}_stages.json" "$d"
-  python3 -c 'import json, sys; d = json.load(open(sys.argv[1])); print({k: v.get("seconds") for k, v in d.items()},
-    "sum", round(sum(v.get("seconds", 0) for v in d.values()), 1))' "$out/paper_${part}_stages.json"
+  paper_stages "paper_$part" "$d"
 elif [ "$part" = D ]; then  # the shortest useful set (about 7 minutes)
   run solve 110 python3 benchmarks/bench_solve.py --n 1 64 1024 --pomdppy none --out "$out/solve.json"
   run physics 150 python3 benchmarks/bench_physics.py --batches 1000,8000,32000 --grid --grid-tasks 1 --out "$out/physics.json"

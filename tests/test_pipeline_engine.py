@@ -191,6 +191,7 @@ def test_paper_experiment_evaluates_in_the_world_fitted_to_its_mjx_grid():
     cfg = _compose(["experiment=paper"])
     assert cfg.abps.evaluation == "event_mjx" and cfg.sim.backend == "mjx"
     assert cfg.fidelity.backend == "event"  # the calibrated backend the fidelity targets are measured on
+    assert (cfg.sim.physics_solver, cfg.sim.physics_substeps, cfg.abps.mjx_rounds) == ("CG", 10, 2)
     assert _compose().fidelity.backend is None  # elsewhere: sim.backend
 
 

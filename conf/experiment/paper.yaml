@@ -12,8 +12,15 @@ library:
   evaluation: event_mjx
   side_by_side: false
   calibration_one_round: true  # the calibration's 256 MJX tasks at once: 1 task's depth (64 decisions), not 2
+sim:
+  # MuJoCo's CG constraint solver: the same cube motion as Newton's within 1 mm (test_mjx_physics_model), without the
+  # batched Cholesky that was ~38 % of a dependent physics step on the GPU
+  physics_solver: CG
 abps:
   n_tasks: 90
+  # the grid's side-by-side rounds stop after 2 (the fixed point takes 3): 0.46 % of the tasks differ from the exact
+  # run, every (policy, type) mean within 0.7 SE of it (BENCHMARKS.md, 2026-12-20); abps.mjx_rounds=0 runs it exactly
+  mjx_rounds: 2
   # the closed-loop evaluation (each task's policy chosen from the last task's outcome: a session's 90 tasks one
   # after another, ~5.65 M dependent MJX steps) runs on the event backend in the world fitted to this grid's MJX logs
   # (abps_models/event_world.json); abps.evaluation=sim runs it in MJX

@@ -14,12 +14,14 @@ Measures
 The world: ``--env default`` (``default_env_params``), ``calibrated`` (the package's shipped calibration) or an
 EnvParams JSON. Writes one JSON (``--out``, default ``benchmarks/results/fidelity_<device>_<date>.json``).
 Example (CPU, small): ``python benchmarks/bench_fidelity.py --sim-tasks 10 --short-tasks 2 --short-seeds 2``.
+``--decompose RAW_DIR``: only what the held-out TV is made of, from the original's per-step logs (``decompose``).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import platform
 import time
@@ -48,6 +50,131 @@ def _env(spec, scenario, setting):
     p = load_env_params(spec, base=base)
     own = json.loads(Path(spec).read_text()).get("settings", {}).get(setting)
     return env_params_from_dict(own, base=p, source=f"{spec}: settings.{setting}") if own else p
+
+
+def parse_raw_steps(raw_dir: Path):
+    """The original's per-step logs (exp4 ``raw_data.csv`` files in ``raw_dir``, as ``bench_human_likelihood``'s
+    ``--raw-dir``): per task dict(p, t, steps=[(state, action, code6 or -1)], outcome human | robot | fail), the
+    HUMAN rows (the repeat after a task's end dropped) beside the OBSERVATION row of the same step (the human's
+    6 observables, ``ABPS_BITS`` order)."""
+    import csv
+
+    from fabric_jax.humans.spec import HUMAN_STATES
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    files = sorted(list(Path(raw_dir).glob("*.csv")) + list(Path(raw_dir).glob("*/raw_data.csv")))
+    if not files:
+        raise FileNotFoundError(f"{raw_dir}: no *.csv or */raw_data.csv")
+    strip = lambda x: x.strip("\"'")  # noqa: E731
+    tasks = []
+    for f in files:
+        with open(f, newline="") as fh:
+            rows = list(csv.reader(fh))
+        if not rows:
+            continue
+        col = {n: i for i, n in reversed(list(enumerate(rows[0])))}
+        ts = rows[0].index("action_taken_time") + 1
+        cur, last = None, None
+        for r in rows[1:]:
+            who, tid = strip(r[col["who_reports"]]), r[col["task_id"]]
+            if who == "MANAGER":
+                cur = dict(task=tid, p=SIM_POLICIES.index(strip(r[col["robot_model"]]).replace(".pomdpx", "")),
+                           t=SIM_TYPES.index(strip(r[col["human_model"]]).replace(".POMDPx", "")), human={}, obs={},
+                           outcome="fail")
+                tasks.append(cur)
+                last = None
+            elif cur is None or tid != cur["task"]:
+                continue
+            elif who == "HUMAN" and (r[ts], r[ts + 1]) != last:
+                last = (r[ts], r[ts + 1])
+                cur["human"][int(r[col["step_count"]])] = (HUMAN_STATES.index(strip(r[col["belief_state"]])),
+                                                          int(strip(r[col["taken_action"]])))
+            elif who == "OBSERVATION":
+                ob = r[col["human_observables"]].strip("[]").split(",")
+                cur["obs"][int(r[col["step_count"]])] = sum((o.strip() == "True") << i for i, o in enumerate(ob))
+                if strip(r[col["task_status"]]) == "SUCCESS":
+                    cur["outcome"] = "human" if strip(r[col["who_succeeded"]]) == "human" else "robot"
+    return [dict(p=k["p"], t=k["t"], outcome=k["outcome"],
+                 steps=[(*k["human"][j], k["obs"].get(j, -1)) for j in sorted(k["human"])]) for k in tasks]
+
+
+#: Sensing rules of the original's simulated human and observation agent that ours lacks (``--decompose``): R1 a
+#: grasp reads "grasp failed" unless it stores the package (HumanAgent.cpp calls attempt_grasp for every outcome but
+#: GlobalSuccess); R2 a warning right after a look around / a grasp keeps that action's looking / grasp bits (the
+#: threaded warning is observed before the earlier flags drop); R3 a grasp in the step the package ends without the
+#: human storing it reads detected + idle (the simulated human withdraws a grasp once the task is over).
+SENSING_RULES = ("R1", "R2", "R3")
+
+
+@functools.lru_cache(maxsize=None)
+def _sensed_code(a: int, nxt: int, away: bool, failed: bool):
+    """(6-bit code, away after) of one step under our simulation-study sensing (cached: few distinct inputs)."""
+    import jax.numpy as jnp
+
+    from fabric_jax.models.observations import abps_code6_sensed
+    from fabric_jax.sim.event import true_observables
+
+    true5, away = true_observables(jnp.int32(a), jnp.int32(nxt), jnp.bool_(away), True)
+    return int(abps_code6_sensed(jnp.concatenate([true5, jnp.zeros(4, bool)]), jnp.bool_(failed))), bool(away)
+
+
+def replay_codes(steps, stored_by_human: bool, rules=()):
+    """6-bit codes our simulation-study sensing (``sim.event.true_observables`` with the original's sampler, the
+    grasp failed when the next state is FailedToGrasp) gives a logged task's (state, action) steps; ``rules``: a
+    subset of ``SENSING_RULES`` applied on top (the proposed changes)."""
+    from fabric_jax.humans.spec import action, state
+
+    ga, look, warn, ftg, ok = action("graspAttempt"), action("lookAround"), action("warnRobot"), \
+        state("FailedToGrasp"), state("GlobalSuccess")
+    away, codes = False, []
+    for j, (s, a, _) in enumerate(steps):
+        end = j + 1 == len(steps)
+        nxt = steps[j + 1][0] if not end else (ok if stored_by_human else -1)
+        failed = (nxt != ok) if "R1" in rules else (nxt == ftg)
+        c, away = _sensed_code(int(a), int(nxt), bool(away), bool(a == ga and failed))
+        if "R3" in rules and a == ga and end and not stored_by_human and c & 1:
+            c = 0b100001
+        if "R2" in rules and a == warn and j > 0 and c & 1:
+            c |= 2 if steps[j - 1][1] == look else (codes[-1] & 12 if steps[j - 1][1] == ga else 0)
+        codes.append(c)
+    return codes
+
+
+def decompose(raw_dir: Path) -> dict:
+    """What the held-out TV is made of, from the original's own logs: its logged observations against its ``.mat``
+    (how far the logs reproduce the reference), its logged (state, action) steps through our sensing (the floor our
+    sensing puts under any human model) and with each of ``SENSING_RULES`` added; the package outcomes and actions
+    per package per type."""
+    from fabric_jax.fidelity.metrics import cell_split
+    from fabric_jax.fidelity.reference import reference_models
+
+    ref = reference_models().histograms
+    P, T = ref.shape[:2]
+    held = ~np.asarray(cell_split(P, T))
+    tasks = parse_raw_steps(raw_dir)
+
+    def tv(codes_of):
+        H, n = np.zeros((P, T, 64)), np.zeros((P, T))
+        for k in tasks:
+            rec = [c for c in codes_of(k)[1:] if c >= 0]
+            if rec:
+                H[k["p"], k["t"]] += np.bincount(rec, minlength=64) / len(rec)
+                n[k["p"], k["t"]] += 1
+        d = 0.5 * np.abs(H / np.maximum(n[..., None], 1) - ref).sum(-1)
+        return dict(heldout=float(d[held & (n > 0)].mean()), all=float(d[n > 0].mean()), cells=int((n > 0).sum()))
+
+    out = dict(n_tasks=len(tasks), logged_observations=tv(lambda k: [c for *_, c in k["steps"]]))
+    for i in range(len(SENSING_RULES) + 1):
+        rules = SENSING_RULES[:i]
+        out["our_sensing" + "".join(f"+{r}" for r in rules)] = tv(
+            lambda k: replay_codes(k["steps"], k["outcome"] == "human", rules))
+    from fabric_jax.sim.study import SIM_TYPES
+
+    out["per_type"] = {SIM_TYPES[t]: dict(
+        actions_per_package=float(np.mean([len(k["steps"]) for k in tasks if k["t"] == t])),
+        **{o: float(np.mean([k["outcome"] == o for k in tasks if k["t"] == t])) for o in ("human", "robot", "fail")})
+        for t in range(T)}
+    return out
 
 
 def _clean(o):
@@ -94,11 +221,26 @@ def main(argv=None):
     ap.add_argument("--human-leaf", default=None, help="random | zero | optimal")
     ap.add_argument("--human-belief-weight", type=float, default=None,
                     help="simulation study humans: weight off the known state (HumanConfig.belief_weight)")
-    ap.add_argument("--sampler-min-without-taskrobot", action="store_true",
-                    help="simulation study: the world's tables as the original's sampler read them "
-                         "(humans.model.Rules.sampler_min_without_taskrobot; default the study's)")
+    ap.add_argument("--sampler-min-without-taskrobot", choices=("true", "false"), default=None,
+                    help="simulation study: the world's tables as the original's sampler read them (true) or the "
+                         "world before 2026-12-20 (false) (humans.model.Rules.sampler_min_without_taskrobot; "
+                         "default the study's)")
+    ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
+                    help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.decompose is not None:
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = decompose(a.decompose)
+        res.update(date=datetime.date.today().isoformat(), wall_s=time.perf_counter() - t0,
+                   cpu_s=time.process_time() - c0, loadavg=__import__("os").getloadavg())
+        out = a.out or f"benchmarks/results/fidelity_decompose_{res['date']}.json"
+        Path(out).write_text(json.dumps(_clean(res), indent=1))
+        print(json.dumps(_clean({k: v for k, v in res.items() if k != "per_type"}), indent=1))
+        for k, v in res["per_type"].items():
+            print(f"  {k:36s} " + " ".join(f"{kk} {vv:.2f}" for kk, vv in v.items()))
+        print("wrote", out)
+        return
 
     from fabric_jax import fidelity
     from fabric_jax.fidelity.report import simulation_study_fidelity, target_table
@@ -124,8 +266,8 @@ def main(argv=None):
         over = {k: v for k, v in dict(horizon=a.human_horizon, temperature=a.human_temperature,
                                       epsilon=a.human_epsilon, leaf=a.human_leaf,
                                       belief_weight=a.human_belief_weight).items() if v is not None}
-        if a.sampler_min_without_taskrobot:
-            over["sampler_min_without_taskrobot"] = True
+        if a.sampler_min_without_taskrobot is not None:
+            over["sampler_min_without_taskrobot"] = a.sampler_min_without_taskrobot == "true"
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
         res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
                                         leaf=shc.leaf, belief_weight=shc.belief_weight,

@@ -9,7 +9,8 @@ performance means) / 2 + ``w_mu`` |mu - mu_ref| / sd(mu_ref). The search (``cali
 ``n_samples`` Sobol points in a box shrinking around the best point, plus each round the minimiser of a
 quadratic surrogate (optax). The search's ``final_top`` best settings and the base setting are then re-measured
 with ``final_tasks`` x ``final_seeds``; the one shipped meets the ranking targets where one does, with the lowest
-fit loss (``choose_final``), and is reported on the held-out half.
+fit loss (``choose_final``), and is reported on the held-out half; ``calibrate.ship=start`` ships the start
+instead (re-measured beside the search's best, whose figures the meta keeps).
 
 Writes into ``<run dir>/calibrate/``: ``calibration.parquet`` (every setting tried: its point, parameter
 values, round, loss and metrics), ``calibration.json`` (bounds, best values, fit and held-out metrics of the
@@ -46,7 +47,8 @@ def _check(cfg) -> None:
 def base_params(cfg, scenario):
     """The setting the search starts from: the simulation study's world without a calibration
     (``setting_env_params(..., calibrated=False)``: the defaults and the setting's hand-set departures), or with
-    the shipped calibration on top (``calibrate.start=calibrated``)."""
+    the shipped calibration on top (``calibrate.start=calibrated``) or a calibration file's (``calibrate.start=
+    <path>``, e.g. one fitted for other humans or another world)."""
     from fabric_jax.fidelity import calibrated_env_params, has_calibration
     from fabric_jax.sim import study as st
 
@@ -55,6 +57,8 @@ def base_params(cfg, scenario):
         if not has_calibration():
             raise ValueError("calibrate.start=calibrated: the package ships no calibration yet")
         base = calibrated_env_params(base, setting="simulation_study")  # its own fitted fields too
+    elif cfg.calibrate.start != "default":  # a calibration file (the shipped file's format)
+        base = calibrated_env_params(base, setting="simulation_study", path=str(cfg.calibrate.start))
     return base
 
 
@@ -177,7 +181,7 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
     cands = _top_points(res, space, int(c.get("final_top", 1)))
     final = fin(np.stack(cands + [space.to_unit(base)]))
     final.index = ["best"] + [f"top{i}" for i in range(2, len(cands) + 1)] + ["base"]
-    chosen = choose_final(final)
+    chosen = "base" if str(c.get("ship", "choice")) == "start" else choose_final(final)  # calibrate.ship
     best = base if chosen == "base" else space.apply(base, cands[list(final.index).index(chosen)])
     return dict(result=res, final=final, best=best, base=base, study=S, space=space, chosen=chosen,
                 seconds=dict(solve=t_solve, search=t_search), n_settings=int(len(res.history)))
@@ -261,6 +265,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
                 base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(cfg.calibrate),
+                ship=str(cfg.calibrate.get("ship", "choice")), start=str(cfg.calibrate.start),
                 bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},

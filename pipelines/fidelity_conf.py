@@ -6,6 +6,7 @@ Kept apart from ``pipelines.config`` (which adds them to ``Config``); ``check`` 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional
 
 __all__ = ["CalibrateConf", "FidelityConf", "check", "DEFAULT_BOUNDS", "HUMAN_KEYS"]
@@ -51,11 +52,12 @@ class CalibrateConf:
     chunk: int = 64  # settings per jitted call
     w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
     w_mu: float = 0.02  # the scale of the means is no target; a small weight keeps it from drifting
-    start: str = "default"  # default | calibrated (the shipped calibration as the base setting)
+    start: str = "default"  # default | calibrated (the shipped calibration as the base setting) | a calibration file
     write_package: bool = False  # also write the result as the package's shipped calibration
     bounds: dict = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
     # the humans fitted for: overrides of sim.study.simulation_human_config (keys HUMAN_KEYS); {} = the study's
     humans: dict = field(default_factory=dict)
+    ship: str = "choice"  # choice (choose_final among the search's best and the start) | start (the start, re-measured)
 
 
 #: The keys ``calibrate.humans`` may override (``fabric_jax.sim.study.simulation_human_config``'s arguments).
@@ -91,10 +93,13 @@ def check(cfg) -> list[str]:
         for k in ("w_rank", "w_mu"):
             if float(c[k]) < 0:
                 out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 0)")
-        if c.start not in ("default", "calibrated"):
-            out.append(f"calibrate.start={c.start!r}: unknown (expected one of default, calibrated)")
+        if c.start not in ("default", "calibrated") and not Path(str(c.start)).is_file():
+            out.append(f"calibrate.start={c.start!r}: unknown (expected one of default, calibrated, or a "
+                       "calibration file)")
         if not c.bounds:
             out.append("calibrate.bounds: empty (expected {path: [lo, hi]})")
+        if c.get("ship", "choice") not in ("choice", "start"):
+            out.append(f"calibrate.ship={c.ship!r}: unknown (expected one of choice, start)")
         for k in (c.get("humans") or {}):
             if k not in HUMAN_KEYS:
                 out.append(f"calibrate.humans.{k}: unknown (expected one of {', '.join(HUMAN_KEYS)})")

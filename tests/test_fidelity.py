@@ -331,10 +331,37 @@ def test_calibrate_humans_overrides_the_study_humans_and_refuses_unknown_keys():
     c = OmegaConf.structured(CalibrateConf(humans=dict(belief_weight=0.3, sampler_min_without_taskrobot=True)))
     h = fit_humans(c)
     assert h == st.simulation_human_config(belief_weight=0.3, sampler_min_without_taskrobot=True)
-    assert h.rules.sampler_min_without_taskrobot and not st.simulation_human_config().rules.sampler_min_without_taskrobot
+    off = fit_humans(OmegaConf.structured(CalibrateConf(humans=dict(sampler_min_without_taskrobot=False))))
+    assert h.rules.sampler_min_without_taskrobot and not off.rules.sampler_min_without_taskrobot
     meta = _humans_meta(c)
     assert meta["belief_weight"] == 0.3 and meta["sampler_min_without_taskrobot"] is True
     assert fit_humans(OmegaConf.structured(CalibrateConf())) == st.simulation_human_config()
     bad = OmegaConf.create(dict(calibrate=OmegaConf.structured(CalibrateConf(humans=dict(tempreature=1.0))),
                                 fidelity=OmegaConf.structured(FidelityConf())))
     assert any("calibrate.humans.tempreature" in p for p in check(bad))
+
+
+def test_calibrate_can_start_from_a_calibration_file():
+    """calibrate.start=<file>: the search starts from that calibration (its shared and simulation-study fields),
+    read as the shipped one is; a missing file is refused by name."""
+    import jax
+    from omegaconf import OmegaConf
+
+    from fabric_jax import fidelity
+    from fabric_jax.sim import study as st
+    from pipelines.calibrate import base_params
+    from pipelines.fidelity_conf import CalibrateConf, FidelityConf, check
+
+    if not fidelity.has_calibration():
+        pytest.skip("the package ships no calibration")
+    sc = st.simulation_scenario(n_tasks=1)
+
+    def cfg(start):
+        return OmegaConf.create(dict(calibrate=OmegaConf.structured(CalibrateConf(start=start)),
+                                     fidelity=OmegaConf.structured(FidelityConf())))
+
+    a = base_params(cfg("calibrated"), sc)
+    b = base_params(cfg(str(fidelity.calibrated_file())), sc)
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    assert not check(cfg(str(fidelity.calibrated_file())))
+    assert any("calibrate.start='/nonexistent.json'" in p for p in check(cfg("/nonexistent.json")))

@@ -26,7 +26,8 @@ def step():
 
     @jax.jit
     def run(params, s, r, keys):
-        h = M.initial_state().replace(s=jnp.int32(s))
+        h = M.start_task(M.initial_state(), cfg)  # the study's humans act on a belief: it starts where they are
+        h = h.replace(s=jnp.int32(s), belief=None if h.belief is None else jax.nn.one_hot(s, h.belief.shape[-1]))
         return jax.vmap(lambda k: M.human_step(k, params, h, r, jnp.ones(5), None))(keys)
 
     return cfg, run

@@ -22,8 +22,9 @@ max_steps: 24
 chunk: 64
 w_rank: 0.5
 w_mu: 0.02
-start: default
+start: default   # default | calibrated (the shipped calibration) | a calibration file (the shipped format)
 write_package: false
+ship: choice     # choice (choose_final) | start (ship the start, re-measured beside the search's best)
 bounds:
   event.wait_time: [5.0, 60.0]
   same_action_timeout: [1.0, 6.0]

@@ -29,19 +29,20 @@ def has_calibration() -> bool:
     return calibrated_file().is_file()
 
 
-def calibrated_env_params(base=None, setting: str | None = None):
+def calibrated_env_params(base=None, setting: str | None = None, path=None):
     """The shipped calibrated ``EnvParams``: the file's shared fields on top of ``base`` (default the defaults),
     then, for ``setting`` ("simulation_study" | "user_study"), that setting's own fitted fields (the simulation
     study's belt wait and decision timeout belong to its setup, not to the user study's).
 
-    Raises FileNotFoundError naming the file when the package has none.
+    path: read this calibration file (the shipped file's format, e.g. a ``pipelines.calibrate`` run's) instead of
+    the package's. Raises FileNotFoundError naming the file when there is none.
     """
     import json
     from pathlib import Path
 
     from fabric_jax.sim.params import env_params_from_dict, load_env_params
 
-    f = calibrated_file()
+    f = calibrated_file() if path is None else Path(path)
     if not f.is_file():
         raise FileNotFoundError(f"{f}: no calibrated environment parameters shipped (run python -m pipelines.calibrate)")
     p = load_env_params(Path(str(f)), base=base)

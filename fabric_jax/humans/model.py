@@ -63,8 +63,11 @@ and gave the particles in the reported state 0.6 of the weight, the rest 0.4 (``
 state, w on where its own model predicts it is (``HumanState.belief``, moved by the type's T and the chosen
 action each step, reset to TaskHuman at a task's start by ``start_task``), by the softmax of the belief's
 expected Q (``belief_action_probs``). ``sim.study.SIM_BELIEF_HUMANS``: w = 0.3, the best by likelihood on the
-original's logged sequences (the filter's nominal 0.4 scores lower, its per-particle split being approximated
-here); not the simulation study's default (see there).
+original's logged sequences (the filter's nominal 0.4 scores lower), the simulation study's default humans since
+2026-12-20 (see there). The filter (4,096 particles, split from the one initial TaskHuman particle) drops the
+particles that reach GlobalSuccess/GlobalFail; leaving the terminal states out of the prediction here scores
+lower on the logged sequences (-0.420 vs -0.409 nats per action on the fit half, w 0.3, temperature 1.1), so the
+prediction keeps them.
 
 Responsive dynamics (per type, across the tasks of a scenario; ``HumanConfig``): after
 ``k_t`` tasks the stamina trait is scaled by ``1 - min(1, k_t / fatigue_tasks)``; with
@@ -114,8 +117,9 @@ class Rules:
 
     sampler_min_without_taskrobot (with ``mc_sampler``): the world's tables as the original's sampler built them,
     a row's smallest entry taken without TaskRobot, so the files' 0.01 entries are impossible (``sampler_tables``;
-    closer to the original's logged transitions). Off by default: the shipped calibration and every pinned
-    fidelity figure were measured with the smallest entry taken over all 12 states (the 0.01 entries possible).
+    closer to the original's logged transitions). On in ``MC_SAMPLER_RULES`` (the simulation study's humans);
+    off, the smallest entry is taken over all 12 states (TaskRobot's 0), so the 0.01 entries stay possible: the
+    world of the calibrations and figures before 2026-12-20.
     """
 
     robot_effects: bool = True
@@ -135,8 +139,10 @@ class Rules:
                              "original sampler's world tables only)")
 
 
-#: The original simulator's sampler (see the module docstring), the simulation study's humans.
-MC_SAMPLER_RULES = Rules(mc_sampler=True)
+#: The original simulator's sampler (see the module docstring), the simulation study's humans; its world tables as
+#: the original read them (``sampler_min_without_taskrobot``: the files' 0.01 transitions impossible; since
+#: 2026-12-20, with a calibration re-measured for it).
+MC_SAMPLER_RULES = Rules(mc_sampler=True, sampler_min_without_taskrobot=True)
 
 
 #: Leaf values of the bounded lookahead (``HumanConfig.leaf``, ``lookahead_q``).
@@ -433,11 +439,11 @@ def sampler_tables(T, without_taskrobot: bool = False):
     without_taskrobot (``Rules.sampler_min_without_taskrobot``): as the original's sampler (``human_mc_sampler.py``)
     reads a file's table, without its last state (TaskRobot, ``[:-1, :-1]``; its simulated humans are never in
     it), so the smallest entry is taken over the other 11 states: the files' 0.01 "practically impossible" entries
-    go, and TaskRobot is never drawn. False (the default, what the shipped calibration was fitted with): over all
-    12 states, where TaskRobot's 0 is the smallest and the 0.01 entries stay possible. The original's logs (exp4
+    go, and TaskRobot is never drawn. False: over all 12 states, where TaskRobot's 0 is the smallest and the
+    0.01 entries stay possible (the world before 2026-12-20). The original's logs (exp4
     ``raw_data.csv``, 7,859 look-around / idle steps beside an idle robot, outside Recovery) never show a 0.01
     transition: -0.696 nats per transition with it, -0.756 without (e.g. an expert idling in TaskHuman:
-    TaskHuman 0.14, Evaluating 0.86 and nothing else in 557 steps).
+    TaskHuman 0.14, Evaluating 0.86 and nothing else in 557 steps). ``MC_SAMPLER_RULES`` has it on.
     """
     T = jnp.asarray(T)
     tr = _s("TaskRobot")

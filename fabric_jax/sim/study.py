@@ -42,7 +42,7 @@ __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SI
            "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
            "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS",
-           "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT"]
+           "SIM_STATE_HUMANS", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -77,40 +77,35 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
                       rules=(((0,),),), give_up_fails=True)
 
 
-#: The simulation study's humans act on the Q of an 8-step lookahead from the uniform-random policy's value
-#: (``HumanConfig.horizon``/``leaf``: a bounded planner, as the original's humans planned online with DESPOT
-#: over their POMDPX type) with a softmax at temperature 2.0 (reward units) and no uniform noise (epsilon 0), one
-#: setting for all 10 types. Chosen by the mean log-likelihood per action of the human actions the original
-#: logged in its simulation study (``fidelity.human_actions``: 27,592 actions; ``benchmarks/bench_human_likelihood.py``)
-#: on the fit half of the (policy, type) cells: -0.538 nats (held-out half -0.568) against the solved Q's best
-#: -0.615 (-0.637; temperature 2.0, epsilon 0.05) and the earlier 1.0 / 0.05 -0.673 (-0.717); horizons 7-10 are
-#: within 0.01, a zero leaf scores -0.63 at best (H <= 30); a temperature per type would add 0.026 (held-out) and
-#: is not used; the per-(type, state) empirical frequencies (the ceiling of any state-based model) score -0.380.
-SIM_HUMAN_TEMPERATURE = 2.0
+#: The simulation study's humans (since 2026-12-20): humans acting on a belief (``HumanConfig.belief_weight``,
+#: ``humans.model.human_belief``): 0.3 off their known state on where their own model predicts them (the original's
+#: DESPOT humans had no observation variable, and their particle filter gave the particles off the reported state
+#: 0.4 of the weight; the fitted 0.3 stands for that filter), an 8-step lookahead from the random policy's value,
+#: temperature 1.1, epsilon 0: the best on the fit half of the original's logged action sequences (-0.409 nats per
+#: action, held-out -0.428, against -0.538 / -0.568 for the humans that know their state, ``SIM_STATE_HUMANS``, the
+#: default until 2026-12-19; the filter's nominal 0.4: -0.438 / -0.452), in the world tables as the original's
+#: sampler read them (``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``). With the shipped calibration (the 2026-12-19b fit for
+#: these humans, re-measured in that world: ``python -m pipelines.calibrate calibrate.start=... calibrate.ship=start``)
+#: bench_fidelity 50 x 2 gives held-out TV 0.151 (0.217 before), Spearman 0.827, reactive best 0, base - random
+#: +0.185, type separation 0.336; EI's regret on tests/test_fidelity_regret.py's grid 0.341 < best fixed 0.415 <
+#: random 1.696 (on 30 other seeds: EI - fixed -0.052, SE 0.037).
+SIM_HUMAN_TEMPERATURE = 1.1
 SIM_HUMAN_EPSILON = 0.0
 SIM_HUMAN_HORIZON = 8
 SIM_HUMAN_LEAF = "random"
-SIM_HUMAN_BELIEF_WEIGHT = 0.0
+SIM_HUMAN_BELIEF_WEIGHT = 0.3
 
-#: Humans acting on a belief (``HumanConfig.belief_weight``, ``humans.model.human_belief``): 0.3 off their known
-#: state on where their own model predicts them (the original's DESPOT humans had no observation variable, and
-#: their particle filter gave the particles off the reported state 0.4 of the weight; the fitted 0.3 stands for
-#: that filter, whose per-particle split is not modelled), an 8-step lookahead from the random policy's value,
-#: temperature 1.1, epsilon 0: the best on the fit half of the original's logged action sequences (-0.409 nats
-#: per action, held-out -0.428, against -0.538 / -0.568 for the default humans above; the filter's nominal 0.4:
-#: -0.438 / -0.452). Not the default: with them and a calibration re-fitted for them the held-out TV falls from
-#: 0.217 to 0.146 (bench_fidelity 50 x 2) and Spearman, reactive-best, base - random and type separation stay met,
-#: but EI's regret on tests/test_fidelity_regret.py's grid (0.227) is no longer below the best fixed policy's
-#: (0.222). ``simulation_human_config(**SIM_BELIEF_HUMANS)``.
+#: ``simulation_human_config(**SIM_BELIEF_HUMANS)``: the belief humans (the default since 2026-12-20).
 SIM_BELIEF_HUMANS = dict(temperature=1.1, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.3)
+#: The humans that know their state (the default until 2026-12-19): an 8-step lookahead from the random policy's
+#: value, softmax at temperature 2.0, no uniform noise, chosen by likelihood on the original's logged actions
+#: (-0.538 nats per action on the fit half, -0.568 held out; solved Q's best -0.615 / -0.637).
+SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.0)
 
-
-#: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``):
-#: False (the files' 0.01 entries stay possible) is what the shipped calibration was fitted with. True is the
-#: original's reading (closer to its logged transitions); with the shipped calibrations it gives held-out TV 0.224
-#: (default humans; was 0.217) and EI regret 0.315 vs the best fixed policy's 0.294 on tests/test_fidelity_regret.py's
-#: grid, so it needs a calibration re-fitted for it before it can be the default (2026-12-20).
-SIM_SAMPLER_MIN_WITHOUT_TASKROBOT = False
+#: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``, as
+#: ``humans.model.MC_SAMPLER_RULES``): True, the original's reading (its 0.01 transitions impossible; closer to its
+#: logged transitions); False is the world before 2026-12-20 (with its calibration, default humans: TV 0.217).
+SIM_SAMPLER_MIN_WITHOUT_TASKROBOT = True
 
 
 def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON,

@@ -120,8 +120,9 @@ def test_the_original_logs_prefer_the_belief_on_a_fit_cell(params):
 
 
 def test_belief_humans_explain_the_logged_sequences_better_than_the_study_humans():
-    """Held-out half of the cells: ``SIM_BELIEF_HUMANS`` against the simulation study's default humans (which know
-    their state); the sequence score of a human without belief is the counts' score (one likelihood, two layouts)."""
+    """Held-out half of the cells: ``SIM_BELIEF_HUMANS`` (the simulation study's humans since 2026-12-20) against
+    ``SIM_STATE_HUMANS`` (its humans before, which know their state); the sequence score of a human without belief
+    is the counts' score (one likelihood, two layouts)."""
     from fabric_jax.abps.library import types_from_files
     from fabric_jax.fidelity.human_actions import action_loglik
     from fabric_jax.fidelity.metrics import cell_split
@@ -129,7 +130,8 @@ def test_belief_humans_explain_the_logged_sequences_better_than_the_study_humans
     humans, _ = types_from_files(st.simulation_files()[1])
     seqs = human_action_sequences()
     held = ~cell_split(len(seqs.policy_names), len(seqs.type_names))
-    study = st.simulation_human_config()
+    assert st.simulation_human_config() == BELIEF  # the study's humans
+    study = st.simulation_human_config(**st.SIM_STATE_HUMANS)
     pb, ps = (M.make_params_batch(humans, config=c) for c in (BELIEF, study))
     lb = sequence_loglik(pb.Q, humans.T, BELIEF.temperature, BELIEF.epsilon, BELIEF.belief_weight, seqs, held)
     ls = sequence_loglik(ps.Q, humans.T, study.temperature, study.epsilon, 0.0, seqs, held)

@@ -261,11 +261,12 @@ def test_local_backups_keep_bounds_ordered_and_deterministic(rs21):
     assert float(a.lower) <= float(a.upper) + 1e-4
 
 
-def test_observation_lists_give_the_dense_sweeps():
+@pytest.mark.parametrize("n_beliefs", [8, 4])  # 4: below _OBS_LIST_BELIEFS, the successor values dense
+def test_observation_lists_give_the_dense_sweeps(n_beliefs):
     """Above 256 states, O rows with at most Z/4 non-zeros are kept as lists, and the lower backup and the
     policy-graph sweeps sum over those only: the same solve as the dense sums over every observation."""
     m = random_sparse(300, 2, 8, nnz_t=3, nnz_o=2, seed=5, sparse=True)
-    cfg = PBVIConfig(n_beliefs=8, max_iter=3, n_walkers=2, sweeps=3, upper="fib", stall_iter=100)
+    cfg = PBVIConfig(n_beliefs=n_beliefs, max_iter=3, n_walkers=2, sweeps=3, upper="fib", stall_iter=100)
     inp = solver_inputs(m, cfg)
     assert inp.obs_idx.shape == (2, 300, 2)
     run = jax.jit(functools.partial(solve_kernel, config=cfg))

@@ -1,5 +1,5 @@
-"""Trial search (``PBVIConfig.expansion="trials"``) and the support-restricted lower backup: valid, monotone
-bounds; near-optimal on Tiger; the restricted backup equal to the full one where the support is exact."""
+"""Trial search (``PBVIConfig.expansion="trials"``): valid, monotone bounds; near-optimal on Tiger and
+RockSample(3,2); the options checked and reachable from ``fabric-solve``."""
 
 import functools
 import json
@@ -64,27 +64,6 @@ def test_trials_reach_tiger_optimum():
     assert lo <= SARSOP_TIGER[1] + 1e-3 and up >= SARSOP_TIGER[0] - 1e-3 and up >= lo
 
 
-def test_support_restricted_backup_is_the_full_backup_where_exact():
-    """RockSample(3,3) beliefs have at most 2^3 = 8 non-zeros (the cell is known), so the continuation choice
-    on the 8 largest entries is the full backup's."""
-    m = rock_sample(3, 3, sparse=True)
-    cfg = PBVIConfig(n_beliefs=16, n_walkers=4, sweeps=0, grid=0, max_iter=3, backup_support=8)
-    inp = solver_inputs(m, cfg)
-    assert pbvi._support(cfg, m.n_states, inp.succ_idx.shape[-1]) == 8  # restricted (8 * kS * 4 <= S)
-    tb = jax.jit(functools.partial(prepare, config=cfg))(inp)
-    st = jax.jit(functools.partial(init, config=cfg))(tb, jax.random.PRNGKey(0))
-    stepf = jax.jit(functools.partial(step, config=cfg.replace(backup_support=None)))
-    for _ in range(4):
-        st = stepf(tb, st)
-    assert int(st.n_filled) > 4
-    full = jax.jit(lambda s: pbvi._lower_backup(tb, s, cfg.replace(backup_support=None)))(st)
-    part = jax.jit(lambda s: pbvi._lower_backup(tb, s, cfg))(st)
-    v = np.asarray(st.belief_valid)
-    B = np.asarray(st.beliefs)[v]
-    np.testing.assert_allclose(np.sum(B * np.asarray(part[0])[v], -1), np.sum(B * np.asarray(full[0])[v], -1),
-                               rtol=1e-5, atol=1e-4)
-
-
 def test_trial_options_are_checked_and_the_cli_runs_them(tmp_path, capsys):
     with pytest.raises(ValueError, match="expansion='deep'"):
         PBVIConfig(expansion="deep")
@@ -99,3 +78,31 @@ def test_trial_options_are_checked_and_the_cli_runs_them(tmp_path, capsys):
                  "--max-iter", "8", "--belief-points", "16", "--out", str(out)]) == 0
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["policy_verified"] and rec["iterations"] <= 8 and rec["lower"] <= rec["upper"] + 1e-4
+
+
+def test_upper_bound_at_the_likeliest_observations_is_the_sawtooth_or_looser_but_valid():
+    """``upper_obs`` m < Z: the sawtooth at the m most likely observations of each (b, a), FIB at the others: the
+    full sawtooth's value where those m are all the possible ones, between it and FIB elsewhere."""
+    from fabric_jax.models.generators import random_sparse
+
+    m = random_sparse(300, 2, 8, nnz_t=2, nnz_o=1, seed=3, sparse=True)
+    cfg = PBVIConfig(n_beliefs=16, n_walkers=4, sweeps=2, max_iter=4, grid=0, anchor_support=None)
+    inp = solver_inputs(m, cfg)
+    tb = jax.jit(functools.partial(prepare, config=cfg))(inp)
+    st = jax.jit(functools.partial(init, config=cfg))(tb, jax.random.PRNGKey(0))
+    stepf = jax.jit(functools.partial(step, config=cfg))
+    for _ in range(4):
+        st = stepf(tb, st)
+
+    def u(c):
+        an = pbvi._anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, c)
+        return pbvi._upper_succ(tb, st.beliefs, an, an.ub, an.coef, c)
+
+    full, part = (np.asarray(jax.jit(lambda: u(cfg.replace(upper_obs=k)))()) for k in (8, 2))
+    tau = np.asarray(pbvi._pred(tb.inp, st.beliefs))[:, :, None, :] * np.asarray(tb.Oz)[None]
+    fib = np.max(tau @ np.asarray(tb.Qf).T, axis=-1)
+    covered = np.sum(np.sum(tau, -1) > 0, -1) <= 2  # (N, A): at most 2 possible observations
+    v = np.asarray(st.belief_valid)
+    assert np.all(part >= full - 1e-4) and np.all(part <= fib + 1e-4) and np.all(full <= fib + 1e-4)
+    np.testing.assert_allclose(part[v][covered[v]], full[v][covered[v]], rtol=1e-5, atol=1e-5)
+    assert covered[v].any() and (~covered[v]).any() and np.any(part[v][~covered[v]] > full[v][~covered[v]] + 1e-4)

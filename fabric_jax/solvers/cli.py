@@ -111,7 +111,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="where iterations back up: walkers (the whole belief set, one step of each walker; default) "
                         "or trials (HSVI/SARSOP-style deep trials from b0, backups along their paths, deepest first)")
     p.add_argument("--trials", type=int, default=None, metavar="N", help="trials side by side per iteration "
-                   "(--expansion trials; default 4)")
+                   "(--expansion trials; default 2)")
     p.add_argument("--trial-depth", type=int, default=None, metavar="D", help="a trial's step cap (default 60)")
     p.add_argument("--trial-gap", type=float, default=None, metavar="F",
                    help="a trial's target gap at b0 as a fraction of the gap there (default 0.1), growing as 1/gamma^t")

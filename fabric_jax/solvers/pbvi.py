@@ -136,7 +136,9 @@ class PBVIConfig:
     anchor_support: sawtooth anchors as their ``anchor_support`` largest entries (an anchor with a
         larger support is skipped: still a valid bound, just not used), so a ratio costs
         O(anchor_support) instead of O(S); None: every entry (O(S)); "auto": None when S <= 256,
-        else 64.
+        else 256 with ``expansion="trials"`` (its backups cover a few beliefs a level; RockSample(5,7)'s beliefs
+        have up to 2^7 non-zeros, and 64 left most anchors out: upper 30.49 vs 30.03, lower 25.39 vs 26.17 after 15
+        iterations), else 64.
     sweeps: policy-graph evaluation sweeps per iteration, for both bounds (0: plain PBVI).
     stall_iter, stall_tol: stop (unconverged) when neither bound at b0 moved by more than
         stall_tol * max(1, |bound|) for stall_iter iterations (not under ``solve_anytime``).
@@ -146,11 +148,6 @@ class PBVIConfig:
         up to ``grid_sweeps`` times per iteration (fewer once no value falls by ``grid_tol`` relative) and
         used wherever the upper bound is read (min with the sawtooth); 0: off; "auto": the largest
         M >= 2 with at most ``grid_points`` points (off when none: S > 63 at the default 2048).
-    backup_support: with T as successor lists, the lower backup chooses each (a, z)'s continuation vector on
-        the backed-up belief's ``backup_support`` largest entries only (their successors gathered: O(A Z k kS K)
-        instead of O(A Z S K) per belief; exact where the belief has at most that many non-zeros, e.g. a
-        RockSample belief: 2^k; any choice gives a valid vector, and Perseus' rule keeps the better), used where
-        k kS <= S / 4; None: every entry; "auto": 256 when S > 256, else None.
     expansion: how an iteration chooses where to back up. "walkers": the whole set (or ``backup_beliefs``
         slots) is backed up, then ``n_walkers`` walkers take one step each (above). "trials": HSVI/SARSOP-style
         deep search (``_trial_step``): ``n_trials`` trials side by side descend from b0 up to ``trial_depth``
@@ -159,6 +156,10 @@ class PBVIConfig:
         positive excess), eps = ``trial_gap`` times the gap at b0; a trial ends where no observation's excess is
         positive. Its beliefs join the set, then both bounds are backed up at the beliefs on the paths only,
         deepest first, so a value found at the end of a path reaches b0 in one iteration.
+    upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
+        sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);
+        "auto": twice the observations possible after one step from b0 and one action (90th percentile,
+        ``_successor_support``; Tag: 4 of 30), all without a plan; b0 itself always reads all.
     """
 
     n_beliefs: int = 256
@@ -190,9 +191,9 @@ class PBVIConfig:
     grid_points: int = 2048
     grid_sweeps: int = 30
     grid_tol: float = 1e-6
-    backup_support: Any = "auto"
     expansion: str = "walkers"
-    n_trials: int = 4
+    n_trials: int = 2
+    upper_obs: Any = "auto"
     trial_depth: int = 60
     trial_gap: float = 0.1
 
@@ -223,9 +224,6 @@ class PBVIConfig:
         if self.anchor_support not in ("auto", None) and not (isinstance(self.anchor_support, int)
                                                               and self.anchor_support >= 1):
             errs.append(f"anchor_support={self.anchor_support} (expected >= 1 or None)")
-        if self.backup_support not in ("auto", None) and not (isinstance(self.backup_support, int)
-                                                              and self.backup_support >= 1):
-            errs.append(f"backup_support={self.backup_support} (expected >= 1, None or 'auto')")
         if self.sparse not in ("auto", True, False):
             errs.append(f"sparse={self.sparse!r} (expected 'auto', True or False)")
         if self.stall_iter < 1 or self.stall_tol < 0:
@@ -238,6 +236,8 @@ class PBVIConfig:
                         "(expected >= 1, >= 1, >= 0)")
         if self.expansion not in ("walkers", "trials"):
             errs.append(f"expansion={self.expansion!r} (expected 'walkers' or 'trials')")
+        if not (self.upper_obs == "auto" or (isinstance(self.upper_obs, int) and self.upper_obs >= 1)):
+            errs.append(f"upper_obs={self.upper_obs!r} (expected 'auto' or >= 1)")
         if self.n_trials < 1 or self.trial_depth < 1 or not self.trial_gap > 0:
             errs.append(f"n_trials={self.n_trials}, trial_depth={self.trial_depth}, trial_gap={self.trial_gap} "
                         "(expected >= 1, >= 1, > 0)")
@@ -255,10 +255,8 @@ class PBVIConfig:
         """The config with its "auto" choices made for a model of ``n_states`` states."""
         big = n_states > 256
         return self.replace(corners=(not big) if self.corners == "auto" else self.corners,
-                            anchor_support=(64 if big else None) if self.anchor_support == "auto"
-                            else self.anchor_support,
-                            backup_support=(256 if big else None) if self.backup_support == "auto"
-                            else self.backup_support,
+                            anchor_support=((256 if self.expansion == "trials" else 64) if big else None)
+                            if self.anchor_support == "auto" else self.anchor_support,
                             grid=0 if self.upper != "sawtooth" else ugrid.grid_resolution(n_states, self.grid_points)
                             if self.grid == "auto" else self.grid)
 
@@ -473,12 +471,19 @@ def solver_inputs(models: POMDP | SparsePOMDP, config: PBVIConfig | None = None)
 
 
 def _pred(inp: SolverInputs, bel):
-    """Predicted beliefs bel @ T[a] for every action: (..., S) -> (..., A, S')."""
-    if inp.sparse:  # gather whole rows of bel^T (S, ...) by predecessor: contiguous blocks
-        bt = jnp.moveaxis(bel, -1, 0)
-        g = bt[inp.pred_idx]  # (A, S', kP, ...)
-        val = inp.pred_val.reshape(inp.pred_val.shape + (1,) * (bel.ndim - 1))
-        return jnp.moveaxis(jnp.sum(g * val, axis=2), (0, 1), (-2, -1))
+    """Predicted beliefs bel @ T[a] for every action: (..., S) -> (..., A, S').
+
+    Sparse T: a scatter-add of bel(s) T[a, s, s'] over the successor lists (A S kS terms per belief). The
+    predecessor lists are padded to the largest in-degree (RockSample(5,7): 6 where the mean is 1, the exit
+    state's), and their gather took 4.6 ms for 2 beliefs where the scatter takes 0.1 ms (CPU)."""
+    if inp.sparse:
+        A, S, kS = inp.succ_idx.shape
+        lead = bel.shape[:-1]
+        b = bel.reshape((-1, S))
+        w = b[:, None, :, None] * inp.succ_val[None]  # (N, A, S, kS)
+        a_idx = jnp.broadcast_to(jnp.arange(A)[:, None, None], (A, S, kS))
+        out = jnp.zeros((b.shape[0], A, S), bel.dtype).at[:, a_idx, inp.succ_idx].add(w)
+        return out.reshape(lead + (A, S))
     return jnp.einsum("...s,ast->...at", bel, inp.T)
 
 
@@ -681,6 +686,29 @@ def _saw_structure(tb: Tables, beliefs, an: _Anchors, config: PBVIConfig):
     return _map_rows(one, beliefs, max(1, rows // per))
 
 
+def _upper_succ(tb: Tables, beliefs, an: _Anchors, ub, coef, config: PBVIConfig, full=None):
+    """The upper bound at every successor P(z | b, a) b_az of beliefs (N, S) with point values ub (NB,): (N, A, Z).
+    With ``upper_obs`` m < Z, the sawtooth is read at the m most likely observations of each (b, a) only, FIB
+    (a valid bound too, and 0 at an impossible observation) at the others: Tag's successors have 2 possible
+    observations of 30. ``full`` (a traced bool, e.g. at b0): every observation (a ``lax.cond``)."""
+    A, S = tb.r.shape
+    Z = tb.Oz.shape[1]
+    m = config.upper_obs if isinstance(config.upper_obs, int) else Z
+    if m >= Z:
+        return _saw_value(*_saw_structure(tb, beliefs, an, config), ub, coef, an.bq)
+    if full is not None:
+        return jax.lax.cond(full, lambda: _upper_succ(tb, beliefs, an, ub, coef, config.replace(upper_obs=Z)),
+                            lambda: _upper_succ(tb, beliefs, an, ub, coef, config))
+    n = beliefs.shape[0]
+    tau = _pred(tb.inp, beliefs)[:, :, None, :] * tb.Oz[None]  # (N, A, Z, S)
+    top = jax.lax.top_k(jnp.sum(tau, axis=-1), m)[1]  # (N, A, m)
+    sel = jnp.take_along_axis(tau, top[..., None], axis=2).reshape(n * A * m, S)
+    terms = _map_rows(lambda t: _saw_terms(tb, t, an), sel, _rows(config, sel.shape[0]))
+    u_sel = _saw_value(*terms, ub, coef, an.bq).reshape(n, A, m)
+    fib = jnp.max(tau @ tb.Qf.T, axis=-1)  # (N, A, Z)
+    return fib.at[jnp.arange(n)[:, None, None], jnp.arange(A)[None, :, None], top].min(u_sel)
+
+
 def _u_hom(tb: Tables, tau, an: _Anchors, config: PBVIConfig):
     """Upper bound, positively homogeneous, at unnormalised beliefs tau (N, S) -> (N,)."""
     if config.upper != "sawtooth":
@@ -714,6 +742,11 @@ def _best_index(beliefs, al, av):
     return jnp.argmax(v, axis=-1), jnp.max(v, axis=-1)
 
 
+# beliefs per lower-backup call from which the observation lists' successor values are used: their (A, Z, L, K)
+# gather costs as much as the dense product for a few beliefs (Tag, 2 beliefs, K = 268: 5.5 vs 1.5 ms on the CPU)
+_OBS_LIST_BELIEFS = 8
+
+
 def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
     """Full point-based backup at every belief of the set, or at the slots ``sel`` (n,) int32 (chunks of
     ``chunk`` beliefs); a slot keeps its vector where the backup is not better at its belief. Returns (alphas,
@@ -723,36 +756,30 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
     gamma = tb.inp.gamma
 
     inp = tb.inp
-    kb = _support(config, S, inp.succ_idx.shape[-1] if inp.sparse else 0)
+    n_sel = NB if sel is None else sel.shape[0]
+
+    def succ_values(Bc):  # (C, A, Z, K): sum_s' P(s' | b, a) O[a, s', z] alpha_k(s')
+        tau = _pred(inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
+        return jnp.einsum("cazt,kt->cazk", tau, al)
+
+    def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s'); an einsum: the
+        return jnp.einsum("cazs,azs->cas", al[idx], tb.Oz)  # product-then-sum form took 7x longer on the CPU
+
     if inp.obs_idx is not None:  # O as lists: sums over each (a, s')'s non-zero observations only, O(S kO) not O(S Z)
         kO = inp.obs_idx.shape[-1]
         col = jnp.arange(S)[None, None, :, None]
-        al_z = al[:, inp.obs_state] if not kb else None  # (K, A, Z, L): each vector at the states that can give z
 
-        def succ_values(Bc):  # (C, A, Z, K): sum_s' P(s' | b, a) O[a, s', z] alpha_k(s')
-            p = _pred(inp, Bc)  # (C, A, S')
-            pz = jnp.take_along_axis(p, inp.obs_state.reshape(1, A, -1), axis=2).reshape((-1,) + inp.obs_state.shape)
-            return jnp.einsum("cazl,kazl->cazk", pz * inp.obs_prob[None], al_z)
-
-        def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s')
+        def obs_sum(idx):  # noqa: F811
             vz = jnp.take_along_axis(idx, inp.obs_idx.reshape(1, A, S * kO), axis=2).reshape(idx.shape[0], A, S, kO)
             return jnp.sum(al[vz, col] * inp.obs_val[None], axis=-1)
-    else:
-        def succ_values(Bc):
-            tau = _pred(inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
-            return jnp.einsum("cazt,kt->cazk", tau, al)
 
-        def obs_sum(idx):
-            return jnp.sum(al[idx] * tb.Oz[None], axis=2)
+        if n_sel >= _OBS_LIST_BELIEFS:  # the (A, Z, L, K) gather pays off over many beliefs only
+            al_z = al.T[inp.obs_state]  # each vector at the states that can give z after a (rows of al^T)
 
-    if kb:  # the continuation choice on the belief's kb largest entries and their successors only
-        alT, ar = al.T, jnp.arange(A)[:, None, None]
-
-        def succ_values(Bc):  # (C, A, Z, K): sum over the support's successors s' of P(s', z | b, a) alpha_k(s')
-            bv, bi = jax.lax.top_k(Bc, kb)  # (C, kb)
-            si = inp.succ_idx[:, bi].reshape(A, Bc.shape[0], -1)  # (A, C, m = kb kS)
-            w = (inp.succ_val[:, bi] * bv[None, :, :, None]).reshape(si.shape)
-            return jnp.einsum("acmz,acmk->cazk", w[..., None] * inp.O[ar, si], alT[si])
+            def succ_values(Bc):  # noqa: F811
+                p = _pred(inp, Bc)  # (C, A, S')
+                pz = jnp.take_along_axis(p, inp.obs_state.reshape(1, A, -1), axis=2).reshape((-1,) + inp.obs_state.shape)
+                return jnp.einsum("cazl,azlk->cazk", pz * inp.obs_prob[None], al_z)
 
     def chunk_fn(Bc):
         vals = jnp.where(av, succ_values(Bc), _NEG)
@@ -985,12 +1012,15 @@ def _backup_slots(st: PBVIState, key, n: int):
 
 def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     """``expansion="trials"``: ``n_trials`` trials descend from b0 side by side (a ``while_loop`` over depth, at
-    most ``trial_depth``, while any trial is alive), their beliefs join the set (``_insert``), then a
+    most ``trial_depth``, while any trial is alive); each new belief joins the set where it is new (``_insert``;
+    else the trial's backups go to the nearest slot, while the trial itself goes on from its own belief). Then a
     ``fori_loop`` from the deepest level up backs up both bounds at the level's slots only (lower: the full
-    point-based backup with Perseus' keep rule; upper: one sawtooth backup of the point values); then the
-    policy-graph sweeps, the grid and the corner values as in ``step``. Paths (D+1, NT, S), alive (D+1, NT)."""
+    point-based backup with Perseus' keep rule; upper: one sawtooth backup of the point values, the anchors
+    those of the step's start), then the policy-graph sweeps, the grid and the corner values as in ``step``.
+    Per level: slots (D+1, NT) int32, alive (D+1, NT) bool."""
     A, S, Z, NB = _dims(tb, st)
     NT, D = config.n_trials, config.trial_depth
+    saw = config.upper == "sawtooth"
     key, k_d = jax.random.split(st.key)
     gamma, b0 = tb.inp.gamma, tb.inp.b0
     al, ac, av, sc = _all_alphas(tb, st)
@@ -998,31 +1028,41 @@ def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config, gv)
     eps = config.trial_gap * jnp.maximum(st.upper - st.lower, 0.0)
     rows = jnp.arange(NT)
+    proj = jax.random.normal(jax.random.PRNGKey(17), (S, 8), b0.dtype)  # for the nearest-slot search
 
     def descend(c):
-        d, path, alive, k = c
-        b, live = path[d], alive[d]
-        a = jnp.argmax(_upper_q(tb, b, an, config), axis=-1)
+        d, ins, slots, alive, b, k = c
+        live = alive[d]
+        if saw:  # (NT, A, Z): the upper bound at each P(z | b, a) b_az
+            u = _upper_succ(tb, b, an, an.ub, an.coef, config, full=d == 0)
+        else:
+            tau_all = (_pred(tb.inp, b)[:, :, None, :] * tb.Oz[None]).reshape(NT * A * Z, S)
+            u = jnp.max(tau_all @ tb.Qf.T, axis=-1).reshape(NT, A, Z)
+        a = jnp.argmax(b @ tb.r.T + gamma * jnp.sum(u, axis=-1), axis=-1)
         tau = _pred(tb.inp, b)[rows, a][:, None, :] * tb.Oz[a]  # (NT, Z, S) unnormalised successors
         pz = jnp.sum(tau, axis=-1)
-        flat = tau.reshape(NT * Z, S)
-        gap = (_u_hom(tb, flat, an, config) - jnp.max(jnp.where(av, flat @ al.T, _NEG), axis=-1)).reshape(NT, Z)
+        lv = jnp.where(av, tau.reshape(NT * Z, S) @ al.T, _NEG).reshape(NT, Z, -1)  # (NT, Z, K)
+        gap = u[rows, a] - jnp.max(lv, axis=-1)  # P(z) (upper - lower) at each successor
         excess = jnp.where(pz > 0, gap - pz * eps * gamma ** -(d + 1.0), -jnp.inf)  # P(z) (gap - target)
         k, kz = jax.random.split(k)
         zs = jax.random.categorical(kz, jnp.log(jnp.maximum(excess, 0.0)), axis=-1)
         z = jnp.where(rows == 0, jnp.argmax(excess, axis=-1), zs)
         ok = live & (excess[rows, z] > 0)
-        nb = tau[rows, z] / jnp.maximum(pz[rows, z], 1e-30)[:, None]
-        return (d + 1, path.at[d + 1].set(jnp.where(ok[:, None], nb, b0[None])), alive.at[d + 1].set(ok), k)
+        p = jnp.maximum(pz[rows, z], 1e-30)
+        nb = tau[rows, z] / p[:, None]
+        ins, new_slots = _insert(ins, nb @ proj, nb, ok, jnp.argmax(lv[rows, z], axis=-1), u[rows, a, z] / p,
+                                 al, ac, sc, config)
+        return d + 1, ins, slots.at[d + 1].set(new_slots), alive.at[d + 1].set(ok), jnp.where(ok[:, None], nb, b0), k
 
-    path = jnp.broadcast_to(b0, (D + 1, NT, S)).astype(b0.dtype)
-    alive = jnp.zeros((D + 1, NT), bool).at[0].set(True)
-    depth, path, alive, _ = jax.lax.while_loop(lambda c: (c[0] < D) & jnp.any(c[2][c[0]]), descend,
-                                               (jnp.int32(0), path, alive, k_d))
-    st, slots = _insert(tb, st, path[1:].reshape(D * NT, S), alive[1:].reshape(-1), al, ac, av, sc, an, config)
-    slots = jnp.concatenate([jnp.zeros((1, NT), jnp.int32), slots.reshape(D, NT)])
-    an = _anchors(tb, st.beliefs, st.belief_valid, st.upper_points, st.upper_corners, config, gv)
-    base = st.beliefs @ an.vc
+    ins = (st.beliefs, st.beliefs @ proj, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors,
+           st.upper_points)
+    c = (jnp.int32(0), ins, jnp.zeros((D + 1, NT), jnp.int32), jnp.zeros((D + 1, NT), bool).at[0].set(True),
+         jnp.broadcast_to(b0, (NT, S)), k_d)
+    depth, ins, slots, alive, _, _ = jax.lax.while_loop(lambda c: (c[0] < D) & jnp.any(c[3][c[0]]), descend, c)
+    B, _, bvalid, nfill, alphas, acts, succ, ub = ins
+    st = st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
+                    upper_points=ub, key=key)
+    base = an.B @ an.vc  # the anchors are the step's start set (their slots do not move)
 
     def level(i, s):
         d = depth - i  # depth, depth - 1, ..., 0
@@ -1031,21 +1071,21 @@ def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
         def backup(s):
             alphas, acts, succ = _lower_backup(tb, s, config, sel)
             s = s.replace(alphas=alphas, actions=acts, successors=succ)
-            if config.upper != "sawtooth":
+            if not saw:
                 return s
             ub = s.upper_points
+            coef = jnp.where(an.valid, ub - base, 0.0)
             Bs = s.beliefs[sel]
-            terms = _saw_structure(tb, Bs, an._replace(ub=ub, coef=jnp.where(an.valid, ub - base, 0.0)), config)
-            q = Bs @ tb.r.T + gamma * jnp.sum(_saw_value(*terms, ub, jnp.where(an.valid, ub - base, 0.0), an.bq),
-                                              axis=-1)
+            u = _upper_succ(tb, Bs, an, ub, coef, config, full=d == 0)
+            q = Bs @ tb.r.T + gamma * jnp.sum(u, axis=-1)
             return s.replace(upper_points=ub.at[sel].min(jnp.where(live, jnp.max(q, axis=-1), jnp.inf)))
 
         return jax.lax.cond(jnp.any(live), backup, lambda s: s, s)
 
-    st = jax.lax.fori_loop(0, depth + 1, level, st.replace(key=key))
+    st = jax.lax.fori_loop(0, depth + 1, level, st)
     if config.sweeps > 0:
         st = st.replace(alphas=_lower_sweeps(tb, st, config))
-    if config.upper == "sawtooth":
+    if saw:
         vc = st.upper_corners
         if tb.grid is not None:
             gv = _grid_backup(tb, st.upper_grid, config)
@@ -1056,19 +1096,16 @@ def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
     return st
 
 
-def _insert(tb: Tables, st: PBVIState, items, ok, al, ac, av, sc, an: _Anchors, config: PBVIConfig):
-    """Add beliefs items (P, S) where ``ok`` (P,) to the set: an item within ``min_dist`` (L1) of its nearest
-    slot by a random projection (8 columns) takes that slot; else a free slot, initialised with the best vector
-    of (al, ac, av, sc) at it and the upper bound ``an`` gives it; a full set: the nearest slot. Returns (state,
-    slots (P,) int32; 0 where not ok)."""
-    NB, S = st.beliefs.shape
-    proj = jax.random.normal(jax.random.PRNGKey(17), (S, 8), items.dtype)
-    k_new = _best_index(items, al, av)[0]
-    ub_new = _u_hom(tb, items, an, config)
-    sig_new = items @ proj
+def _insert(ins, sig_new, items, ok, k_new, ub_new, al, ac, sc, config: PBVIConfig):
+    """Add beliefs items (P, S) where ``ok`` (P,) to the set ins = (B, sig, valid, n_filled, alphas, actions,
+    successors, upper points), sig (NB, 8) the beliefs' random projections: an item within ``min_dist`` (L1) of
+    its nearest slot by projection (sig_new (P, 8)) takes that slot; else a free slot, initialised with vector
+    k_new (P,) of (al, ac, sc) and upper value ub_new (P,); a full set: the nearest slot. Returns (ins, slots
+    (P,) int32; 0 where not ok)."""
+    NB = ins[0].shape[0]
 
     def add(i, c):
-        B, sig, bvalid, nfill, alphas, acts, succ, ub, slots = c
+        (B, sig, bvalid, nfill, alphas, acts, succ, ub), slots = c
         j = jnp.argmin(jnp.where(bvalid, jnp.sum(jnp.abs(sig - sig_new[i]), axis=-1), jnp.inf))
         same = jnp.sum(jnp.abs(B[j] - items[i])) <= config.min_dist
         new = ok[i] & ~same & (nfill < NB)
@@ -1077,14 +1114,10 @@ def _insert(tb: Tables, st: PBVIState, items, ok, al, ac, av, sc, an: _Anchors, 
         put = lambda x, v: x.at[slot].set(jnp.where(new, v, x[slot]))  # noqa: E731 - in place, no copy of x
         B, sig, bvalid = put(B, items[i]), put(sig, sig_new[i]), put(bvalid, True)
         alphas, acts, succ, ub = put(alphas, al[k]), put(acts, ac[k]), put(succ, sc[k]), put(ub, ub_new[i])
-        return (B, sig, bvalid, nfill + new.astype(jnp.int32), alphas, acts, succ, ub,
+        return ((B, sig, bvalid, nfill + new.astype(jnp.int32), alphas, acts, succ, ub),
                 slots.at[i].set(jnp.where(ok[i], slot, 0).astype(jnp.int32)))
 
-    c = (st.beliefs, st.beliefs @ proj, st.belief_valid, st.n_filled, st.alphas, st.actions, st.successors,
-         st.upper_points, jnp.zeros((items.shape[0],), jnp.int32))
-    B, _, bvalid, nfill, alphas, acts, succ, ub, slots = jax.lax.fori_loop(0, items.shape[0], add, c)
-    return st.replace(beliefs=B, belief_valid=bvalid, n_filled=nfill, alphas=alphas, actions=acts, successors=succ,
-                      upper_points=ub), slots
+    return jax.lax.fori_loop(0, items.shape[0], add, (ins, jnp.zeros((items.shape[0],), jnp.int32)))
 
 
 def step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
@@ -1340,7 +1373,7 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_
     trans = {
         "blind policies (LU)" if dense_t else "blind policies (iterated)": f * (2 * A * S * S if dense_t else 3 * A * S),
         "FIB iteration": f * (2 * A * S * Z * A + (Z * A * A * S * k_s if sparse else 0)),
-        "lower backup chunk": C * _per_belief(config, f, A, S, Z, K, k_s) + f * (K * S + K * A * Z * obs_l),
+        "lower backup chunk": C * _per_belief(f, A, S, Z, K) + f * (K * S + K * A * Z * obs_l),
         "policy-graph sweeps": f * (NB * (3 * Z * S + 3 * S) + (NB * S * k_s * 2 if sparse else W * S * S)),
         "sawtooth chunk": R * _saw_row_bytes(f, NB, kA, A, S, G) if saw else 0,
         # trials: the paths and their copy as items (P, S), the items' values (P, K) and projections (P, 8), the
@@ -1358,18 +1391,9 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_
     return t, trans
 
 
-def _support(config: PBVIConfig, S: int, k_s: int) -> int:
-    """Entries of a belief the lower backup's continuation choice reads (``backup_support``), 0: all (dense T,
-    or no saving: k kS > S / 4)."""
-    k = config.resolved(S).backup_support
-    return int(k) if k and k_s and 4 * k * k_s <= S else 0
-
-
-def _per_belief(config: PBVIConfig, f, A, S, Z, K, k_s) -> int:
-    """Bytes per belief of a lower-backup chunk: successors, their values, the new vectors; with
-    ``backup_support`` the gathered support's weights and vector entries (A, kb kS, Z + K)."""
-    m = _support(config, S, k_s) * k_s
-    return f * (3 * A * Z * S + A * Z * K + 3 * A * S + A * m * (K + 2 * Z + 2))
+def _per_belief(f, A, S, Z, K) -> int:
+    """Bytes per belief of a lower-backup chunk: successors, their values, the new vectors."""
+    return f * (3 * A * Z * S + A * Z * K + 3 * A * S)
 
 
 def _trial_items(config: PBVIConfig) -> int:
@@ -1427,7 +1451,7 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
                trans["policy compaction"])
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
-    per_b = _per_belief(config, f, A, S, Z, K, k_s)
+    per_b = _per_belief(f, A, S, Z, K)
     # an accelerator wants the largest blocks (parallel width, few sequential steps)
     cpu = jax.default_backend() == "cpu" if working_set is None else working_set
     ws_c = max(1, _LOWER_WORKING_SET // per_b) if cpu else NB
@@ -1454,8 +1478,50 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
     return MemoryPlan(config=cfg, estimate=est, limit=limit, terms={**fixed, **trans})
 
 
+def _successor_support(inp: SolverInputs):
+    """Over models, actions and observations, the most non-zeros of a successor belief b1 = O_z (b0 T_a), and the
+    observations possible after such a b1 and one action, the 90th percentile over (b1, action) (host): (int, int).
+    Tag: 29 and 2 (a b1 after "same" does not know the robot's cell: 25 observations possible after it)."""
+    O = np.asarray(inp.O)
+    A, S, Z = O.shape[-3:]
+    b0 = np.asarray(inp.b0).reshape(-1, S)
+    O = O.reshape(-1, A, S, Z)
+    lists = ((np.asarray(inp.succ_idx).reshape(-1, A, S, np.shape(inp.succ_idx)[-1]),
+              np.asarray(inp.succ_val).reshape(-1, A, S, np.shape(inp.succ_val)[-1])) if inp.sparse else None)
+
+    def pred(i, b):  # (N, S) -> (N, A, S)
+        if lists is None:
+            return np.einsum("ns,ast->nat", b, np.asarray(inp.T).reshape(-1, A, S, S)[i])
+        si, sv = lists[0][i], lists[1][i]
+        out = np.zeros((b.shape[0], A, S))
+        for a in range(A):
+            np.add.at(out[:, a], (slice(None), si[a].reshape(-1)), (b[:, :, None] * sv[a][None]).reshape(b.shape[0], -1))
+        return out
+
+    best, obs = 0, 0
+    for i in range(b0.shape[0]):
+        tau = pred(i, b0[i][None])[0][:, :, None] * O[i]  # (A, S', Z)
+        best = max(best, int(np.max(np.sum(tau > 0, axis=1))))
+        pz = np.sum(tau, axis=1)  # (A, Z)
+        b1 = np.moveaxis(tau, 1, -1)[pz > 0] / pz[pz > 0][:, None]  # (N1, S)
+        p2 = np.einsum("nas,asz->naz", pred(i, b1), O[i])  # (N1, A, Z)
+        obs = max(obs, int(np.ceil(np.quantile(np.sum(p2 > 0, axis=-1), 0.9))))
+    return best, obs
+
+
 def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> MemoryPlan:
-    """``plan_memory`` for the shapes (dense or sparse) of ``solver_inputs``."""
+    """``plan_memory`` for the shapes (dense or sparse) of ``solver_inputs``; with ``expansion="trials"`` an "auto"
+    ``anchor_support`` of a model of more than 256 states becomes the power of two at or above the non-zeros of
+    b0's successor beliefs (``_successor_support``), between 64 and 256: RockSample(5,7) 128, (7,8) 256; Tag 64
+    (at 256, 2.2 s an iteration instead of 0.74: after the first observation its beliefs have at most 30
+    non-zeros)."""
+    S = int(np.shape(inp.O)[-2])
+    if config.expansion == "trials" and config.anchor_support == "auto" and S > 256:
+        nnz = _successor_support(inp)[0]
+        config = config.replace(anchor_support=int(min(256, max(64, 1 << max(0, nnz - 1).bit_length()))))
+    if config.expansion == "trials" and config.upper_obs == "auto":
+        Z = int(np.shape(inp.O)[-1])
+        config = config.replace(upper_obs=int(min(Z, 2 * _successor_support(inp)[1])))
     sparse_k = (inp.succ_idx.shape[-1], inp.pred_idx.shape[-1]) if inp.sparse else (0, 0)
     return plan_memory(config, np.shape(inp.O)[-3:], n_models, sparse_k, dense_t=inp.T is not None,
                        obs_l=0 if inp.obs_state is None else int(np.shape(inp.obs_state)[-1]))

@@ -82,9 +82,11 @@ elif [ "$part" = N8 ] || [ "$part" = N8b ]; then  # issue 19 (< 9 min): bounded 
     run mjx_grid_r2_cg 150 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
       --max-rounds 2 --solver CG --out "$out/mjx_grid_r2_cg.json"
     grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg.log"
-    run mjx_grid_r2_cg5 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
-      --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5.json"
-    grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5.log"
+    if [ -n "${N8_FULL:-}" ]; then  # the 5 x 0.02 s grid without command buffers (the baseline of the next run)
+      run mjx_grid_r2_cg5 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+        --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5.json"
+      grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5.log"
+    fi
     XLA_FLAGS="$cb" run mjx_grid_r2_cg5_cb 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 \
       --no-warm --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5_cb.json"
     grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5_cb.log"

@@ -35,6 +35,14 @@ that grows by reachable-belief expansion, and iterates:
    a free slot of ``B`` when its L1 distance to every belief of ``B`` exceeds
    ``min_dist``. Walkers restart from ``b0`` after ``horizon`` steps.
 
+With ``expansion="trials"`` (opt-in; ``fabric-solve --expansion trials``) an iteration is instead an
+HSVI/SARSOP-style deep search (``_trial_step``): ``n_trials`` trials side by side descend from ``b0``, action
+greedy on the upper bound, observation by weighted excess gap, until the gap is below a target growing as
+gamma^-t; their beliefs join the set, and both bounds are backed up only at the beliefs on the paths, deepest
+level first (one ``lax.cond``-guarded backup per level, a ``fori_loop`` up the paths), then the sweeps. An
+iteration's cost is then set by the trials' depth, not by the belief set's size (only the sweeps and the sawtooth's
+anchors grow with it). RockSample(5,7), 10 CPU s, 256 beliefs: lower 25.6-26.1 over seeds (walkers 22.5-22.9).
+
 The loop stops when the gap at ``b0`` is within ``atol + tol * max(|lower|, |upper|)``,
 when neither bound at ``b0`` moved by more than ``stall_tol`` (relative) for
 ``stall_iter`` iterations, or after ``max_iter`` iterations; ``Policy.converged`` says
@@ -762,8 +770,10 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
         tau = _pred(inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
         return jnp.einsum("cazt,kt->cazk", tau, al)
 
-    def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s'); an einsum: the
-        return jnp.einsum("cazs,azs->cas", al[idx], tb.Oz)  # product-then-sum form took 7x longer on the CPU
+    def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s')
+        if S > 256:  # an einsum: the product-then-sum took 7x longer (RockSample(5,7), 2 beliefs: 2.7 vs 0.37 ms)
+            return jnp.einsum("cazs,azs->cas", al[idx], tb.Oz)
+        return jnp.sum(al[idx] * tb.Oz[None], axis=2)  # small models (the A-POMDPs): the pipeline's programs as before
 
     if inp.obs_idx is not None:  # O as lists: sums over each (a, s')'s non-zero observations only, O(S kO) not O(S Z)
         kO = inp.obs_idx.shape[-1]

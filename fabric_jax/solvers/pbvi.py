@@ -846,7 +846,12 @@ def _lower_sweeps(tb: Tables, st: PBVIState, config: PBVIConfig):
 
         def obs_sum(al):
             return jnp.sum(al[vec, col] * ov, axis=-1)
-    else:
+    elif B.shape[-1] > 256:  # O as (vector, Z, S') rows: half the time of the (vector, S', Z) form (RockSample(5,7))
+        Oza = tb.Oz[acts]
+
+        def obs_sum(al):
+            return jnp.einsum("kzt,kzt->kt", al[succ], Oza)
+    else:  # small models (the A-POMDPs): the pipeline's programs as before
         def obs_sum(al):
             return jnp.einsum("kzt,ktz->kt", al[succ], Oa)
 

@@ -137,6 +137,8 @@ _LOOP_CASES = {
     "sparse-chunked": (lambda: rock_sample(3, 3, sparse=True), PBVIConfig(n_beliefs=64, memory_limit=4e6), 1),
     "dense-grid": ("user", PBVIConfig(n_beliefs=32, memory_limit=2e9), 1),
     "batch-fib": (None, PBVIConfig(n_beliefs=32, upper="fib", n_alphas=48, memory_limit=2e9), 2),
+    "sparse-trials": (lambda: rock_sample(3, 3, sparse=True),
+                      PBVIConfig(n_beliefs=64, expansion="trials", grid=0, memory_limit=4e6), 1),
 }
 
 LOOP_FACTOR = 2.5  # the estimate may be this many times XLA's figure, no more (measured: 1.35-1.85 on these)

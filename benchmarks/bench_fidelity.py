@@ -98,44 +98,48 @@ def parse_raw_steps(raw_dir: Path):
                  steps=[(*k["human"][j], k["obs"].get(j, -1)) for j in sorted(k["human"])]) for k in tasks]
 
 
-#: Sensing rules of the original's simulated human and observation agent that ours lacks (``--decompose``): R1 a
-#: grasp reads "grasp failed" unless it stores the package (HumanAgent.cpp calls attempt_grasp for every outcome but
-#: GlobalSuccess); R2 a warning right after a look around / a grasp keeps that action's looking / grasp bits (the
-#: threaded warning is observed before the earlier flags drop); R3 a grasp in the step the package ends without the
-#: human storing it reads detected + idle (the simulated human withdraws a grasp once the task is over).
+#: Sensing rules of the original's simulated human and observation agent (``--decompose``; ``humans.model.Rules``
+#: ``sense_*``, ``sim.study.SENSING_RULE_FIELDS``): R1 a grasp reads "grasp failed" unless it stores the package
+#: (HumanAgent.cpp calls attempt_grasp for every outcome but GlobalSuccess); R2 a warning right after a look
+#: around / a grasp keeps that action's looking / grasp bits (the threaded warning is observed before the earlier
+#: flags drop); R3 a grasp in the step the package ends without the human storing it reads detected + idle (the
+#: simulated human withdraws a grasp once the task is over).
 SENSING_RULES = ("R1", "R2", "R3")
 
 
 @functools.lru_cache(maxsize=None)
-def _sensed_code(a: int, nxt: int, away: bool, failed: bool):
-    """(6-bit code, away after) of one step under our simulation-study sensing (cached: few distinct inputs)."""
+def _sensed_code(a: int, nxt: int, away: bool, prev_a: int, prev_failed: bool, ends_unstored: bool, rules: tuple):
+    """(6-bit code, away after, grasp failed) of one step under our simulation-study sensing with the original's
+    sampler and the sensing rules ``rules`` (``sim.event.true_observables``, ``sensed_grasp_failed``; cached: few
+    distinct inputs)."""
     import jax.numpy as jnp
 
+    from fabric_jax.humans.model import Rules
     from fabric_jax.models.observations import abps_code6_sensed
-    from fabric_jax.sim.event import true_observables
+    from fabric_jax.sim.event import sensed_grasp_failed, true_observables
+    from fabric_jax.sim.study import SENSING_RULE_FIELDS
 
-    true5, away = true_observables(jnp.int32(a), jnp.int32(nxt), jnp.bool_(away), True)
-    return int(abps_code6_sensed(jnp.concatenate([true5, jnp.zeros(4, bool)]), jnp.bool_(failed))), bool(away)
+    rl = Rules(mc_sampler=True, **{SENSING_RULE_FIELDS[r]: True for r in rules})
+    a, nxt, prev_a = jnp.int32(a), jnp.int32(nxt), jnp.int32(prev_a)
+    true5, away = true_observables(a, nxt, jnp.bool_(away), True, rl, prev_a, jnp.bool_(ends_unstored))
+    failed = sensed_grasp_failed(a, nxt, rl, prev_a, jnp.bool_(prev_failed))
+    return int(abps_code6_sensed(jnp.concatenate([true5, jnp.zeros(4, bool)]), failed)), bool(away), bool(failed)
 
 
 def replay_codes(steps, stored_by_human: bool, rules=()):
-    """6-bit codes our simulation-study sensing (``sim.event.true_observables`` with the original's sampler, the
-    grasp failed when the next state is FailedToGrasp) gives a logged task's (state, action) steps; ``rules``: a
-    subset of ``SENSING_RULES`` applied on top (the proposed changes)."""
-    from fabric_jax.humans.spec import action, state
+    """6-bit codes our simulation-study sensing (``sim.event.true_observables`` and ``sensed_grasp_failed`` with
+    the original's sampler; the state after a task's last step GlobalSuccess where the human stored the package)
+    gives a logged task's (state, action) steps; ``rules``: the subset of ``SENSING_RULES`` it follows."""
+    from fabric_jax.humans.spec import state
 
-    ga, look, warn, ftg, ok = action("graspAttempt"), action("lookAround"), action("warnRobot"), \
-        state("FailedToGrasp"), state("GlobalSuccess")
-    away, codes = False, []
+    ok = state("GlobalSuccess")
+    away, failed, prev, codes = False, False, -1, []
     for j, (s, a, _) in enumerate(steps):
         end = j + 1 == len(steps)
         nxt = steps[j + 1][0] if not end else (ok if stored_by_human else -1)
-        failed = (nxt != ok) if "R1" in rules else (nxt == ftg)
-        c, away = _sensed_code(int(a), int(nxt), bool(away), bool(a == ga and failed))
-        if "R3" in rules and a == ga and end and not stored_by_human and c & 1:
-            c = 0b100001
-        if "R2" in rules and a == warn and j > 0 and c & 1:
-            c |= 2 if steps[j - 1][1] == look else (codes[-1] & 12 if steps[j - 1][1] == ga else 0)
+        c, away, failed = _sensed_code(int(a), int(nxt), bool(away), prev, failed, end and not stored_by_human,
+                                       tuple(rules))
+        prev = int(a)
         codes.append(c)
     return codes
 
@@ -225,6 +229,9 @@ def main(argv=None):
                     help="simulation study: the world's tables as the original's sampler read them (true) or the "
                          "world before 2026-12-20 (false) (humans.model.Rules.sampler_min_without_taskrobot; "
                          "default the study's)")
+    ap.add_argument("--sensing-rules", default=None,
+                    help="simulation study: the original's sensing rules to follow, comma-separated R1,R2,R3, or "
+                         "none (humans.model.Rules.sense_*; default the study's)")
     ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--out", default=None)
@@ -268,10 +275,13 @@ def main(argv=None):
                                       belief_weight=a.human_belief_weight).items() if v is not None}
         if a.sampler_min_without_taskrobot is not None:
             over["sampler_min_without_taskrobot"] = a.sampler_min_without_taskrobot == "true"
+        if a.sensing_rules is not None:
+            over["sensing_rules"] = tuple(r for r in a.sensing_rules.split(",") if r and r != "none")
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
         res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
                                         leaf=shc.leaf, belief_weight=shc.belief_weight,
-                                        sampler_min_without_taskrobot=shc.rules.sampler_min_without_taskrobot)
+                                        sampler_min_without_taskrobot=shc.rules.sampler_min_without_taskrobot,
+                                        sensing_rules=list(st.sensing_rules_of(shc.rules)))
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                                 human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t

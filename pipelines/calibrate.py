@@ -265,7 +265,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
                 base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(cfg.calibrate),
-                ship=str(cfg.calibrate.get("ship", "choice")), start=str(cfg.calibrate.start),
+                ship=str(cfg.calibrate.get("ship", "choice")), start=start_record(cfg.calibrate.start),
                 bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
     doc = dict(meta, best_values={n: float(v) for n, v in zip(space.names, space.values(res.best_u))},
@@ -288,6 +288,23 @@ def compute(ctx: engine.StageContext) -> dict:
             "chosen": out["chosen"]}
 
 
+def start_record(start) -> str:
+    """``calibrate.start`` as the calibration's meta records it: default / calibrated as they are, a file by its
+    path relative to the repository (its name when outside it), so the record does not name this machine's
+    checkout."""
+    from pathlib import Path
+
+    s = str(start)
+    if s in ("default", "calibrated"):
+        return s
+    root = Path(__file__).resolve().parents[1]
+    p = Path(s).resolve()
+    try:
+        return p.relative_to(root).as_posix()
+    except ValueError:
+        return p.name
+
+
 def fit_humans(c):
     """The humans a calibration is fitted for: ``sim.study.simulation_human_config`` with ``c.humans``' overrides
     (``calibrate.humans``; keys ``pipelines.fidelity_conf.HUMAN_KEYS``)."""
@@ -301,11 +318,15 @@ def fit_humans(c):
 
 
 def _humans_meta(c) -> dict:
-    """The simulation study's humans the fit was made for (``fit_humans``)."""
+    """The simulation study's humans the fit was made for (``fit_humans``), with the sensing rules they follow
+    (``sim.study.sensing_rules_of``)."""
+    from fabric_jax.sim import study as st
+
     h = fit_humans(c)
     return dict(temperature=h.temperature, epsilon=h.epsilon, horizon=h.horizon, leaf=h.leaf,
                 belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue,
-                sampler_min_without_taskrobot=h.rules.sampler_min_without_taskrobot)
+                sampler_min_without_taskrobot=h.rules.sampler_min_without_taskrobot,
+                sensing_rules=list(st.sensing_rules_of(h.rules)))
 
 
 main = entry(("calibrate",))

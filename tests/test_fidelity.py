@@ -308,6 +308,10 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
         (got, h)
     # and for the study's world tables (a calibration from before the flag was fitted with it off)
     assert bool(got.get("sampler_min_without_taskrobot", False)) == h.rules.sampler_min_without_taskrobot, (got, h)
+    # and for the sensing rules the study's codes follow (a calibration from before them had none)
+    assert tuple(got.get("sensing_rules", ())) == st.sensing_rules_of(h.rules), (got, h)
+    # the start is recorded without this machine's checkout path (pipelines.calibrate.start_record)
+    assert not str(meta.get("start", "")).startswith("/"), meta.get("start")
     # the fit never ships a setting worse than its start on the re-measured fit loss, unless it meets the ranking
     # targets the start misses (pipelines.calibrate.choose_final)
     import pandas as pd
@@ -339,6 +343,17 @@ def test_calibrate_humans_overrides_the_study_humans_and_refuses_unknown_keys():
     bad = OmegaConf.create(dict(calibrate=OmegaConf.structured(CalibrateConf(humans=dict(tempreature=1.0))),
                                 fidelity=OmegaConf.structured(FidelityConf())))
     assert any("calibrate.humans.tempreature" in p for p in check(bad))
+
+
+def test_calibrate_records_its_start_file_relative_to_the_repository(tmp_path):
+    from pathlib import Path
+
+    from pipelines.calibrate import start_record
+
+    root = Path(__file__).resolve().parents[1]
+    assert start_record("default") == "default" and start_record("calibrated") == "calibrated"
+    assert start_record(root / "benchmarks" / "results" / "x.json") == "benchmarks/results/x.json"
+    assert start_record(tmp_path / "y.json") == "y.json"
 
 
 def test_calibrate_can_start_from_a_calibration_file():

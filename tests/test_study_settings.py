@@ -125,6 +125,12 @@ def test_simulation_study_runs_on_the_mjx_backend_with_one_storage_tray(library)
     codes = np.asarray(steps.code6)[valid]
     assert valid.sum() > 0 and codes.min() >= 0 and codes.max() < 64
     assert np.all(np.isfinite(np.asarray(tasks.utility)))
+    # the sampler's R1 in MJX too: a grasp that does not store the package never reads "grasped successfully"
+    from fabric_jax.humans.spec import state
+
+    unstored = (np.asarray(steps.human_action)[valid] == 0) & (np.asarray(steps.human_state)[valid]
+                                                               != state("GlobalSuccess"))
+    assert not np.any(codes[unstored] & 4), codes[unstored]
 
 
 def test_grasp_planning_gets_an_answer_that_follows_expertise():
@@ -228,3 +234,91 @@ def test_event_sensing_of_the_original_sampler_keeps_a_walked_away_human_out_of_
     assert code("idle", rec, False, sampler=False) == (".....", False)
     assert code("lookAround", task, False, sampler=False) == ("DL..I", False)
     assert code("walkAway", task, False, sampler=False) == (".....", False)
+
+
+def _d(t5):
+    return "".join(n if b else "." for n, b in zip("DLGWI", np.asarray(t5)))
+
+
+def test_the_original_samplers_sensing_rules_each_change_the_code():
+    """R1 a grasp that does not store the package reads failed; R2 a warning right after a look around / a grasp
+    keeps its looking / grasp bits (and the grasp's outcome); R3 a grasp in the step the package ends unstored
+    reads detected + idle. Each only with its Rules flag, which needs the original's sampler."""
+    import dataclasses as dc
+
+    from fabric_jax.humans.model import MC_SAMPLER_RULES, SAMPLER_SENSING, Rules
+    from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
+    from fabric_jax.sim.event import sensed_grasp_failed, true_observables
+
+    a = {n: jnp.int32(HUMAN_ACTIONS.index(n)) for n in HUMAN_ACTIONS}
+    s = {n: jnp.int32(HUMAN_STATES.index(n)) for n in ("TaskHuman", "GlobalSuccess", "FailedToGrasp")}
+    off = dc.replace(MC_SAMPLER_RULES, **{f: False for f in SAMPLER_SENSING})
+    on = {f: dc.replace(off, **{f: True}) for f in SAMPLER_SENSING}
+    f = jnp.bool_(False)
+    # R1
+    r1 = on["sense_unstored_grasp_fails"]
+    assert not bool(sensed_grasp_failed(a["graspAttempt"], s["TaskHuman"], off))
+    assert bool(sensed_grasp_failed(a["graspAttempt"], s["TaskHuman"], r1))
+    assert not bool(sensed_grasp_failed(a["graspAttempt"], s["GlobalSuccess"], r1))
+    assert bool(sensed_grasp_failed(a["graspAttempt"], s["FailedToGrasp"], off))
+    # R2
+    r2 = on["sense_warn_keeps_bits"]
+
+    def warn(rules, prev, prev_failed=False):
+        t5, _ = true_observables(a["warnRobot"], s["TaskHuman"], f, True, rules, jnp.int32(prev))
+        return _d(t5), bool(sensed_grasp_failed(a["warnRobot"], s["TaskHuman"], rules, jnp.int32(prev),
+                                                jnp.bool_(prev_failed)))
+
+    assert warn(off, a["lookAround"]) == ("D..W.", False)
+    assert warn(r2, a["lookAround"]) == ("DL.W.", False)
+    assert warn(off, a["graspAttempt"], True) == ("D..W.", False)
+    assert warn(r2, a["graspAttempt"], True) == ("D.GW.", True)
+    assert warn(r2, a["graspAttempt"], False) == ("D.GW.", False)
+    assert warn(r2, -1) == warn(r2, a["idle"]) == ("D..W.", False)  # first step of a package / after an idle
+    # R3
+    r3 = on["sense_withdrawn_grasp_idle"]
+    grasp = lambda rules, ends: _d(true_observables(a["graspAttempt"], s["TaskHuman"], f, True, rules,
+                                                    jnp.int32(-1), jnp.bool_(ends))[0])
+    assert grasp(off, True) == grasp(r3, False) == "D.G.."
+    assert grasp(r3, True) == "D...I"
+    for fl in SAMPLER_SENSING:
+        with pytest.raises(ValueError, match=f"Rules.{fl}"):
+            Rules(**{fl: True})
+    with pytest.raises(ValueError, match="sensing_rules"):
+        st.simulation_human_config(sensing_rules=("R4",))
+    assert st.sensing_rules_of(st.simulation_human_config(sensing_rules=("R1", "R3")).rules) == ("R1", "R3")
+
+
+def test_event_backend_follows_the_sampler_sensing_rules_and_the_user_study_does_not():
+    """The event backend's steps under the rules: a grasp that leaves the human in TaskHuman reads failed (R1),
+    the warning after it keeps the failed grasp (R2, the previous action carried in the backend's state), and a
+    grasp while the robot stores the package reads detected + idle (R3); without the rules, and in the user study
+    (no sampler), none of this."""
+    from fabric_jax.humans.model import initial_state
+    from fabric_jax.humans.spec import state
+    from fabric_jax.sim.rollout import EventBackend
+
+    keys = tuple(jax.random.split(jax.random.key(0), 4))
+    hs = initial_state().replace(s=jnp.int32(state("TaskHuman")))
+    ga, warn = jnp.int32(0), jnp.int32(4)
+
+    def run(sc, setting):
+        env = st.setting_env_params(setting, sc, calibrated=False).replace(
+            event_robot_grasp_median=jnp.float32(0.05), event_robot_grasp_sigma=jnp.float32(0.0),
+            robot_grasp_success=jnp.float32(1.0))
+        ctx = EventBackend.task_context(env, sc, jnp.float32(1.0), jnp.float32(0.0))
+        e0 = EventBackend.init(None, ctx, sc, 0)
+        g = EventBackend.resolve(keys, ctx, e0, ctl.IDLE, ga, hs, hs, sc, True)
+        w = EventBackend.resolve(keys, ctx, g.env, ctl.IDLE, warn, hs, hs, sc, True)
+        t = EventBackend.resolve(keys, ctx, e0, ctl.GRASP, ga, hs, hs, sc, True)
+        assert int(t.placed_by) == 2 and not bool(g.sub_success | g.sub_fail)
+        return (_d(g.true5), bool(g.grasp_failed)), (_d(w.true5), bool(w.grasp_failed)), _d(t.true5)
+
+    rules = st.simulation_human_config(sensing_rules=("R1", "R2", "R3"))
+    assert run(st.simulation_scenario(n_tasks=1, human_config=rules), "simulation_study") == (
+        ("D.G..", True), ("D.GW.", True), "D...I")
+    none = st.simulation_human_config(sensing_rules=())
+    assert run(st.simulation_scenario(n_tasks=1, human_config=none), "simulation_study") == (
+        ("D.G..", False), ("D..W.", False), "D.G..")
+    assert run(st.user_study_scenario(n_tasks=1), "user_study") == (
+        ("D.G..", False), ("D..W.", False), "D.G..")

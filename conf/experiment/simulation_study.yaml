@@ -8,7 +8,8 @@ defaults:
   - override /model: simulation
 # The humans: fabric_jax.sim.study.simulation_human_config() (tests/test_study_settings.py holds these equal to
 # its SIM_HUMAN_* constants): the original simulator's sampler (pipelines.common.human_config gives the simulation
-# study MC_SAMPLER_RULES, its world tables as the original read them), humans acting on a belief 0.3 off their known
+# study MC_SAMPLER_RULES, its world tables as the original read them and its sensing rules R1-R3, Rules.sense_*),
+# humans acting on a belief 0.3 off their known
 # state (the original's DESPOT humans' particle filter), an 8-step lookahead from the random policy's value with a
 # softmax at temperature 1.1 and no uniform noise (chosen by likelihood on the original's logged action
 # sequences), and no fatigue or annoyance across tasks (the original trained its models with useTransitionFunction

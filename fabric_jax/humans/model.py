@@ -98,7 +98,7 @@ __all__ = [
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
     "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
-    "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "sampler_tables",
+    "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "SAMPLER_SENSING", "sampler_tables",
     "lookahead_q", "random_policy_value", "LOOKAHEAD_LEAVES", "WARN_AS_IDLE_STATES", "executed_action_probs",
     "human_belief", "predict_belief", "belief_action_probs", "start_task",
 ]
@@ -120,6 +120,15 @@ class Rules:
     closer to the original's logged transitions). On in ``MC_SAMPLER_RULES`` (the simulation study's humans);
     off, the smallest entry is taken over all 12 states (TaskRobot's 0), so the 0.01 entries stay possible: the
     world of the calibrations and figures before 2026-12-20.
+
+    sense_* (with ``mc_sampler``; the simulation study's 6-bit code, ``sim.event.true_observables`` and
+    ``sampler_grasp_failed``): the original's simulated human and observation agent recorded (found in its exp4
+    logs, ``benchmarks/bench_fidelity.py --decompose``): ``sense_unstored_grasp_fails`` (R1) a grasp reads
+    "grasp failed" unless it stores the package (its HumanAgent reported every outcome but GlobalSuccess as a
+    failed grasp); ``sense_warn_keeps_bits`` (R2) a warning right after a look around or a grasp keeps that
+    action's looking-around / grasp bits (the threaded warning was observed before the earlier flags dropped);
+    ``sense_withdrawn_grasp_idle`` (R3) a grasp in the step the package ends without the human storing it reads
+    detected + idle (the simulated human withdrew its grasp once the task was over).
     """
 
     robot_effects: bool = True
@@ -132,17 +141,30 @@ class Rules:
     impossible_eps: float = 0.01
     mc_sampler: bool = False
     sampler_min_without_taskrobot: bool = False
+    sense_unstored_grasp_fails: bool = False
+    sense_warn_keeps_bits: bool = False
+    sense_withdrawn_grasp_idle: bool = False
 
     def __post_init__(self):
         if self.sampler_min_without_taskrobot and not self.mc_sampler:
             raise ValueError("Rules.sampler_min_without_taskrobot: True needs mc_sampler=True (it shapes the "
                              "original sampler's world tables only)")
+        for f in SAMPLER_SENSING:
+            if getattr(self, f) and not self.mc_sampler:
+                raise ValueError(f"Rules.{f}: True needs mc_sampler=True (a sensing rule of the original "
+                                 "simulator's humans and observation agent)")
+
+
+#: The sensing rules of the original's simulated human and observation agent (``Rules.sense_*``: R1, R2, R3).
+SAMPLER_SENSING = ("sense_unstored_grasp_fails", "sense_warn_keeps_bits", "sense_withdrawn_grasp_idle")
 
 
 #: The original simulator's sampler (see the module docstring), the simulation study's humans; its world tables as
 #: the original read them (``sampler_min_without_taskrobot``: the files' 0.01 transitions impossible; since
-#: 2026-12-20, with a calibration re-measured for it).
-MC_SAMPLER_RULES = Rules(mc_sampler=True, sampler_min_without_taskrobot=True)
+#: 2026-12-20, with a calibration re-measured for it) and the sensing rules R1-R3 of its simulated human and
+#: observation agent (``sense_*``; since 2026-12-20, calibration re-fitted for them).
+MC_SAMPLER_RULES = Rules(mc_sampler=True, sampler_min_without_taskrobot=True, sense_unstored_grasp_fails=True,
+                         sense_warn_keeps_bits=True, sense_withdrawn_grasp_idle=True)
 
 
 #: Leaf values of the bounded lookahead (``HumanConfig.leaf``, ``lookahead_q``).

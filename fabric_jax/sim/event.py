@@ -7,7 +7,9 @@ runs, ``calibrate``); the step ends when the action is done or after the
 same-action timeout, plus the decision latency. A placement lands in the right tray
 with a probability that follows expertise and fatigue (human) or ``robot_accuracy``.
 
-``true_observables`` is the event backend's sensing (what the human's action shows before recognition).
+``true_observables`` is the event backend's sensing (what the human's action shows before recognition),
+``sensed_grasp_failed`` the 6-bit code's grasp outcome (both with the original sampler's sensing rules,
+``humans.model.Rules.sense_*``).
 ``EventParams`` is a pytree (vmappable); ``calibrate(step_table)`` fits its duration
 and outcome parameters and the belt wait from a step table of MJX rollouts
 (``calibration_table``), in the world the runs used (its hand-speed law), and ``save_calibration`` /
@@ -30,7 +32,8 @@ from fabric_jax import struct
 from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
 __all__ = ["EventParams", "default_event_params", "sample_duration", "human_accuracy", "calibrate",
-           "calibration_table", "save_calibration", "load_calibration", "CalibrationError", "true_observables"]
+           "calibration_table", "save_calibration", "load_calibration", "CalibrationError", "true_observables",
+           "sensed_grasp_failed", "unstored_grasp"]
 
 N_H = len(HUMAN_ACTIONS)
 
@@ -128,7 +131,7 @@ def human_accuracy(params: EventParams, expertise, fatigue):
     return jnp.clip(acc, 0.0, 1.0)
 
 
-def true_observables(h, s, away, sampler: bool):
+def true_observables(h, s, away, sampler: bool, rules=None, prev_h=None, ends_unstored=None):
     """The event backend's sensing before recognition: ((5,) bool detected / looking around / grasp attempt /
     warning / idle, away after the step (bool)).
 
@@ -143,6 +146,12 @@ def true_observables(h, s, away, sampler: bool):
     it idles (no observable at all) until a grasp attempt, a look around or a warning brings it back; the
     look around that brings it back faces the station (detected + idle, not looking around). Without the
     sampler a human in Recovery, or walking away, is not detected and nothing else is reported.
+
+    rules (``humans.model.Rules``, static; None: none of its sensing rules), with the sampler: ``
+    sense_warn_keeps_bits`` (R2) a detected warning right after a look around (prev_h, the previous step's action
+    in the package, -1 at its start) keeps looking around, right after a grasp keeps the grasp attempt (its
+    outcome: ``sensed_grasp_failed``); ``sense_withdrawn_grasp_idle`` (R3) a detected grasp in the step the
+    package ends without the human storing it (ends_unstored, bool) reads detected + idle.
     """
     ga, look, idle, walk, warn = (HUMAN_ACTIONS.index(a) for a in ("graspAttempt", "lookAround", "idle",
                                                                    "walkAway", "warnRobot"))
@@ -154,9 +163,41 @@ def true_observables(h, s, away, sampler: bool):
         away_next = jnp.zeros_like(away)
         detected = (h != walk) & (s != HUMAN_STATES.index("Recovery"))
         looking = h == look
-    true5 = jnp.stack([detected, looking, detected & (h == ga), detected & (h == warn),
-                       detected & ((h == idle) | (h == look))])
-    return true5, away_next
+    grasp, warning, idling = detected & (h == ga), detected & (h == warn), detected & ((h == idle) | (h == look))
+    if sampler and rules is not None and rules.sense_warn_keeps_bits:
+        keep = warning & (jnp.asarray(prev_h) >= 0)
+        looking = looking | (keep & (prev_h == look))
+        grasp = grasp | (keep & (prev_h == ga))
+    if sampler and rules is not None and rules.sense_withdrawn_grasp_idle:
+        withdrawn = detected & (h == ga) & jnp.asarray(ends_unstored, bool)
+        looking, grasp, warning = looking & ~withdrawn, grasp & ~withdrawn, warning & ~withdrawn
+        idling = idling | withdrawn
+    return jnp.stack([detected, looking, grasp, warning, idling]), away_next
+
+
+def unstored_grasp(h, s):
+    """bool: a grasp attempt (h) after which the human has not stored the package (s, its state after the step,
+    is not GlobalSuccess): R1's failed grasp (``Rules.sense_unstored_grasp_fails``; the MJX backend uses it too)."""
+    return (h == HUMAN_ACTIONS.index("graspAttempt")) & (s != HUMAN_STATES.index("GlobalSuccess"))
+
+
+def sensed_grasp_failed(h, s, rules=None, prev_h=None, prev_failed=None):
+    """bool: the 6-bit code's "grasp failed" flag of a step (rules: ``humans.model.Rules`` with the original's
+    sampler, static; None without it: none of its sensing rules).
+
+    h: the human action carried out; s: the human's state after the step. The grasp failed when the human's MDP
+    moved to FailedToGrasp; with ``rules.sense_unstored_grasp_fails`` (R1) whenever it did not store the package
+    (s is not GlobalSuccess), as the original's HumanAgent reported it. With ``rules.sense_warn_keeps_bits``
+    (R2) a warning right after a grasp (prev_h) keeps that grasp's flag (prev_failed, bool).
+    """
+    ga, warn = HUMAN_ACTIONS.index("graspAttempt"), HUMAN_ACTIONS.index("warnRobot")
+    if rules is not None and rules.sense_unstored_grasp_fails:
+        failed = unstored_grasp(h, s)
+    else:
+        failed = (h == ga) & (s == HUMAN_STATES.index("FailedToGrasp"))
+    if rules is not None and rules.sense_warn_keeps_bits:
+        failed = failed | ((h == warn) & (prev_h == ga) & jnp.asarray(prev_failed, bool))
+    return failed
 
 
 # --------------------------------------------------------------------------- calibration

@@ -53,6 +53,7 @@ import numpy as np
 from fabric_jax.humans import spec as hspec
 from fabric_jax.sim import physics as P
 from fabric_jax.sim import sensing as sens
+from fabric_jax.sim.event import unstored_grasp
 from fabric_jax.sim.rollout import Resolution, Scenario
 from fabric_jax.sim.scene import SceneConfig, load_scene
 from fabric_jax.sim.tasks import TaskConfig
@@ -220,11 +221,19 @@ class MjxBackend:
         env_p = ctx["env"]
         obs5 = sense_flip(k_conf, true5, env_p.p_miss, env_p.p_false)
         placed_by = jnp.where(c["sub_success"] | c["sub_fail"], c["placed_by"], P.HOLDER_NONE).astype(jnp.int32)
+        # the 6-bit code's grasp outcome: the physics' failed grip; with the original sampler's R1
+        # (Rules.sense_unstored_grasp_fails) every grasp that does not store the package reads failed, as in the
+        # event backend (sim.event.unstored_grasp). Its R2 and R3 are not applied here: MJX reads the
+        # looking / grasp / warning / idle bits off the hand and head over the step's ticks, not off action labels
+        rules = scenario.human_config.rules
+        grasp_failed = c["grasp_failed"]
+        if rules.mc_sampler and rules.sense_unstored_grasp_fails:
+            grasp_failed = grasp_failed | unstored_grasp(h_phys, hs.s)
         return Resolution(
             env=s, duration=c["tick"].astype(jnp.float32) * dt, obs5=obs5, sub_success=c["sub_success"],
             sub_fail=c["sub_fail"], placed_by=placed_by, placed_ok=c["sub_success"], action_duration=c["adur"],
             poses=_poses(s) if scenario.log_poses and scenario.log_steps else None,
-            grasp_failed=c["grasp_failed"])
+            grasp_failed=grasp_failed)
 
 
 # ----------------------------------------------------------------------------------------------

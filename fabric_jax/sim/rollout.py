@@ -34,7 +34,12 @@ One decision step:
    look-around while away still sets looking around). Every sensed observable is then flipped
    independently (``EnvParams.p_miss`` / ``p_false``); gestures of an undetected human are not
    reported. Then the 9-bit code, the A-POMDP observation class and the 6-bit ABPS code (the
-   grasp's true outcome, the human MDP moving to FailedToGrasp, gives "grasp failed");
+   grasp's true outcome, the human MDP moving to FailedToGrasp, gives "grasp failed"). With the
+   original's sampler its sensing rules (``humans.model.Rules.sense_*``, on in ``MC_SAMPLER_RULES``;
+   ``sim.event.true_observables``, ``sensed_grasp_failed``): R1 a grasp that does not store the package
+   reads failed, R2 a warning right after a look around / a grasp keeps its looking / grasp bits (the
+   backend's state carries the package's previous action), R3 a grasp in the step the package ends
+   unstored reads detected + idle;
 5. the team reward (+6 subtask success, -6 failure, -3 per warning), discounted per
    decision step inside the task: U = sum_t gamma^t r_t (``EnvParams.gamma``);
 6. the robot updates its belief (reset to b0 when a new cube arrives).
@@ -69,6 +74,7 @@ from fabric_jax.humans.model import (HumanConfig, HumanState, TableType, ground_
 from fabric_jax.models import observations as obsmod
 from fabric_jax.sim import controllers as ctl
 from fabric_jax.sim.event import EventParams, human_accuracy, sample_duration, sample_robot_duration
+from fabric_jax.sim.event import sensed_grasp_failed
 from fabric_jax.sim.event import true_observables as event_true_observables  # sensing.true_observables: MJX's
 from fabric_jax.sim.params import EnvParams, as_env_params
 from fabric_jax.sim.scene import SceneConfig
@@ -87,7 +93,6 @@ _FAIL = hspec.state("GlobalFail")
 _RECOVERY = hspec.state("Recovery")
 _TASKHUMAN = hspec.state("TaskHuman")
 _TIRED = hspec.state("Tired")
-_FAILED = hspec.state("FailedToGrasp")
 
 
 class ScenarioError(ValueError):
@@ -279,7 +284,8 @@ class EventBackend:
 
     bparams: ``EnvParams``. State: dict(wait = s the current cube has waited, carry = s the human
     still needs to finish a placement in progress, 0 when not carrying, away = the human walked away and is
-    still out of range: ``fabric_jax.sim.event.true_observables``). A human grasp that
+    still out of range: ``fabric_jax.sim.event.true_observables``; prev_h / prev_failed = the package's previous
+    human action, -1 at its start, and its grasp-failed flag, for the sampler's sensing rule R2). A human grasp that
     reaches GlobalSuccess takes the cube; the placement completes when the grasp action's
     duration is over: a placement longer than the same-action timeout spans several decision
     steps, during which the human goes on carrying (sensed: detected + grasp; the robot cannot
@@ -299,7 +305,8 @@ class EventBackend:
 
     @staticmethod
     def init(key, ctx, scenario, task_index):
-        return dict(wait=jnp.float32(0), carry=jnp.float32(0), rcarry=jnp.float32(0), away=jnp.bool_(False))
+        return dict(wait=jnp.float32(0), carry=jnp.float32(0), rcarry=jnp.float32(0), away=jnp.bool_(False),
+                    prev_h=jnp.int32(-1), prev_failed=jnp.bool_(False))
 
     @staticmethod
     def human_busy(env):
@@ -346,16 +353,20 @@ class EventBackend:
         human_fail = (hs.s == _FAIL) & ~placed & ~held & scenario.task_config.give_up_fails
         sub_success = placed & ok
         sub_fail = (placed & ~ok) | lost | human_fail
-        # sensing (fabric_jax.sim.event.true_observables): with the original's sampler a walked-away human
-        # stays out of range while it idles
-        true5, away = event_true_observables(h, hs.s, env["away"], scenario.human_config.rules.mc_sampler)
+        end = sub_success | sub_fail
+        # sensing (fabric_jax.sim.event.true_observables, sensed_grasp_failed): with the original's sampler a
+        # walked-away human stays out of range while it idles, and its sensing rules (Rules.sense_*) apply
+        rules = scenario.human_config.rules
+        srules = rules if rules.mc_sampler else None
+        true5, away = event_true_observables(h, hs.s, env["away"], rules.mc_sampler, srules, env["prev_h"],
+                                             end & ~human_places)
         obs5 = sense_flip(k_conf, true5, envp.p_miss, envp.p_false)
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
-        grasp_failed = (h == _GA) & (hs.s == _FAILED)
-        end = sub_success | sub_fail
+        grasp_failed = sensed_grasp_failed(h, hs.s, srules, env["prev_h"], env["prev_failed"])
         zero = jnp.float32(0.0)
         return Resolution(env=dict(wait=jnp.where(end, zero, elapsed), carry=jnp.where(end, zero, carry_next),
-                                   rcarry=jnp.where(end, zero, r_next), away=away & ~end),
+                                   rcarry=jnp.where(end, zero, r_next), away=away & ~end,
+                                   prev_h=jnp.where(end, -1, h).astype(jnp.int32), prev_failed=grasp_failed & ~end),
                           duration=dur, obs5=obs5,
                           sub_success=sub_success, sub_fail=sub_fail, placed_by=placed_by, placed_ok=ok,
                           action_duration=jnp.where((d_raw < timeout) & ~carrying & ~gave_up, d_raw, 0.0),

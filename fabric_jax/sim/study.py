@@ -42,7 +42,7 @@ __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SI
            "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
            "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS",
-           "SIM_STATE_HUMANS", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT"]
+           "SIM_STATE_HUMANS", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT", "SENSING_RULE_FIELDS", "sensing_rules_of"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -108,22 +108,40 @@ SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", 
 SIM_SAMPLER_MIN_WITHOUT_TASKROBOT = True
 
 
+#: The sensing rules of the original's simulated human and observation agent by their names in
+#: ``benchmarks/bench_fidelity.py --decompose`` (``humans.model.Rules`` fields, ``SAMPLER_SENSING``).
+SENSING_RULE_FIELDS = dict(R1="sense_unstored_grasp_fails", R2="sense_warn_keeps_bits", R3="sense_withdrawn_grasp_idle")
+
+
 def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon: float = SIM_HUMAN_EPSILON,
                             horizon: int = SIM_HUMAN_HORIZON, leaf: str = SIM_HUMAN_LEAF,
                             belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT,
-                            sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT):
+                            sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT,
+                            sensing_rules: tuple[str, ...] | None = None):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
     (``humans.model.MC_SAMPLER_RULES``; ``sampler_min_without_taskrobot``: its world tables as the original read
-    them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``), its action noise and planning horizon (``HumanConfig.horizon``,
-    ``leaf``), and no fatigue or annoyance across tasks (the original trained its models with
-    ``useTransitionFunction`` off)."""
+    them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``; ``sensing_rules``: which of R1, R2, R3 (``SENSING_RULE_FIELDS``)
+    its sensing follows, default ``MC_SAMPLER_RULES``' own), its action noise and planning horizon
+    (``HumanConfig.horizon``, ``leaf``), and no fatigue or annoyance across tasks (the original trained its models
+    with ``useTransitionFunction`` off)."""
     import dataclasses as dc
 
     from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
 
     rules = dc.replace(MC_SAMPLER_RULES, sampler_min_without_taskrobot=bool(sampler_min_without_taskrobot))
+    if sensing_rules is not None:
+        bad = [r for r in sensing_rules if r not in SENSING_RULE_FIELDS]
+        if bad:
+            raise ValueError(f"simulation_human_config: field 'sensing_rules': unknown {bad} (expected a subset of "
+                             f"{sorted(SENSING_RULE_FIELDS)})")
+        rules = dc.replace(rules, **{f: r in sensing_rules for r, f in SENSING_RULE_FIELDS.items()})
     return HumanConfig(rules=rules, temperature=temperature, epsilon=epsilon, fatigue=False,
                        annoyance=False, horizon=horizon, leaf=leaf, belief_weight=belief_weight)
+
+
+def sensing_rules_of(rules) -> tuple[str, ...]:
+    """The names (R1, R2, R3) of the sensing rules a ``humans.model.Rules`` follows."""
+    return tuple(r for r, f in SENSING_RULE_FIELDS.items() if getattr(rules, f))
 
 
 def simulation_scenario(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", log_steps: bool = True,

@@ -119,18 +119,19 @@ def test_simulation_study_runs_on_the_mjx_backend_with_one_storage_tray(library)
                                 scene=SceneConfig(tray_x=(0.0,), belt_start=-0.4, belt_end=0.3, wait_time=4.0))
     pid = np.array([0, 1], np.int32)
     tid = np.array([15, 0], np.int32)
-    steps, tasks = rollout_pairs(jax.random.key(0), library, known_types().traits, pid, tid, sc)
-    assert np.all(np.asarray(tasks.n_subtasks) <= 1)
+    steps, tasks = rollout_pairs(jax.random.key(2), library, known_types().traits, pid, tid, sc)  # key 2: a grasp
+    assert np.all(np.asarray(tasks.n_subtasks) <= 1)  # that does not store the package
     valid = np.asarray(steps.valid)
     codes = np.asarray(steps.code6)[valid]
     assert valid.sum() > 0 and codes.min() >= 0 and codes.max() < 64
     assert np.all(np.isfinite(np.asarray(tasks.utility)))
     # the sampler's R1 in MJX too: a grasp that does not store the package never reads "grasped successfully"
+    # (MJX's grip already fails unless the human is in GlobalSuccess; R1 covers a grasp cut before the grip closes)
     from fabric_jax.humans.spec import state
 
     unstored = (np.asarray(steps.human_action)[valid] == 0) & (np.asarray(steps.human_state)[valid]
                                                                != state("GlobalSuccess"))
-    assert not np.any(codes[unstored] & 4), codes[unstored]
+    assert unstored.any() and not np.any(codes[unstored] & 4), codes[unstored]
 
 
 def test_grasp_planning_gets_an_answer_that_follows_expertise():

@@ -41,7 +41,9 @@ greedy on the upper bound, observation by weighted excess gap, until the gap is 
 gamma^-t; their beliefs join the set, and both bounds are backed up only at the beliefs on the paths, deepest
 level first (one ``lax.cond``-guarded backup per level, a ``fori_loop`` up the paths), then the sweeps. An
 iteration's cost is then set by the trials' depth, not by the belief set's size (only the sweeps and the sawtooth's
-anchors grow with it). RockSample(5,7), 10 CPU s, 256 beliefs: lower 25.6-26.1 over seeds (walkers 22.5-22.9).
+anchors grow with it). RockSample(5,7), 10 CPU s, 256 beliefs: lower 25.3-26.2 over seeds 0-3 and reruns
+(walkers, 64 beliefs: 22.5; SARSOP 25.66); 100 CPU s: 26.25 (SARSOP 26.25). Tag 10 s: -6.35 to -6.52 (SARSOP
+-6.22), 100 s: -6.12 (SARSOP -6.21). Opt-in: on the user-study A-POMDP at 10 s its upper bound was 0.2 looser.
 
 The loop stops when the gap at ``b0`` is within ``atol + tol * max(|lower|, |upper|)``,
 when neither bound at ``b0`` moved by more than ``stall_tol`` (relative) for
@@ -765,31 +767,27 @@ def _lower_backup(tb: Tables, st: PBVIState, config: PBVIConfig, sel=None):
 
     inp = tb.inp
     n_sel = NB if sel is None else sel.shape[0]
+    lists = inp.obs_idx is not None  # O as lists: sums over each (a, s')'s non-zero observations, O(S kO) not O(S Z)
+    kO = inp.obs_idx.shape[-1] if lists else 0
+    col = jnp.arange(S)[None, None, :, None]
+    # the lists' successor values gather (A, Z, L, K) entries, which pays off over many beliefs only
+    al_z = al.T[inp.obs_state] if lists and n_sel >= _OBS_LIST_BELIEFS else None  # rows of al^T: contiguous
 
     def succ_values(Bc):  # (C, A, Z, K): sum_s' P(s' | b, a) O[a, s', z] alpha_k(s')
+        if al_z is not None:
+            p = _pred(inp, Bc)  # (C, A, S')
+            pz = jnp.take_along_axis(p, inp.obs_state.reshape(1, A, -1), axis=2).reshape((-1,) + inp.obs_state.shape)
+            return jnp.einsum("cazl,azlk->cazk", pz * inp.obs_prob[None], al_z)
         tau = _pred(inp, Bc)[:, :, None, :] * tb.Oz[None]  # (C, A, Z, S') unnormalised successors
         return jnp.einsum("cazt,kt->cazk", tau, al)
 
     def obs_sum(idx):  # (C, A, Z) -> (C, A, S'): sum_z O[a, s', z] alpha_idx(a, z)(s')
-        if S > 256:  # an einsum: the product-then-sum took 7x longer (RockSample(5,7), 2 beliefs: 2.7 vs 0.37 ms)
-            return jnp.einsum("cazs,azs->cas", al[idx], tb.Oz)
-        return jnp.sum(al[idx] * tb.Oz[None], axis=2)  # small models (the A-POMDPs): the pipeline's programs as before
-
-    if inp.obs_idx is not None:  # O as lists: sums over each (a, s')'s non-zero observations only, O(S kO) not O(S Z)
-        kO = inp.obs_idx.shape[-1]
-        col = jnp.arange(S)[None, None, :, None]
-
-        def obs_sum(idx):  # noqa: F811
+        if lists:
             vz = jnp.take_along_axis(idx, inp.obs_idx.reshape(1, A, S * kO), axis=2).reshape(idx.shape[0], A, S, kO)
             return jnp.sum(al[vz, col] * inp.obs_val[None], axis=-1)
-
-        if n_sel >= _OBS_LIST_BELIEFS:  # the (A, Z, L, K) gather pays off over many beliefs only
-            al_z = al.T[inp.obs_state]  # each vector at the states that can give z after a (rows of al^T)
-
-            def succ_values(Bc):  # noqa: F811
-                p = _pred(inp, Bc)  # (C, A, S')
-                pz = jnp.take_along_axis(p, inp.obs_state.reshape(1, A, -1), axis=2).reshape((-1,) + inp.obs_state.shape)
-                return jnp.einsum("cazl,azlk->cazk", pz * inp.obs_prob[None], al_z)
+        if S > 256:  # an einsum: the product-then-sum took 7x longer (RockSample(5,7), 2 beliefs: 2.7 vs 0.37 ms)
+            return jnp.einsum("cazs,azs->cas", al[idx], tb.Oz)
+        return jnp.sum(al[idx] * tb.Oz[None], axis=2)  # small models (the A-POMDPs): the pipeline's programs
 
     def chunk_fn(Bc):
         vals = jnp.where(av, succ_values(Bc), _NEG)
@@ -1510,7 +1508,8 @@ def _successor_support(inp: SolverInputs):
         si, sv = lists[0][i], lists[1][i]
         out = np.zeros((b.shape[0], A, S))
         for a in range(A):
-            np.add.at(out[:, a], (slice(None), si[a].reshape(-1)), (b[:, :, None] * sv[a][None]).reshape(b.shape[0], -1))
+            w = (b[:, :, None] * sv[a][None]).reshape(b.shape[0], -1)
+            np.add.at(out[:, a], (slice(None), si[a].reshape(-1)), w)
         return out
 
     best, obs = 0, 0

@@ -5,7 +5,7 @@
 #   N2: the same grid with 5 physics steps of 0.02 s per tick, the depth lever, about 5 minutes;
 #   N6: the grid with the CG constraint solver (SceneConfig.solver), at 10 x 0.01 s and 5 x 0.02 s substeps;
 #   N7: the grid with XLA command buffers (CUDA graphs) over while-loops and conditionals, Newton and CG 5 x 0.02 s;
-#   N8: bounded rounds (2) with CG at 10 x 0.01 s and 5 x 0.02 s (+ command buffers), then experiment=paper; N8b: that pipeline again on the same warm machine (caches filled);
+#   N8: bounded rounds (2) with CG at 10 x 0.01 s, then experiment=paper (N8_FULL=1: then 5 x 0.02 s, command buffers); N8b: that pipeline again on the same warm machine (caches filled);
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
 #   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
@@ -75,27 +75,27 @@ elif [ "$part" = N7 ]; then  # issue 19's launch lever (about 5 minutes): the gr
   grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task" "$out/mjx_grid_cb_cg_5x002.log"
 elif [ "$part" = N8 ] || [ "$part" = N8b ]; then  # issue 19 (< 9 min): bounded rounds (abps.mjx_rounds=2: 2 rounds
   # instead of 3, the models within sampling error of the fixed point) with CG at 10 x 0.01 s (the paper experiment's
-  # physics) and at 5 x 0.02 s, XLA command buffers on the latter; then experiment=paper, per stage. N8b: the pipeline
-  # again in a new run directory on the same warm machine (compile caches filled by N8)
+  # physics); then experiment=paper, per stage; then (N8_FULL) 5 x 0.02 s and XLA command buffers on it. N8b: the
+  # pipeline again in a new run directory on the same warm machine (compile caches filled by N8)
   cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
   if [ "$part" = N8 ]; then
     run mjx_grid_r2_cg 150 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
       --max-rounds 2 --solver CG --out "$out/mjx_grid_r2_cg.json"
     grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg.log"
-    if [ -n "${N8_FULL:-}" ]; then  # the 5 x 0.02 s grid without command buffers (the baseline of the next run)
-      run mjx_grid_r2_cg5 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
-        --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5.json"
-      grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5.log"
-    fi
-    XLA_FLAGS="$cb" run mjx_grid_r2_cg5_cb 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 \
-      --no-warm --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5_cb.json"
-    grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5_cb.log"
   fi
   d=/tmp/paper_$part; rm -rf "$d"
   SECONDS=0
   run "paper_$part" 270 python3 -m pipelines.train experiment=paper hydra.run.dir="$d" progress=false
   echo "paper pipeline wall s: $SECONDS (limit 270; goal 120 end to end)"
   paper_stages "paper_$part" "$d"
+  if [ "$part" = N8 ] && [ -n "${N8_FULL:-}" ]; then
+    run mjx_grid_r2_cg5 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+      --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5.json"
+    grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5.log"
+    XLA_FLAGS="$cb" run mjx_grid_r2_cg5_cb 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 \
+      --no-warm --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5_cb.json"
+    grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5_cb.log"
+  fi
 elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
   # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \

@@ -19,13 +19,11 @@ from __future__ import annotations
 import dataclasses
 import logging
 
-import jax
 import numpy as np
-import pandas as pd
 
 from fabric_jax.abps.library import Library, check_library
 from fabric_jax.abps.observation_model import ObservationModel, check_models, fit_observation_model
-from fabric_jax.abps.performance import PerformanceModel, fit_performance
+from fabric_jax.abps.performance import fit_performance
 from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.humans.model import HumanType, TableType
 

@@ -33,8 +33,7 @@ the step logs never leave the devices.
 from __future__ import annotations
 
 import functools
-import math
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

@@ -314,6 +314,8 @@ def fit_humans(c):
 
     over = c.get("humans") or {}
     over = OmegaConf.to_container(over, resolve=True) if OmegaConf.is_config(over) else dict(over)
+    if over.get("sensing_rules") is not None:
+        over["sensing_rules"] = tuple(over["sensing_rules"])
     return st.simulation_human_config(**over)
 
 

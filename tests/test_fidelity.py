@@ -340,6 +340,11 @@ def test_calibrate_humans_overrides_the_study_humans_and_refuses_unknown_keys():
     meta = _humans_meta(c)
     assert meta["belief_weight"] == 0.3 and meta["sampler_min_without_taskrobot"] is True
     assert fit_humans(OmegaConf.structured(CalibrateConf())) == st.simulation_human_config()
+    r1 = fit_humans(OmegaConf.structured(CalibrateConf(humans=dict(sensing_rules=["R1"]))))
+    assert r1 == st.simulation_human_config(sensing_rules=("R1",)) and _humans_meta(
+        OmegaConf.structured(CalibrateConf(humans=dict(sensing_rules=["R1"]))))["sensing_rules"] == ["R1"]
+    with pytest.raises(ValueError, match="sensing_rules.*R9"):
+        fit_humans(OmegaConf.structured(CalibrateConf(humans=dict(sensing_rules=["R9"]))))
     bad = OmegaConf.create(dict(calibrate=OmegaConf.structured(CalibrateConf(humans=dict(tempreature=1.0))),
                                 fidelity=OmegaConf.structured(FidelityConf())))
     assert any("calibrate.humans.tempreature" in p for p in check(bad))

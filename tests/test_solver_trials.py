@@ -106,3 +106,15 @@ def test_upper_bound_at_the_likeliest_observations_is_the_sawtooth_or_looser_but
     assert np.all(part >= full - 1e-4) and np.all(part <= fib + 1e-4) and np.all(full <= fib + 1e-4)
     np.testing.assert_allclose(part[v][covered[v]], full[v][covered[v]], rtol=1e-5, atol=1e-5)
     assert covered[v].any() and (~covered[v]).any() and np.any(part[v][~covered[v]] > full[v][~covered[v]] + 1e-4)
+
+
+def test_cli_expansion_auto_uses_trials_from_256_states_and_says_so(tmp_path, capsys):
+    """``fabric-solve --expansion auto`` (the default): the trial search for models of >= 256 states (where it beat
+    the walkers and SARSOP's 100 s bound), the walkers below, and the choice in the log."""
+    from fabric_jax.solvers.cli import AUTO_TRIALS_STATES, auto_expansion, main
+
+    assert (auto_expansion(AUTO_TRIALS_STATES - 1), auto_expansion(AUTO_TRIALS_STATES)) == ("walkers", "trials")
+    assert auto_expansion(3328) == "trials" and auto_expansion(12) == "walkers"
+    assert main(["generator:rock_sample:n=2,k=1", "--max-iter", "4", "--belief-points", "16",
+                 "--out", str(tmp_path / "rs21.policy")]) == 0
+    assert "expansion: walkers (auto," in capsys.readouterr().err

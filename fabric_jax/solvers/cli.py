@@ -81,6 +81,17 @@ def generated_model(spec: str):
         raise ValueError(f"{spec!r}: {e}") from None
 
 
+#: ``--expansion auto`` uses the trial search from this many states up: on RockSample(5,7) (3,328 states), Tag (870)
+#: and RockSample(7,8) (12,545) its lower bound beats the walkers' at 10 s and SARSOP's at 100 s (BENCHMARKS.md,
+#: 2026-12-20); below it the walkers stay (on the 12-state A-POMDP their upper bound is the tighter one)
+AUTO_TRIALS_STATES = 256
+
+
+def auto_expansion(n_states: int) -> str:
+    """``PBVIConfig.expansion`` that ``--expansion auto`` picks for a model of ``n_states`` states."""
+    return "trials" if int(n_states) >= AUTO_TRIALS_STATES else "walkers"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="fabric-solve",
@@ -107,9 +118,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-belief-points", type=int, default=None, metavar="N",
                    help="under --time-limit, the belief set doubles when full up to N (default: what the memory "
                         "limit and the time left allow; N = --belief-points: never)")
-    p.add_argument("--expansion", choices=("walkers", "trials"), default="walkers",
-                   help="where iterations back up: walkers (the whole belief set, one step of each walker; default) "
-                        "or trials (HSVI/SARSOP-style deep trials from b0, backups along their paths, deepest first)")
+    p.add_argument("--expansion", choices=("auto", "walkers", "trials"), default="auto",
+                   help="where iterations back up: walkers (the whole belief set, one step of each walker), trials "
+                        "(HSVI/SARSOP-style deep trials from b0, backups along their paths, deepest first), or auto "
+                        f"(default: trials for models of >= {AUTO_TRIALS_STATES} states, walkers below)")
     p.add_argument("--trials", type=int, default=None, metavar="N", help="trials side by side per iteration "
                    "(--expansion trials; default 2)")
     p.add_argument("--trial-depth", type=int, default=None, metavar="D", help="a trial's step cap (default 60)")
@@ -181,6 +193,11 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
         raise ValueError(f"{path}: the file defines an {type(model).__name__} (no observations); "
                          "fabric-solve solves POMDPs")
     check_solvable(model)
+    options = dict(options or {})
+    if options.get("expansion") == "auto":
+        options["expansion"] = auto_expansion(model.n_states)
+        if log is not None:
+            log(f"expansion: {options['expansion']} (auto, {model.n_states} states)")
     key = jax.random.PRNGKey(seed)
     if max_iter is None:
         max_iter = 300 if time_limit is None else 2**31 - 1

@@ -56,7 +56,7 @@ def compute(ctx: engine.StageContext) -> dict:
             common.stage_key(cfg, "abps_models"), lib, humans, scenario=sc, n_tasks=int(ac.n_tasks),
             perf_kind=str(ac.performance), obs_code=str(ac.obs_code), smoothing=float(ac.smoothing),
             return_logs=True, type_names=names,
-            **({"max_rounds": int(ac.mjx_rounds)} if int(ac.get("mjx_rounds", 0)) > 0 and sc.backend == "mjx" else {}))
+            max_rounds=(int(ac.get("mjx_rounds", 0)) or None) if sc.backend == "mjx" else None)
         bar.update(n_pairs * int(ac.n_tasks))
     tt.to_parquet(ctx.out / "tasks.parquet")
     if sc.backend == "mjx":  # the event backend's stand-in for this MJX world (evaluate's abps.evaluation=event_mjx)

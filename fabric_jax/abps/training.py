@@ -26,9 +26,9 @@ from fabric_jax.abps.observation_model import ObservationModel, check_models, fi
 from fabric_jax.abps.performance import fit_performance
 from fabric_jax.abps.tables import TASK_COLUMNS, task_table
 from fabric_jax.humans.model import HumanType, TableType
+from fabric_jax.sim.rollout import Scenario, n_humans, pair_grid, rollout
 
 log = logging.getLogger("fabric_jax.abps.training")
-from fabric_jax.sim.rollout import Scenario, n_humans, pair_grid, rollout
 
 __all__ = ["train_abps", "training_setup", "fit_grid", "types_array", "OBS_CODES"]
 
@@ -119,7 +119,7 @@ def train_abps(key, library: Library, types, scenario: Scenario | None = None, n
         pid, tid, _ = pair_grid(n_p, n_t)
         rounds = {} if max_rounds is None else dict(max_rounds=int(max_rounds), check_fixed_point=False)
         steps, tasks, info = rollout_pairs_parallel(key, library.robot_policies, humans, pid, tid, sc, **rounds)
-        n_all = int(np.asarray(steps.valid).shape[0] * np.asarray(steps.valid).shape[1])
+        n_all = len(pid) * sc.n_tasks
         log.info("train_abps: MJX grid of %d tasks in %d rounds (settled after each: %s; %d kept at the history the "
                  "last round implied)", n_all, info["rounds"], info["settled"], n_all - info["settled"][-1])
     else:

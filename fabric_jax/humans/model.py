@@ -122,7 +122,7 @@ class Rules:
     world of the calibrations and figures before 2026-12-20.
 
     sense_* (with ``mc_sampler``; the simulation study's 6-bit code, ``sim.event.true_observables`` and
-    ``sampler_grasp_failed``): the original's simulated human and observation agent recorded (found in its exp4
+    ``sim.event.sensed_grasp_failed``): the original's simulated human and observation agent recorded (found in its exp4
     logs, ``benchmarks/bench_fidelity.py --decompose``): ``sense_unstored_grasp_fails`` (R1) a grasp reads
     "grasp failed" unless it stores the package (its HumanAgent reported every outcome but GlobalSuccess as a
     failed grasp); ``sense_warn_keeps_bits`` (R2) a warning right after a look around or a grasp keeps that

@@ -96,7 +96,8 @@ SIM_HUMAN_LEAF = "random"
 SIM_HUMAN_BELIEF_WEIGHT = 0.3
 
 #: ``simulation_human_config(**SIM_BELIEF_HUMANS)``: the belief humans (the default since 2026-12-20).
-SIM_BELIEF_HUMANS = dict(temperature=1.1, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.3)
+SIM_BELIEF_HUMANS = dict(temperature=SIM_HUMAN_TEMPERATURE, epsilon=SIM_HUMAN_EPSILON, horizon=SIM_HUMAN_HORIZON,
+                         leaf=SIM_HUMAN_LEAF, belief_weight=SIM_HUMAN_BELIEF_WEIGHT)
 #: The humans that know their state (the default until 2026-12-19): an 8-step lookahead from the random policy's
 #: value, softmax at temperature 2.0, no uniform noise, chosen by likelihood on the original's logged actions
 #: (-0.538 nats per action on the fit half, -0.568 held out; solved Q's best -0.615 / -0.637).

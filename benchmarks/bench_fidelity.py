@@ -80,20 +80,23 @@ def parse_raw_steps(raw_dir: Path):
             if who == "MANAGER":
                 cur = dict(task=tid, p=SIM_POLICIES.index(strip(r[col["robot_model"]]).replace(".pomdpx", "")),
                            t=SIM_TYPES.index(strip(r[col["human_model"]]).replace(".POMDPx", "")), human={}, obs={},
-                           outcome="fail")
+                           outcome="fail", ended=False)
                 tasks.append(cur)
                 last = None
             elif cur is None or tid != cur["task"]:
                 continue
-            elif who == "HUMAN" and (r[ts], r[ts + 1]) != last:
+            status = strip(r[col["task_status"]])
+            if status in ("SUCCESS", "FAIL") and not cur["ended"]:  # the first end report, whoever sent it
+                cur["ended"] = True  # (a robot's success is often reported by SENSORS rows only)
+                cur["outcome"] = "fail" if status == "FAIL" else (
+                    "human" if strip(r[col["who_succeeded"]]) == "human" else "robot")
+            if who == "HUMAN" and (r[ts], r[ts + 1]) != last:
                 last = (r[ts], r[ts + 1])
                 cur["human"][int(r[col["step_count"]])] = (HUMAN_STATES.index(strip(r[col["belief_state"]])),
                                                           int(strip(r[col["taken_action"]])))
             elif who == "OBSERVATION":
                 ob = r[col["human_observables"]].strip("[]").split(",")
                 cur["obs"][int(r[col["step_count"]])] = sum((o.strip() == "True") << i for i, o in enumerate(ob))
-                if strip(r[col["task_status"]]) == "SUCCESS":
-                    cur["outcome"] = "human" if strip(r[col["who_succeeded"]]) == "human" else "robot"
     return [dict(p=k["p"], t=k["t"], outcome=k["outcome"],
                  steps=[(*k["human"][j], k["obs"].get(j, -1)) for j in sorted(k["human"])]) for k in tasks]
 
@@ -147,9 +150,10 @@ def replay_codes(steps, stored_by_human: bool, rules=()):
 def decompose(raw_dir: Path) -> dict:
     """What the held-out TV is made of, from the original's own logs: its logged observations against its ``.mat``
     (how far the logs reproduce the reference), its logged (state, action) steps through our sensing (the floor our
-    sensing puts under any human model) and with each of ``SENSING_RULES`` added; the package outcomes and actions
-    per package per type."""
-    from fabric_jax.fidelity.metrics import cell_split
+    sensing puts under any human model) and with each of ``SENSING_RULES`` added; the TV sampling alone puts
+    between a reference of 50 tasks per cell and its own distribution (``fidelity.metrics.sampling_floor`` over the
+    logged tasks of the held-out cells); the package outcomes and actions per package per type."""
+    from fabric_jax.fidelity.metrics import cell_split, sampling_floor
     from fabric_jax.fidelity.reference import reference_models
 
     ref = reference_models().histograms
@@ -168,6 +172,10 @@ def decompose(raw_dir: Path) -> dict:
         return dict(heldout=float(d[held & (n > 0)].mean()), all=float(d[n > 0].mean()), cells=int((n > 0).sum()))
 
     out = dict(n_tasks=len(tasks), logged_observations=tv(lambda k: [c for *_, c in k["steps"]]))
+    units = [(k["p"] * T + k["t"], [c for *_, c in k["steps"][1:] if c >= 0]) for k in tasks]
+    units = [(c, np.bincount(r, minlength=64) / len(r)) for c, r in units if r]
+    out["sampling_floor"] = sampling_floor(np.array([h for _, h in units]), np.ones(len(units)),
+                                           np.array([c for c, _ in units]), mask=held.ravel())
     for i in range(len(SENSING_RULES) + 1):
         rules = SENSING_RULES[:i]
         out["our_sensing" + "".join(f"+{r}" for r in rules)] = tv(

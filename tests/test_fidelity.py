@@ -101,6 +101,47 @@ def test_type_separation_orders_separable_above_identical():
     assert fm.type_separation(apart) == pytest.approx(1.0)
 
 
+def _task_hists(rng, p, n_tasks, steps=4):
+    """Per-task normalised histograms of ``steps`` codes drawn from ``p``."""
+    return rng.multinomial(steps, p, size=n_tasks) / steps
+
+
+def test_sampling_floor_estimates_a_reference_samples_distance_to_its_own_distribution():
+    rng = np.random.default_rng(0)
+    n_cells, n_ref = 40, 50
+    ps = rng.dirichlet(np.full(8, 0.7), size=n_cells)
+    truth = np.mean([fm.tv_distance(_task_hists(rng, p, n_ref).mean(0), p) for p in ps
+                     for _ in range(10)])  # a 50-task cell against its exact distribution
+    h = np.concatenate([_task_hists(rng, p, 200) for p in ps])
+    cell = np.repeat(np.arange(n_cells), 200)
+    fl = fm.sampling_floor(h, np.ones(len(h)), cell, n_ref=n_ref)
+    assert fl["cells"] == n_cells and fl["tasks_per_cell"] == 200
+    assert abs(fl["floor"] - truth) < 0.12 * truth, (fl, truth)
+    # halves of 100 tasks differ by as much as one 50-task sample from its distribution (sqrt(1/100 + 1/100))
+    assert fl["split_half"] == pytest.approx(fl["floor"])
+    # a reference of 12 tasks is further off its distribution, by about sqrt(50 / 12)
+    truth12 = np.mean([fm.tv_distance(_task_hists(rng, p, 12).mean(0), p) for p in ps for _ in range(10)])
+    f12 = fm.sampling_floor(h, np.ones(len(h)), cell, n_ref=12)["floor"]
+    assert abs(f12 - truth12) < 0.12 * truth12 and f12 > 1.5 * fl["floor"], (f12, truth12)
+    # the same tasks summed into runs of 25 (seeds of a study) give the same floor
+    runs = h.reshape(n_cells * 8, 25, 8).sum(1)
+    fr = fm.sampling_floor(runs, np.full(len(runs), 25.0), np.repeat(np.arange(n_cells), 8), n_ref=n_ref)
+    assert abs(fr["floor"] - fl["floor"]) < 0.1 * fl["floor"]
+    # a mask keeps only its cells
+    mask = np.arange(n_cells) % 2 == 0
+    assert fm.sampling_floor(h, np.ones(len(h)), cell, mask=mask, n_ref=n_ref)["cells"] == n_cells // 2
+
+
+def test_sampling_floor_refuses_bad_units_naming_them():
+    h = np.full((4, 3), 1 / 3)
+    with pytest.raises(ValueError, match="unit 2"):
+        fm.sampling_floor(h, np.array([1.0, 1.0, 0.0, 1.0]), np.zeros(4, int))
+    with pytest.raises(ValueError, match="do not agree"):
+        fm.sampling_floor(h, np.ones(3), np.zeros(4, int))
+    with pytest.raises(ValueError, match="two units"):
+        fm.sampling_floor(h, np.ones(4), np.arange(4))
+
+
 def test_simulation_fidelity_of_the_reference_itself_meets_every_target():
     ref = reference_models()
     f = fm.simulation_fidelity(ref.histograms, ref.mu, ref, ref.policy_names, ref.type_names)

@@ -18,7 +18,10 @@ Everything takes the layouts of the original's ``.mat``: histograms ``[n_policie
   policy and every type has cells in both halves);
 - ``type_separation``: mean over policies of the mean pairwise TV distance between types;
 - ``best_policies``, ``spearman``, ``base_vs_random``: the ranking targets;
-- ``simulation_fidelity``: all of them against a ``Reference``, as one dict.
+- ``simulation_fidelity``: all of them against a ``Reference``, as one dict;
+- ``sampling_floor``: the TV that sampling alone puts between a cell and a reference of 50 tasks per cell
+  (split halves of a cell's tasks, scaled as 1/sqrt(n)): about 0.06 for the original's own logs and for ours, the
+  distance a perfect model would score against the ``.mat``.
 
 Numpy in, numpy/float out (host-side reporting); the calibration's differentiable loss is in
 ``fabric_jax.fidelity.calibration``.
@@ -30,7 +33,8 @@ import numpy as np
 import scipy.stats
 
 __all__ = ["code_histograms", "task_code_histograms", "tv_distance", "cell_split", "type_separation",
-           "best_policies", "spearman", "base_vs_random", "simulation_fidelity", "code_rates", "TARGETS_SIMULATION"]
+           "best_policies", "spearman", "base_vs_random", "simulation_fidelity", "code_rates", "TARGETS_SIMULATION",
+           "sampling_floor", "REFERENCE_TASKS_PER_CELL"]
 
 # issue 14's simulation-study targets: (metric key, comparison, threshold)
 TARGETS_SIMULATION = (
@@ -108,6 +112,54 @@ def tv_distance(p, q) -> np.ndarray:
     if p.shape[-1] != q.shape[-1]:
         raise ValueError(f"tv_distance: {p.shape[-1]} vs {q.shape[-1]} codes")
     return 0.5 * np.abs(p - q).sum(-1)
+
+
+#: Tasks behind each cell of the original's observation model (its trainer divides by the 50 tasks of a cell).
+REFERENCE_TASKS_PER_CELL = 50
+
+
+def sampling_floor(unit_hist, unit_tasks, cell, mask=None, n_ref: int = REFERENCE_TASKS_PER_CELL,
+                   repeats: int = 20, seed: int = 0) -> dict:
+    """The TV distance sampling alone puts between a cell's histogram and a reference of ``n_ref`` tasks.
+
+    unit_hist: (U, n_codes) per unit (a task, or a pair of n tasks) the *sum* of its tasks' normalised
+    histograms; unit_tasks: (U,) tasks per unit (> 0); cell: (U,) int cell id; mask: bool per cell id (True =
+    use it; default all). Each cell's units are split at random into two halves (``repeats`` times); the TV
+    between the halves' means, with n_a and n_b tasks, is scaled to one sample of ``n_ref`` against its own
+    distribution by sqrt(1/n_ref) / sqrt(1/n_a + 1/n_b) (the sampling error of a mean shrinks as 1/sqrt(n)).
+    Returns dict(floor: the mean scaled TV over the cells, split_half: the mean unscaled one, tasks_per_cell,
+    cells). A perfect model scores about ``floor`` against a reference of ``n_ref`` tasks per cell.
+    """
+    h = np.asarray(unit_hist, np.float64)
+    n = np.asarray(unit_tasks, np.float64)
+    c = np.asarray(cell)
+    if h.ndim != 2 or n.shape != h.shape[:1] or c.shape != h.shape[:1]:
+        raise ValueError(f"sampling_floor: unit_hist {h.shape}, unit_tasks {n.shape}, cell {c.shape} do not agree")
+    if np.any(n <= 0) or not np.all(np.isfinite(h)):
+        i = int(np.argmax((n <= 0) | ~np.isfinite(h).all(-1)))
+        raise ValueError(f"sampling_floor: unit {i} has {n[i]} tasks / a non-finite histogram")
+    if n_ref < 1:
+        raise ValueError(f"sampling_floor: n_ref {n_ref} (expected >= 1)")
+    rng = np.random.default_rng(seed)
+    floors, halves, sizes = [], [], []
+    for k in np.unique(c):
+        if mask is not None and not np.asarray(mask).ravel()[k]:
+            continue
+        idx = np.flatnonzero(c == k)
+        if len(idx) < 2:
+            continue
+        sizes.append(n[idx].sum())
+        for _ in range(repeats):
+            perm = rng.permutation(idx)
+            a, b = perm[: len(idx) // 2], perm[len(idx) // 2:]
+            na, nb = n[a].sum(), n[b].sum()
+            d = 0.5 * np.abs(h[a].sum(0) / na - h[b].sum(0) / nb).sum()
+            halves.append(d)
+            floors.append(d * np.sqrt(1.0 / n_ref) / np.sqrt(1.0 / na + 1.0 / nb))
+    if not floors:
+        raise ValueError("sampling_floor: no cell with two units or more")
+    return dict(floor=float(np.mean(floors)), split_half=float(np.mean(halves)),
+                tasks_per_cell=float(np.mean(sizes)), cells=len(sizes), n_ref=int(n_ref))
 
 
 def cell_split(n_policies: int, n_types: int) -> np.ndarray:

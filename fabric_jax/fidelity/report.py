@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from fabric_jax.fidelity.metrics import TARGETS_SIMULATION, simulation_fidelity
+from fabric_jax.fidelity.metrics import TARGETS_SIMULATION, sampling_floor, simulation_fidelity
 from fabric_jax.fidelity.reference import reference_models
 from fabric_jax.fidelity.short_term import TARGETS_USER_STUDY
 
@@ -36,7 +36,9 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     """``metrics.simulation_fidelity`` of a ``fabric_jax.sim.study.Study`` under one ``EnvParams`` setting.
 
     run: the study runner (default ``fabric_jax.sim.study.run_study``). Adds ``n_steps`` (valid decision steps
-    per cell, (P, T) list) and ``task_success`` (mean).
+    per cell, (P, T) list), ``task_success`` (mean) and, with ``n_seeds`` >= 2, ``tv_floor``: the held-out TV that
+    sampling alone puts between one of our cells and a reference of the ``.mat``'s 50 tasks per cell
+    (``metrics.sampling_floor`` over the seeds' runs), what a perfect model would score.
     """
     from fabric_jax.fidelity.calibration import summary_cells
     from fabric_jax.sim import study as st
@@ -50,6 +52,13 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     np.add.at(steps, np.asarray(s.policy_id) * T + np.asarray(s.type_id), np.asarray(s.n_steps, float)[0])
     out["n_steps"] = steps.reshape(P, T).tolist()
     out["task_success"] = float(np.asarray(s.task_success, float).mean())
+    cell = np.asarray(s.policy_id) * T + np.asarray(s.type_id)
+    n_rec = np.asarray(s.n_recorded_tasks)[0]
+    rec = n_rec > 0
+    if np.bincount(cell[rec], minlength=P * T).min() >= 2:  # the floor needs two runs (seeds) of every cell
+        held = ~np.asarray(out["fit_mask"], bool)
+        out["tv_floor"] = sampling_floor(np.asarray(s.code6_task_hist)[0][rec], n_rec[rec], cell[rec],
+                                         mask=held.ravel())["floor"]
     out["histograms"] = hist[0]
     out["mu"] = mu[0]
     return out
@@ -73,9 +82,12 @@ def target_table(sim: dict | None = None, user: dict | None = None) -> pd.DataFr
                "base_minus_random": sim.get("ref_base_minus_random"), "type_separation": sim.get("ref_type_separation")}
         for k, op, thr in TARGETS_SIMULATION:
             t = sim["targets"][k]
+            note = SIM_NOTES[k]
+            if k == "tv_heldout" and sim.get("tv_floor") is not None:
+                note += (f"; sampling alone gives {_fmt(sim['tv_floor'])} against a reference of 50 tasks per cell "
+                         "(what a perfect model would score)")
             rows.append(dict(setting="simulation_study", target=k, metric=k, ours=_num(t["value"]),
-                             original=_num(ref[k]), op=op, threshold=float(thr), met=bool(t["met"]),
-                             note=SIM_NOTES[k]))
+                             original=_num(ref[k]), op=op, threshold=float(thr), met=bool(t["met"]), note=note))
     if user is not None:
         desc = dict(TARGETS_USER_STUDY)
         for k, _ in TARGETS_USER_STUDY:

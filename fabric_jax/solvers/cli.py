@@ -129,6 +129,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="a trial's target gap at b0 as a fraction of the gap there (default 0.1), growing as 1/gamma^t")
     p.add_argument("--sweeps", type=int, default=None, metavar="N",
                    help="policy-graph evaluation sweeps per iteration (default 30)")
+    p.add_argument("--upper-delay", choices=("auto", "1", "2"), default="auto",
+                   help="informed upper bound: 1 the fast informed bound (the state told one step late), 2 also the "
+                        "two-step delayed-state bound (tighter; a table of S (A Z)^2 values), auto (default: 2 for "
+                        "small dense models, e.g. the A-POMDPs, else 1)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
@@ -288,7 +292,9 @@ def main(argv=None) -> int:
             max_belief_points=args.max_belief_points, clock=args.clock,
             options={k: v for k, v in (("expansion", args.expansion), ("n_trials", args.trials),
                                        ("trial_depth", args.trial_depth), ("trial_gap", args.trial_gap),
-                                       ("sweeps", args.sweeps)) if v is not None},
+                                       ("sweeps", args.sweeps),
+                                       ("upper_delay", args.upper_delay if args.upper_delay == "auto"
+                                        else int(args.upper_delay))) if v is not None},
             log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
         )
     except MemoryLimitError as e:

@@ -28,7 +28,10 @@ that grows by reachable-belief expansion, and iterates:
    Freudenthal grid of upper values (``fabric_jax.solvers.upper_bound``, Lovejoy 1991) is
    backed up as well and read wherever FIB is (min with it): its interpolation passes an
    improvement on in full where the sawtooth's ratio passes only a fraction, so on the
-   A-POMDPs it is what lowers the upper bound (user study: 161.5 FIB -> ~153.6).
+   A-POMDPs it is what lowers the upper bound (user study: 161.5 FIB -> ~153.6). With ``upper_delay`` 2
+   (``fabric-solve``'s default for small dense models) FIB is read min the two-step delayed-state bound
+   (``fabric_jax.solvers.delayed_bound``: the relaxation that tells the state two steps late; user study at
+   b0 161.5 -> 147.8, with the grid and 60 CPU s 147.5).
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
@@ -101,6 +104,7 @@ import numpy as np
 
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, SparsePOMDP, check
 from fabric_jax.solvers.policy import Policy
+from fabric_jax.solvers import delayed_bound as udelay
 from fabric_jax.solvers import upper_bound as ugrid
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
@@ -166,6 +170,11 @@ class PBVIConfig:
         positive excess), eps = ``trial_gap`` times the gap at b0; a trial ends where no observation's excess is
         positive. Its beliefs join the set, then both bounds are backed up at the beliefs on the paths only,
         deepest first, so a value found at the end of a path reaches b0 in one iteration.
+    upper_delay: where FIB is read as an upper bound, 2 also reads the two-step delayed-state bound
+        (``fabric_jax.solvers.delayed_bound``: the state told two steps late instead of one; tighter, min with
+        FIB; a table of S (A Z)^2 values computed once by ``prepare``; dense models only); 1: FIB alone;
+        "auto": 2 where one sweep of the table costs at most ``delayed_bound.DELAYED_WORK`` (user study: FIB
+        161.52 -> 147.80 at b0), else 1.
     upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
         sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);
         "auto": twice the observations possible after one step from b0 and one action (90th percentile,
@@ -206,6 +215,7 @@ class PBVIConfig:
     upper_obs: Any = "auto"
     trial_depth: int = 60
     trial_gap: float = 0.1
+    upper_delay: Any = 1
 
     def __post_init__(self):
         errs = []
@@ -251,6 +261,8 @@ class PBVIConfig:
         if self.n_trials < 1 or self.trial_depth < 1 or not self.trial_gap > 0:
             errs.append(f"n_trials={self.n_trials}, trial_depth={self.trial_depth}, trial_gap={self.trial_gap} "
                         "(expected >= 1, >= 1, > 0)")
+        if self.upper_delay not in ("auto", 1, 2) or isinstance(self.upper_delay, bool):
+            errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1 or 2)")
         if self.sweeps < 0:
             errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
@@ -316,7 +328,8 @@ class Tables(NamedTuple):
     inp: the ``SolverInputs`` (float arrays in the solver's dtype); r: (A, S) expected
     immediate reward; Oz: (A, Z, S') O transposed; blind: (A, S) "always a" values (exact
     lower bounds); Qf: (A, S) fast informed bound (upper bound); grid: the Freudenthal grid's
-    backup structure (``_GridTables``) or None.
+    backup structure (``_GridTables``) or None; W: (A, Z, A, S) the two-step delayed-state bound's vectors
+    (``delayed_bound.delayed_vectors``) or None (``upper_delay`` 1).
     """
 
     inp: SolverInputs
@@ -325,6 +338,21 @@ class Tables(NamedTuple):
     blind: Any
     Qf: Any
     grid: Any = None
+    W: Any = None
+
+
+def _fib_value(tb: Tables, tau, tq=None):
+    """The informed upper bound at unnormalised beliefs tau (..., S) -> (...): FIB's max_a tau . Qf_a
+    (``tq`` = tau @ Qf.T where already formed), min the two-step delayed-state bound where ``tb.W`` is set."""
+    return _informed(tb.Qf, tb.W, tb.r, tb.inp.gamma, tau, tq)
+
+
+def _informed(Qf, W, r, gamma, tau, tq=None):
+    fib = jnp.max((Qf @ tau if tau.ndim == 1 else tau @ Qf.T) if tq is None else tq, axis=-1)
+    if W is None:
+        return fib
+    lead = tau.shape[:-1]
+    return jnp.minimum(fib, udelay.delayed_value(W, r, gamma, tau.reshape(-1, tau.shape[-1])).reshape(lead))
 
 
 class _GridTables(NamedTuple):
@@ -350,16 +378,16 @@ def _grid_rows(S: int) -> int:
     return int(max(1, _GRID_ELEMS // (S * S)))
 
 
-def _grid_tables(inp: SolverInputs, Oz, r, Qf, M: int) -> _GridTables:
+def _grid_tables(inp: SolverInputs, Oz, r, Qf, M: int, W=None) -> _GridTables:
     A, S = r.shape
     P = jnp.asarray(ugrid.grid_points(S, M), r.dtype)  # (G, S)
     G, Z = P.shape[0], Oz.shape[1]
     tau = (_pred(inp, P)[:, :, None, :] * Oz[None]).reshape(G * A * Z, S)
     idx, w = _map_rows(lambda t: ugrid.interpolation(t, M), tau, _grid_rows(S))  # (rows, S, S) temporaries
-    fib = jnp.max(tau @ Qf.T, axis=-1)
+    fib = _informed(Qf, W, r, inp.gamma, tau)
     corner = jnp.asarray(ugrid.corner_indices(S, M))
     return _GridTables(idx=idx.reshape(G, A, Z, S), w=w.reshape(G, A, Z, S), fib=fib.reshape(G, A, Z),
-                       rg=P @ r.T, corner=corner, init=jnp.max(P @ Qf.T, axis=-1))
+                       rg=P @ r.T, corner=corner, init=_informed(Qf, W, r, inp.gamma, P))
 
 
 @chex.dataclass(frozen=True)
@@ -594,7 +622,24 @@ def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
     Oz = jnp.transpose(inp.O, (0, 2, 1))
     M = config.resolved(r.shape[-1]).grid
-    return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M) if M else None)
+    W = None
+    if _upper_delay(config, inp) == 2:
+        V2, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol)
+        W = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V2)
+    return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M, W) if M else None,
+                  W=W)
+
+
+def _upper_delay(config: PBVIConfig, inp: SolverInputs) -> int:
+    """``config.upper_delay`` resolved for a model's inputs: 1 (FIB) or 2 (also the delayed-state bound)."""
+    if config.upper_delay == 1:
+        return 1
+    if inp.T is None:
+        if config.upper_delay == 2:
+            raise ValueError("PBVIConfig.upper_delay=2 needs a dense T (this model has successor lists only)")
+        return 1
+    A, S, _ = inp.T.shape[-3:]
+    return 2 if config.upper_delay == 2 or udelay.delayed_fits(S, A, inp.O.shape[-1]) else 1
 
 
 # --------------------------------------------------------------------------- the kernels (one model)
@@ -654,7 +699,7 @@ def _saw_terms(tb: Tables, tau, an: _Anchors):
     the "FIB value" is the smaller of FIB and the grid's interpolation at tau.
     """
     tq = tau @ tb.Qf.T  # (N, A)
-    fib = jnp.max(tq, axis=-1)
+    fib = _fib_value(tb, tau, tq)
     if an.M:
         fib = jnp.minimum(fib, ugrid.interpolate(*ugrid.interpolation(tau, an.M), an.gv))
     corner = tau @ an.vc
@@ -715,14 +760,14 @@ def _upper_succ(tb: Tables, beliefs, an: _Anchors, ub, coef, config: PBVIConfig,
     sel = jnp.take_along_axis(tau, top[..., None], axis=2).reshape(n * A * m, S)
     terms = _map_rows(lambda t: _saw_terms(tb, t, an), sel, _rows(config, sel.shape[0]))
     u_sel = _saw_value(*terms, ub, coef, an.bq).reshape(n, A, m)
-    fib = jnp.max(tau @ tb.Qf.T, axis=-1)  # (N, A, Z)
+    fib = _fib_value(tb, tau)  # (N, A, Z)
     return fib.at[jnp.arange(n)[:, None, None], jnp.arange(A)[None, :, None], top].min(u_sel)
 
 
 def _u_hom(tb: Tables, tau, an: _Anchors, config: PBVIConfig):
     """Upper bound, positively homogeneous, at unnormalised beliefs tau (N, S) -> (N,)."""
     if config.upper != "sawtooth":
-        return jnp.max(tau @ tb.Qf.T, axis=-1)
+        return _fib_value(tb, tau)
     terms = _map_rows(lambda t: _saw_terms(tb, t, an), tau, _rows(config, tau.shape[0]))
     return _saw_value(*terms, an.ub, an.coef, an.bq)
 
@@ -983,7 +1028,7 @@ def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
     al, _, av, _ = _all_alphas(tb, st)
     b0 = tb.inp.b0
     lo = jnp.max(jnp.where(av, al @ b0, _NEG))
-    up = jnp.max(tb.Qf @ b0)
+    up = _fib_value(tb, b0)
     if config.upper == "sawtooth":
         up = jnp.minimum(up, st.upper_points[0])
     if tb.grid is not None:
@@ -1001,13 +1046,13 @@ def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
     A, S, Z, NB = _dims(tb, None, config)
     dt, b0 = tb.r.dtype, tb.inp.b0
     k0 = jnp.argmax(tb.blind @ b0).astype(jnp.int32)
-    up0 = jnp.max(tb.Qf @ b0)
+    up0 = _fib_value(tb, b0)
     st = PBVIState(
         beliefs=jnp.zeros((NB, S), dt).at[0].set(b0), belief_valid=jnp.zeros((NB,), bool).at[0].set(True),
         n_filled=jnp.int32(1), alphas=jnp.zeros((NB, S), dt).at[0].set(tb.blind[k0]),
         actions=jnp.zeros((NB,), jnp.int32).at[0].set(k0),
         successors=jnp.zeros((NB, Z), jnp.int32).at[0].set(NB + k0),
-        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0),
+        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0) if tb.W is None else _fib_value(tb, jnp.eye(S, dtype=dt)),
         upper_grid=tb.grid.init if tb.grid is not None else jnp.zeros((0,), dt),
         walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
         walker_slots=jnp.zeros((config.n_walkers,), jnp.int32),
@@ -1050,7 +1095,7 @@ def _trial_step(tb: Tables, st: PBVIState, config: PBVIConfig) -> PBVIState:
             u = _upper_succ(tb, b, an, an.ub, an.coef, config, full=d == 0)
         else:
             tau_all = (_pred(tb.inp, b)[:, :, None, :] * tb.Oz[None]).reshape(NT * A * Z, S)
-            u = jnp.max(tau_all @ tb.Qf.T, axis=-1).reshape(NT, A, Z)
+            u = _fib_value(tb, tau_all).reshape(NT, A, Z)
         a = jnp.argmax(b @ tb.r.T + gamma * jnp.sum(u, axis=-1), axis=-1)
         tau = _pred(tb.inp, b)[rows, a][:, None, :] * tb.Oz[a]  # (NT, Z, S) unnormalised successors
         pz = jnp.sum(tau, axis=-1)

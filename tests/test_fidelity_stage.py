@@ -44,6 +44,24 @@ def test_target_table_marks_met_consistently(sim_small):
         assert r.met == (r.ours <= r.threshold if r.op == "<=" else r.ours >= r.threshold), r.target
 
 
+def test_two_seeds_give_the_sampling_floor_and_the_target_table_names_it(sim_small):
+    S, one = sim_small
+    assert "tv_floor" not in one  # one run per cell: no halves to compare
+
+    def two_seeds(key, *args, n_seeds):  # two runs of the compiled one-seed shape, as one two-seed summary
+        a, b = (st.run_study(k, *args, n_seeds=1) for k in jax.random.split(key))
+        pair = ("policy_id", "type_id", "seed")  # per pair; every other field has a leading settings axis
+        both = {f: np.concatenate([getattr(a, f), getattr(b, f)], axis=0 if f in pair else 1) for f in a._fields}
+        return a._replace(**{**both, "seed": np.concatenate([a.seed, b.seed + 1])})
+
+    f = simulation_study_fidelity(jax.random.PRNGKey(1), S, default_env_params(S.scenario), n_seeds=2, run=two_seeds)
+    # 3 packages per run are a small sample: sampling alone keeps it well away from a 50-task reference, but not
+    # further than the two runs' own halves (scaled by sqrt(3 + 3) / sqrt(50) < 1)
+    assert 0 < f["tv_floor"] < f["tv_heldout"] <= 1
+    note = target_table(f).set_index("target").loc["tv_heldout", "note"]
+    assert "sampling alone gives" in note and f"{f['tv_floor']:.3g}" in note
+
+
 def test_fidelity_stage_writes_every_user_study_target(tiny_run):  # noqa: F811
     d = tiny_run / "fidelity"
     tt = pd.read_parquet(d / "fidelity.parquet")

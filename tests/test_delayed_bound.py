@@ -1,6 +1,6 @@
 """The two-step delayed-state upper bound (fabric_jax.solvers.delayed_bound) and its use in the solver: it is an
 upper bound (Tiger: above SARSOP's lower bound; small random models: above a long-run lower bound), never above
-FIB, and it is what lowers the user-study A-POMDP's upper bound at b0 (FIB 161.5 -> 147.8)."""
+FIB (the three-step one never above the two-step one), and the two-step one is what lowers the user-study A-POMDP's upper bound at b0 (FIB 161.5 -> 147.8)."""
 
 import jax
 import jax.numpy as jnp
@@ -37,16 +37,17 @@ def _tables(m, delay):
 
 
 def _bounds_at(tb, beliefs):
-    """(FIB, U2) at beliefs (N, S)."""
+    """(FIB, U2, U3) at beliefs (N, S)."""
     fib = jnp.max(beliefs @ tb.Qf.T, axis=-1)
-    return np.asarray(fib), np.asarray(udelay.delayed_value(tb.W, tb.r, tb.inp.gamma, beliefs))
+    return tuple(np.asarray(x) for x in (fib, udelay.delayed_value(tb.W, tb.inp.gamma, beliefs),
+                                         udelay.delayed_value(tb.W3, tb.inp.gamma, beliefs)))
 
 
-def test_tiger_delayed_bound_is_below_fib_and_above_the_optimum():
-    tb = _tables(_tiger(), 2)
-    fib, u2 = _bounds_at(tb, tb.inp.b0[None])
-    assert u2[0] >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
-    assert u2[0] <= fib[0] - 1.0, (u2, fib)  # and it is tighter than FIB at b0
+def test_tiger_delayed_bounds_are_below_fib_and_above_the_optimum():
+    tb = _tables(_tiger(), 3)
+    fib, u2, u3 = _bounds_at(tb, tb.inp.b0[None])
+    assert u3[0] >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
+    assert u3[0] <= u2[0] + 1e-4 and u2[0] <= fib[0] - 1.0, (u3, u2, fib)  # each tighter than FIB at b0
 
 
 def test_delayed_bound_is_an_upper_bound_on_random_models():
@@ -55,13 +56,14 @@ def test_delayed_bound_is_an_upper_bound_on_random_models():
     rng = np.random.default_rng(7)
     for seed in range(2):
         m = _random_model(seed)
-        tb = _tables(m, 2)
+        tb = _tables(m, 3)
         beliefs = jnp.asarray(rng.dirichlet(np.ones(3), size=64), tb.r.dtype)
-        fib, u2 = _bounds_at(tb, beliefs)
-        assert (u2 <= fib + 1e-4 * np.abs(fib).max()).all()
-        np.testing.assert_allclose(_bounds_at(tb, 2.5 * beliefs)[1], 2.5 * u2, rtol=1e-5, atol=1e-4)
+        fib, u2, u3 = _bounds_at(tb, beliefs)
+        tol = 1e-4 * np.abs(fib).max()
+        assert (u2 <= fib + tol).all() and (u3 <= u2 + tol).all()
+        np.testing.assert_allclose(_bounds_at(tb, 2.5 * beliefs)[2], 2.5 * u3, rtol=1e-5, atol=1e-4)
         ref = float(solve_pomdp(m, ref_cfg).lower)
-        u0 = float(udelay.delayed_value(tb.W, tb.r, tb.inp.gamma, tb.inp.b0[None])[0])
+        u0 = float(_bounds_at(tb, tb.inp.b0[None])[2][0])
         assert u0 >= ref - 1e-4 * max(1.0, abs(ref)), (seed, u0, ref)
 
 
@@ -78,5 +80,5 @@ def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib(
     assert float(st.upper) == pytest.approx(147.80, abs=0.05)  # the table's value at b0
     assert float(st.upper) >= 138.8  # above the best lower bound found (fabric-solve, 300 s)
     assert (np.asarray(st.upper_corners) <= fib_corners - 10.0).all()
-    with pytest.raises(ValueError, match="upper_delay=3"):
-        PBVIConfig(upper_delay=3)
+    with pytest.raises(ValueError, match="upper_delay=4"):
+        PBVIConfig(upper_delay=4)

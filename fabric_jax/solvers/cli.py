@@ -129,10 +129,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="a trial's target gap at b0 as a fraction of the gap there (default 0.1), growing as 1/gamma^t")
     p.add_argument("--sweeps", type=int, default=None, metavar="N",
                    help="policy-graph evaluation sweeps per iteration (default 30)")
-    p.add_argument("--upper-delay", choices=("auto", "1", "2"), default="auto",
+    p.add_argument("--upper-delay", choices=("auto", "1", "2", "3"), default="auto",
                    help="informed upper bound: 1 the fast informed bound (the state told one step late), 2 also the "
-                        "two-step delayed-state bound (tighter; a table of S (A Z)^2 values), auto (default: 2 for "
-                        "small dense models, e.g. the A-POMDPs, else 1)")
+                        "two-step delayed-state bound (tighter; a table of S (A Z)^2 values), 3 also the three-step one at b0 "
+                        "and the corners (S (A Z)^3 values: the user study's 4.1e6 take minutes on a CPU), auto "
+                        "(default: 2 for small dense models, e.g. the A-POMDPs, else 1)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")

@@ -9,11 +9,13 @@ bound). At a belief b the relaxation in which s_t is told at t + 2 gives (``dela
     U2(b) = max_a1 [ b . r_a1 + gamma sum_o1 max_a2 b . W[a1, o1, a2] ],
     W[a1, o1, a2](s) = sum_x T[a1,s,x] O[a1,x,o1] (r(x,a2) + gamma sum_o2 P(o2 | x, a2) V2(s, (a1,o1), (a2,o2))),
 
+and the same with k levels for the state told k steps late (``delayed_table(..., k=3)``: S (A Z)^3 values).
+
 positively homogeneous (read at unnormalised beliefs as FIB is). Where the observations are noisy and every state
 can follow every other, FIB is loose at every belief (the state it reveals after one step is worth a lot);
 knowing it one step later is worth less: user-study A-POMDP at b0, FIB 161.52 -> U2 147.80 (the optimum is about
-139-140). Cost: the table has S (A Z)^2 entries, a sweep O(S^2 (A Z)^2 A); for small dense models only
-(``delayed_fits``).
+139-140); k = 3: 142.72 (4.1e6 values, about 600 sweeps). Cost: the table has S (A Z)^k entries, a sweep
+O(S^2 (A Z)^k A), a read O((A Z)^(k-1) A S) per belief; for small dense models only (``delayed_fits``).
 
 Kernels (pure, jit-able, one model, dense T (A, S, S') and O (A, S', Z)): ``delayed_table``, ``delayed_vectors``,
 ``delayed_value``; ``delayed_fits`` (host) says whether a model's table is small enough.
@@ -44,30 +46,32 @@ def _pieces(T, O):
     return TO, M
 
 
-def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7):
-    """The relaxed problem's value V2 (S, P, P) over I = (s_{t-2}, p_{t-2}, p_{t-1}), pairs p = a Z + o;
-    T (A, S, S'), O (A, S', Z), r (A, S) expected rewards, Qf (A, S) FIB (an upper bound). Iterated from the
-    expectation of FIB's one-step-delayed value (an upper bound on V2), keeping the minimum, so every iterate
-    is an upper bound. Returns (V2, sweeps, last residual)."""
+def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k: int = 2):
+    """The relaxed problem's value V (S, P, ..., P) (k pair axes) over I = (s_{t-k}, p_{t-k}, ..., p_{t-1}), pairs
+    p = a Z + o; T (A, S, S'), O (A, S', Z), r (A, S) expected rewards, Qf (A, S) FIB (an upper bound). Iterated
+    from E[max_a Qf(s_t, a) | I] (the relaxation that tells s_t now: an upper bound on V), keeping the minimum, so
+    every iterate is an upper bound. Returns (V, sweeps, last residual)."""
     A, S, _ = T.shape
     Z = O.shape[-1]
     P = A * Z
     TO, M = _pieces(T, O)
+    F = jnp.eye(S, dtype=T.dtype)[None]  # (h', x1, y): the k - 1 later pairs' product
+    for _ in range(k - 1):
+        F = jnp.einsum("hxy,pyz->hpxz", F, TO).reshape(-1, S, S)
+    Hn = F.shape[0]
     Aa = jnp.transpose(TO, (1, 0, 2))  # (s0, p1, x1)
-    Zn = jnp.einsum("spx,hx->sph", Aa, jnp.sum(TO, axis=-1))  # (s0, p1, p2) P(p1, p2 observations | s0, actions)
+    Zn = jnp.einsum("spx,hx->sph", Aa, jnp.sum(F, axis=-1))  # (s0, p1, h') P(observations | s0, actions)
     pos = Zn > 0
     Zs = jnp.where(pos, Zn, 1.0)
-    # start: E[V1(s_{t-1}, p_{t-1}) | I], V1 the FIB relaxation's value, >= V2 (it knows more)
-    V1 = jnp.max(jnp.einsum("hxy,ay->xha", TO, Qf), axis=-1)  # (x1, p2) unnormalised by P(p2 | x1)
-    V0 = jnp.where(pos, jnp.einsum("spx,xh->sph", Aa, V1) / Zs, 0.0)
+    V0 = jnp.where(pos, jnp.einsum("spx,hxy,y->sph", Aa, F, jnp.max(Qf, axis=0)) / Zs, 0.0)
     rT = r.T  # (y, a)
 
     def body(c):
         V, _, it = c
-        Vn = V.reshape(S, P, A, Z)  # next information state [x1, p2, (a, o)]
-        G = rT[None, None] + gamma * jnp.einsum("ayo,xhao->xhya", M, Vn)  # (x1, p2, y, a)
-        H = jnp.einsum("hxy,xhya->xha", TO, G)  # (x1, p2, a)
-        Q = jnp.einsum("spx,xha->spha", Aa, H)  # (s0, p1, p2, a) unnormalised
+        Vn = V.reshape(S, Hn, A, Z)  # next information state [x1, h', (a, o)]
+        G = rT[None, None] + gamma * jnp.einsum("ayo,xhao->xhya", M, Vn)  # (x1, h', y, a)
+        H = jnp.einsum("hxy,xhya->xha", F, G)  # (x1, h', a)
+        Q = jnp.einsum("spx,xha->spha", Aa, H)  # (s0, p1, h', a) unnormalised
         Vnew = jnp.minimum(jnp.where(pos, jnp.max(Q, axis=-1) / Zs, 0.0), V)
         return Vnew, jnp.max(jnp.abs(Vnew - V)), it + 1
 
@@ -76,23 +80,41 @@ def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7):
         return (it < max_iter) & (res > tol * jnp.maximum(1.0, jnp.max(jnp.abs(V))))
 
     V, res, it = jax.lax.while_loop(cond, body, (V0, jnp.asarray(jnp.inf, V0.dtype), jnp.int32(0)))
-    return V, it, res
+    return V.reshape((S,) + (P,) * k), it, res
 
 
-def delayed_vectors(T, O, r, gamma, V2):
-    """W (A, Z, A, S): W[a1, o1, a2](s), the value of doing a1, seeing o1, doing a2 from state s (unnormalised
-    by the observations' probability), with the relaxed value V2 (S, P, P) once s is told."""
+def delayed_vectors(T, O, r, gamma, V):
+    """The bound's vectors for a table V (S, P^k) of ``delayed_table``: a tuple w_1..w_k, w_j (P^(j-1), A, S):
+    w_j[h, a](s) the expected reward of doing a after the j - 1 pairs h from state s (unnormalised by their
+    observations' probability), w_k also gamma times the relaxed value once s is told."""
     A, S, _ = T.shape
     Z = O.shape[-1]
+    P = A * Z
+    k = V.ndim - 1
     TO, M = _pieces(T, O)
-    Aa = jnp.transpose(TO, (1, 0, 2)).reshape(S, A, Z, S)  # (s, a1, o1, x)
-    V = V2.reshape(S, A, Z, A, Z)  # (s, a1, o1, a2, o2)
-    cont = r.T[None, None, None] + gamma * jnp.einsum("bxo,sacbo->sacxb", M, V)  # (s, a1, o1, x, a2)
-    W = jnp.einsum("sacx,sacxb->acbs", Aa, cont)
-    return W
+    C = jnp.eye(S, dtype=T.dtype)[:, None, :]  # (s, h, y): P(s_{t+j} = y, observations of h | s_t = s, actions)
+    ws = []
+    for j in range(1, k + 1):
+        w = jnp.einsum("shy,ya->has", C, r.T)
+        if j == k:
+            Vj = V.reshape(S, P ** (k - 1), A, Z)
+            w = w + gamma * jnp.einsum("shy,ayo,shao->has", C, M, Vj)
+        ws.append(w)
+        if j < k:
+            C = jnp.einsum("shx,pxy->shpy", C, TO).reshape(S, -1, S)
+    return tuple(ws)
 
 
-def delayed_value(W, r, gamma, tau):
-    """U2 at unnormalised beliefs tau (N, S) -> (N,); W (A, Z, A, S) from ``delayed_vectors``, r (A, S)."""
-    inner = jnp.einsum("ns,acbs->nacb", tau, W)  # (N, a1, o1, a2)
-    return jnp.max(tau @ r.T + gamma * jnp.sum(jnp.max(inner, axis=-1), axis=-1), axis=-1)
+def delayed_value(ws, gamma, tau):
+    """The bound at unnormalised beliefs tau (N, S) -> (N,) from ``delayed_vectors``' tuple: the depth-k
+    recursion max_a1 [tau . w_1 + gamma sum_o1 max_a2 [tau . w_2 + ...]], deepest level first."""
+    N = tau.shape[0]
+    k = len(ws)
+    A = ws[0].shape[1]
+    val = None
+    for j in range(k, 0, -1):
+        q = jnp.einsum("ns,has->nha", tau, ws[j - 1])  # (N, P^(j-1), A)
+        if val is not None:
+            q = q + gamma * jnp.sum(val.reshape(N, q.shape[1], A, -1), axis=-1)
+        val = jnp.max(q, axis=-1)  # (N, P^(j-1))
+    return val[:, 0]

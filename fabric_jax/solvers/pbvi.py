@@ -174,7 +174,8 @@ class PBVIConfig:
         (``fabric_jax.solvers.delayed_bound``: the state told two steps late instead of one; tighter, min with
         FIB; a table of S (A Z)^2 values computed once by ``prepare``; dense models only); 1: FIB alone;
         "auto": 2 where one sweep of the table costs at most ``delayed_bound.DELAYED_WORK`` (user study: FIB
-        161.52 -> 147.80 at b0), else 1.
+        161.52 -> 147.80 at b0), else 1; 3: also the three-step bound at b0 and the corners (a table of
+        S (A Z)^3 values: user study 4.1e6, 142.72 at b0).
     upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
         sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);
         "auto": twice the observations possible after one step from b0 and one action (90th percentile,
@@ -261,8 +262,8 @@ class PBVIConfig:
         if self.n_trials < 1 or self.trial_depth < 1 or not self.trial_gap > 0:
             errs.append(f"n_trials={self.n_trials}, trial_depth={self.trial_depth}, trial_gap={self.trial_gap} "
                         "(expected >= 1, >= 1, > 0)")
-        if self.upper_delay not in ("auto", 1, 2) or isinstance(self.upper_delay, bool):
-            errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1 or 2)")
+        if self.upper_delay not in ("auto", 1, 2, 3) or isinstance(self.upper_delay, bool):
+            errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1, 2 or 3)")
         if self.sweeps < 0:
             errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
@@ -328,8 +329,9 @@ class Tables(NamedTuple):
     inp: the ``SolverInputs`` (float arrays in the solver's dtype); r: (A, S) expected
     immediate reward; Oz: (A, Z, S') O transposed; blind: (A, S) "always a" values (exact
     lower bounds); Qf: (A, S) fast informed bound (upper bound); grid: the Freudenthal grid's
-    backup structure (``_GridTables``) or None; W: (A, Z, A, S) the two-step delayed-state bound's vectors
-    (``delayed_bound.delayed_vectors``) or None (``upper_delay`` 1).
+    backup structure (``_GridTables``) or None; W: the two-step delayed-state bound's vectors
+    (``delayed_bound.delayed_vectors``) or None (``upper_delay`` 1); W3: the three-step bound's (``upper_delay``
+    3; read at b0 and the corners only, a read costs O((A Z)^2 A S)) or None.
     """
 
     inp: SolverInputs
@@ -339,20 +341,30 @@ class Tables(NamedTuple):
     Qf: Any
     grid: Any = None
     W: Any = None
+    W3: Any = None
 
 
 def _fib_value(tb: Tables, tau, tq=None):
     """The informed upper bound at unnormalised beliefs tau (..., S) -> (...): FIB's max_a tau . Qf_a
     (``tq`` = tau @ Qf.T where already formed), min the two-step delayed-state bound where ``tb.W`` is set."""
-    return _informed(tb.Qf, tb.W, tb.r, tb.inp.gamma, tau, tq)
+    return _informed(tb.Qf, tb.W, tb.inp.gamma, tau, tq)
 
 
-def _informed(Qf, W, r, gamma, tau, tq=None):
+def _start_value(tb: Tables, tau):
+    """``_fib_value`` at a few beliefs (b0, the corners), min the three-step bound where ``tb.W3`` is set."""
+    u = _fib_value(tb, tau)
+    if tb.W3 is None:
+        return u
+    t = tau.reshape(-1, tau.shape[-1])
+    return jnp.minimum(u, udelay.delayed_value(tb.W3, tb.inp.gamma, t).reshape(tau.shape[:-1]))
+
+
+def _informed(Qf, W, gamma, tau, tq=None):
     fib = jnp.max((Qf @ tau if tau.ndim == 1 else tau @ Qf.T) if tq is None else tq, axis=-1)
     if W is None:
         return fib
     lead = tau.shape[:-1]
-    return jnp.minimum(fib, udelay.delayed_value(W, r, gamma, tau.reshape(-1, tau.shape[-1])).reshape(lead))
+    return jnp.minimum(fib, udelay.delayed_value(W, gamma, tau.reshape(-1, tau.shape[-1])).reshape(lead))
 
 
 class _GridTables(NamedTuple):
@@ -384,10 +396,10 @@ def _grid_tables(inp: SolverInputs, Oz, r, Qf, M: int, W=None) -> _GridTables:
     G, Z = P.shape[0], Oz.shape[1]
     tau = (_pred(inp, P)[:, :, None, :] * Oz[None]).reshape(G * A * Z, S)
     idx, w = _map_rows(lambda t: ugrid.interpolation(t, M), tau, _grid_rows(S))  # (rows, S, S) temporaries
-    fib = _informed(Qf, W, r, inp.gamma, tau)
+    fib = _informed(Qf, W, inp.gamma, tau)
     corner = jnp.asarray(ugrid.corner_indices(S, M))
     return _GridTables(idx=idx.reshape(G, A, Z, S), w=w.reshape(G, A, Z, S), fib=fib.reshape(G, A, Z),
-                       rg=P @ r.T, corner=corner, init=_informed(Qf, W, r, inp.gamma, P))
+                       rg=P @ r.T, corner=corner, init=_informed(Qf, W, inp.gamma, P))
 
 
 @chex.dataclass(frozen=True)
@@ -622,24 +634,31 @@ def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
     Oz = jnp.transpose(inp.O, (0, 2, 1))
     M = config.resolved(r.shape[-1]).grid
-    W = None
-    if _upper_delay(config, inp) == 2:
+    W = W3 = None
+    delay = _upper_delay(config, inp)
+    if delay >= 2:
         V2, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol)
         W = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V2)
+    if delay == 3:
+        V3, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol, k=3)
+        W3 = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V3)
     return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M, W) if M else None,
-                  W=W)
+                  W=W, W3=W3)
 
 
 def _upper_delay(config: PBVIConfig, inp: SolverInputs) -> int:
-    """``config.upper_delay`` resolved for a model's inputs: 1 (FIB) or 2 (also the delayed-state bound)."""
+    """``config.upper_delay`` resolved for a model's inputs: 1 (FIB), 2 or 3 (also the delayed-state bounds)."""
     if config.upper_delay == 1:
         return 1
     if inp.T is None:
-        if config.upper_delay == 2:
-            raise ValueError("PBVIConfig.upper_delay=2 needs a dense T (this model has successor lists only)")
+        if config.upper_delay != "auto":
+            raise ValueError(f"PBVIConfig.upper_delay={config.upper_delay} needs a dense T (this model has successor "
+                             "lists only)")
         return 1
+    if config.upper_delay != "auto":
+        return config.upper_delay
     A, S, _ = inp.T.shape[-3:]
-    return 2 if config.upper_delay == 2 or udelay.delayed_fits(S, A, inp.O.shape[-1]) else 1
+    return 2 if udelay.delayed_fits(S, A, inp.O.shape[-1]) else 1
 
 
 # --------------------------------------------------------------------------- the kernels (one model)
@@ -1028,7 +1047,7 @@ def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
     al, _, av, _ = _all_alphas(tb, st)
     b0 = tb.inp.b0
     lo = jnp.max(jnp.where(av, al @ b0, _NEG))
-    up = _fib_value(tb, b0)
+    up = _start_value(tb, b0)
     if config.upper == "sawtooth":
         up = jnp.minimum(up, st.upper_points[0])
     if tb.grid is not None:
@@ -1046,13 +1065,13 @@ def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
     A, S, Z, NB = _dims(tb, None, config)
     dt, b0 = tb.r.dtype, tb.inp.b0
     k0 = jnp.argmax(tb.blind @ b0).astype(jnp.int32)
-    up0 = _fib_value(tb, b0)
+    up0 = _start_value(tb, b0)
     st = PBVIState(
         beliefs=jnp.zeros((NB, S), dt).at[0].set(b0), belief_valid=jnp.zeros((NB,), bool).at[0].set(True),
         n_filled=jnp.int32(1), alphas=jnp.zeros((NB, S), dt).at[0].set(tb.blind[k0]),
         actions=jnp.zeros((NB,), jnp.int32).at[0].set(k0),
         successors=jnp.zeros((NB, Z), jnp.int32).at[0].set(NB + k0),
-        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0) if tb.W is None else _fib_value(tb, jnp.eye(S, dtype=dt)),
+        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0) if tb.W is None else _start_value(tb, jnp.eye(S, dtype=dt)),
         upper_grid=tb.grid.init if tb.grid is not None else jnp.zeros((0,), dt),
         walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
         walker_slots=jnp.zeros((config.n_walkers,), jnp.int32),

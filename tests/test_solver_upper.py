@@ -1,7 +1,10 @@
 """The Freudenthal-grid upper bound (fabric_jax.solvers.upper_bound) and its use in the point-based solver:
 the interpolation is exact barycentric, every iterate stays an upper bound (Tiger: SARSOP's lower bound; small
-random models: an independent lower bound), and it tightens the user-study A-POMDP's upper bound."""
+random models: an independent lower bound), and it tightens the user-study A-POMDP's upper bound. The delayed-state
+bounds (fabric_jax.solvers.delayed_bound) against the same references: below FIB, the three-step one below the
+two-step one, above the optimum; the two-step one lowers the user-study A-POMDP's bound at b0 (161.5 -> 147.8)."""
 
+import functools
 from math import comb
 
 import jax
@@ -11,6 +14,7 @@ import pytest
 
 from fabric_jax.models.library import base_apomdp
 from fabric_jax.models.pomdp import POMDP
+from fabric_jax.solvers import delayed_bound as udelay
 from fabric_jax.solvers.pbvi import PBVIConfig, init, prepare, solve_pomdp, solver_inputs, step
 from fabric_jax.solvers.upper_bound import (corner_indices, grid_points, grid_resolution, grid_size, interpolate,
                                             interpolation)
@@ -86,15 +90,23 @@ def _random_model(seed, S=3, A=2, Z=2):
     return POMDP(T=T, O=O, R=R, gamma=np.float64(0.9), b0=rng.dirichlet(np.ones(S)), name=f"random{seed}")
 
 
+_prepare = jax.jit(prepare, static_argnums=1)  # one program per model shape, not one per operation
+
+
+@functools.lru_cache(maxsize=None)
+def _ref_lower(seed):
+    """A long-run lower bound at b0 of ``_random_model(seed)`` (many beliefs, no grid), shared by the tests."""
+    return float(solve_pomdp(_random_model(seed), PBVIConfig(n_beliefs=48, max_iter=80, grid=0, tol=1e-6)).lower)
+
+
 def test_every_grid_iterate_is_an_upper_bound_and_never_rises():
     """Step by step on small random models: the grid values and the bound at b0 never rise, stay finite, and
     every iterate stays above a lower bound computed without the grid (many beliefs, long run)."""
     cfg = PBVIConfig(n_beliefs=16, n_walkers=4, grid=12, grid_sweeps=5, max_iter=8)
-    ref_cfg = PBVIConfig(n_beliefs=48, max_iter=80, grid=0, tol=1e-6)
     stepper = jax.jit(lambda tb, st: step(tb, st, cfg))
     for seed in range(2):
         m = _random_model(seed)
-        ref = float(solve_pomdp(m, ref_cfg).lower)
+        ref = _ref_lower(seed)
         tb = prepare(solver_inputs(m, cfg), cfg)
         st = init(tb, jax.random.PRNGKey(seed), cfg)
         fib_b0 = float(jnp.max(tb.Qf @ tb.inp.b0))
@@ -110,6 +122,25 @@ def test_every_grid_iterate_is_an_upper_bound_and_never_rises():
         assert float(st.upper) <= fib_b0 + 1e-5
 
 
+def test_delayed_bounds_are_upper_bounds_on_random_models():
+    """The two- and three-step delayed-state bounds (fabric_jax.solvers.delayed_bound): below FIB (U3 below U2) at
+    random beliefs, positively homogeneous, and at b0 above the long-run lower bound."""
+    rng = np.random.default_rng(7)
+    cfg = PBVIConfig(upper_delay=3, grid=0)
+    for seed in range(2):
+        m = _random_model(seed)
+        tb = _prepare(solver_inputs(m, cfg), cfg)
+        beliefs = jnp.asarray(rng.dirichlet(np.ones(3), size=64), tb.r.dtype)
+        fib = np.asarray(jnp.max(beliefs @ tb.Qf.T, axis=-1))
+        u2, u3 = (np.asarray(udelay.delayed_value(w, tb.inp.gamma, beliefs)) for w in (tb.W, tb.W3))
+        tol = 1e-4 * np.abs(fib).max()
+        assert (u2 <= fib + tol).all() and (u3 <= u2 + tol).all()
+        np.testing.assert_allclose(udelay.delayed_value(tb.W3, tb.inp.gamma, 2.5 * beliefs), 2.5 * u3, rtol=1e-5,
+                                   atol=1e-4)
+        u0, ref = float(udelay.delayed_value(tb.W3, tb.inp.gamma, tb.inp.b0[None])[0]), _ref_lower(seed)
+        assert u0 >= ref - 1e-4 * max(1.0, abs(ref)), (seed, u0, ref)
+
+
 def test_grid_tightens_the_user_study_upper_bound():
     """The A-POMDP (12 states, gamma 0.98): with the M = 4 grid (1,365 points) a few iterations already bring the
     upper bound at b0 several points below the sawtooth-only bound, and it stays above the lower bound."""
@@ -120,3 +151,28 @@ def test_grid_tightens_the_user_study_upper_bound():
     assert float(with_grid.upper) <= float(without.upper) - 4.0
     assert float(with_grid.upper) >= float(with_grid.lower)
     assert float(without.upper) >= float(without.lower)
+
+
+def test_tiger_delayed_bounds_are_below_fib_and_above_the_optimum():
+    cfg = PBVIConfig(upper_delay=3, grid=0)
+    tb = _prepare(solver_inputs(_tiger(), cfg), cfg)
+    b0 = tb.inp.b0[None]
+    fib = float(jnp.max(b0 @ tb.Qf.T))
+    u2, u3 = (float(udelay.delayed_value(w, tb.inp.gamma, b0)[0]) for w in (tb.W, tb.W3))
+    assert u3 >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
+    assert u3 <= u2 + 1e-4 and u2 <= fib - 1.0, (u3, u2, fib)  # each tighter than FIB at b0
+
+
+def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib():
+    assert PBVIConfig().upper_delay == 1  # PBVIConfig's default (the pipeline's solve) is FIB alone
+    cfg = PBVIConfig(n_beliefs=8, grid=0, upper_delay="auto")
+    tb = _prepare(solver_inputs(base_apomdp("user_study"), cfg), cfg)
+    assert tb.W is not None and tb.W3 is None
+    st = init(tb, jax.random.PRNGKey(0), cfg)
+    fib_corners = np.asarray(jnp.max(tb.Qf, axis=0))
+    assert fib_corners[0] == pytest.approx(161.52, abs=0.05)  # b0 is the corner of state 0
+    assert float(st.upper) == pytest.approx(147.80, abs=0.05)  # the two-step table's value at b0
+    assert float(st.upper) >= 139.1  # above the best lower bound found (fabric-solve, 300 CPU s: 139.115)
+    assert (np.asarray(st.upper_corners) <= fib_corners - 10.0).all()
+    with pytest.raises(ValueError, match="upper_delay=4"):
+        PBVIConfig(upper_delay=4)

@@ -46,11 +46,13 @@ def _pieces(T, O):
     return TO, M
 
 
-def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k: int = 2):
+def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k: int = 2, prev=None):
     """The relaxed problem's value V (S, P, ..., P) (k pair axes) over I = (s_{t-k}, p_{t-k}, ..., p_{t-1}), pairs
     p = a Z + o; T (A, S, S'), O (A, S', Z), r (A, S) expected rewards, Qf (A, S) FIB (an upper bound). Iterated
-    from E[max_a Qf(s_t, a) | I] (the relaxation that tells s_t now: an upper bound on V), keeping the minimum, so
-    every iterate is an upper bound. Returns (V, sweeps, last residual)."""
+    from above, keeping the minimum, so every iterate is an upper bound: from E[max_a Qf(s_t, a) | I] (the
+    relaxation that tells s_t now), or with ``prev`` (an upper bound on the (k-1)-step table, e.g. this function's
+    result for k - 1) from E[prev(s_{t-k+1}, p_{t-k+1}, ...) | I], which knows more and is nearer (user study, k = 3:
+    364 sweeps instead of 637). Returns (V, sweeps, last residual)."""
     A, S, _ = T.shape
     Z = O.shape[-1]
     P = A * Z
@@ -63,7 +65,11 @@ def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k
     Zn = jnp.einsum("spx,hx->sph", Aa, jnp.sum(F, axis=-1))  # (s0, p1, h') P(observations | s0, actions)
     pos = Zn > 0
     Zs = jnp.where(pos, Zn, 1.0)
-    V0 = jnp.where(pos, jnp.einsum("spx,hxy,y->sph", Aa, F, jnp.max(Qf, axis=0)) / Zs, 0.0)
+    if prev is None:
+        V0 = jnp.einsum("spx,hxy,y->sph", Aa, F, jnp.max(Qf, axis=0))
+    else:  # prev[x1, h'] is normalised given (x1, h'): weight it by P(h' | x1)
+        V0 = jnp.einsum("spx,hx,xh->sph", Aa, jnp.sum(F, axis=-1), prev.reshape(S, Hn))
+    V0 = jnp.where(pos, V0 / Zs, 0.0)
     rT = r.T  # (y, a)
 
     def body(c):

@@ -640,7 +640,7 @@ def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
         V2, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol)
         W = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V2)
     if delay == 3:
-        V3, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol, k=3)
+        V3, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol, k=3, prev=V2)
         W3 = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V3)
     return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M, W) if M else None,
                   W=W, W3=W3)

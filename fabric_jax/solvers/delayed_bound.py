@@ -1,24 +1,23 @@
-"""Two-step delayed-state upper bound on a POMDP's value (an information relaxation), in JAX.
+"""Delayed-state upper bounds on a POMDP's value (information relaxations), in JAX.
 
-Tell the agent, at time t, the state of time t - 2. More information cannot lower the optimal value, so the
-relaxed problem's value bounds V* from above; the fast informed bound (FIB) is the same relaxation with the state
-of time t - 1. The relaxed problem's information state I = (s_{t-2}, (a_{t-2}, o_{t-1}), (a_{t-1}, o_t)) takes
-S (A Z)^2 values, so its value V2 is a table, iterated from above (``delayed_table``: every iterate is an upper
-bound). At a belief b the relaxation in which s_t is told at t + 2 gives (``delayed_value``)
+Tell the agent, at time t, the state of time t - k. More information cannot lower the optimal value, so the
+relaxed problem's value bounds V* from above; the fast informed bound (FIB) is k = 1. The relaxed problem's
+information state I = (s_{t-k}, (a_{t-k}, o_{t-k+1}), ..., (a_{t-1}, o_t)) takes S (A Z)^k values, so its value
+V_k is a table, iterated from above (``delayed_table``: every iterate is an upper bound). At a belief b the
+relaxation in which s_t is told at t + k gives (``delayed_vectors``, ``delayed_value``), for k = 2,
 
     U2(b) = max_a1 [ b . r_a1 + gamma sum_o1 max_a2 b . W[a1, o1, a2] ],
     W[a1, o1, a2](s) = sum_x T[a1,s,x] O[a1,x,o1] (r(x,a2) + gamma sum_o2 P(o2 | x, a2) V2(s, (a1,o1), (a2,o2))),
 
-and the same with k levels for the state told k steps late (``delayed_table(..., k=3)``: S (A Z)^3 values).
-
-positively homogeneous (read at unnormalised beliefs as FIB is). Where the observations are noisy and every state
-can follow every other, FIB is loose at every belief (the state it reveals after one step is worth a lot);
-knowing it one step later is worth less: user-study A-POMDP at b0, FIB 161.52 -> U2 147.80 (the optimum is about
-139-140); k = 3: 142.72 (4.1e6 values, about 600 sweeps). Cost: the table has S (A Z)^k entries, a sweep
-O(S^2 (A Z)^k A), a read O((A Z)^(k-1) A S) per belief; for small dense models only (``delayed_fits``).
+(k levels of max and sum for k steps), positively homogeneous (read at unnormalised beliefs as FIB is). Where the
+observations are noisy and every state can follow every other, FIB is loose at every belief (the state it reveals
+after one step is worth a lot); knowing it later is worth less: user-study A-POMDP at b0, k = 1, 2, 3: 161.52,
+147.80, 142.72 (the best policies simulate at about 139.7). Cost: the table has S (A Z)^k entries (user study:
+58,800 and 4.1e6; k = 3 takes 364 sweeps from the two-step table lifted), a sweep O(S^2 (A Z)^k A), a read
+O((A Z)^(k-1) A S) per belief; for small dense models only (``delayed_fits``).
 
 Kernels (pure, jit-able, one model, dense T (A, S, S') and O (A, S', Z)): ``delayed_table``, ``delayed_vectors``,
-``delayed_value``; ``delayed_fits`` (host) says whether a model's table is small enough.
+``delayed_value``; ``delayed_fits`` (host) says whether a model's two-step table is small enough.
 """
 
 from __future__ import annotations

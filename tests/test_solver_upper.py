@@ -161,6 +161,9 @@ def test_tiger_delayed_bounds_are_below_fib_and_above_the_optimum():
     u2, u3 = (float(udelay.delayed_value(w, tb.inp.gamma, b0)[0]) for w in (tb.W, tb.W3))
     assert u3 >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
     assert u3 <= u2 + 1e-4 and u2 <= fib - 1.0, (u3, u2, fib)  # each tighter than FIB at b0
+    T, O, r, g = tb.inp.T, tb.inp.O, tb.r, float(tb.inp.gamma)  # the table in blocks of one later pair: the same
+    whole, blocks = (udelay.delayed_table(T, O, r, g, tb.Qf, k=2, chunk_elems=c)[0] for c in (udelay.CHUNK_ELEMS, 1))
+    np.testing.assert_allclose(np.asarray(blocks), np.asarray(whole), atol=1e-3)
 
 
 def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib():

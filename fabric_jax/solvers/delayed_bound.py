@@ -45,13 +45,19 @@ def _pieces(T, O):
     return TO, M
 
 
-def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k: int = 2, prev=None):
+CHUNK_ELEMS = 1 << 25  # (s0, p1, later pairs, a) elements of one block of a sweep's action values
+
+
+def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k: int = 2, prev=None,
+                  chunk_elems: int = CHUNK_ELEMS):
     """The relaxed problem's value V (S, P, ..., P) (k pair axes) over I = (s_{t-k}, p_{t-k}, ..., p_{t-1}), pairs
     p = a Z + o; T (A, S, S'), O (A, S', Z), r (A, S) expected rewards, Qf (A, S) FIB (an upper bound). Iterated
     from above, keeping the minimum, so every iterate is an upper bound: from E[max_a Qf(s_t, a) | I] (the
     relaxation that tells s_t now), or with ``prev`` (an upper bound on the (k-1)-step table, e.g. this function's
     result for k - 1) from E[prev(s_{t-k+1}, p_{t-k+1}, ...) | I], which knows more and is nearer (user study, k = 3:
-    364 sweeps instead of 637). Returns (V, sweeps, last residual)."""
+    364 sweeps instead of 637). A sweep's action values are formed in blocks of (A Z)^j later pairs, at most
+    ``chunk_elems`` elements each (k = 4 on the user study: 70 blocks of 2.1e7, a 288e6-value table). Returns
+    (V, sweeps, last residual)."""
     A, S, _ = T.shape
     Z = O.shape[-1]
     P = A * Z
@@ -70,14 +76,26 @@ def delayed_table(T, O, r, gamma, Qf, max_iter: int = 5000, tol: float = 1e-7, k
         V0 = jnp.einsum("spx,hx,xh->sph", Aa, jnp.sum(F, axis=-1), prev.reshape(S, Hn))
     V0 = jnp.where(pos, V0 / Zs, 0.0)
     rT = r.T  # (y, a)
+    CH = 1
+    while CH * P <= Hn and S * P * CH * P * A <= chunk_elems:
+        CH *= P
+    NC = Hn // CH
+
+    def q_max(Vn, h0, n):  # (s0, p1, n): max_a of the unnormalised action values for later pairs h0 .. h0 + n
+        Vc, Fc = jax.lax.dynamic_slice_in_dim(Vn, h0, n, axis=1), jax.lax.dynamic_slice_in_dim(F, h0, n, axis=0)
+        G = rT[None, None] + gamma * jnp.einsum("ayo,xhao->xhya", M, Vc)  # (x1, h', y, a)
+        H = jnp.einsum("hxy,xhya->xha", Fc, G)  # (x1, h', a)
+        return jnp.max(jnp.einsum("spx,xha->spha", Aa, H), axis=-1)
 
     def body(c):
         V, _, it = c
         Vn = V.reshape(S, Hn, A, Z)  # next information state [x1, h', (a, o)]
-        G = rT[None, None] + gamma * jnp.einsum("ayo,xhao->xhya", M, Vn)  # (x1, h', y, a)
-        H = jnp.einsum("hxy,xhya->xha", F, G)  # (x1, h', a)
-        Q = jnp.einsum("spx,xha->spha", Aa, H)  # (s0, p1, h', a) unnormalised
-        Vnew = jnp.minimum(jnp.where(pos, jnp.max(Q, axis=-1) / Zs, 0.0), V)
+        if NC == 1:
+            Qm = q_max(Vn, 0, Hn)
+        else:
+            Qm = jax.lax.map(lambda i: q_max(Vn, i * CH, CH), jnp.arange(NC))  # (NC, s0, p1, CH)
+            Qm = jnp.moveaxis(Qm, 0, 2).reshape(S, P, Hn)
+        Vnew = jnp.minimum(jnp.where(pos, Qm / Zs, 0.0), V)
         return Vnew, jnp.max(jnp.abs(Vnew - V)), it + 1
 
     def cond(c):

@@ -240,6 +240,10 @@ def main(argv=None):
     ap.add_argument("--sensing-rules", default=None,
                     help="simulation study: the original's sensing rules to follow, comma-separated R1,R2,R3, or "
                          "none (humans.model.Rules.sense_*; default the study's)")
+    ap.add_argument("--takeover-ends", choices=("true", "false"), default=None,
+                    help="simulation study: a human grasp reaching GlobalSuccess during a robot take-over ends the "
+                         "package, the robot storing it (humans.model.Rules.takeover_ends_on_human_success; default "
+                         "the study's: off)")
     ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--out", default=None)
@@ -283,13 +287,16 @@ def main(argv=None):
                                       belief_weight=a.human_belief_weight).items() if v is not None}
         if a.sampler_min_without_taskrobot is not None:
             over["sampler_min_without_taskrobot"] = a.sampler_min_without_taskrobot == "true"
+        if a.takeover_ends is not None:
+            over["takeover_ends_on_human_success"] = a.takeover_ends == "true"
         if a.sensing_rules is not None:
             over["sensing_rules"] = tuple(r for r in a.sensing_rules.split(",") if r and r != "none")
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
         res["simulation_humans"] = dict(temperature=shc.temperature, epsilon=shc.epsilon, horizon=shc.horizon,
                                         leaf=shc.leaf, belief_weight=shc.belief_weight,
                                         sampler_min_without_taskrobot=shc.rules.sampler_min_without_taskrobot,
-                                        sensing_rules=list(st.sensing_rules_of(shc.rules)))
+                                        sensing_rules=list(st.sensing_rules_of(shc.rules)),
+                                        takeover_ends_on_human_success=shc.rules.takeover_ends_on_human_success)
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                                 human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t

@@ -328,7 +328,8 @@ def _humans_meta(c) -> dict:
     return dict(temperature=h.temperature, epsilon=h.epsilon, horizon=h.horizon, leaf=h.leaf,
                 belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue,
                 sampler_min_without_taskrobot=h.rules.sampler_min_without_taskrobot,
-                sensing_rules=list(st.sensing_rules_of(h.rules)))
+                sensing_rules=list(st.sensing_rules_of(h.rules)),
+                takeover_ends_on_human_success=h.rules.takeover_ends_on_human_success)
 
 
 main = entry(("calibrate",))

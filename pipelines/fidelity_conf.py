@@ -62,7 +62,8 @@ class CalibrateConf:
 
 #: The keys ``calibrate.humans`` may override (``fabric_jax.sim.study.simulation_human_config``'s arguments).
 HUMAN_KEYS = ("temperature", "epsilon", "horizon", "leaf", "belief_weight", "sampler_min_without_taskrobot",
-              "sensing_rules")  # sensing_rules: a list of R1, R2, R3 (sim.study.SENSING_RULE_FIELDS)
+              "sensing_rules",  # a list of R1, R2, R3 (sim.study.SENSING_RULE_FIELDS)
+              "takeover_ends_on_human_success")
 
 
 @dataclass

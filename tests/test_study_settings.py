@@ -323,3 +323,33 @@ def test_event_backend_follows_the_sampler_sensing_rules_and_the_user_study_does
         ("D.G..", False), ("D..W.", False), "D.G..")
     assert run(st.user_study_scenario(n_tasks=1), "user_study") == (
         ("D.G..", False), ("D..W.", False), "D.G..")
+
+
+def test_a_human_success_during_a_takeover_ends_the_package_stored_by_the_robot_only_under_its_rule():
+    """Rules.takeover_ends_on_human_success: the robot is carrying the cube (a take-over longer than the step) when
+    the human's grasp reaches GlobalSuccess in its MDP: with the rule the package ends now, stored by the robot (and
+    the grasp reads detected + idle under R3); without it the robot goes on carrying and nothing ends."""
+    from fabric_jax.humans.model import Rules, initial_state
+    from fabric_jax.humans.spec import state
+    from fabric_jax.sim.rollout import EventBackend
+
+    keys = tuple(jax.random.split(jax.random.key(1), 4))
+    before = initial_state().replace(s=jnp.int32(state("Evaluating")))
+    after = before.replace(s=jnp.int32(state("GlobalSuccess")))
+
+    def step(on):
+        sc = st.simulation_scenario(n_tasks=1, human_config=st.simulation_human_config(
+            takeover_ends_on_human_success=on))
+        env = st.setting_env_params("simulation_study", sc, calibrated=False)
+        ctx = EventBackend.task_context(env, sc, jnp.float32(1.0), jnp.float32(0.0))
+        e0 = dict(EventBackend.init(None, ctx, sc, 0), rcarry=jnp.float32(20.0))  # 20 s of take-over left
+        return EventBackend.resolve(keys, ctx, e0, ctl.IDLE, jnp.int32(0), before, after, sc, True)
+
+    on, off = step(True), step(False)
+    assert int(on.placed_by) == 2 and bool(on.sub_success) and _d(on.true5) == "D...I"
+    assert int(off.placed_by) == 0 and not bool(off.sub_success | off.sub_fail)
+    assert float(off.env["rcarry"]) > 0 and float(on.env["rcarry"]) == 0.0
+    assert float(on.duration) == pytest.approx(float(off.duration))  # the step lasts as long: the human's grasp
+    with pytest.raises(ValueError, match="Rules.takeover_ends_on_human_success"):
+        Rules(takeover_ends_on_human_success=True)
+    assert not st.simulation_human_config().rules.takeover_ends_on_human_success  # off by default

@@ -129,6 +129,12 @@ class Rules:
     action's looking-around / grasp bits (the threaded warning was observed before the earlier flags dropped);
     ``sense_withdrawn_grasp_idle`` (R3) a grasp in the step the package ends without the human storing it reads
     detected + idle (the simulated human withdrew its grasp once the task was over).
+
+    takeover_ends_on_human_success (with ``mc_sampler``; the event backend): a human grasp that reaches GlobalSuccess
+    in the human's MDP while the robot is taking the package over ends the package in that step, stored by the robot.
+    The original's logs never start a step from GlobalSuccess, and a human grasp during a take-over there ends with
+    the robot's success; without the rule the robot keeps carrying and the human goes on from GlobalSuccess.
+    Off by default (the shipped calibration was fitted without it).
     """
 
     robot_effects: bool = True
@@ -144,12 +150,13 @@ class Rules:
     sense_unstored_grasp_fails: bool = False
     sense_warn_keeps_bits: bool = False
     sense_withdrawn_grasp_idle: bool = False
+    takeover_ends_on_human_success: bool = False
 
     def __post_init__(self):
         if self.sampler_min_without_taskrobot and not self.mc_sampler:
             raise ValueError("Rules.sampler_min_without_taskrobot: True needs mc_sampler=True (it shapes the "
                              "original sampler's world tables only)")
-        for f in SAMPLER_SENSING:
+        for f in SAMPLER_SENSING + ("takeover_ends_on_human_success",):
             if getattr(self, f) and not self.mc_sampler:
                 raise ValueError(f"Rules.{f}: True needs mc_sampler=True (a sensing rule of the original "
                                  "simulator's humans and observation agent)")

@@ -292,7 +292,9 @@ class EventBackend:
     take a held cube and the belt cannot run it off). A robot grasp picks the cube up (with
     ``robot_grasp_success``) and carries it for the take-over's duration (``rcarry`` s left),
     possibly across decision steps while the human goes on acting; the human's warning or the
-    robot's cancel stops it (the cube stays), as in the MJX backend.
+    robot's cancel stops it (the cube stays), as in the MJX backend. With the original's sampler and
+    ``Rules.takeover_ends_on_human_success``, a human grasp reaching GlobalSuccess during a take-over
+    ends it at once, the robot storing the cube.
     """
 
     name = "event"
@@ -336,6 +338,12 @@ class EventBackend:
         r_need = jnp.where(r_going, env["rcarry"], sample_robot_duration(k_r, ev))
         r_active = (r_going | r_start) & ~warned & (r != ctl.CANCEL)
         robot_takes = r_active & (r_need <= d_h)
+        rules = scenario.human_config.rules
+        if rules.mc_sampler and rules.takeover_ends_on_human_success:
+            # the human's MDP reached GlobalSuccess during the take-over: the robot's storing ends the package now
+            ends = r_active & ~robot_takes & (h == _GA) & (hs.s == _SUCCESS)
+            robot_takes = robot_takes | ends
+            r_need = jnp.where(ends, d_h, r_need)
         r_next = jnp.where(r_active & ~robot_takes, r_need - d_h, 0.0)
         holds = (carrying | ((h == _GA) & (hs.s == _SUCCESS) & ~r_active))
         finishes = d_need <= timeout
@@ -356,7 +364,6 @@ class EventBackend:
         end = sub_success | sub_fail
         # sensing (fabric_jax.sim.event.true_observables, sensed_grasp_failed): with the original's sampler a
         # walked-away human stays out of range while it idles, and its sensing rules (Rules.sense_*) apply
-        rules = scenario.human_config.rules
         srules = rules if rules.mc_sampler else None
         true5, away = event_true_observables(h, hs.s, env["away"], rules.mc_sampler, srules, env["prev_h"],
                                              end & ~human_places)

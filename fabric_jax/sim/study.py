@@ -118,18 +118,21 @@ def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon:
                             horizon: int = SIM_HUMAN_HORIZON, leaf: str = SIM_HUMAN_LEAF,
                             belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT,
                             sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT,
-                            sensing_rules: tuple[str, ...] | None = None):
+                            sensing_rules: tuple[str, ...] | None = None,
+                            takeover_ends_on_human_success: bool = False):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
     (``humans.model.MC_SAMPLER_RULES``; ``sampler_min_without_taskrobot``: its world tables as the original read
     them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``; ``sensing_rules``: which of R1, R2, R3 (``SENSING_RULE_FIELDS``)
-    its sensing follows, default ``MC_SAMPLER_RULES``' own), its action noise and planning horizon
+    its sensing follows, default ``MC_SAMPLER_RULES``' own; ``takeover_ends_on_human_success``: that rule of
+    ``humans.model.Rules``, off by default), its action noise and planning horizon
     (``HumanConfig.horizon``, ``leaf``), and no fatigue or annoyance across tasks (the original trained its models
     with ``useTransitionFunction`` off)."""
     import dataclasses as dc
 
     from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
 
-    rules = dc.replace(MC_SAMPLER_RULES, sampler_min_without_taskrobot=bool(sampler_min_without_taskrobot))
+    rules = dc.replace(MC_SAMPLER_RULES, sampler_min_without_taskrobot=bool(sampler_min_without_taskrobot),
+                       takeover_ends_on_human_success=bool(takeover_ends_on_human_success))
     if sensing_rules is not None:
         bad = [r for r in sensing_rules if r not in SENSING_RULE_FIELDS]
         if bad:

@@ -158,8 +158,9 @@ class Rules:
                              "original sampler's world tables only)")
         for f in SAMPLER_SENSING + ("takeover_ends_on_human_success",):
             if getattr(self, f) and not self.mc_sampler:
-                raise ValueError(f"Rules.{f}: True needs mc_sampler=True (a sensing rule of the original "
-                                 "simulator's humans and observation agent)")
+                what = ("a sensing rule of the original simulator's humans and observation agent"
+                        if f in SAMPLER_SENSING else "a rule of the original simulator's world")
+                raise ValueError(f"Rules.{f}: True needs mc_sampler=True ({what})")
 
 
 #: The sensing rules of the original's simulated human and observation agent (``Rules.sense_*``: R1, R2, R3).

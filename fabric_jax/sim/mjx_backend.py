@@ -227,7 +227,7 @@ class MjxBackend:
         # looking / grasp / warning / idle bits off the hand and head over the step's ticks, not off action labels
         rules = scenario.human_config.rules
         grasp_failed = c["grasp_failed"]
-        if rules.mc_sampler and rules.sense_unstored_grasp_fails:
+        if rules.sense_unstored_grasp_fails:  # only with mc_sampler (Rules checks)
             grasp_failed = grasp_failed | unstored_grasp(h_phys, hs.s)
         return Resolution(
             env=s, duration=c["tick"].astype(jnp.float32) * dt, obs5=obs5, sub_success=c["sub_success"],

@@ -338,8 +338,8 @@ class EventBackend:
         r_need = jnp.where(r_going, env["rcarry"], sample_robot_duration(k_r, ev))
         r_active = (r_going | r_start) & ~warned & (r != ctl.CANCEL)
         robot_takes = r_active & (r_need <= d_h)
-        rules = scenario.human_config.rules
-        if rules.mc_sampler and rules.takeover_ends_on_human_success:
+        rules = scenario.human_config.rules  # its sampler-only rules are off without mc_sampler (Rules checks)
+        if rules.takeover_ends_on_human_success:
             # the human's MDP reached GlobalSuccess during the take-over: the robot's storing ends the package now
             ends = r_active & ~robot_takes & (h == _GA) & (hs.s == _SUCCESS)
             robot_takes = robot_takes | ends
@@ -364,12 +364,11 @@ class EventBackend:
         end = sub_success | sub_fail
         # sensing (fabric_jax.sim.event.true_observables, sensed_grasp_failed): with the original's sampler a
         # walked-away human stays out of range while it idles, and its sensing rules (Rules.sense_*) apply
-        srules = rules if rules.mc_sampler else None
-        true5, away = event_true_observables(h, hs.s, env["away"], rules.mc_sampler, srules, env["prev_h"],
+        true5, away = event_true_observables(h, hs.s, env["away"], rules.mc_sampler, rules, env["prev_h"],
                                              end & ~human_places)
         obs5 = sense_flip(k_conf, true5, envp.p_miss, envp.p_false)
         placed_by = jnp.where(robot_takes, 2, jnp.where(human_places, 1, 0)).astype(jnp.int32)
-        grasp_failed = sensed_grasp_failed(h, hs.s, srules, env["prev_h"], env["prev_failed"])
+        grasp_failed = sensed_grasp_failed(h, hs.s, rules, env["prev_h"], env["prev_failed"])
         zero = jnp.float32(0.0)
         return Resolution(env=dict(wait=jnp.where(end, zero, elapsed), carry=jnp.where(end, zero, carry_next),
                                    rcarry=jnp.where(end, zero, r_next), away=away & ~end,

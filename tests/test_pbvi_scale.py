@@ -101,7 +101,10 @@ def test_memory_plan_fits_tag_under_2_gb_and_refuses_clearly():
     assert inp.sparse  # Tag's rows have at most 5 successors
     plan = plan_inputs(cfg.replace(memory_limit=2e9), inp)
     assert plan.estimate <= 2e9 and plan.limit == int(2e9)
-    assert 1 <= plan.config.chunk <= 256 and plan.config.upper_chunk >= 1
+    # the plan's chunks are its own fixed point: planned again with them, the same chunks and the same estimate
+    again = plan_inputs(plan.config, inp)
+    assert (again.config.chunk, again.config.upper_chunk, again.config.sweep_chunk, again.estimate) == (
+        plan.config.chunk, plan.config.upper_chunk, plan.config.sweep_chunk, plan.estimate)
     tight = plan_inputs(cfg.replace(memory_limit=3e8), inp)
     assert tight.estimate <= 3e8
     # on the CPU the open chunks are capped at a cache-sized working set; without that cap the limit sizes them

@@ -15,6 +15,8 @@ The world: ``--env default`` (``default_env_params``), ``calibrated`` (the packa
 EnvParams JSON. Writes one JSON (``--out``, default ``benchmarks/results/fidelity_<device>_<date>.json``).
 Example (CPU, small): ``python benchmarks/bench_fidelity.py --sim-tasks 10 --short-tasks 2 --short-seeds 2``.
 ``--decompose RAW_DIR``: only what the held-out TV is made of, from the original's per-step logs (``decompose``).
+``--defects RAW_DIR``: only the reference run's defective tasks per cell from the same logs (``defects``; ``--write``
+also writes them as the package's ``fabric_jax/fidelity/data/sim_exp4_defects.json``).
 """
 
 from __future__ import annotations
@@ -54,7 +56,8 @@ def _env(spec, scenario, setting):
 
 def parse_raw_steps(raw_dir: Path):
     """The original's per-step logs (exp4 ``raw_data.csv`` files in ``raw_dir``, as ``bench_human_likelihood``'s
-    ``--raw-dir``): per task dict(p, t, steps=[(state, action, code6 or -1)], outcome human | robot | fail), the
+    ``--raw-dir``): per task dict(p, t, steps=[(state, action, code6 or -1)], outcome human | robot | fail, file,
+    task, seconds: from the MANAGER's START row to the first end report, by the rows' ``update_received_time``), the
     HUMAN rows (the repeat after a task's end dropped) beside the OBSERVATION row of the same step (the human's
     6 observables, ``ABPS_BITS`` order)."""
     import csv
@@ -74,13 +77,15 @@ def parse_raw_steps(raw_dir: Path):
             continue
         col = {n: i for i, n in reversed(list(enumerate(rows[0])))}
         ts = rows[0].index("action_taken_time") + 1
+        rs = rows[0].index("update_received_time") + 1  # its secs
         cur, last = None, None
         for r in rows[1:]:
             who, tid = strip(r[col["who_reports"]]), r[col["task_id"]]
             if who == "MANAGER":
                 cur = dict(task=tid, p=SIM_POLICIES.index(strip(r[col["robot_model"]]).replace(".pomdpx", "")),
                            t=SIM_TYPES.index(strip(r[col["human_model"]]).replace(".POMDPx", "")), human={}, obs={},
-                           outcome="fail", ended=False)
+                           outcome="fail", ended=False, file=f.name if f.name != "raw_data.csv" else f.parent.name,
+                           start=int(r[rs]), end=None)
                 tasks.append(cur)
                 last = None
             elif cur is None or tid != cur["task"]:
@@ -90,6 +95,7 @@ def parse_raw_steps(raw_dir: Path):
                 cur["ended"] = True  # (a robot's success is often reported by SENSORS rows only)
                 cur["outcome"] = "fail" if status == "FAIL" else (
                     "human" if strip(r[col["who_succeeded"]]) == "human" else "robot")
+                cur["end"] = int(r[rs])
             if who == "HUMAN" and (r[ts], r[ts + 1]) != last:
                 last = (r[ts], r[ts + 1])
                 cur["human"][int(r[col["step_count"]])] = (HUMAN_STATES.index(strip(r[col["belief_state"]])),
@@ -97,8 +103,38 @@ def parse_raw_steps(raw_dir: Path):
             elif who == "OBSERVATION":
                 ob = r[col["human_observables"]].strip("[]").split(",")
                 cur["obs"][int(r[col["step_count"]])] = sum((o.strip() == "True") << i for i, o in enumerate(ob))
-    return [dict(p=k["p"], t=k["t"], outcome=k["outcome"],
+    return [dict(p=k["p"], t=k["t"], outcome=k["outcome"], file=k["file"], task=int(k["task"]),
+                 seconds=None if k["end"] is None else k["end"] - k["start"],
                  steps=[(*k["human"][j], k["obs"].get(j, -1)) for j in sorted(k["human"])]) for k in tasks]
+
+
+def defects(raw_dir: Path) -> dict:
+    """The reference run's defective tasks (``fidelity.reference.defective_tasks``: a package failing sooner than
+    ``DEFECT_MAX_SECONDS`` after its start) per (policy, type) cell of the original's per-step logs, in the schema of
+    ``fidelity.reference.load_reference_defects``. Tasks without an end report are logged but never defects."""
+    from fabric_jax.fidelity.reference import DEFECT_MAX_SECONDS, DEFECTS_SCHEMA, defective_tasks
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    tasks = [k for k in parse_raw_steps(raw_dir)]
+    ended = [k for k in tasks if k["seconds"] is not None]
+    bad = defective_tasks([k["outcome"] for k in ended], [k["seconds"] for k in ended])
+    P, T = len(SIM_POLICIES), len(SIM_TYPES)
+    n, d = np.zeros((P, T), int), np.zeros((P, T), int)
+    for k in tasks:
+        n[k["p"], k["t"]] += 1
+    listed = []
+    for k, b in zip(ended, bad):
+        if b:
+            d[k["p"], k["t"]] += 1
+            listed.append([k["file"], k["task"], SIM_POLICIES[k["p"]], SIM_TYPES[k["t"]], k["seconds"]])
+    fails = sorted(k["seconds"] for k, b in zip(ended, bad) if k["outcome"] == "fail" and not b)
+    return dict(schema=DEFECTS_SCHEMA, source="cangorur/human_robot_collaboration (GPL-3.0), code/results/"
+                "exp4_training/exp4_parts/*/raw_data.csv: MANAGER START rows and the first SUCCESS / FAIL report "
+                "of each task (update_received_time secs)",
+                rule=f"a package failing sooner than {DEFECT_MAX_SECONDS:g} s after its start; the shortest other "
+                     f"failure lasts {fails[0] if fails else float('nan')} s",
+                policy_names=list(SIM_POLICIES), type_names=list(SIM_TYPES), defective=d.tolist(),
+                logged=n.tolist(), tasks=listed)
 
 
 #: Sensing rules of the original's simulated human and observation agent (``--decompose``; ``humans.model.Rules``
@@ -246,8 +282,23 @@ def main(argv=None):
                          "the study's: off)")
     ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
+    ap.add_argument("--defects", type=Path, default=None, metavar="RAW_DIR",
+                    help="only count the reference run's defective tasks per cell in the original's per-step logs")
+    ap.add_argument("--write", action="store_true",
+                    help="with --defects: write them as the package's fabric_jax/fidelity/data/sim_exp4_defects.json")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.defects is not None:
+        res = defects(a.defects)
+        out = Path("fabric_jax/fidelity/data/sim_exp4_defects.json") if a.write else Path(
+            a.out or f"benchmarks/results/fidelity_defects_{datetime.date.today().isoformat()}.json")
+        out.write_text(json.dumps(res, indent=None, separators=(",", ":")).replace("],[", "],\n[") + "\n")
+        bad = np.asarray(res["defective"])
+        print(f"{len(res['tasks'])} defective tasks of {int(np.sum(res['logged']))} logged ({res['rule']}); "
+              f"wrote {out}")
+        for i, j in np.argwhere(bad > 0):
+            print(f"  {res['policy_names'][i]} x {res['type_names'][j]}: {bad[i, j]} of {res['logged'][i][j]}")
+        return res
     if a.decompose is not None:
         t0, c0 = time.perf_counter(), time.process_time()
         res = decompose(a.decompose)

@@ -148,7 +148,7 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
     import jax
 
     from fabric_jax.fidelity.calibration import ParamSpace, calibrate, study_evaluator
-    from fabric_jax.fidelity.reference import reference_models
+    from fabric_jax.fidelity.reference import reference_defects, reference_models
     from fabric_jax.sim import study as st
 
     c = cfg.calibrate
@@ -166,8 +166,10 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
                                    else dict(c.bounds))
     space.check(base)
     k_search, k_final = jax.random.split(key)
-    ev = study_evaluator(k_search, S, ref, space, base, n_seeds=int(c.n_seeds), chunk=int(c.chunk),
-                         w_rank=float(c.w_rank), w_mu=float(c.w_mu))
+    clean = reference_defects().clean_mask(S.policy_names, S.type_names) if bool(c.get("skip_defective", True)) \
+        else None
+    weights = dict(w_rank=float(c.w_rank), w_mu=float(c.w_mu), w_order=float(c.get("w_order", 0.0)), clean_mask=clean)
+    ev = study_evaluator(k_search, S, ref, space, base, n_seeds=int(c.n_seeds), chunk=int(c.chunk), **weights)
     t0 = time.perf_counter()
     res = calibrate(ev, space, base, n_samples=int(c.n_samples), n_rounds=int(c.n_rounds), shrink=float(c.shrink),
                     surrogate=bool(c.surrogate), seed=int(cfg.seed), log=log_fn)
@@ -176,8 +178,7 @@ def run_calibration(cfg, key, log_fn=None) -> dict:
     import dataclasses
 
     S_final = dataclasses.replace(S, scenario=dataclasses.replace(S.scenario, n_tasks=int(c.final_tasks)))
-    fin = study_evaluator(k_final, S_final, ref, space, base, n_seeds=int(c.final_seeds), chunk=2,
-                          w_rank=float(c.w_rank), w_mu=float(c.w_mu))
+    fin = study_evaluator(k_final, S_final, ref, space, base, n_seeds=int(c.final_seeds), chunk=2, **weights)
     cands = _top_points(res, space, int(c.get("final_top", 1)))
     final = fin(np.stack(cands + [space.to_unit(base)]))
     final.index = ["best"] + [f"top{i}" for i in range(2, len(cands) + 1)] + ["base"]
@@ -260,8 +261,9 @@ def compute(ctx: engine.StageContext) -> dict:
     fin = {k: {c: (float(v) if np.isscalar(v) else v) for c, v in row.items()} for k, row in
            final.to_dict(orient="index").items()}
     meta = dict(fit="python -m pipelines.calibrate", reference="sim_exp4_7000t (cangorur/human_robot_collaboration, "
-                "GPL-3.0)", fit_cells="checkerboard (p + t even)", loss=f"tv_fit + {cfg.calibrate.w_rank} (1 - "
-                f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit", n_settings=out["n_settings"],
+                "GPL-3.0)", fit_cells="checkerboard (p + t even)" + (", less the reference's defective cells" if bool(
+                cfg.calibrate.get("skip_defective", True)) else ""), loss=f"tv_fit + {cfg.calibrate.w_rank} (1 - "
+                f"spearman_fit) / 2 + {cfg.calibrate.w_mu} mu_err_fit + {cfg.calibrate.get('w_order', 0.0)} order", n_settings=out["n_settings"],
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
                 base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(cfg.calibrate),

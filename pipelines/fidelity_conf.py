@@ -52,6 +52,10 @@ class CalibrateConf:
     chunk: int = 64  # settings per jitted call
     w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
     w_mu: float = 0.02  # the scale of the means is no target; a small weight keeps it from drifting
+    # + w_order (max(0, random - base) / sd + max(0, reactive-best types - 1) / T): keeps the study's orderings
+    w_order: float = 0.0
+    # fit on the fit cells whose reference holds no defective task of the original's run (reference_defects)
+    skip_defective: bool = True
     start: str = "default"  # default | calibrated (the shipped calibration as the base setting) | a calibration file
     write_package: bool = False  # also write the result as the package's shipped calibration
     bounds: dict = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
@@ -92,7 +96,7 @@ def check(cfg) -> list[str]:
                 out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 1)")
         if not 0 < float(c.shrink) <= 1:
             out.append(f"calibrate.shrink={c.shrink!r}: out of range (expected in (0, 1])")
-        for k in ("w_rank", "w_mu"):
+        for k in ("w_rank", "w_mu", "w_order"):
             if float(c[k]) < 0:
                 out.append(f"calibrate.{k}={c[k]!r}: out of range (expected >= 0)")
         if c.start not in ("default", "calibrated") and not Path(str(c.start)).is_file():

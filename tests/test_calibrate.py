@@ -96,6 +96,30 @@ def test_study_fit_is_zero_at_the_reference_and_orders_worse_settings():
     assert df.type_separation.iloc[0] == pytest.approx(0.39, abs=0.01)
 
 
+def test_study_fit_skips_defective_fit_cells_and_penalises_broken_orderings():
+    ref = reference_models()
+    fit = cell_split(14, 10)
+    clean = np.ones((14, 10), bool)
+    clean[6, 6] = False  # a fit cell
+    clean[6, 7] = False  # a held-out cell
+    h0, m0 = ref.histograms, ref.mu
+    h1 = h0.copy()
+    h1[6, 6] = h1[6, 7] = 1 / 64.0  # the defective cells only move
+    df = cal.study_fit(np.stack([h0, h1]), np.stack([m0, m0]), h0, m0, fit, clean_mask=clean)
+    assert df.loss.iloc[1] == pytest.approx(df.loss.iloc[0], abs=1e-12)  # the fit never reads a defective cell
+    assert df.tv_heldout_clean.iloc[1] == pytest.approx(0.0, abs=1e-12)
+    assert df.tv_heldout.iloc[1] > 0.5 / 70  # the target's figure still holds every held-out cell
+    # the ordering penalty: base below random costs (random - base) / sd, base above it costs nothing
+    worse = m0.copy()
+    worse[:, 0] = m0.mean() - 1.0
+    dfo = cal.study_fit(np.stack([h0, h0]), np.stack([m0, worse]), h0, m0, fit, w_order=1.0, w_mu=0.0, w_rank=0.0)
+    assert dfo.base_minus_random.iloc[1] < 0 < dfo.base_minus_random.iloc[0]
+    assert dfo.loss.iloc[0] == pytest.approx(0.0, abs=1e-12)
+    assert dfo.loss.iloc[1] == pytest.approx(-dfo.base_minus_random.iloc[1] / m0.std(), rel=1e-9)
+    with pytest.raises(ValueError, match="w_order"):
+        cal.study_fit(h0[None], m0[None], h0, m0, fit, w_order=-1.0)
+
+
 def test_cell_arrays_sum_pairs_into_cells():
     counts = np.zeros((1, 5, 64))
     counts[0, 0, 5] = 3

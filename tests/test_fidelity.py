@@ -8,7 +8,8 @@ import pandas as pd
 import pytest
 
 from fabric_jax.fidelity import metrics as fm
-from fabric_jax.fidelity.reference import (ReferenceError, convert_mat, load_reference_json, reference_models)
+from fabric_jax.fidelity.reference import (ReferenceError, convert_mat, defective_tasks, load_reference_defects,
+                                           load_reference_json, reference_defects, reference_models)
 from fabric_jax.fidelity.short_term import paired_tests, stack_controllers, unit_means, user_study_targets
 from fabric_jax.sim import controllers as ctl
 from tests.cheap_policy import controller_library
@@ -60,6 +61,59 @@ def test_bad_reference_file_is_refused_naming_the_field(tmp_path):
         load_reference_json(p)
     with pytest.raises(ReferenceError, match="unknown type"):
         ref.type_index("nobody")
+
+
+def test_defective_tasks_are_packages_failing_within_seconds_of_their_start():
+    out = defective_tasks(["fail", "fail", "human", "robot", "fail"], [2, 31, 2, 0, 9.9])
+    assert out.tolist() == [True, False, False, False, True]
+    with pytest.raises(ValueError, match="task 1 lasts -3"):
+        defective_tasks(["fail", "fail"], [2, -3])
+
+
+def test_the_reference_runs_broken_segment_shows_in_its_histograms():
+    """The shipped defects (counted from the original's logs) are the policy6 cells of its broken run segment, and
+    the .mat agrees independently: a wholly defective cell's histogram is "detected + idle" (code 33) only."""
+    d, ref = reference_defects(), reference_models()
+    assert len(d.tasks) == int(d.defective.sum()) == 130 and int(d.logged.sum()) == 5616
+    full = [(d.policy_names[i], d.type_names[j]) for i, j in np.argwhere((d.defective == d.logged) & (d.logged > 0))]
+    assert full == [("policy6", "beginner_nontired_collaborative"), ("policy6", "beginner_nontired_noncollaborative")]
+    assert all(t[4] < 10 for t in d.tasks) and sum(t[0] == "exp4_3298-3426t.csv" for t in d.tasks) == 129
+    for p, t in full:
+        assert ref.histograms[ref.policy_index(p), ref.type_index(t), 33] > 0.99
+    ok = d.clean_mask()
+    assert ok.sum() == 140 - 5 and not ok[d.policy_names.index("policy6"), d.type_names.index("beginner_tired_collaborative")]
+    sub = d.clean_mask(["policy6", "base"], ["beginner_nontired_collaborative", "expert_nontired_collaborative"])
+    assert sub.tolist() == [[False, True], [True, True]]
+    with pytest.raises(ReferenceError, match="unknown policy"):
+        d.clean_mask(["nobody"], ["distracted_collaborative"])
+
+
+def test_bad_defects_file_is_refused_naming_the_field(tmp_path):
+    d = reference_defects()
+    blob = dict(schema="fabric_jax.fidelity_reference_defects/1", policy_names=list(d.policy_names),
+                type_names=list(d.type_names), defective=d.defective.tolist(), logged=d.logged.tolist(),
+                tasks=[list(t) for t in d.tasks])
+    p = tmp_path / "defects.json"
+    blob["defective"][6][6] = 51
+    p.write_text(json.dumps(blob))
+    with pytest.raises(ReferenceError, match=r"defective\(6, 6\) = 51 outside \[0, logged = 50\]"):
+        load_reference_defects(p)
+    del blob["logged"]
+    p.write_text(json.dumps(blob))
+    with pytest.raises(ReferenceError, match="field 'logged' missing"):
+        load_reference_defects(p)
+
+
+def test_simulation_fidelity_reports_the_clean_cells_beside_the_target():
+    ref = reference_models()
+    h = ref.histograms.copy()
+    h[6, 7] = 1 / 64.0  # a held-out cell, marked defective below
+    ok = np.ones((14, 10), bool)
+    ok[6, 7] = False
+    f = fm.simulation_fidelity(h, ref.mu, ref, ref.policy_names, ref.type_names, clean_mask=ok)
+    assert f["tv_heldout_clean"] == 0.0 < f["tv_heldout"]
+    assert f["targets"]["tv_heldout"]["value"] == f["tv_heldout"]  # the target stays on every held-out cell
+    assert f["defective_cells"] == [["policy6", "beginner_nontired_noncollaborative", "held-out"]]
 
 
 # ----------------------------------------------------------------------------- metrics

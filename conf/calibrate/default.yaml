@@ -22,6 +22,9 @@ max_steps: 24
 chunk: 64
 w_rank: 0.5
 w_mu: 0.02
+w_order: 0.0           # + w_order (max(0, random - base) / sd(mu_ref) + max(0, reactive-best types - 1) / 10)
+skip_defective: true   # fit cells: the checkerboard's, less those whose reference holds defective tasks of the
+                       # original's run (fabric_jax.fidelity.reference.reference_defects)
 start: default   # default | calibrated (the shipped calibration) | a calibration file (the shipped format)
 write_package: false
 ship: choice     # choice (choose_final) | start (ship the start, re-measured beside the search's best)

@@ -180,8 +180,8 @@ def sobol_points(n: int, d: int, seed: int = 0, center=None, width: float = 1.0)
 
 # --------------------------------------------------------------------------- the fit loss
 
-FIT_COLUMNS = ("loss", "tv_fit", "tv_heldout", "spearman_fit", "spearman_heldout", "spearman_all", "mu_err_fit",
-               "reactive_best_types", "base_minus_random", "type_separation")
+FIT_COLUMNS = ("loss", "tv_fit", "tv_heldout", "tv_heldout_clean", "spearman_fit", "spearman_heldout",
+               "spearman_all", "mu_err_fit", "reactive_best_types", "base_minus_random", "type_separation")
 
 
 def cell_arrays(code6_counts, utility, policy_id, type_id, n_policies: int, n_types: int, task_hist=None,
@@ -244,29 +244,42 @@ def _spearman_rows(a, b):
 
 
 def study_fit(hist, mu, ref_hist, ref_mu, fit_mask, w_rank: float = 0.5, w_mu: float = 0.1,
-              reactive: int | None = None, base: int = 0) -> pd.DataFrame:
+              reactive: int | None = None, base: int = 0, clean_mask=None, w_order: float = 0.0) -> pd.DataFrame:
     """The fit loss and held-out metrics of every setting.
 
     hist: (n, P, T, 64); mu: (n, T, P); ref_hist (P, T, 64), ref_mu (T, P): the reference cells in the same
-    order; fit_mask: (P, T) bool (True = fit cell). loss = tv_fit + w_rank (1 - spearman_fit) / 2
-    + w_mu mu_err_fit. Returns one row per setting with ``FIT_COLUMNS``.
+    order; fit_mask: (P, T) bool (True = fit cell); clean_mask: (P, T) bool (True = the reference cell holds no
+    defective task; default all): the loss reads only fit cells that are clean, ``tv_heldout`` every held-out
+    cell and ``tv_heldout_clean`` the clean ones. loss = tv_fit + w_rank (1 - spearman_fit) / 2 + w_mu mu_err_fit
+    + w_order (max(0, random - base) / sd(mu_ref) + max(0, reactive-best types - 1) / T): ``w_order`` > 0 steers
+    the search to settings keeping the simulation study's orderings (base >= random, reactive best for <= 1 type).
+    Returns one row per setting with ``FIT_COLUMNS``.
     """
     h = np.asarray(hist, np.float64)
     m = np.asarray(mu, np.float64)
     rh, rm = np.asarray(ref_hist, np.float64), np.asarray(ref_mu, np.float64)
-    fit = np.asarray(fit_mask, bool)
-    if h.shape[1:] != rh.shape or m.shape[1:] != rm.shape or fit.shape != rh.shape[:2]:
+    held = ~np.asarray(fit_mask, bool)
+    clean = np.ones(held.shape, bool) if clean_mask is None else np.asarray(clean_mask, bool)
+    if h.shape[1:] != rh.shape or m.shape[1:] != rm.shape or held.shape != rh.shape[:2] or clean.shape != held.shape:
         raise ValueError(f"study_fit: shapes hist {h.shape}, mu {m.shape}, ref {rh.shape} / {rm.shape}, "
-                         f"fit_mask {fit.shape} do not agree")
+                         f"fit_mask {held.shape}, clean_mask {clean.shape} do not agree")
+    if w_order < 0:
+        raise ValueError(f"study_fit: w_order {w_order} < 0")
+    fit = ~held & clean
+    if not fit.any():
+        raise ValueError("study_fit: no clean fit cell")
     tv = 0.5 * np.abs(h - rh[None]).sum(-1)  # (n, P, T)
     fit_tp = fit.T  # (T, P) layout of mu
     sp_fit = _spearman_rows(m[:, fit_tp], rm[fit_tp])
-    sp_ho = _spearman_rows(m[:, ~fit_tp], rm[~fit_tp]) if (~fit_tp).any() else np.full(len(m), np.nan)
+    sp_ho = _spearman_rows(m[:, held.T], rm[held.T]) if held.any() else np.full(len(m), np.nan)
     sp_all = _spearman_rows(m.reshape(len(m), -1), rm.ravel())
     scale = max(float(rm.std()), 1e-6)
     mu_err = np.abs(m[:, fit_tp] - rm[fit_tp]).mean(-1) / scale
     tv_fit = tv[:, fit].mean(-1)
     best = m.argmax(-1)  # (n, T)
+    reactive_best = (best == reactive).sum(-1) if reactive is not None else np.zeros(len(m), int)
+    base_minus_random = m[:, :, base].mean(-1) - m.mean((-1, -2))
+    order = np.maximum(0.0, -base_minus_random) / scale + np.maximum(0, reactive_best - 1) / m.shape[1]
     n_t = h.shape[2]
     if n_t > 1:
         d = 0.5 * np.abs(h[:, :, :, None, :] - h[:, :, None, :, :]).sum(-1)  # (n, P, T, T)
@@ -275,11 +288,11 @@ def study_fit(hist, mu, ref_hist, ref_mu, fit_mask, w_rank: float = 0.5, w_mu: f
     else:
         sep = np.full(len(m), np.nan)
     return pd.DataFrame(dict(
-        loss=tv_fit + w_rank * (1.0 - sp_fit) / 2.0 + w_mu * mu_err,
-        tv_fit=tv_fit, tv_heldout=tv[:, ~fit].mean(-1) if (~fit).any() else np.nan,
+        loss=tv_fit + w_rank * (1.0 - sp_fit) / 2.0 + w_mu * mu_err + w_order * order,
+        tv_fit=tv_fit, tv_heldout=tv[:, held].mean(-1) if held.any() else np.nan,
+        tv_heldout_clean=tv[:, held & clean].mean(-1) if (held & clean).any() else np.nan,
         spearman_fit=sp_fit, spearman_heldout=sp_ho, spearman_all=sp_all, mu_err_fit=mu_err,
-        reactive_best_types=(best == reactive).sum(-1) if reactive is not None else 0,
-        base_minus_random=m[:, :, base].mean(-1) - m.mean((-1, -2)), type_separation=sep))
+        reactive_best_types=reactive_best, base_minus_random=base_minus_random, type_separation=sep))
 
 
 # --------------------------------------------------------------------------- surrogate
@@ -419,11 +432,14 @@ def reference_cells(reference, policy_names: Sequence[str], type_names: Sequence
 
 
 def study_evaluator(key, study, reference, space: ParamSpace, base, fit_mask=None, n_seeds: int = 1,
-                    chunk: int = 64, w_rank: float = 0.5, w_mu: float = 0.1, run=None):
+                    chunk: int = 64, w_rank: float = 0.5, w_mu: float = 0.1, run=None, clean_mask=None,
+                    w_order: float = 0.0):
     """``evaluate(U)`` for ``calibrate``: every point of U as a batch of settings of ``base`` through
     ``run_study`` (one jitted vmapped call per chunk, common random numbers), scored by ``study_fit``
-    against ``reference`` (cells matched by name). ``study``: a ``fabric_jax.sim.study.Study``;
-    ``run``: the study runner (default ``fabric_jax.sim.study.run_study``)."""
+    against ``reference`` (cells matched by name; ``clean_mask`` (P, T) in the study's order, e.g.
+    ``reference.reference_defects().clean_mask(...)``: the fit skips the reference's defective cells).
+    ``study``: a ``fabric_jax.sim.study.Study``; ``run``: the study runner (default
+    ``fabric_jax.sim.study.run_study``)."""
     from fabric_jax.fidelity.metrics import cell_split
     from fabric_jax.sim import study as st
 
@@ -439,7 +455,8 @@ def study_evaluator(key, study, reference, space: ParamSpace, base, fit_mask=Non
         batch = space.batch(base, U)
         s = run(key, study.robot_policies, study.humans, study.scenario, batch, n_seeds=n_seeds, chunk=chunk)
         hist, mu = summary_cells(s, P, T)
-        out = study_fit(hist, mu, rh, rm, fit, w_rank=w_rank, w_mu=w_mu, reactive=reactive, base=base_i)
+        out = study_fit(hist, mu, rh, rm, fit, w_rank=w_rank, w_mu=w_mu, reactive=reactive, base=base_i,
+                        clean_mask=clean_mask, w_order=w_order)
         out["mean_mu"] = mu.mean((-1, -2))
         out["task_success"] = np.asarray(s.task_success, np.float64).mean((-1, -2))
         return out

@@ -213,14 +213,17 @@ def _met(value, op, thr) -> bool:
     return bool(value <= thr) if op == "<=" else bool(value >= thr)
 
 
-def simulation_fidelity(hist, mu, reference, policy_names=None, type_names=None, fit_mask=None) -> dict:
+def simulation_fidelity(hist, mu, reference, policy_names=None, type_names=None, fit_mask=None,
+                        clean_mask=None) -> dict:
     """Every simulation-study metric of ours (hist [P, T, 64], mu [T, P]) against ``reference``.
 
     Cells are matched by name when ``policy_names`` / ``type_names`` are given (else by order).
     Returns a dict: scalar metrics (``tv_heldout``, ``tv_fit``, ``tv_all``, ``spearman``,
     ``reactive_best_types`` (ours), ``base_minus_random`` (ours), ``type_separation`` (ours),
     the same for the reference under ``ref_*``), per-type lists (``per_type``) and ``targets``
-    ({metric: {value, op, threshold, met}}).
+    ({metric: {value, op, threshold, met}}). With ``clean_mask`` ([P, T] bool, True = the reference cell holds no
+    defective task, ``reference.ReferenceDefects.clean_mask``) also ``tv_heldout_clean`` / ``tv_fit_clean`` (the
+    same means over those cells only), ``spearman_clean`` and ``defective_cells``; the targets stay on every cell.
     """
     h = np.asarray(hist, np.float64)
     m = np.asarray(mu, np.float64)
@@ -263,6 +266,15 @@ def simulation_fidelity(hist, mu, reference, policy_names=None, type_names=None,
                   for j in range(n_t)],
         tv_cells=tv.tolist(), fit_mask=fit.tolist(), policy_names=pnames, type_names=tnames,
     )
+    if clean_mask is not None:
+        ok = np.asarray(clean_mask, bool)
+        if ok.shape != fit.shape:
+            raise ValueError(f"simulation_fidelity: clean_mask has shape {ok.shape}, expected {fit.shape}")
+        out.update(tv_heldout_clean=float(tv[~fit & ok].mean()) if (~fit & ok).any() else float("nan"),
+                   tv_fit_clean=float(tv[fit & ok].mean()) if (fit & ok).any() else float("nan"),
+                   spearman_clean=spearman(m[ok.T], rmu[ok.T]),
+                   defective_cells=[[pnames[i], tnames[j], "fit" if fit[i, j] else "held-out"]
+                                    for i, j in np.argwhere(~ok)])
     out["targets"] = {k: dict(value=out[k], op=op, threshold=thr, met=_met(out[k], op, thr))
                       for k, op, thr in TARGETS_SIMULATION}
     return out

@@ -11,6 +11,13 @@ file, never the ``.mat`` (scipy is needed only to convert).
 Six of the 140 histogram rows (the reactive policy against types 4..9: the tired experts and the
 four beginners) sum to 0.70..0.98 in the file; ``Reference.histograms`` renormalises them
 (``renormalised`` lists them with their original sums), ``raw_histograms`` keeps the file's numbers.
+
+``reference_defects()`` returns ``ReferenceDefects``: the tasks of the original's run behind the reference that
+cannot be physical (a package failing within ``DEFECT_MAX_SECONDS`` of its start, while the belt's shortest logged
+run-off elsewhere is 30 s), counted per cell from the published per-step logs (``data/sim_exp4_defects.json``).
+One broken segment of that run (tasks 3298-3426) failed every package within 2-3 s at its first step, so four cells
+of policy6 are partly or wholly made of such tasks (two of them wholly: a histogram of "detected + idle" only).
+``ReferenceDefects.clean_mask`` is the (P, T) mask of the cells without such a task.
 """
 
 from __future__ import annotations
@@ -26,10 +33,16 @@ import numpy as np
 from fabric_jax.vocab import ABPS_BITS
 
 __all__ = ["Reference", "reference_models", "convert_mat", "load_reference_json", "ReferenceError",
-           "DATA_FILE", "CODE6_BITS"]
+           "DATA_FILE", "CODE6_BITS", "ReferenceDefects", "reference_defects", "load_reference_defects",
+           "defective_tasks", "DEFECTS_FILE", "DEFECT_MAX_SECONDS"]
 
 DATA_FILE = "sim_exp4_7000t.json"
+DEFECTS_FILE = "sim_exp4_defects.json"
 SCHEMA = "fabric_jax.fidelity_reference/1"
+DEFECTS_SCHEMA = "fabric_jax.fidelity_reference_defects/1"
+#: A logged package that fails sooner than this after its start (s) is a defect of the run, not an outcome: the
+#: belt's shortest run-off in the original's logs outside the broken segment is 30 s (one other task logs 0 s).
+DEFECT_MAX_SECONDS = 10.0
 CODE6_BITS = ABPS_BITS  # bit i of the 6-bit code (the vocabulary's, re-exported for readers of the reference)
 
 
@@ -168,3 +181,86 @@ def reference_models() -> Reference:
     """The shipped targets: the original's simulation study (``data/sim_exp4_7000t.json``)."""
     f = resources.files("fabric_jax.fidelity").joinpath("data", DATA_FILE)
     return _parse(json.loads(f.read_text()), f"fabric_jax/fidelity/data/{DATA_FILE}")
+
+
+def defective_tasks(outcomes, seconds, max_seconds: float = DEFECT_MAX_SECONDS) -> np.ndarray:
+    """Bool per logged task: it failed (``outcomes`` "fail") sooner than ``max_seconds`` after its start.
+
+    outcomes: (n,) "human" | "robot" | "fail"; seconds: (n,) from the task's start to its first end report.
+    """
+    o = np.asarray(outcomes)
+    t = np.asarray(seconds, np.float64)
+    if o.shape != t.shape:
+        raise ValueError(f"defective_tasks: {o.shape} outcomes, {t.shape} durations")
+    if np.any(~np.isfinite(t)) or np.any(t < 0):
+        i = int(np.argmax(~np.isfinite(t) | (t < 0)))
+        raise ValueError(f"defective_tasks: task {i} lasts {t[i]} s")
+    return (o == "fail") & (t < max_seconds)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ReferenceDefects:
+    """Defective tasks behind the reference, per cell.
+
+    defective, logged: (n_policies, n_types) int, tasks of the logs that are defects / all logged tasks of the cell;
+    policy_names / type_names: the axes; tasks: ((file, task_id, policy, type, seconds), ...) of every defect;
+    rule, source: provenance text.
+    """
+
+    defective: np.ndarray
+    logged: np.ndarray
+    policy_names: tuple[str, ...]
+    type_names: tuple[str, ...]
+    tasks: tuple
+    rule: str
+    source: str
+
+    def clean_mask(self, policy_names=None, type_names=None) -> np.ndarray:
+        """(P, T) bool, True where the cell has no defective task, in the given order (by name; default the file's)."""
+        pi = [_index(self.policy_names, n, "policy") for n in policy_names] if policy_names is not None \
+            else list(range(len(self.policy_names)))
+        ti = [_index(self.type_names, n, "type") for n in type_names] if type_names is not None \
+            else list(range(len(self.type_names)))
+        return self.defective[np.ix_(pi, ti)] == 0
+
+
+def _parse_defects(d: dict, source: str) -> ReferenceDefects:
+    if d.get("schema") != DEFECTS_SCHEMA:
+        raise ReferenceError(f"{source}: field 'schema' is {d.get('schema')!r}, expected {DEFECTS_SCHEMA!r}")
+    try:
+        bad = np.asarray(d["defective"], np.int64)
+        n = np.asarray(d["logged"], np.int64)
+        pn = tuple(str(x) for x in d["policy_names"])
+        tn = tuple(str(x) for x in d["type_names"])
+        tasks = tuple(tuple(x) for x in d["tasks"])
+    except KeyError as e:
+        raise ReferenceError(f"{source}: field {e.args[0]!r} missing") from None
+    if bad.shape != (len(pn), len(tn)) or n.shape != bad.shape:
+        raise ReferenceError(f"{source}: defective {bad.shape} / logged {n.shape} for {len(pn)} policies x "
+                             f"{len(tn)} types")
+    if np.any(bad < 0) or np.any(bad > n):
+        i = tuple(int(x) for x in np.argwhere((bad < 0) | (bad > n))[0])
+        raise ReferenceError(f"{source}: defective{i} = {bad[i]} outside [0, logged = {n[i]}]")
+    if len(tasks) != int(bad.sum()):
+        raise ReferenceError(f"{source}: {len(tasks)} tasks listed, defective sums to {int(bad.sum())}")
+    return ReferenceDefects(defective=bad, logged=n, policy_names=pn, type_names=tn, tasks=tasks,
+                            rule=str(d.get("rule", "")), source=str(d.get("source", source)))
+
+
+def load_reference_defects(path) -> ReferenceDefects:
+    """A defects file in the shipped schema (e.g. one written by ``benchmarks/bench_fidelity.py --defects``)."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise ReferenceError(f"{p}: no such file") from None
+    except json.JSONDecodeError as e:
+        raise ReferenceError(f"{p}: not JSON ({e})") from e
+    return _parse_defects(d, str(p))
+
+
+@lru_cache(maxsize=1)
+def reference_defects() -> ReferenceDefects:
+    """The shipped defects of the reference's run (``data/sim_exp4_defects.json``)."""
+    f = resources.files("fabric_jax.fidelity").joinpath("data", DEFECTS_FILE)
+    return _parse_defects(json.loads(f.read_text()), f"fabric_jax/fidelity/data/{DEFECTS_FILE}")

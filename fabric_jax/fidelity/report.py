@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 
 from fabric_jax.fidelity.metrics import TARGETS_SIMULATION, sampling_floor, simulation_fidelity
-from fabric_jax.fidelity.reference import reference_models
+from fabric_jax.fidelity.reference import reference_defects, reference_models
 from fabric_jax.fidelity.short_term import TARGETS_USER_STUDY
 
 __all__ = ["simulation_study_fidelity", "target_table", "per_type_table", "TARGET_COLUMNS", "SIM_NOTES"]
@@ -38,7 +38,8 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     run: the study runner (default ``fabric_jax.sim.study.run_study``). Adds ``n_steps`` (valid decision steps
     per cell, (P, T) list), ``task_success`` (mean) and, with ``n_seeds`` >= 2, ``tv_floor``: the held-out TV that
     sampling alone puts between one of our cells and a reference of the ``.mat``'s 50 tasks per cell
-    (``metrics.sampling_floor`` over the seeds' runs), what a perfect model would score.
+    (``metrics.sampling_floor`` over the seeds' runs), what a perfect model would score; and the clean-cell figures
+    (``tv_heldout_clean``, ...: the cells whose reference holds no defective task, ``reference.reference_defects``).
     """
     from fabric_jax.fidelity.calibration import summary_cells
     from fabric_jax.sim import study as st
@@ -47,7 +48,9 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     s = run(key, study.robot_policies, study.humans, study.scenario, env_params, n_seeds=n_seeds)
     P, T = len(study.policy_names), len(study.type_names)
     hist, mu = summary_cells(s, P, T)
-    out = simulation_fidelity(hist[0], mu[0], reference_models(), study.policy_names, study.type_names, fit_mask)
+    clean = reference_defects().clean_mask(study.policy_names, study.type_names)
+    out = simulation_fidelity(hist[0], mu[0], reference_models(), study.policy_names, study.type_names, fit_mask,
+                              clean_mask=clean)
     steps = np.zeros(P * T)
     np.add.at(steps, np.asarray(s.policy_id) * T + np.asarray(s.type_id), np.asarray(s.n_steps, float)[0])
     out["n_steps"] = steps.reshape(P, T).tolist()
@@ -86,6 +89,11 @@ def target_table(sim: dict | None = None, user: dict | None = None) -> pd.DataFr
             if k == "tv_heldout" and sim.get("tv_floor") is not None:
                 note += (f"; sampling alone gives {_fmt(sim['tv_floor'])} against a reference of 50 tasks per cell "
                          "(what a perfect model would score)")
+            if k == "tv_heldout" and sim.get("defective_cells"):
+                bad = [c for c in sim["defective_cells"] if c[2] == "held-out"]
+                note += (f"; {_fmt(sim['tv_heldout_clean'])} without the {len(bad)} held-out cell(s) whose reference "
+                         "holds defective tasks of the original's run (" + ", ".join(f"{a} x {b}" for a, b, _ in bad)
+                         + ")")
             rows.append(dict(setting="simulation_study", target=k, metric=k, ours=_num(t["value"]),
                              original=_num(ref[k]), op=op, threshold=float(thr), met=bool(t["met"]), note=note))
     if user is not None:

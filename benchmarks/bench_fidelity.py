@@ -280,6 +280,10 @@ def main(argv=None):
                     help="simulation study: a human grasp reaching GlobalSuccess during a robot take-over ends the "
                          "package, the robot storing it (humans.model.Rules.takeover_ends_on_human_success; default "
                          "the study's: off)")
+    ap.add_argument("--logged-actions", type=float, default=None, metavar="W",
+                    help="simulation study: humans acting on the original's logged actions of the fit cells, the "
+                         "planned policy of the humans that know their state a prior of weight W (HumanConfig."
+                         "action_prior, sim.study.SIM_LOGGED_HUMANS; default the study's humans)")
     ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--defects", type=Path, default=None, metavar="RAW_DIR",
@@ -340,6 +344,8 @@ def main(argv=None):
             over["sampler_min_without_taskrobot"] = a.sampler_min_without_taskrobot == "true"
         if a.takeover_ends is not None:
             over["takeover_ends_on_human_success"] = a.takeover_ends == "true"
+        if a.logged_actions is not None:
+            over = dict(st.SIM_STATE_HUMANS, **over, action_prior=a.logged_actions)
         if a.sensing_rules is not None:
             over["sensing_rules"] = tuple(r for r in a.sensing_rules.split(",") if r and r != "none")
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given
@@ -347,7 +353,8 @@ def main(argv=None):
                                         leaf=shc.leaf, belief_weight=shc.belief_weight,
                                         sampler_min_without_taskrobot=shc.rules.sampler_min_without_taskrobot,
                                         sensing_rules=list(st.sensing_rules_of(shc.rules)),
-                                        takeover_ends_on_human_success=shc.rules.takeover_ends_on_human_success)
+                                        takeover_ends_on_human_success=shc.rules.takeover_ends_on_human_success,
+                                        action_prior=shc.action_prior)
         S = st.simulation_study(n_tasks=a.sim_tasks, max_steps=a.max_steps, backend=a.backend, pbvi_config=pbvi,
                                 human_config=shc)
         res["solve_simulation_library_s"] = time.perf_counter() - t

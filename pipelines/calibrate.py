@@ -331,7 +331,7 @@ def _humans_meta(c) -> dict:
                 belief_weight=h.belief_weight, sampler="MC_SAMPLER_RULES", fatigue=h.fatigue,
                 sampler_min_without_taskrobot=h.rules.sampler_min_without_taskrobot,
                 sensing_rules=list(st.sensing_rules_of(h.rules)),
-                takeover_ends_on_human_success=h.rules.takeover_ends_on_human_success)
+                takeover_ends_on_human_success=h.rules.takeover_ends_on_human_success, action_prior=h.action_prior)
 
 
 main = entry(("calibrate",))

@@ -67,7 +67,8 @@ class CalibrateConf:
 #: The keys ``calibrate.humans`` may override (``fabric_jax.sim.study.simulation_human_config``'s arguments).
 HUMAN_KEYS = ("temperature", "epsilon", "horizon", "leaf", "belief_weight", "sampler_min_without_taskrobot",
               "sensing_rules",  # a list of R1, R2, R3 (sim.study.SENSING_RULE_FIELDS)
-              "takeover_ends_on_human_success")
+              "takeover_ends_on_human_success",
+              "action_prior")  # humans acting on the original's logged actions (sim.study.SIM_LOGGED_HUMANS)
 
 
 @dataclass

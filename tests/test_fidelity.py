@@ -405,6 +405,9 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     assert bool(got.get("sampler_min_without_taskrobot", False)) == h.rules.sampler_min_without_taskrobot, (got, h)
     # and for the sensing rules the study's codes follow (a calibration from before them had none)
     assert tuple(got.get("sensing_rules", ())) == st.sensing_rules_of(h.rules), (got, h)
+    # and for the take-over rule and the humans' action source (planned, or the logged actions' prior weight)
+    assert bool(got.get("takeover_ends_on_human_success", False)) == h.rules.takeover_ends_on_human_success, got
+    assert got.get("action_prior") == h.action_prior, (got, h)
     # the start is recorded without this machine's checkout path (pipelines.calibrate.start_record)
     assert not str(meta.get("start", "")).startswith("/"), meta.get("start")
     # the fit never ships a setting worse than its start on the re-measured fit loss, unless it meets the ranking

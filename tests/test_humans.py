@@ -284,3 +284,32 @@ def test_executed_action_probs_moves_warn_to_idle_where_the_sampler_does():
         assert ex[s, a_("warnRobot")] == pytest.approx(want_warn)
         assert ex[s, a_("idle")] == pytest.approx(0.4 if s in WARN_AS_IDLE_STATES else 0.2)
     np.testing.assert_array_equal(np.asarray(executed_action_probs(pi, Rules())), np.asarray(pi))
+
+
+def test_a_human_with_action_counts_acts_on_them_where_they_are_many_and_on_its_plan_where_there_are_none():
+    import dataclasses
+
+    from fabric_jax.humans.model import TableType, observed_action_probs
+
+    T, R = _tiny_mdp()
+    Tb = np.tile(np.eye(12, dtype=np.float32), (5, 1, 1))
+    Rb = np.zeros((5, 12, 12), np.float32)
+    Tb[:2, :2, :2] = np.asarray(T)
+    Tb[:2, :2, 2:] = 0
+    Rb[:2, :2, :2] = np.asarray(R)
+    counts = np.zeros((12, 5), np.float32)
+    counts[0] = (0, 0, 0, 1000, 0)  # state 0: the log shows walkAway only
+    t = TableType(T=jnp.asarray(Tb), R=jnp.asarray(Rb), gamma=jnp.float32(0.9), b0=jnp.eye(12)[0], name="tiny",
+                  action_counts=jnp.asarray(counts))
+    base = HumanConfig(temperature=1.0, epsilon=0.0, fatigue=False, annoyance=False)
+    planned = np.asarray(make_params(t, None, base).pi)  # no action_prior: the counts are not read
+    logged = np.asarray(make_params(t, None, dataclasses.replace(base, action_prior=2.0)).pi)
+    assert planned[0, 3] < 0.5 and logged[0, 3] == pytest.approx((1000 + 2 * planned[0, 3]) / 1002, rel=1e-5)
+    np.testing.assert_allclose(logged[1:], planned[1:], rtol=1e-6)  # no counts: the plan
+    np.testing.assert_allclose(logged.sum(-1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(observed_action_probs(jnp.asarray(planned), counts, 2.0)), logged,
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="action_prior"):
+        HumanConfig(action_prior=0.0)
+    with pytest.raises(ValueError, match="needs belief_weight 0"):
+        HumanConfig(rules=M.MC_SAMPLER_RULES, belief_weight=0.3, action_prior=2.0)

@@ -353,3 +353,29 @@ def test_a_human_success_during_a_takeover_ends_the_package_stored_by_the_robot_
     with pytest.raises(ValueError, match="Rules.takeover_ends_on_human_success"):
         Rules(takeover_ends_on_human_success=True)
     assert not st.simulation_human_config().rules.takeover_ends_on_human_success  # off by default
+
+
+def test_logged_action_humans_learn_only_from_the_fit_cells_without_defects():
+    """sim.study.logged_action_counts sums a type's logged actions over its fit cells that hold no defective task
+    (held-out cells never lend theirs), and simulation_study hands them to humans of HumanConfig.action_prior."""
+    from fabric_jax.fidelity.human_actions import human_action_counts
+    from fabric_jax.fidelity.metrics import cell_split
+    from fabric_jax.fidelity.reference import reference_defects
+    from fabric_jax.humans.spec import HUMAN_STATES
+
+    L = human_action_counts()
+    c = st.logged_action_counts(st.SIM_TYPES)
+    full = np.asarray(L.counts, np.float64)
+    pi = [list(L.policy_names).index(p) for p in st.SIM_POLICIES]
+    ti = [list(L.type_names).index(t) for t in st.SIM_TYPES]
+    full = full[np.ix_(pi, ti)]
+    use = cell_split(14, 10) & reference_defects().clean_mask(st.SIM_POLICIES, st.SIM_TYPES)
+    assert c.shape == (10, len(HUMAN_STATES), 5)
+    np.testing.assert_allclose(c.sum((1, 2)), (full.sum((2, 3)) * use).sum(0))
+    assert 0 < c.sum() < 0.6 * full.sum()  # about half the logged actions: the fit half
+    j = st.SIM_TYPES.index("beginner_nontired_collaborative")  # policy6 x it is a defective fit cell
+    assert c[j].sum() == pytest.approx(sum(full[p, j].sum() for p in range(14) if use[p, j]))
+    hc = st.simulation_human_config(**st.SIM_LOGGED_HUMANS)
+    assert hc.action_prior == 2.0 and hc.belief_weight == 0.0
+    with pytest.raises(ValueError, match="no logged actions"):
+        st.logged_action_counts(["nobody"])

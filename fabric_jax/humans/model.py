@@ -96,7 +96,7 @@ from fabric_jax.models.pomdp import MDP
 __all__ = [
     "Rules", "HumanConfig", "HumanType", "TableType", "HumanParams", "HumanState",
     "known_types", "sample_types", "load_reference_type", "effective_traits", "make_params",
-    "make_params_batch", "initial_state", "human_step", "next_task", "ground_truth",
+    "make_params_batch", "observed_action_probs", "initial_state", "human_step", "next_task", "ground_truth",
     "action_probs", "robot_tables", "TASK_STATES", "traits_from_name", "DEFAULT_EFFECT_PROB",
     "TERMINAL_STATES", "drop_impossible_transitions", "MC_SAMPLER_RULES", "SAMPLER_SENSING", "sampler_tables",
     "lookahead_q", "random_policy_value", "LOOKAHEAD_LEAVES", "WARN_AS_IDLE_STATES", "executed_action_probs",
@@ -199,7 +199,11 @@ class HumanConfig:
     belief_weight: 0 (default) = the human acts knowing its state; w in (0, 1) = it acts on a belief that puts
     1 - w on its true state and w on where its own model predicts it is (``human_belief``; the original
     simulator's humans, whose DESPOT belief kept 0.4 off the true state; ``sim.study.SIM_BELIEF_HUMANS`` fits
-    0.3). Only with the original's sampler (``Rules(mc_sampler=True)``).
+    0.3). Only with the original's sampler (``Rules(mc_sampler=True)``);
+    action_prior: None (default) = the human acts on its planned policy; w > 0 = a ``TableType`` with
+    ``action_counts`` acts on their posterior mean per state, the planned policy a Dirichlet prior of weight w
+    (pi = (counts + w pi_planned) / (n + w): observed actions where there are many, the plan where there are
+    none). Only for humans that know their state (``belief_weight`` 0).
     """
 
     rules: Rules = Rules()
@@ -214,8 +218,16 @@ class HumanConfig:
     horizon: int = 0
     leaf: str = "random"
     belief_weight: float = 0.0
+    action_prior: float | None = None
 
     def __post_init__(self):
+        a = self.action_prior
+        if a is not None and (isinstance(a, bool) or not isinstance(a, (int, float, np.floating))
+                              or not np.isfinite(a) or float(a) <= 0):
+            raise ValueError(f"HumanConfig.action_prior: {a!r} (expected None or a number > 0)")
+        if a is not None and float(self.belief_weight) > 0:
+            raise ValueError(f"HumanConfig.action_prior: {a!r} needs belief_weight 0 (a human acting on a belief "
+                             f"has no per-state policy to blend; got belief_weight {self.belief_weight!r})")
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, np.integer)) or self.horizon < 0:
             raise ValueError(f"HumanConfig.horizon: {self.horizon!r} (expected an int >= 0; 0 = infinite horizon)")
         if self.leaf not in LOOKAHEAD_LEAVES:
@@ -244,7 +256,9 @@ class TableType:
     traits: (..., 4) the type's traits in ``spec.TRAITS`` order (-1: unknown, an average human),
     e.g. from the file name (``traits_from_name``). The tables stay as given (no trait blending),
     but the traits drive the physical skills in the simulator (speed, placement accuracy,
-    fatigue growing with the tasks handled, as for trait types).
+    fatigue growing with the tasks handled, as for trait types);
+    action_counts: (..., S, A) actions observed per state (e.g. the original's logs) or None; with
+    ``HumanConfig.action_prior`` the human acts on them (``make_params``).
     """
 
     T: Any  # (..., A, S, S) float32
@@ -253,6 +267,7 @@ class TableType:
     b0: Any  # (..., S) float32
     name: str = struct.static_field(default="")  # metadata
     traits: Any = None  # (..., 4) float32 or None
+    action_counts: Any = None  # (..., S, A) float32 or None
 
 
 # words of a type's name -> (trait index, value); unmentioned traits are average (0.5)
@@ -547,7 +562,14 @@ def _planning_q(T, R, gamma, config):
     return lookahead_q(T, R, g, config.horizon, leaf), jnp.bool_(True)
 
 
-def _params(traits, eff, T, R, gamma, config):
+def observed_action_probs(pi, counts, prior: float):
+    """(..., S, A) the posterior mean of a human's per-state action distribution: ``counts`` (..., S, A) observed
+    actions under a Dirichlet prior of weight ``prior`` (> 0) times the planned ``pi`` (..., S, A)."""
+    c = jnp.asarray(counts, jnp.float32)
+    return (c + prior * pi) / (c.sum(-1, keepdims=True) + prior)
+
+
+def _params(traits, eff, T, R, gamma, config, counts=None):
     if config.rules.drop_impossible:
         T = drop_impossible_transitions(T, config.rules.impossible_eps)
     Q, converged = _planning_q(T, R, gamma, config)
@@ -558,8 +580,11 @@ def _params(traits, eff, T, R, gamma, config):
         T_r, pre = robot_tables(T, config.rules)
     temp = jnp.float32(config.temperature)
     eps = jnp.float32(config.epsilon)
+    pi = action_probs(Q, temp, eps)
+    if counts is not None and config.action_prior is not None:
+        pi = observed_action_probs(pi, counts, float(config.action_prior))
     return HumanParams(traits=traits, eff_traits=eff, T=T, R=R, gamma=jnp.asarray(gamma, jnp.float32), T_r=T_r,
-                       pre=pre, Q=Q, pi=action_probs(Q, temp, eps), vi_converged=converged,
+                       pre=pre, Q=Q, pi=pi, vi_converged=converged,
                        temperature=temp, epsilon=eps, rules=config.rules,
                        belief_weight=float(config.belief_weight) if config.rules.mc_sampler else 0.0)
 
@@ -580,7 +605,7 @@ def make_params(human, history: HumanState | None = None, config: HumanConfig = 
             tr = jnp.asarray(human.traits, jnp.float32)
             k_t, n_r = (0, 0) if history is None else (history.k_t, history.n_r)
             eff = jnp.where(tr[0] >= 0, effective_traits(jnp.clip(tr, 0.0, 1.0), k_t, n_r, config), tr)
-        return _params(tr, eff, T, jnp.asarray(human.R, jnp.float32), human.gamma, config)
+        return _params(tr, eff, T, jnp.asarray(human.R, jnp.float32), human.gamma, config, human.action_counts)
     traits = jnp.asarray(human.traits if isinstance(human, HumanType) else human, jnp.float32)
     if traits.shape != (len(TRAITS),):
         raise ValueError(f"make_params: traits of shape {traits.shape} (expected ({len(TRAITS)},); vmap for batches)")

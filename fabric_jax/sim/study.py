@@ -42,7 +42,7 @@ __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SI
            "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
            "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS",
-           "SIM_STATE_HUMANS", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT", "SENSING_RULE_FIELDS", "sensing_rules_of"]
+           "SIM_STATE_HUMANS", "SIM_LOGGED_HUMANS", "logged_action_counts", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT", "SENSING_RULE_FIELDS", "sensing_rules_of"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -102,6 +102,10 @@ SIM_BELIEF_HUMANS = dict(temperature=SIM_HUMAN_TEMPERATURE, epsilon=SIM_HUMAN_EP
 #: value, softmax at temperature 2.0, no uniform noise, chosen by likelihood on the original's logged actions
 #: (-0.538 nats per action on the fit half, -0.568 held out; solved Q's best -0.615 / -0.637).
 SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.0)
+#: Humans acting on the original's logged actions (``HumanConfig.action_prior``): ``SIM_STATE_HUMANS``' planned
+#: policy as a Dirichlet prior of weight 2 under each type's actions per state, counted from the original's logs
+#: on the fit half of the cells (``logged_action_counts``: the held-out cells never lend their actions).
+SIM_LOGGED_HUMANS = dict(SIM_STATE_HUMANS, action_prior=2.0)
 
 #: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``, as
 #: ``humans.model.MC_SAMPLER_RULES``): True, the original's reading (its 0.01 transitions impossible; closer to its
@@ -119,14 +123,15 @@ def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon:
                             belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT,
                             sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT,
                             sensing_rules: tuple[str, ...] | None = None,
-                            takeover_ends_on_human_success: bool = False):
+                            takeover_ends_on_human_success: bool = False, action_prior: float | None = None):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
     (``humans.model.MC_SAMPLER_RULES``; ``sampler_min_without_taskrobot``: its world tables as the original read
     them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``; ``sensing_rules``: which of R1, R2, R3 (``SENSING_RULE_FIELDS``)
     its sensing follows, default ``MC_SAMPLER_RULES``' own; ``takeover_ends_on_human_success``: that rule of
     ``humans.model.Rules``, off by default), its action noise and planning horizon
     (``HumanConfig.horizon``, ``leaf``), and no fatigue or annoyance across tasks (the original trained its models
-    with ``useTransitionFunction`` off)."""
+    with ``useTransitionFunction`` off). ``action_prior``: humans acting on the original's logged actions
+    (``HumanConfig.action_prior``, ``SIM_LOGGED_HUMANS``; ``simulation_study`` gives its types the counts)."""
     import dataclasses as dc
 
     from fabric_jax.humans.model import MC_SAMPLER_RULES, HumanConfig
@@ -140,7 +145,33 @@ def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon:
                              f"{sorted(SENSING_RULE_FIELDS)})")
         rules = dc.replace(rules, **{f: r in sensing_rules for r, f in SENSING_RULE_FIELDS.items()})
     return HumanConfig(rules=rules, temperature=temperature, epsilon=epsilon, fatigue=False,
-                       annoyance=False, horizon=horizon, leaf=leaf, belief_weight=belief_weight)
+                       annoyance=False, horizon=horizon, leaf=leaf, belief_weight=belief_weight,
+                       action_prior=None if action_prior is None else float(action_prior))
+
+
+def logged_action_counts(type_names, policy_names=SIM_POLICIES):
+    """(T, S, A) float32: each type's actions per state in the original's logs (``fidelity.human_actions``), summed
+    over the policies of its *fit* cells (``fidelity.metrics.cell_split``) whose reference holds no defective task
+    (``fidelity.reference.reference_defects``), in ``humans.spec`` state and action order: what humans of
+    ``HumanConfig.action_prior`` act on, learnt without the held-out cells."""
+    from fabric_jax.fidelity.human_actions import human_action_counts
+    from fabric_jax.fidelity.metrics import cell_split
+    from fabric_jax.fidelity.reference import reference_defects
+    from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
+
+    L = human_action_counts()
+    unknown = [n for n in list(type_names) + list(policy_names)
+               if n not in L.type_names and n not in L.policy_names]
+    if unknown:
+        raise ValueError(f"logged_action_counts: no logged actions for {unknown} (logged: {list(L.policy_names)} x "
+                         f"{list(L.type_names)})")
+    pi = [list(L.policy_names).index(p) for p in policy_names]
+    ti = [list(L.type_names).index(t) for t in type_names]
+    si = [list(L.state_names).index(x) for x in HUMAN_STATES]
+    ai = [list(L.action_names).index(x) for x in HUMAN_ACTIONS]
+    c = np.asarray(L.counts, np.float64)[np.ix_(pi, ti, si, ai)]  # (P, T, S, A)
+    use = cell_split(len(pi), len(ti)) & reference_defects().clean_mask(policy_names, type_names)
+    return (c * use[:, :, None, None]).sum(0).astype(np.float32)
 
 
 def sensing_rules_of(rules) -> tuple[str, ...]:
@@ -250,6 +281,8 @@ def simulation_study(n_tasks: int = 10, max_steps: int = 24, backend: str = "eve
     humans, names = types_from_files(typ)
     sc = simulation_scenario(n_tasks=n_tasks, max_steps=max_steps, backend=backend, log_steps=log_steps,
                              human_config=human_config)
+    if sc.human_config.action_prior is not None:  # humans acting on the original's logged actions (fit half)
+        humans = humans.replace(action_counts=jnp.asarray(logged_action_counts(names)))
     return Study(name="simulation_study", robot_policies=lib.robot_policies, policy_names=tuple(lib.names),
                  humans=humans, type_names=tuple(names), scenario=sc, library=lib)
 

@@ -280,10 +280,11 @@ def main(argv=None):
                     help="simulation study: a human grasp reaching GlobalSuccess during a robot take-over ends the "
                          "package, the robot storing it (humans.model.Rules.takeover_ends_on_human_success; default "
                          "the study's: off)")
-    ap.add_argument("--logged-actions", type=float, default=None, metavar="W",
+    ap.add_argument("--logged-actions", default=None, metavar="W",
                     help="simulation study: humans acting on the original's logged actions of the fit cells, the "
                          "planned policy of the humans that know their state a prior of weight W (HumanConfig."
-                         "action_prior, sim.study.SIM_LOGGED_HUMANS; default the study's humans)")
+                         "action_prior, sim.study.SIM_LOGGED_HUMANS, the study's default W 2), or none: the humans "
+                         "act on their plan (with --human-belief-weight: the belief humans)")
     ap.add_argument("--decompose", type=Path, default=None, metavar="RAW_DIR",
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--defects", type=Path, default=None, metavar="RAW_DIR",
@@ -345,7 +346,7 @@ def main(argv=None):
         if a.takeover_ends is not None:
             over["takeover_ends_on_human_success"] = a.takeover_ends == "true"
         if a.logged_actions is not None:
-            over = dict(st.SIM_STATE_HUMANS, **over, action_prior=a.logged_actions)
+            over["action_prior"] = None if a.logged_actions == "none" else float(a.logged_actions)
         if a.sensing_rules is not None:
             over["sensing_rules"] = tuple(r for r in a.sensing_rules.split(",") if r and r != "none")
         shc = st.simulation_human_config(**over)  # the original's sampler; the study's action model unless given

@@ -42,11 +42,10 @@ def compute(ctx: engine.StageContext) -> dict:
         traits, names, _ = common.read_types(ctx.inputs["humans"])
     humans = traits
     if str(cfg.sim.get("setting", "user_study")) == "simulation_study":  # the 10 published POMDPX types
-        from fabric_jax.abps.library import types_from_files
         from fabric_jax.humans.model import traits_from_name
-        from fabric_jax.sim.study import simulation_files
+        from fabric_jax.sim.study import simulation_types
 
-        humans, tnames = types_from_files(simulation_files()[1])
+        humans, tnames = simulation_types(common.human_config(cfg))
         names = list(tnames)
         traits = np.stack([traits_from_name(n) for n in names]).astype(np.float32)
     n_pairs = lib.n_policies * len(names)

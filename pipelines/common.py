@@ -49,7 +49,8 @@ def human_config(cfg: DictConfig):
     return HumanConfig(rules=MC_SAMPLER_RULES if sampler else Rules(), temperature=float(h.temperature),
                        epsilon=float(h.epsilon), fatigue=bool(h.responsive), annoyance=bool(h.responsive),
                        horizon=int(h.get("horizon", 0)), leaf=str(h.get("leaf", "random")),
-                       belief_weight=float(h.get("belief_weight", 0.0)))
+                       belief_weight=float(h.get("belief_weight", 0.0)),
+                       action_prior=None if h.get("action_prior") is None else float(h.action_prior))
 
 
 def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):

@@ -40,6 +40,9 @@ class HumansConf:
     horizon: int = 0  # 0: act on the solved Q; H > 0: on an H-step lookahead's Q (HumanConfig.horizon)
     leaf: str = "random"  # the lookahead's leaf value: random | zero | optimal (HumanConfig.leaf)
     belief_weight: float = 0.0  # weight off the known state (HumanConfig.belief_weight; simulation study only)
+    # None: act on the planned policy; w: the simulation study's types act on the original's logged actions (fit
+    # cells), the plan a Dirichlet prior of weight w (HumanConfig.action_prior, sim.study.SIM_LOGGED_HUMANS)
+    action_prior: Optional[float] = None
     responsive: bool = True  # tiredness (k_t) and annoyance (n_r) dynamics
     reference_types: list[str] = field(default_factory=list)  # POMDPX human MDPs used as extra types
     likelihood_episodes: int = 32
@@ -221,6 +224,7 @@ _RANGES = {
     "humans.epsilon": (0, 1, True, True),
     "humans.horizon": (0, None, True, True),
     "humans.belief_weight": (0, 1, True, False),
+    "humans.action_prior": (0, None, False, True),
     "humans.likelihood_episodes": (1, None, True, True),
     "solver.n_beliefs": (1, None, True, True),
     "solver.n_alphas": (1, None, True, True),

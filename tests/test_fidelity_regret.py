@@ -5,7 +5,9 @@ The grid: four published policies (base, policy2, policy9, reactive; cheap alpha
 four published types; the models are trained by rollouts in the simulation study's world (the package's shipped
 calibration when there is one, else the defaults), then every method runs sessions of known types switching every
 few tasks. Regret is the model-based one (best mean utility for the true type minus the chosen policy's), the
-quantity ABPS optimises, averaged over seeds and tasks.
+quantity ABPS optimises, averaged over seeds and tasks: 30 seeds, since EI and the best fixed policy are close on
+this grid (EI - fixed -0.057, SE 0.060 for the logged-action humans, -0.025, SE 0.037 for the belief humans), and
+6 seeds (the test until 2026-12-20) leave an SE of about 0.13 on that difference.
 """
 
 import dataclasses
@@ -16,11 +18,12 @@ import pytest
 
 from fabric_jax import fidelity
 from fabric_jax.abps.evaluate import EvalScenario, evaluate
-from fabric_jax.abps.library import library_from_files, types_from_files
+from fabric_jax.abps.library import library_from_files
 from fabric_jax.abps.observation_model import fit_observation_model
 from fabric_jax.abps.training import fit_grid
 from fabric_jax.sim import study as st
 from fabric_jax.sim.rollout import rollout
+from fabric_jax.struct import take
 from test_abps_library import cheap_solve
 
 POLICIES = ("base", "policy2", "policy9", "reactive")
@@ -34,8 +37,10 @@ def regret():
     pol = [p for p in pol if p.stem in POLICIES]
     typ = [t for t in typ if t.stem in TYPES]
     lib = library_from_files(pol, solve_fn=cheap_solve)
-    humans, names = types_from_files(typ)
     sc = st.simulation_scenario(n_tasks=1, max_steps=24)
+    every, all_names = st.simulation_types(sc.human_config)  # the study's humans (on the logged actions' fit half)
+    idx = np.array([list(all_names).index(t.stem) for t in typ])
+    humans, names = take(every, idx), [all_names[i] for i in idx]
     env = st.setting_env_params("simulation_study", sc, calibrated=False)
     if fidelity.has_calibration():
         env = fidelity.calibrated_env_params(env, setting="simulation_study")
@@ -47,7 +52,7 @@ def regret():
     perf, obs, _ = fit_grid(lib, T, names, tasks, obs, train.n_tasks)
     cfg = EvalScenario(kind="known", n_tasks=12, switch_every=4, oracle="model", oracle_reps=1)
     ev = evaluate(jax.random.PRNGKey(1), lib, perf, obs, humans, names, cfg, ("ei", "random", "fixed", "oracle"),
-                  6, sc, env)
+                  30, sc, env)
     return ev.groupby("method").regret_model.mean(), perf
 
 

@@ -20,6 +20,7 @@ humans:
   horizon: 8
   leaf: random
   belief_weight: 0.3
+  action_prior: null  # 2.0 with temperature 2.0 and belief_weight 0: the logged-action humans (sim.study.SIM_LOGGED_HUMANS)
   responsive: false
 sim:
   setting: simulation_study

@@ -42,7 +42,7 @@ __all__ = ["SETTINGS", "HAND_SET", "setting_scenario", "setting_env_params", "SI
            "simulation_files", "simulation_task_config", "simulation_scenario", "simulation_human_config",
            "user_study_scenario", "simulation_study", "Study", "StudySummary", "run_study", "summarise",
            "n_settings", "RECORDED_FROM", "SIM_BELIEF_HUMANS",
-           "SIM_STATE_HUMANS", "SIM_LOGGED_HUMANS", "logged_action_counts", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT", "SENSING_RULE_FIELDS", "sensing_rules_of"]
+           "SIM_STATE_HUMANS", "SIM_LOGGED_HUMANS", "logged_action_counts", "simulation_types", "SIM_SAMPLER_MIN_WITHOUT_TASKROBOT", "SENSING_RULE_FIELDS", "sensing_rules_of"]
 
 #: The simulation study's library, in the order of the original's trained models (``policies``).
 SIM_POLICIES: tuple[str, ...] = ("base",) + tuple(f"policy{i}" for i in range(1, 13)) + ("reactive",)
@@ -77,7 +77,8 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
                       rules=(((0,),),), give_up_fails=True)
 
 
-#: The simulation study's humans (since 2026-12-20): humans acting on a belief (``HumanConfig.belief_weight``,
+#: The belief humans (the simulation study's humans since 2026-12-20): humans acting on a belief
+#: (``HumanConfig.belief_weight``,
 #: ``humans.model.human_belief``): 0.3 off their known state on where their own model predicts them (the original's
 #: DESPOT humans had no observation variable, and their particle filter gave the particles off the reported state
 #: 0.4 of the weight; the fitted 0.3 stands for that filter), an 8-step lookahead from the random policy's value,
@@ -89,23 +90,27 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
 #: bench_fidelity 50 x 2 gives held-out TV 0.151 (0.217 before), Spearman 0.827, reactive best 0, base - random
 #: +0.185, type separation 0.336; EI's regret on tests/test_fidelity_regret.py's grid 0.341 < best fixed 0.415 <
 #: random 1.696 (on 30 other seeds: EI - fixed -0.052, SE 0.037).
-SIM_HUMAN_TEMPERATURE = 1.1
-SIM_HUMAN_EPSILON = 0.0
-SIM_HUMAN_HORIZON = 8
-SIM_HUMAN_LEAF = "random"
-SIM_HUMAN_BELIEF_WEIGHT = 0.3
-
-#: ``simulation_human_config(**SIM_BELIEF_HUMANS)``: the belief humans (the default since 2026-12-20).
-SIM_BELIEF_HUMANS = dict(temperature=SIM_HUMAN_TEMPERATURE, epsilon=SIM_HUMAN_EPSILON, horizon=SIM_HUMAN_HORIZON,
-                         leaf=SIM_HUMAN_LEAF, belief_weight=SIM_HUMAN_BELIEF_WEIGHT)
+#: ``simulation_human_config(**SIM_BELIEF_HUMANS)``: the belief humans.
+SIM_BELIEF_HUMANS = dict(temperature=1.1, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.3, action_prior=None)
 #: The humans that know their state (the default until 2026-12-19): an 8-step lookahead from the random policy's
 #: value, softmax at temperature 2.0, no uniform noise, chosen by likelihood on the original's logged actions
 #: (-0.538 nats per action on the fit half, -0.568 held out; solved Q's best -0.615 / -0.637).
-SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.0)
+SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", belief_weight=0.0, action_prior=None)
 #: Humans acting on the original's logged actions (``HumanConfig.action_prior``): ``SIM_STATE_HUMANS``' planned
 #: policy as a Dirichlet prior of weight 2 under each type's actions per state, counted from the original's logs
 #: on the fit half of the cells (``logged_action_counts``: the held-out cells never lend their actions).
 SIM_LOGGED_HUMANS = dict(SIM_STATE_HUMANS, action_prior=2.0)
+
+#: The simulation study's humans: ``SIM_BELIEF_HUMANS``. ``SIM_LOGGED_HUMANS`` bring the held-out TV from 0.132 to
+#: 0.106 at 240 packages per cell under the shipped calibration (every ranking target met), but on
+#: tests/test_fidelity_regret.py's grid EI's regret is then no lower than the best fixed policy's (0.195 vs 0.192 on
+#: 30 seeds), so they are opt-in (``simulation_human_config(**SIM_LOGGED_HUMANS)``, ``humans.action_prior``).
+SIM_HUMAN_TEMPERATURE = SIM_BELIEF_HUMANS["temperature"]
+SIM_HUMAN_EPSILON = SIM_BELIEF_HUMANS["epsilon"]
+SIM_HUMAN_HORIZON = SIM_BELIEF_HUMANS["horizon"]
+SIM_HUMAN_LEAF = SIM_BELIEF_HUMANS["leaf"]
+SIM_HUMAN_BELIEF_WEIGHT = SIM_BELIEF_HUMANS["belief_weight"]
+SIM_HUMAN_ACTION_PRIOR = SIM_BELIEF_HUMANS["action_prior"]
 
 #: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``, as
 #: ``humans.model.MC_SAMPLER_RULES``): True, the original's reading (its 0.01 transitions impossible; closer to its
@@ -123,7 +128,8 @@ def simulation_human_config(temperature: float = SIM_HUMAN_TEMPERATURE, epsilon:
                             belief_weight: float = SIM_HUMAN_BELIEF_WEIGHT,
                             sampler_min_without_taskrobot: bool = SIM_SAMPLER_MIN_WITHOUT_TASKROBOT,
                             sensing_rules: tuple[str, ...] | None = None,
-                            takeover_ends_on_human_success: bool = False, action_prior: float | None = None):
+                            takeover_ends_on_human_success: bool = False,
+                            action_prior: float | None = SIM_HUMAN_ACTION_PRIOR):
     """The simulation study's humans (``HumanConfig``): the original simulator's sampler
     (``humans.model.MC_SAMPLER_RULES``; ``sampler_min_without_taskrobot``: its world tables as the original read
     them, ``SIM_SAMPLER_MIN_WITHOUT_TASKROBOT``; ``sensing_rules``: which of R1, R2, R3 (``SENSING_RULE_FIELDS``)
@@ -170,7 +176,10 @@ def logged_action_counts(type_names, policy_names=SIM_POLICIES):
     si = [list(L.state_names).index(x) for x in HUMAN_STATES]
     ai = [list(L.action_names).index(x) for x in HUMAN_ACTIONS]
     c = np.asarray(L.counts, np.float64)[np.ix_(pi, ti, si, ai)]  # (P, T, S, A)
-    use = cell_split(len(pi), len(ti)) & reference_defects().clean_mask(policy_names, type_names)
+    # the fit half is the whole study's checkerboard (SIM_POLICIES x SIM_TYPES), whatever cells are asked for
+    full = cell_split(len(SIM_POLICIES), len(SIM_TYPES))
+    fit = full[np.ix_([SIM_POLICIES.index(p) for p in policy_names], [SIM_TYPES.index(t) for t in type_names])]
+    use = fit & reference_defects().clean_mask(policy_names, type_names)
     return (c * use[:, :, None, None]).sum(0).astype(np.float32)
 
 
@@ -270,19 +279,30 @@ class Study:
     library: Any = None  # the fabric_jax.abps.library.Library, when built from one
 
 
+def simulation_types(human_config=None):
+    """(TableType with a leading axis of 10, names): the simulation study's published types (``SIM_TYPES``); for
+    humans of ``HumanConfig.action_prior`` (default ``simulation_human_config()``'s) with the original's logged
+    actions of the fit cells (``logged_action_counts``) to act on."""
+    from fabric_jax.abps.library import types_from_files
+
+    hc = simulation_human_config() if human_config is None else human_config
+    humans, names = types_from_files(simulation_files()[1])
+    if hc.action_prior is not None:
+        humans = humans.replace(action_counts=jnp.asarray(logged_action_counts(names)))
+    return humans, names
+
+
 def simulation_study(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", pbvi_config=None,
                      solve_fn=None, human_config=None, log_steps: bool = False) -> Study:
     """The simulation study: the 14 packaged policies (the 13 POMDPs solved in one batch) and the
     10 packaged types."""
     from fabric_jax.abps.library import library_from_files, types_from_files
 
-    pol, typ = simulation_files()
+    pol, _ = simulation_files()
     lib = library_from_files(pol, pbvi_config=pbvi_config, solve_fn=solve_fn)
-    humans, names = types_from_files(typ)
     sc = simulation_scenario(n_tasks=n_tasks, max_steps=max_steps, backend=backend, log_steps=log_steps,
                              human_config=human_config)
-    if sc.human_config.action_prior is not None:  # humans acting on the original's logged actions (fit half)
-        humans = humans.replace(action_counts=jnp.asarray(logged_action_counts(names)))
+    humans, names = simulation_types(sc.human_config)
     return Study(name="simulation_study", robot_policies=lib.robot_policies, policy_names=tuple(lib.names),
                  humans=humans, type_names=tuple(names), scenario=sc, library=lib)
 

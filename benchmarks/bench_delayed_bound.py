@@ -2,12 +2,13 @@
 
     python benchmarks/bench_delayed_bound.py [--model user_study] [--k 1 2 3] [--lower 139.115] [--out r.json]
 
-Each k's table is iterated from the (k-1)-step table lifted (k = 1 is FIB), to ``--tol`` (relative residual; every
-iterate is an upper bound, so a looser tol only loosens the bound). Printed per k: table entries, sweeps, seconds
-(wall, compile included), the bound at b0 and, with ``--lower`` (a lower bound, e.g. fabric-solve's), the gap
-(upper - lower) / |lower|. Sizes on the user-study A-POMDP (12 states, 70 action-observation pairs): S 70^k
-entries, k = 4: 2.9e8 (1.2 GB float32, a sweep 1.7e10 multiply-adds: about 6-10 s a sweep on the 2-core CPU,
-seconds on a GPU).
+Each k's table is iterated from the (k-1)-step table lifted (k = 1 is FIB), with MacQueen's shifts, to ``--tol``
+(relative residual; every iterate is an upper bound, so a looser tol only loosens the bound). Printed per k: table
+entries, sweeps, seconds (wall, compile included) and CPU seconds of the process, the bound at b0 and, with
+``--lower`` (a lower bound, e.g. fabric-solve's), the gap (upper - lower) / |lower|. Sizes on the user-study
+A-POMDP (12 states, 70 action-observation pairs): S 70^k entries, k = 4: 2.9e8 (1.2 GB float32, a sweep 1.7e10
+multiply-adds: about 10-20 s a sweep on the loaded 2-core CPU). 2026-12-20, ``--k 1 2 3 4 --tol 1e-5``: 38, 32, 26
+sweeps; 147.831, 142.749, 140.696 at b0; 290 CPU s (540 s wall at load 4-5), peak RSS 5.3 GB.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def main(argv=None):
     Qf = fib_bound(T, O, r, g)[0]
     rows, prev = [], None
     for k in range(1, max(args.k) + 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if k == 1:
             up, sweeps = float(jnp.max(b0 @ Qf.T)), None
         else:
@@ -51,7 +52,8 @@ def main(argv=None):
             up = float(udelay.delayed_value(udelay.delayed_vectors(T, O, r, g, V), g, b0)[0])
             prev, sweeps = V, int(it)
         row = {"k": k, "entries": int(m.T.shape[1] * (m.T.shape[0] * m.O.shape[-1]) ** k), "sweeps": sweeps,
-               "seconds": round(time.perf_counter() - t0, 2), "upper_b0": up}
+               "seconds": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2),
+               "upper_b0": up}
         if args.lower is not None:
             row["gap"] = (up - args.lower) / abs(args.lower)
         if k in args.k:

@@ -13,7 +13,7 @@ from fabric_jax.solvers.policy_io import read_policy
 
 TIGER_SARSOP_LOWER = 19.3711  # benchmarks/README.md: SARSOP at b0 (upper 19.3721)
 
-KEYS = {"model", "lower", "upper", "gap", "n_alpha", "iterations", "converged", "seconds", "compile_seconds", "out",
+KEYS = {"model", "lower", "upper", "gap", "relative_gap", "n_alpha", "iterations", "converged", "seconds", "compile_seconds", "out",
         "policy_verified"}
 
 
@@ -25,7 +25,10 @@ def tiger_run(bench_dir, tmp_path_factory):
 
     buf = io.StringIO()
     with redirect_stdout(buf):
-        rc = main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "32", "--out", str(out)])
+        # the deepest informed bound (the four-step delayed-state one, backed up twice below b0): the tests of this
+        # run hold for it too; the default (--upper-delay auto) runs in test_memory_estimate_is_printed_before_the_solve
+        rc = main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "32", "--upper-delay", "4", "--upper-lookahead",
+                   "2", "--out", str(out)])
     return rc, buf.getvalue(), out
 
 
@@ -38,6 +41,7 @@ def test_solves_tiger_and_prints_one_json_line(tiger_run, bench_dir):
     assert set(rec) == KEYS
     assert rec["converged"] and rec["policy_verified"] and rec["out"] == str(out)
     assert rec["lower"] <= rec["upper"] and rec["gap"] == pytest.approx(rec["upper"] - rec["lower"])
+    assert rec["relative_gap"] == pytest.approx(rec["gap"] / abs(rec["lower"]))
     # the bounds bracket SARSOP's value (within float32 rounding)
     assert rec["lower"] - 1e-3 <= TIGER_SARSOP_LOWER <= rec["upper"] + 1e-3
     assert rec["gap"] <= 1e-3 * abs(rec["upper"]) + 1e-4
@@ -132,3 +136,17 @@ def test_memory_estimate_is_printed_before_the_solve(bench_dir, tmp_path, capsys
 def test_max_belief_points_below_the_start_is_refused(bench_dir, capsys):
     assert main([str(bench_dir / "Tiger.pomdp"), "--belief-points", "32", "--max-belief-points", "16"]) == 2
     assert "--max-belief-points 16" in capsys.readouterr().err
+
+
+def test_upper_delay_4_is_refused_with_its_size_where_it_does_not_fit(tmp_path, capsys):
+    """The user-study A-POMDP's four-step table (2.9e8 values, ~5 GB to build) under --memory-limit 2GB: exit 2 naming
+    it, before any compile (the solve with --upper-delay 4 runs in the tiger_run fixture)."""
+    from fabric_jax.models.cassandra import write_pomdp
+    from fabric_jax.models.library import base_apomdp
+
+    us = tmp_path / "user_study.pomdp"
+    write_pomdp(base_apomdp("user_study"), us)
+    assert main([str(us), "--upper-delay", "4", "--memory-limit", "2GB", "--out", str(tmp_path / "u.policy")]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "4-step delayed-state table has 2.88e+08 values" in cap.err and "--upper-delay" in cap.err
+    assert not (tmp_path / "u.policy").exists()

@@ -1,8 +1,9 @@
 """The Freudenthal-grid upper bound (fabric_jax.solvers.upper_bound) and its use in the point-based solver:
 the interpolation is exact barycentric, every iterate stays an upper bound (Tiger: SARSOP's lower bound; small
 random models: an independent lower bound), and it tightens the user-study A-POMDP's upper bound. The delayed-state
-bounds (fabric_jax.solvers.delayed_bound) against the same references: below FIB, the three-step one below the
-two-step one, above the optimum; the two-step one lowers the user-study A-POMDP's bound at b0 (161.5 -> 147.8)."""
+bounds (fabric_jax.solvers.delayed_bound) against the same references: below FIB, each deeper one (k = 2, 3, 4) below
+the one before, above the optimum, also backed up over the tree below b0 (``upper_lookahead``) and with MacQueen's
+shifts; the two-step one lowers the user-study A-POMDP's bound at b0 (161.5 -> 147.8)."""
 
 import functools
 from math import comb
@@ -15,7 +16,9 @@ import pytest
 from fabric_jax.models.library import base_apomdp
 from fabric_jax.models.pomdp import POMDP
 from fabric_jax.solvers import delayed_bound as udelay
-from fabric_jax.solvers.pbvi import PBVIConfig, init, prepare, solve_pomdp, solver_inputs, step
+from fabric_jax.solvers.pbvi import (MemoryLimitError, PBVIConfig, init, plan_memory, prepare, solve_pomdp,
+                                     solver_inputs, step)
+from fabric_jax.solvers.pbvi import _lookahead_upper, _start_value  # noqa: PLC2701 - the module's own kernels
 from fabric_jax.solvers.upper_bound import (corner_indices, grid_points, grid_resolution, grid_size, interpolate,
                                             interpolation)
 
@@ -122,23 +125,35 @@ def test_every_grid_iterate_is_an_upper_bound_and_never_rises():
         assert float(st.upper) <= fib_b0 + 1e-5
 
 
+_lookahead = jax.jit(_lookahead_upper, static_argnums=2)
+
+
 def test_delayed_bounds_are_upper_bounds_on_random_models():
-    """The two- and three-step delayed-state bounds (fabric_jax.solvers.delayed_bound): below FIB (U3 below U2) at
-    random beliefs, positively homogeneous, and at b0 above the long-run lower bound."""
+    """The two-, three- and four-step delayed-state bounds (fabric_jax.solvers.delayed_bound): below FIB (U4 below
+    U3 below U2) at random beliefs, positively homogeneous, and at b0 above the long-run lower bound, also backed up
+    over the full tree below b0 (two levels: below U4 there, still above the lower bound)."""
     rng = np.random.default_rng(7)
-    cfg = PBVIConfig(upper_delay=3, grid=0)
+    cfg = PBVIConfig(upper_delay=4, grid=0)
     for seed in range(2):
         m = _random_model(seed)
         tb = _prepare(solver_inputs(m, cfg), cfg)
         beliefs = jnp.asarray(rng.dirichlet(np.ones(3), size=64), tb.r.dtype)
         fib = np.asarray(jnp.max(beliefs @ tb.Qf.T, axis=-1))
-        u2, u3 = (np.asarray(udelay.delayed_value(w, tb.inp.gamma, beliefs)) for w in (tb.W, tb.W3))
+        u2, u3, u4 = (np.asarray(udelay.delayed_value(w, tb.inp.gamma, beliefs)) for w in (tb.W, tb.W3, tb.W4))
         tol = 1e-4 * np.abs(fib).max()
-        assert (u2 <= fib + tol).all() and (u3 <= u2 + tol).all()
-        np.testing.assert_allclose(udelay.delayed_value(tb.W3, tb.inp.gamma, 2.5 * beliefs), 2.5 * u3, rtol=1e-5,
+        assert (u2 <= fib + tol).all() and (u3 <= u2 + tol).all() and (u4 <= u3 + tol).all()
+        np.testing.assert_allclose(udelay.delayed_value(tb.W4, tb.inp.gamma, 2.5 * beliefs), 2.5 * u4, rtol=1e-5,
                                    atol=1e-4)
-        u0, ref = float(udelay.delayed_value(tb.W3, tb.inp.gamma, tb.inp.b0[None])[0]), _ref_lower(seed)
-        assert u0 >= ref - 1e-4 * max(1.0, abs(ref)), (seed, u0, ref)
+        b0, ref = tb.inp.b0[None], _ref_lower(seed)
+        u0, la = float(udelay.delayed_value(tb.W4, tb.inp.gamma, b0)[0]), float(_lookahead(tb, b0, 2)[0])
+        assert ref - 1e-4 * max(1.0, abs(ref)) <= la <= u0 + tol, (seed, la, u0, ref)
+        # MacQueen's shifts: 20 sweeps with them end nearer the limit (the plain iteration run to the end) than 20
+        # without (measured 3e-4 against 0.04 and 0.37), and stay above it
+        T, O, r, g = tb.inp.T, tb.inp.O, tb.r, float(tb.inp.gamma)
+        vs, vp, lim = (np.asarray(udelay.delayed_table(T, O, r, g, tb.Qf, n, 1e-9, k=2, shift=sh)[0])
+                       for n, sh in ((20, True), (20, False), (5000, False)))
+        assert (vs >= lim - 1e-5 * np.abs(lim).max()).all()
+        assert np.max(vs - lim) < 0.1 * np.max(vp - lim), (seed, np.max(vs - lim), np.max(vp - lim))
 
 
 def test_grid_tightens_the_user_study_upper_bound():
@@ -154,16 +169,32 @@ def test_grid_tightens_the_user_study_upper_bound():
 
 
 def test_tiger_delayed_bounds_are_below_fib_and_above_the_optimum():
-    cfg = PBVIConfig(upper_delay=3, grid=0)
+    cfg = PBVIConfig(upper_delay=4, grid=0)
     tb = _prepare(solver_inputs(_tiger(), cfg), cfg)
     b0 = tb.inp.b0[None]
     fib = float(jnp.max(b0 @ tb.Qf.T))
-    u2, u3 = (float(udelay.delayed_value(w, tb.inp.gamma, b0)[0]) for w in (tb.W, tb.W3))
-    assert u3 >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
-    assert u3 <= u2 + 1e-4 and u2 <= fib - 1.0, (u3, u2, fib)  # each tighter than FIB at b0
+    u2, u3, u4 = (float(udelay.delayed_value(w, tb.inp.gamma, b0)[0]) for w in (tb.W, tb.W3, tb.W4))
+    assert u4 >= SARSOP_TIGER_LOWER - 1e-3  # a policy's value: no upper bound is below it
+    assert u4 <= u3 + 1e-4 and u3 <= u2 + 1e-4 and u2 <= fib - 1.0, (u4, u3, u2, fib)  # each tighter than FIB
+    assert float(_start_value(tb, tb.inp.b0)) == pytest.approx(min(fib, u2, u3, u4), abs=1e-5)
+    la = float(_lookahead(tb, b0, 2)[0])
+    assert SARSOP_TIGER_LOWER - 1e-3 <= la <= u4 + 1e-4
     T, O, r, g = tb.inp.T, tb.inp.O, tb.r, float(tb.inp.gamma)  # the table in blocks of one later pair: the same
     whole, blocks = (udelay.delayed_table(T, O, r, g, tb.Qf, k=2, chunk_elems=c)[0] for c in (udelay.CHUNK_ELEMS, 1))
     np.testing.assert_allclose(np.asarray(blocks), np.asarray(whole), atol=1e-3)
+
+
+def test_four_step_table_is_counted_and_refused_where_it_does_not_fit():
+    """The user study's four-step table (2.9e8 values): the memory plan counts its build and refuses it, with its
+    size, under a limit it does not fit; three steps fit there."""
+    shape = (5, 12, 14)
+    n, build, _ = udelay.delayed_bytes(12, 5, 14, 4)
+    assert n == 12 * 70 ** 4 and build >= 3 * 4 * n
+    with pytest.raises(MemoryLimitError, match=r"4-step delayed-state table has 2\.88e\+08 values"):
+        plan_memory(PBVIConfig(upper_delay=4), shape, limit=2 << 30)
+    plan = plan_memory(PBVIConfig(upper_delay=4), shape, limit=8 << 30)
+    assert plan.estimate >= build
+    assert plan_memory(PBVIConfig(upper_delay=3), shape, limit=2 << 30).estimate < 2 << 30
 
 
 def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib():
@@ -177,5 +208,7 @@ def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib(
     assert float(st.upper) == pytest.approx(147.80, abs=0.05)  # the two-step table's value at b0
     assert float(st.upper) >= 139.1  # above the best lower bound found (fabric-solve, 300 CPU s: 139.115)
     assert (np.asarray(st.upper_corners) <= fib_corners - 10.0).all()
-    with pytest.raises(ValueError, match="upper_delay=4"):
-        PBVIConfig(upper_delay=4)
+    with pytest.raises(ValueError, match="upper_delay=5"):
+        PBVIConfig(upper_delay=5)
+    with pytest.raises(ValueError, match="upper_lookahead=4"):
+        PBVIConfig(upper_lookahead=4)

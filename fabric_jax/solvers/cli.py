@@ -9,10 +9,11 @@ benchmark such as ``generator:rock_sample:n=7,k=8``, solved from its sparse list
 
 Prints exactly one JSON line on stdout::
 
-    {"model": ..., "lower": ..., "upper": ..., "gap": ..., "n_alpha": ..., "iterations": ...,
+    {"model": ..., "lower": ..., "upper": ..., "gap": ..., "relative_gap": ..., "n_alpha": ..., "iterations": ...,
      "converged": ..., "seconds": ..., "compile_seconds": ..., "out": ..., "policy_verified": ...}
 
-``lower``/``upper`` bound the optimal value at the model's ``b0``; ``seconds`` is
+``lower``/``upper`` bound the optimal value at the model's ``b0``, ``gap`` is upper - lower and ``relative_gap``
+(upper - lower) / |lower| (null where lower is 0); ``seconds`` is
 the wall time of the solve (compilation included; ``compile_seconds`` is its
 compilation part under ``--time-limit``, with the initial bounds (blind policies, FIB);
 null otherwise); ``policy_verified`` says the written file was read back and gives the
@@ -129,11 +130,17 @@ def _parser() -> argparse.ArgumentParser:
                    help="a trial's target gap at b0 as a fraction of the gap there (default 0.1), growing as 1/gamma^t")
     p.add_argument("--sweeps", type=int, default=None, metavar="N",
                    help="policy-graph evaluation sweeps per iteration (default 30)")
-    p.add_argument("--upper-delay", choices=("auto", "1", "2", "3"), default="auto",
+    p.add_argument("--upper-delay", choices=("auto", "1", "2", "3", "4"), default="auto",
                    help="informed upper bound: 1 the fast informed bound (the state told one step late), 2 also the "
                         "two-step delayed-state bound (tighter; a table of S (A Z)^2 values), 3 also the three-step one at b0 "
-                        "and the corners (S (A Z)^3 values: the user study's 4.1e6 take minutes on a CPU), auto "
-                        "(default: 2 for small dense models, e.g. the A-POMDPs, else 1)")
+                        "and the corners (S (A Z)^3 values: the user study's 4.1e6, a minute on a CPU), 4 also the "
+                        "four-step one there (S (A Z)^4 values: the user study's 2.9e8, about 4.4 GB to build and "
+                        "minutes of a 2-core CPU; refused, with its size, where --memory-limit does not allow it), "
+                        "auto (default: 2 for small dense models, e.g. the A-POMDPs, else 1)")
+    p.add_argument("--upper-lookahead", type=int, choices=(0, 1, 2, 3), default=None, metavar="D",
+                   help="the upper bound at b0 starts as the informed bound (FIB min the --upper-delay bounds) backed up "
+                        "D times over the full tree below b0, (A Z)^D reads of that bound once (default 0; the user "
+                        "study with --upper-delay 4 and D = 2: 4,900 reads)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
@@ -293,7 +300,7 @@ def main(argv=None) -> int:
             max_belief_points=args.max_belief_points, clock=args.clock,
             options={k: v for k, v in (("expansion", args.expansion), ("n_trials", args.trials),
                                        ("trial_depth", args.trial_depth), ("trial_gap", args.trial_gap),
-                                       ("sweeps", args.sweeps),
+                                       ("sweeps", args.sweeps), ("upper_lookahead", args.upper_lookahead),
                                        ("upper_delay", args.upper_delay if args.upper_delay == "auto"
                                         else int(args.upper_delay))) if v is not None},
             log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
@@ -330,6 +337,7 @@ def main(argv=None) -> int:
         "lower": _finite(lower),
         "upper": _finite(upper),
         "gap": _finite(upper - lower),
+        "relative_gap": _finite((upper - lower) / abs(lower)) if lower != 0 else None,
         "n_alpha": int(np.asarray(back.valid).sum()),
         "iterations": int(policy.iterations),
         "converged": bool(policy.converged),

@@ -31,7 +31,9 @@ that grows by reachable-belief expansion, and iterates:
    A-POMDPs it is what lowers the upper bound (user study: 161.5 FIB -> ~153.6). With ``upper_delay`` 2
    (``fabric-solve``'s default for small dense models) FIB is read min the two-step delayed-state bound
    (``fabric_jax.solvers.delayed_bound``: the relaxation that tells the state two steps late; user study at
-   b0 161.5 -> 147.8, with the grid and 60 CPU s 147.5).
+   b0 161.5 -> 147.8, with the grid and 60 CPU s 147.5); 3 and 4 also read the three- and four-step bounds at b0
+   and the corners (142.72, 140.70), and ``upper_lookahead`` backs that bound up over the full tree below b0
+   (user study, 4 and two levels: 140.66).
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
@@ -175,7 +177,18 @@ class PBVIConfig:
         FIB; a table of S (A Z)^2 values computed once by ``prepare``; dense models only); 1: FIB alone;
         "auto": 2 where one sweep of the table costs at most ``delayed_bound.DELAYED_WORK`` (user study: FIB
         161.52 -> 147.80 at b0), else 1; 3: also the three-step bound at b0 and the corners (a table of
-        S (A Z)^3 values: user study 4.1e6, 142.72 at b0).
+        S (A Z)^3 values: user study 4.1e6, 142.72 at b0); 4: also the four-step one there (S (A Z)^4 values:
+        user study 2.9e8, 1.15 GB float32, its build holds up to four such tables, ``delayed_bound.delayed_bytes``,
+        counted by ``plan_memory``, which refuses it where it does not fit ``memory_limit``; 140.696 at b0 after 26
+        sweeps, about 300 CPU s on the 2-core VM).
+    delay_tol: relative residual at which the four-step table's iteration stops (the two- and three-step tables
+        use ``fib_tol``): every iterate is an upper bound, so a looser tol only loosens the bound a little (user
+        study at 1e-5: 26 sweeps; the three-step table at 1e-5 ends 0.026 above its limit).
+    upper_lookahead: the upper value at b0 starts as the informed bound (FIB min the delayed-state bounds read at
+        b0) backed up this many times over the full tree below b0 (``_lookahead_upper``; (A Z)^d reads of the
+        bound, once, in ``init``); 0: the informed bound itself. Where b0 is a corner its corner value starts there
+        too. User study with ``upper_delay`` 4: 140.696 (d = 0; d = 1 gains nothing there, b0 knows its state),
+        140.659 (d = 2, about 100 CPU s); with the three-step bound (tables to 1e-5): 142.749, 142.748, 142.667.
     upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
         sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);
         "auto": twice the observations possible after one step from b0 and one action (90th percentile,
@@ -217,6 +230,8 @@ class PBVIConfig:
     trial_depth: int = 60
     trial_gap: float = 0.1
     upper_delay: Any = 1
+    delay_tol: float = 1e-5
+    upper_lookahead: int = 0
 
     def __post_init__(self):
         errs = []
@@ -262,8 +277,12 @@ class PBVIConfig:
         if self.n_trials < 1 or self.trial_depth < 1 or not self.trial_gap > 0:
             errs.append(f"n_trials={self.n_trials}, trial_depth={self.trial_depth}, trial_gap={self.trial_gap} "
                         "(expected >= 1, >= 1, > 0)")
-        if self.upper_delay not in ("auto", 1, 2, 3) or isinstance(self.upper_delay, bool):
-            errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1, 2 or 3)")
+        if self.upper_delay not in ("auto", 1, 2, 3, 4) or isinstance(self.upper_delay, bool):
+            errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1, 2, 3 or 4)")
+        if self.upper_lookahead not in (0, 1, 2, 3) or isinstance(self.upper_lookahead, bool):
+            errs.append(f"upper_lookahead={self.upper_lookahead!r} (expected 0, 1, 2 or 3)")
+        if not self.delay_tol > 0:
+            errs.append(f"delay_tol={self.delay_tol} (expected > 0)")
         if self.sweeps < 0:
             errs.append(f"sweeps={self.sweeps} (expected >= 0)")
         if self.tol < 0 or self.atol < 0:
@@ -331,7 +350,8 @@ class Tables(NamedTuple):
     lower bounds); Qf: (A, S) fast informed bound (upper bound); grid: the Freudenthal grid's
     backup structure (``_GridTables``) or None; W: the two-step delayed-state bound's vectors
     (``delayed_bound.delayed_vectors``) or None (``upper_delay`` 1); W3: the three-step bound's (``upper_delay``
-    3; read at b0 and the corners only, a read costs O((A Z)^2 A S)) or None.
+    >= 3; read at b0 and the corners only, a read costs O((A Z)^2 A S)) or None; W4: the four-step bound's
+    (``upper_delay`` 4; read there too, O((A Z)^3 A S) a read) or None.
     """
 
     inp: SolverInputs
@@ -342,6 +362,7 @@ class Tables(NamedTuple):
     grid: Any = None
     W: Any = None
     W3: Any = None
+    W4: Any = None
 
 
 def _fib_value(tb: Tables, tau, tq=None):
@@ -351,12 +372,32 @@ def _fib_value(tb: Tables, tau, tq=None):
 
 
 def _start_value(tb: Tables, tau):
-    """``_fib_value`` at a few beliefs (b0, the corners), min the three-step bound where ``tb.W3`` is set."""
+    """``_fib_value`` at a few beliefs (b0, the corners), min the three- and four-step bounds where ``tb.W3``,
+    ``tb.W4`` are set."""
     u = _fib_value(tb, tau)
-    if tb.W3 is None:
-        return u
     t = tau.reshape(-1, tau.shape[-1])
-    return jnp.minimum(u, udelay.delayed_value(tb.W3, tb.inp.gamma, t).reshape(tau.shape[:-1]))
+    for w in (tb.W3, tb.W4):
+        if w is not None:  # a read holds (rows, (A Z)^(k-1), A) values: blocks of at most 2^22 of them
+            rows = max(1, (1 << 22) // (w[-1].shape[0] * w[-1].shape[1]))
+            v = _map_rows(lambda x: udelay.delayed_value(w, tb.inp.gamma, x), t, rows)
+            u = jnp.minimum(u, v.reshape(tau.shape[:-1]))
+    return u
+
+
+def _lookahead_upper(tb: Tables, tau, depth: int):
+    """The informed bound (``_start_value``: FIB min the delayed-state bounds) backed up ``depth`` times over the
+    full tree below unnormalised beliefs tau (N, S) -> (N,), min the informed bound at every node: an upper
+    bound (each backup of an upper bound is one), positively homogeneous. Costs (A Z)^depth reads of the bound
+    per belief (user study, depth 2 at b0: 4,900 reads of the four-step bound, 1e11 multiply-adds)."""
+    u = _start_value(tb, tau)
+    if depth == 0:
+        return u
+    A, S = tb.r.shape
+    Z = tb.Oz.shape[1]
+    n = tau.shape[0]
+    succ = (_pred(tb.inp, tau)[:, :, None, :] * tb.Oz[None]).reshape(n * A * Z, S)
+    v = _lookahead_upper(tb, succ, depth - 1).reshape(n, A, Z)
+    return jnp.minimum(u, jnp.max(tau @ tb.r.T + tb.inp.gamma * jnp.sum(v, axis=-1), axis=-1))
 
 
 def _informed(Qf, W, gamma, tau, tq=None):
@@ -634,31 +675,40 @@ def prepare(inp: SolverInputs, config: PBVIConfig) -> Tables:
     Qf, _, _ = _fib(inp, r, inp.gamma, config.fib_iter, config.fib_tol)
     Oz = jnp.transpose(inp.O, (0, 2, 1))
     M = config.resolved(r.shape[-1]).grid
-    W = W3 = None
+    W = W3 = W4 = None
     delay = _upper_delay(config, inp)
     if delay >= 2:
         V2, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol)
         W = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V2)
-    if delay == 3:
+    if delay >= 3:
         V3, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.fib_tol, k=3, prev=V2)
         W3 = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V3)
+    if delay == 4:  # each table from the one before lifted; V2, V3 and V4 are dead after their vectors
+        V4, _, _ = udelay.delayed_table(inp.T, inp.O, r, inp.gamma, Qf, config.fib_iter, config.delay_tol, k=4,
+                                        prev=V3)
+        W4 = udelay.delayed_vectors(inp.T, inp.O, r, inp.gamma, V4)
     return Tables(inp=inp, r=r, Oz=Oz, blind=blind, Qf=Qf, grid=_grid_tables(inp, Oz, r, Qf, M, W) if M else None,
-                  W=W, W3=W3)
+                  W=W, W3=W3, W4=W4)
 
 
 def _upper_delay(config: PBVIConfig, inp: SolverInputs) -> int:
-    """``config.upper_delay`` resolved for a model's inputs: 1 (FIB), 2 or 3 (also the delayed-state bounds)."""
+    """``config.upper_delay`` resolved for a model's inputs: 1 (FIB), 2, 3 or 4 (also the delayed-state bounds)."""
+    return _delay_for(config, np.shape(inp.O)[-3:], inp.T is not None)
+
+
+def _delay_for(config: PBVIConfig, shape, dense_t: bool) -> int:
+    """``config.upper_delay`` resolved for a model of shape (A, S, Z), dense T or not."""
     if config.upper_delay == 1:
         return 1
-    if inp.T is None:
+    if not dense_t:
         if config.upper_delay != "auto":
             raise ValueError(f"PBVIConfig.upper_delay={config.upper_delay} needs a dense T (this model has successor "
                              "lists only)")
         return 1
     if config.upper_delay != "auto":
         return config.upper_delay
-    A, S, _ = inp.T.shape[-3:]
-    return 2 if udelay.delayed_fits(S, A, inp.O.shape[-1]) else 1
+    A, S, Z = (int(x) for x in shape)
+    return 2 if udelay.delayed_fits(S, A, Z) else 1
 
 
 # --------------------------------------------------------------------------- the kernels (one model)
@@ -1065,13 +1115,17 @@ def init(tb: Tables, key, config: PBVIConfig) -> PBVIState:
     A, S, Z, NB = _dims(tb, None, config)
     dt, b0 = tb.r.dtype, tb.inp.b0
     k0 = jnp.argmax(tb.blind @ b0).astype(jnp.int32)
-    up0 = _start_value(tb, b0)
+    up0 = _start_value(tb, b0) if not config.upper_lookahead else _lookahead_upper(tb, b0[None],
+                                                                                    config.upper_lookahead)[0]
+    vc = jnp.max(tb.Qf, axis=0) if tb.W is None else _start_value(tb, jnp.eye(S, dtype=dt))
+    if config.upper_lookahead:  # b0 a corner (the A-POMDPs): its value is b0's (else the programs as before)
+        vc = jnp.where(b0 >= 1.0, jnp.minimum(vc, up0), vc)
     st = PBVIState(
         beliefs=jnp.zeros((NB, S), dt).at[0].set(b0), belief_valid=jnp.zeros((NB,), bool).at[0].set(True),
         n_filled=jnp.int32(1), alphas=jnp.zeros((NB, S), dt).at[0].set(tb.blind[k0]),
         actions=jnp.zeros((NB,), jnp.int32).at[0].set(k0),
         successors=jnp.zeros((NB, Z), jnp.int32).at[0].set(NB + k0),
-        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=jnp.max(tb.Qf, axis=0) if tb.W is None else _start_value(tb, jnp.eye(S, dtype=dt)),
+        upper_points=jnp.zeros((NB,), dt).at[0].set(up0), upper_corners=vc,
         upper_grid=tb.grid.init if tb.grid is not None else jnp.zeros((0,), dt),
         walkers=jnp.broadcast_to(b0, (config.n_walkers, S)), walker_steps=jnp.zeros((config.n_walkers,), jnp.int32),
         walker_slots=jnp.zeros((config.n_walkers,), jnp.int32),
@@ -1465,6 +1519,10 @@ def _terms(config: PBVIConfig, A, S, Z, k_s, k_p, f, C, R, W, dense_t=True, obs_
         "policy compaction": (f + 1) * _compact_rows(K, S) * K * (S + 1) + 2 * f * K * (S + 1)
                              + (f * NB * K if config.n_alphas else 0),
     }
+    delay = _delay_for(config, (A, S, Z), dense_t)
+    if delay >= 2:  # the vectors stay (Tables); the deepest table's build is prepare's peak
+        t["delayed-state vectors"] = sum(udelay.delayed_bytes(S, A, Z, j, f)[2] for j in range(2, delay + 1))
+        trans[f"delayed-state table, k = {delay} (prepare)"] = udelay.delayed_bytes(S, A, Z, delay, f)[1]
     return t, trans
 
 
@@ -1526,6 +1584,15 @@ def plan_memory(config: PBVIConfig, shape, n_models: int = 1, sparse_k=(0, 0), l
 
     base = max(trans["blind policies (LU)" if dense_t else "blind policies (iterated)"], trans["FIB iteration"],
                trans["policy compaction"])
+    delay = _delay_for(config, (A, S, Z), dense_t)
+    if delay >= 2:
+        n, build, _ = udelay.delayed_bytes(S, A, Z, delay, f)
+        if avail < build:
+            raise MemoryLimitError(
+                f"upper_delay={delay}: the {delay}-step delayed-state table has {n:.3g} values ({_fmt(n * f)}; S="
+                f"{S}, (A Z)^{delay} = {(A * Z) ** delay:.3g}); building it needs about {_fmt(build)}, "
+                f"{_fmt(max(0, avail))} of the memory limit {_fmt(limit)} left: lower --upper-delay (upper_delay) or "
+                "raise --memory-limit")
     if avail < base:
         raise need(f"{_fmt(persistent + base)} before the first iteration")
     per_b = _per_belief(f, A, S, Z, K)
@@ -1694,7 +1761,7 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     cfg = plan.config
     prep, ini, chunk, fin = _anytime_fns(cfg)
     tb = jax.block_until_ready(prep(inp))
-    st = ini(tb, key)
+    st = jax.block_until_ready(ini(tb, key))  # else finish's timing below waits for init (its lookahead) and counts it
     tl = clock()
     chunk_c = chunk.lower(tb, st, jnp.int32(1)).compile()
     fin_c = fin.lower(tb, st).compile()  # ahead of time: compiling it after the last chunk overran the limit

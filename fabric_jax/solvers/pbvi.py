@@ -377,8 +377,9 @@ def _start_value(tb: Tables, tau):
     u = _fib_value(tb, tau)
     t = tau.reshape(-1, tau.shape[-1])
     for w in (tb.W3, tb.W4):
-        if w is not None:  # a read holds (rows, (A Z)^(k-1), A) values: blocks of at most 2^22 of them
-            rows = max(1, (1 << 22) // (w[-1].shape[0] * w[-1].shape[1]))
+        if w is not None:  # a read holds (rows, (A Z)^(k-1), A) values: blocks of at most 2^22 of them (CPU: cache
+            # sized), 2^27 on an accelerator (the lookahead's 3.4e5 reads of the four-step bound at depth 3)
+            rows = max(1, (1 << (22 if jax.default_backend() == "cpu" else 27)) // (w[-1].shape[0] * w[-1].shape[1]))
             v = _map_rows(lambda x: udelay.delayed_value(w, tb.inp.gamma, x), t, rows)
             u = jnp.minimum(u, v.reshape(tau.shape[:-1]))
     return u

@@ -45,15 +45,15 @@ class CalibrateConf:
     surrogate: bool = True  # also try the minimiser of a quadratic surrogate (optax) each round
     n_tasks: int = 20  # packages per (policy, type, seed) during the search
     n_seeds: int = 2
-    final_tasks: int = 60  # packages per (policy, type, seed) when the best and the base settings are re-measured
+    final_tasks: int = 200  # packages per (policy, type, seed) when the best and the base settings are re-measured
     final_seeds: int = 4
-    final_top: int = 4  # the search's best settings re-measured at the final size (with the base)
+    final_top: int = 6  # the search's best settings re-measured at the final size (with the base)
     max_steps: int = 24  # decision steps per package
     chunk: int = 64  # settings per jitted call
     w_rank: float = 0.5  # loss = TV_fit + w_rank (1 - Spearman_fit) / 2 + w_mu |mu - mu_ref| / sd
     w_mu: float = 0.02  # the scale of the means is no target; a small weight keeps it from drifting
     # + w_order (max(0, random - base) / sd + max(0, reactive-best types - 1) / T): keeps the study's orderings
-    w_order: float = 0.0
+    w_order: float = 2.0
     # fit on the fit cells whose reference holds no defective task of the original's run (reference_defects)
     skip_defective: bool = True
     start: str = "default"  # default | calibrated (the shipped calibration as the base setting) | a calibration file

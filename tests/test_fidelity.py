@@ -430,13 +430,15 @@ def test_calibrate_humans_overrides_the_study_humans_and_refuses_unknown_keys():
     from pipelines.calibrate import _humans_meta, fit_humans
     from pipelines.fidelity_conf import CalibrateConf, FidelityConf, check
 
-    c = OmegaConf.structured(CalibrateConf(humans=dict(belief_weight=0.3, sampler_min_without_taskrobot=True)))
+    c = OmegaConf.structured(CalibrateConf(humans=dict(belief_weight=0.3, action_prior=None,
+                                                        sampler_min_without_taskrobot=True)))
     h = fit_humans(c)
-    assert h == st.simulation_human_config(belief_weight=0.3, sampler_min_without_taskrobot=True)
+    assert h == st.simulation_human_config(belief_weight=0.3, action_prior=None, sampler_min_without_taskrobot=True)
     off = fit_humans(OmegaConf.structured(CalibrateConf(humans=dict(sampler_min_without_taskrobot=False))))
     assert h.rules.sampler_min_without_taskrobot and not off.rules.sampler_min_without_taskrobot
     meta = _humans_meta(c)
     assert meta["belief_weight"] == 0.3 and meta["sampler_min_without_taskrobot"] is True
+    assert meta["action_prior"] is None and _humans_meta(OmegaConf.structured(CalibrateConf()))["action_prior"] == 2.0
     assert fit_humans(OmegaConf.structured(CalibrateConf())) == st.simulation_human_config()
     r1 = fit_humans(OmegaConf.structured(CalibrateConf(humans=dict(sensing_rules=["R1"]))))
     assert r1 == st.simulation_human_config(sensing_rules=("R1",)) and _humans_meta(

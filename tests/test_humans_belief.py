@@ -120,9 +120,9 @@ def test_the_original_logs_prefer_the_belief_on_a_fit_cell(params):
 
 
 def test_belief_humans_explain_the_logged_sequences_better_than_the_study_humans():
-    """Held-out half of the cells: ``SIM_BELIEF_HUMANS`` (the simulation study's humans since 2026-12-20) against
-    ``SIM_STATE_HUMANS`` (its humans before, which know their state); the sequence score of a human without belief
-    is the counts' score (one likelihood, two layouts)."""
+    """Held-out half of the cells: ``SIM_BELIEF_HUMANS`` (the simulation study's planned humans acting on a belief)
+    against ``SIM_STATE_HUMANS`` (those that know their state, the logged-action humans' prior); the sequence score of
+    a human without belief is the counts' score (one likelihood, two layouts)."""
     from fabric_jax.abps.library import types_from_files
     from fabric_jax.fidelity.human_actions import action_loglik
     from fabric_jax.fidelity.metrics import cell_split
@@ -130,7 +130,7 @@ def test_belief_humans_explain_the_logged_sequences_better_than_the_study_humans
     humans, _ = types_from_files(st.simulation_files()[1])
     seqs = human_action_sequences()
     held = ~cell_split(len(seqs.policy_names), len(seqs.type_names))
-    assert st.simulation_human_config() == BELIEF  # the study's humans
+    assert st.simulation_human_config(**st.SIM_LOGGED_HUMANS) == st.simulation_human_config()  # the study's humans
     study = st.simulation_human_config(**st.SIM_STATE_HUMANS)
     pb, ps = (M.make_params_batch(humans, config=c) for c in (BELIEF, study))
     lb = sequence_loglik(pb.Q, humans.T, BELIEF.temperature, BELIEF.epsilon, BELIEF.belief_weight, seqs, held)

@@ -15,14 +15,14 @@ shrink: 0.5
 surrogate: true
 n_tasks: 20
 n_seeds: 2
-final_tasks: 60
+final_tasks: 200  # 800 packages per cell: the benchmark's size (base - random moves by ~0.05 at 240)
 final_seeds: 4
-final_top: 4     # the search's best settings re-measured at the final size beside the start
+final_top: 6     # the search's best settings re-measured at the final size beside the start
 max_steps: 24
 chunk: 64
 w_rank: 0.5
 w_mu: 0.02
-w_order: 0.0           # + w_order (max(0, random - base) / sd(mu_ref) + max(0, reactive-best types - 1) / 10)
+w_order: 2.0           # + w_order (max(0, random - base) / sd(mu_ref) + max(0, reactive-best types - 1) / 10)
 skip_defective: true   # fit cells: the checkerboard's, less those whose reference holds defective tasks of the
                        # original's run (fabric_jax.fidelity.reference.reference_defects)
 start: default   # default | calibrated (the shipped calibration) | a calibration file (the shipped format)

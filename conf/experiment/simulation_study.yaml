@@ -9,18 +9,18 @@ defaults:
 # The humans: fabric_jax.sim.study.simulation_human_config() (tests/test_study_settings.py holds these equal to
 # its SIM_HUMAN_* constants): the original simulator's sampler (pipelines.common.human_config gives the simulation
 # study MC_SAMPLER_RULES, its world tables as the original read them and its sensing rules R1-R3, Rules.sense_*),
-# humans acting on a belief 0.3 off their known
-# state (the original's DESPOT humans' particle filter), an 8-step lookahead from the random policy's value with a
-# softmax at temperature 1.1 and no uniform noise (chosen by likelihood on the original's logged action
-# sequences), and no fatigue or annoyance across tasks (the original trained its models with useTransitionFunction
-# off).
+# humans acting on the original's logged actions per state (counted on the fit half of the cells, without the
+# reference's defective ones: sim.study.logged_action_counts), an 8-step lookahead's softmax at temperature 2.0
+# from the random policy's value (no uniform noise) their Dirichlet prior of weight 2 (sim.study.SIM_LOGGED_HUMANS;
+# action_prior: null and belief_weight 0.3, temperature 1.1 are the belief humans, SIM_BELIEF_HUMANS), and no
+# fatigue or annoyance across tasks (the original trained its models with useTransitionFunction off).
 humans:
-  temperature: 1.1
+  temperature: 2.0
   epsilon: 0.0
   horizon: 8
   leaf: random
-  belief_weight: 0.3
-  action_prior: null  # 2.0 with temperature 2.0 and belief_weight 0: the logged-action humans (sim.study.SIM_LOGGED_HUMANS)
+  belief_weight: 0.0
+  action_prior: 2.0
   responsive: false
 sim:
   setting: simulation_study

@@ -77,7 +77,7 @@ def simulation_task_config(same_action_timeout: float = 3.0, decision_latency: f
                       rules=(((0,),),), give_up_fails=True)
 
 
-#: The belief humans (the simulation study's humans since 2026-12-20): humans acting on a belief
+#: The belief humans (the simulation study's humans on 2026-12-20 before the logged-action humans): humans acting on a belief
 #: (``HumanConfig.belief_weight``,
 #: ``humans.model.human_belief``): 0.3 off their known state on where their own model predicts them (the original's
 #: DESPOT humans had no observation variable, and their particle filter gave the particles off the reported state
@@ -101,16 +101,18 @@ SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", 
 #: on the fit half of the cells (``logged_action_counts``: the held-out cells never lend their actions).
 SIM_LOGGED_HUMANS = dict(SIM_STATE_HUMANS, action_prior=2.0)
 
-#: The simulation study's humans: ``SIM_BELIEF_HUMANS``. ``SIM_LOGGED_HUMANS`` bring the held-out TV from 0.132 to
-#: 0.106 at 240 packages per cell under the shipped calibration (every ranking target met), but on
-#: tests/test_fidelity_regret.py's grid EI's regret is then no lower than the best fixed policy's (0.195 vs 0.192 on
-#: 30 seeds), so they are opt-in (``simulation_human_config(**SIM_LOGGED_HUMANS)``, ``humans.action_prior``).
-SIM_HUMAN_TEMPERATURE = SIM_BELIEF_HUMANS["temperature"]
-SIM_HUMAN_EPSILON = SIM_BELIEF_HUMANS["epsilon"]
-SIM_HUMAN_HORIZON = SIM_BELIEF_HUMANS["horizon"]
-SIM_HUMAN_LEAF = SIM_BELIEF_HUMANS["leaf"]
-SIM_HUMAN_BELIEF_WEIGHT = SIM_BELIEF_HUMANS["belief_weight"]
-SIM_HUMAN_ACTION_PRIOR = SIM_BELIEF_HUMANS["action_prior"]
+#: The simulation study's humans (since 2026-12-20, its third fit): ``SIM_LOGGED_HUMANS``. With the shipped
+#: calibration (fitted for them: ``python -m pipelines.calibrate calibrate.start=calibrated``, the w_order 2 fit
+#: re-measured at 200 x 4 packages per cell) bench_fidelity 200 x 4 gives held-out TV 0.099 (the belief humans 0.122),
+#: 0.091 on the cells without the reference's defects, Spearman 0.823, reactive best 0, base - random +0.008, type
+#: separation 0.384; EI's regret on tests/test_fidelity_regret.py's grid below the best fixed policy's (EI - fixed
+#: -0.075, SE 0.024, 30 seeds; the belief humans -0.025, SE 0.037).
+SIM_HUMAN_TEMPERATURE = SIM_LOGGED_HUMANS["temperature"]
+SIM_HUMAN_EPSILON = SIM_LOGGED_HUMANS["epsilon"]
+SIM_HUMAN_HORIZON = SIM_LOGGED_HUMANS["horizon"]
+SIM_HUMAN_LEAF = SIM_LOGGED_HUMANS["leaf"]
+SIM_HUMAN_BELIEF_WEIGHT = SIM_LOGGED_HUMANS["belief_weight"]
+SIM_HUMAN_ACTION_PRIOR = SIM_LOGGED_HUMANS["action_prior"]
 
 #: The world's tables of the simulation study's sampler (``humans.model.Rules.sampler_min_without_taskrobot``, as
 #: ``humans.model.MC_SAMPLER_RULES``): True, the original's reading (its 0.01 transitions impossible; closer to its

@@ -6,8 +6,8 @@ four published types; the models are trained by rollouts in the simulation study
 calibration when there is one, else the defaults), then every method runs sessions of known types switching every
 few tasks. Regret is the model-based one (best mean utility for the true type minus the chosen policy's), the
 quantity ABPS optimises, averaged over seeds and tasks: 30 seeds, since EI and the best fixed policy are close on
-this grid (EI - fixed -0.057, SE 0.060 for the logged-action humans, -0.025, SE 0.037 for the belief humans), and
-6 seeds (the test until 2026-12-20) leave an SE of about 0.13 on that difference.
+this grid (EI - fixed -0.014, SE 0.013 for the study's logged-action humans and calibration, -0.025, SE 0.037 for
+the belief humans), and 6 seeds (the test until 2026-12-20) leave an SE of about 0.13 on that difference.
 """
 
 import dataclasses

@@ -105,8 +105,8 @@ SIM_LOGGED_HUMANS = dict(SIM_STATE_HUMANS, action_prior=2.0)
 #: calibration (fitted for them: ``python -m pipelines.calibrate calibrate.start=calibrated``, the w_order 2 fit
 #: re-measured at 200 x 4 packages per cell) bench_fidelity 200 x 4 gives held-out TV 0.099 (the belief humans 0.122),
 #: 0.091 on the cells without the reference's defects, Spearman 0.823, reactive best 0, base - random +0.008, type
-#: separation 0.384; EI's regret on tests/test_fidelity_regret.py's grid below the best fixed policy's (EI - fixed
-#: -0.075, SE 0.024, 30 seeds; the belief humans -0.025, SE 0.037).
+#: separation 0.384; EI's regret on tests/test_fidelity_regret.py's grid 0.129 below the best fixed policy's 0.143
+#: (EI - fixed -0.014, SE 0.013, 30 seeds; the belief humans -0.025, SE 0.037).
 SIM_HUMAN_TEMPERATURE = SIM_LOGGED_HUMANS["temperature"]
 SIM_HUMAN_EPSILON = SIM_LOGGED_HUMANS["epsilon"]
 SIM_HUMAN_HORIZON = SIM_LOGGED_HUMANS["horizon"]

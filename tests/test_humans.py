@@ -247,19 +247,24 @@ def test_lookahead_q_is_the_h_step_backup_and_a_short_horizon_is_myopic():
         lookahead_q(T, R, g, 0, jnp.zeros(2))
 
 
-def test_human_config_horizon_changes_the_policy_only_when_asked():
-    import dataclasses
-
+def _tiny_table_type(**kw):
+    """The tiny MDP padded into the 12-state, 5-action human shape (states/actions beyond it stay put, reward 0)."""
     from fabric_jax.humans.model import TableType
 
     T, R = _tiny_mdp()
-    # pad the tiny MDP into the 12-state, 5-action human shape: states/actions beyond it stay put, reward 0
     Tb = np.tile(np.eye(12, dtype=np.float32), (5, 1, 1))
     Rb = np.zeros((5, 12, 12), np.float32)
     Tb[:2, :2, :2] = np.asarray(T)
     Tb[:2, :2, 2:] = 0
     Rb[:2, :2, :2] = np.asarray(R)
-    t = TableType(T=jnp.asarray(Tb), R=jnp.asarray(Rb), gamma=jnp.float32(0.9), b0=jnp.eye(12)[0], name="tiny")
+    return TableType(T=jnp.asarray(Tb), R=jnp.asarray(Rb), gamma=jnp.float32(0.9), b0=jnp.eye(12)[0], name="tiny",
+                     **kw)
+
+
+def test_human_config_horizon_changes_the_policy_only_when_asked():
+    import dataclasses
+
+    t = _tiny_table_type()
     base = HumanConfig(temperature=0.0, epsilon=0.0, fatigue=False, annoyance=False)
     inf = make_params(t, None, base)
     short = make_params(t, None, dataclasses.replace(base, horizon=1, leaf="zero"))
@@ -289,18 +294,11 @@ def test_executed_action_probs_moves_warn_to_idle_where_the_sampler_does():
 def test_a_human_with_action_counts_acts_on_them_where_they_are_many_and_on_its_plan_where_there_are_none():
     import dataclasses
 
-    from fabric_jax.humans.model import TableType, observed_action_probs
+    from fabric_jax.humans.model import observed_action_probs
 
-    T, R = _tiny_mdp()
-    Tb = np.tile(np.eye(12, dtype=np.float32), (5, 1, 1))
-    Rb = np.zeros((5, 12, 12), np.float32)
-    Tb[:2, :2, :2] = np.asarray(T)
-    Tb[:2, :2, 2:] = 0
-    Rb[:2, :2, :2] = np.asarray(R)
     counts = np.zeros((12, 5), np.float32)
     counts[0] = (0, 0, 0, 1000, 0)  # state 0: the log shows walkAway only
-    t = TableType(T=jnp.asarray(Tb), R=jnp.asarray(Rb), gamma=jnp.float32(0.9), b0=jnp.eye(12)[0], name="tiny",
-                  action_counts=jnp.asarray(counts))
+    t = _tiny_table_type(action_counts=jnp.asarray(counts))
     base = HumanConfig(temperature=1.0, epsilon=0.0, fatigue=False, annoyance=False)
     planned = np.asarray(make_params(t, None, base).pi)  # no action_prior: the counts are not read
     logged = np.asarray(make_params(t, None, dataclasses.replace(base, action_prior=2.0)).pi)

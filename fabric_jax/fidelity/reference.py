@@ -164,8 +164,8 @@ def _parse(d: dict, source: str) -> Reference:
                      policy_names=pn, renormalised=renorm, source=str(d.get("source", source)))
 
 
-def load_reference_json(path) -> Reference:
-    """A reference file in the shipped schema (e.g. one written by ``convert_mat``)."""
+def _read(path, parse):
+    """``parse(dict, source)`` of a JSON file, a missing or malformed file refused by name."""
     p = Path(path)
     try:
         d = json.loads(p.read_text())
@@ -173,14 +173,23 @@ def load_reference_json(path) -> Reference:
         raise ReferenceError(f"{p}: no such file") from None
     except json.JSONDecodeError as e:
         raise ReferenceError(f"{p}: not JSON ({e})") from e
-    return _parse(d, str(p))
+    return parse(d, str(p))
+
+
+def _shipped(name, parse):
+    f = resources.files("fabric_jax.fidelity").joinpath("data", name)
+    return parse(json.loads(f.read_text()), f"fabric_jax/fidelity/data/{name}")
+
+
+def load_reference_json(path) -> Reference:
+    """A reference file in the shipped schema (e.g. one written by ``convert_mat``)."""
+    return _read(path, _parse)
 
 
 @lru_cache(maxsize=1)
 def reference_models() -> Reference:
     """The shipped targets: the original's simulation study (``data/sim_exp4_7000t.json``)."""
-    f = resources.files("fabric_jax.fidelity").joinpath("data", DATA_FILE)
-    return _parse(json.loads(f.read_text()), f"fabric_jax/fidelity/data/{DATA_FILE}")
+    return _shipped(DATA_FILE, _parse)
 
 
 def defective_tasks(outcomes, seconds, max_seconds: float = DEFECT_MAX_SECONDS) -> np.ndarray:
@@ -249,18 +258,10 @@ def _parse_defects(d: dict, source: str) -> ReferenceDefects:
 
 def load_reference_defects(path) -> ReferenceDefects:
     """A defects file in the shipped schema (e.g. one written by ``benchmarks/bench_fidelity.py --defects``)."""
-    p = Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise ReferenceError(f"{p}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise ReferenceError(f"{p}: not JSON ({e})") from e
-    return _parse_defects(d, str(p))
+    return _read(path, _parse_defects)
 
 
 @lru_cache(maxsize=1)
 def reference_defects() -> ReferenceDefects:
     """The shipped defects of the reference's run (``data/sim_exp4_defects.json``)."""
-    f = resources.files("fabric_jax.fidelity").joinpath("data", DEFECTS_FILE)
-    return _parse_defects(json.loads(f.read_text()), f"fabric_jax/fidelity/data/{DEFECTS_FILE}")
+    return _shipped(DEFECTS_FILE, _parse_defects)

@@ -298,7 +298,7 @@ def simulation_study(n_tasks: int = 10, max_steps: int = 24, backend: str = "eve
                      solve_fn=None, human_config=None, log_steps: bool = False) -> Study:
     """The simulation study: the 14 packaged policies (the 13 POMDPs solved in one batch) and the
     10 packaged types."""
-    from fabric_jax.abps.library import library_from_files, types_from_files
+    from fabric_jax.abps.library import library_from_files
 
     pol, _ = simulation_files()
     lib = library_from_files(pol, pbvi_config=pbvi_config, solve_fn=solve_fn)

@@ -76,8 +76,8 @@ class FidelityConf:
     """Stage ``fidelity``: ours vs the original side by side, every issue-14 target marked met or not."""
 
     simulation: bool = True  # measure the simulation study (solves its 13 POMDPs)
-    sim_tasks: int = 50  # packages per (policy, type, seed)
-    sim_seeds: int = 2
+    sim_tasks: int = 200  # packages per (policy, type, seed): 800 per cell, the benchmark's size
+    sim_seeds: int = 4
     max_steps: int = 24
     short_term_tasks: int = 6  # user study: tasks per (controller, type, seed)
     short_term_seeds: int = 4

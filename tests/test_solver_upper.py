@@ -212,3 +212,16 @@ def test_delayed_bound_lowers_the_user_study_upper_bound_and_the_default_is_fib(
         PBVIConfig(upper_delay=5)
     with pytest.raises(ValueError, match="upper_lookahead=4"):
         PBVIConfig(upper_lookahead=4)
+
+
+def test_the_solvers_programs_multiply_in_full_float32_on_every_backend():
+    """TensorFloat-32 (JAX's float32 default on NVIDIA Ampere and later) would round the bounds' products to 10
+    mantissa bits; the solver's jitted programs (here the one-model solve with the delayed-state tables) ask for
+    full precision in every matrix product, which the lowered program records whatever the backend."""
+    from fabric_jax.solvers.pbvi import batch_solver, solver_inputs
+
+    cfg = PBVIConfig(n_beliefs=8, max_iter=3, upper_delay=3)
+    inp = solver_inputs(_tiger(), cfg)
+    text = batch_solver(cfg, map_fn=None).lower(inp, jax.random.PRNGKey(0)).as_text()
+    dots = [ln for ln in text.splitlines() if "dot_general" in ln]
+    assert dots and all("precision = [HIGHEST, HIGHEST]" in ln for ln in dots), dots[:3]

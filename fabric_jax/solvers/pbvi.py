@@ -111,7 +111,7 @@ from fabric_jax.solvers import upper_bound as ugrid
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
            "solver_inputs", "prepare", "init", "step", "run", "is_finished", "finish", "solve_kernel",
-           "batch_solver", "solver_jit", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
+           "batch_solver", "solver_jit", "exact_matmuls", "SOLVER_MATMUL_PRECISION", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
            "AnytimeInfo", "solve_anytime", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
 
 _NEG = -1e30
@@ -1434,11 +1434,29 @@ def _compiler_options(platform: str) -> tuple:
     return tuple(_NO_LIBRARY_FUSION.items())
 
 
+#: Matrix products of the solver's programs: full float32. JAX's default on NVIDIA Ampere and later (A100, H100,
+#: H200) rounds float32 inputs to TensorFloat-32 (10-bit mantissa, unit roundoff 4.9e-4): ~0.07 on a value of 140,
+#: compounded through the delayed-state tables, more than the bounds' certified gap (the user-study A-POMDP on an
+#: H200 reported an upper bound of 141.57 above its four-step table's 140.70 at b0). The CPU's float32 is unchanged.
+SOLVER_MATMUL_PRECISION = "highest"
+
+
+def exact_matmuls(fn):
+    """``fn`` tracing its matrix products at ``SOLVER_MATMUL_PRECISION`` (``jax.default_matmul_precision``), so
+    bounds computed on a GPU are float32's, not TensorFloat-32's."""
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision(SOLVER_MATMUL_PRECISION):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
+
 def solver_jit(fn, jit: Callable = jax.jit, **kw):
-    """``jit`` (``jax.jit``, or e.g. ``fabric_jax.jitcache.jit``) with the solver's compiler options for the
-    default backend (``_compiler_options``)."""
+    """``jit`` (``jax.jit``, or e.g. ``fabric_jax.jitcache.jit``) of ``exact_matmuls(fn)`` with the solver's compiler
+    options for the default backend (``_compiler_options``)."""
     opts = dict(_compiler_options(jax.default_backend()))
-    return jit(fn, compiler_options=opts or None, **kw)
+    return jit(exact_matmuls(fn), compiler_options=opts or None, **kw)
 
 
 # --------------------------------------------------------------------------- memory

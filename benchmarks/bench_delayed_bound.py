@@ -23,7 +23,7 @@ import numpy as np
 
 from fabric_jax.models import library
 from fabric_jax.solvers import delayed_bound as udelay
-from fabric_jax.solvers.pbvi import fib_bound
+from fabric_jax.solvers.pbvi import SOLVER_MATMUL_PRECISION, fib_bound
 
 
 def main(argv=None):
@@ -35,6 +35,11 @@ def main(argv=None):
     p.add_argument("--lower", type=float, default=None, help="a lower bound at b0, for the gap")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    with jax.default_matmul_precision(SOLVER_MATMUL_PRECISION):  # the solver's precision (no TF32 on a GPU)
+        _run(args)
+
+
+def _run(args):
     m = library.base_apomdp(args.model).as_numpy()
     T, O, R = (jnp.asarray(np.asarray(x), jnp.float32) for x in (m.T, m.O, m.R))
     g = float(m.gamma)

@@ -115,7 +115,7 @@ def defects(raw_dir: Path) -> dict:
     from fabric_jax.fidelity.reference import DEFECT_MAX_SECONDS, DEFECTS_SCHEMA, defective_tasks
     from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
 
-    tasks = [k for k in parse_raw_steps(raw_dir)]
+    tasks = parse_raw_steps(raw_dir)
     ended = [k for k in tasks if k["seconds"] is not None]
     bad = defective_tasks([k["outcome"] for k in ended], [k["seconds"] for k in ended])
     P, T = len(SIM_POLICIES), len(SIM_TYPES)

@@ -168,8 +168,8 @@ def logged_action_counts(type_names, policy_names=SIM_POLICIES):
     from fabric_jax.humans.spec import HUMAN_ACTIONS, HUMAN_STATES
 
     L = human_action_counts()
-    unknown = [n for n in list(type_names) + list(policy_names)
-               if n not in L.type_names and n not in L.policy_names]
+    unknown = ([n for n in type_names if n not in L.type_names or n not in SIM_TYPES]
+               + [n for n in policy_names if n not in L.policy_names or n not in SIM_POLICIES])
     if unknown:
         raise ValueError(f"logged_action_counts: no logged actions for {unknown} (logged: {list(L.policy_names)} x "
                          f"{list(L.type_names)})")

@@ -2,7 +2,7 @@
 
     python benchmarks/bench_mjx_grid.py [--policies 20] [--types 16] [--tasks 90] [--max-steps 64]
         [--mode parallel|sequential|both] [--unroll 1] [--substeps N --timestep DT] [--solver CG] [--alphas 200]
-        [--no-warm] [--out results.json]
+        [--contact mujoco|matched] [--compare-scene [--reference-tasks ref.npz]] [--no-warm] [--out results.json]
 
 Policies and types as ``bench_physics.py --grid``: 18 A-POMDP entries (alpha sets of --alphas
 vectors, no solve) + reactive + no robot (a smaller --policies keeps reactive and no robot
@@ -23,6 +23,13 @@ each pair's step vs executed by the batch's while-loop), physics substeps per ti
 depth (dependent physics steps per task), the ratio of useful to executed physics steps, and the
 parallel mode's rounds (tasks run and settled per round, and the device time per dependent physics
 step of each round: its wall time over its sequential depth, the latency floor a round pays). JSON to --out.
+
+``--compare-scene`` (parallel mode): the same grid, keys and rounds also in the paper physics (10 x 0.01 s, the
+same solver, MuJoCo's contact) and the ABPS models of both compared: per (policy, type) cell the paired
+difference of the task utilities (task k of a pair has the same key in both) in units of its standard error,
+pooled over every task, and task success and decisions per task likewise (``paired_agreement``). The per-task
+outcomes of both scenes go to ``<out>_tasks.npz``; ``--reference-tasks`` reads the reference's from such a file (the
+same grid, keys and rounds) instead of running it again.
 """
 
 from __future__ import annotations
@@ -101,6 +108,38 @@ def models_agreement(s0, t0, s1, t1, n_pol, n_typ, n_tasks) -> dict:
                 best_policy_same=float((best0 == best1).mean()))
 
 
+def _rounded(tree, nd=4):
+    if isinstance(tree, dict):
+        return {k: _rounded(v, nd) for k, v in tree.items()}
+    return round(tree, nd) if isinstance(tree, float) else tree
+
+
+_TASK_FIELDS = ("utility", "task_success", "n_steps")
+
+
+def paired_agreement(t0, t1, n_pol, n_typ, n_tasks) -> dict:
+    """Task outcomes of two scenes run with the same keys (``t0`` the reference; dicts of ``_TASK_FIELDS`` arrays,
+    pairs x tasks): per (policy, type) cell the mean
+    of the paired differences over its tasks in units of their standard error (z ~ N(0, 1) where the scenes'
+    outcome distributions agree), the same pooled over every task, for the utility, task success and decisions
+    per task; and the fraction of tasks whose utility differs at all."""
+    out = {}
+    for name in _TASK_FIELDS:
+        a = np.asarray(t0[name], np.float64).reshape(n_pol, n_typ, n_tasks)
+        b = np.asarray(t1[name], np.float64).reshape(n_pol, n_typ, n_tasks)
+        d = b - a
+        se = d.std(-1, ddof=1) / np.sqrt(n_tasks)
+        z = np.where(se > 0, d.mean(-1) / np.maximum(se, 1e-12), 0.0)
+        flat = d.reshape(-1)
+        se_all = flat.std(ddof=1) / np.sqrt(flat.size)
+        out[name] = dict(ref_mean=float(a.mean()), new_mean=float(b.mean()), mean_diff=float(flat.mean()),
+                         pooled_z=float(flat.mean() / se_all) if se_all > 0 else 0.0,
+                         cell_mean_abs_z=float(np.abs(z).mean()), cell_max_abs_z=float(np.abs(z).max()),
+                         cell_mean_z=float(z.mean()))
+    out["tasks_differing"] = float((~np.isclose(np.asarray(t0["utility"]), np.asarray(t1["utility"]))).mean())
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policies", type=int, default=20)
@@ -114,6 +153,13 @@ def main(argv=None):
     ap.add_argument("--timestep", type=float, default=None, help="SceneConfig.timestep (default the scene's)")
     ap.add_argument("--solver", choices=("Newton", "CG"), default=None,
                     help="SceneConfig.solver, MuJoCo's constraint solver (default the scene's)")
+    ap.add_argument("--contact", choices=("mujoco", "matched"), default=None,
+                    help="SceneConfig.contact: the cube-table contact's parameters (matched: fitted for 0.02 s steps)")
+    ap.add_argument("--compare-scene", action="store_true",
+                    help="parallel mode: also run the paper physics (10 x 0.01 s, same solver, MuJoCo's contact) "
+                         "with the same keys and rounds and compare the task outcomes (paired_agreement)")
+    ap.add_argument("--reference-tasks", default=None,
+                    help="with --compare-scene: the reference's per-task outcomes from an earlier run's _tasks.npz")
     ap.add_argument("--mode", default="parallel", choices=("parallel", "sequential", "both"))
     ap.add_argument("--small-fraction", type=float, default=0.125, help="rerun width of the parallel mode")
     ap.add_argument("--no-warm", action="store_true", help="one run only (the parallel mode reports it less its compiles)")
@@ -144,7 +190,7 @@ def main(argv=None):
     dev = jax.devices()[0]
     card = _card(dev)
     extra = {k: v for k, v in (("n_substeps", args.substeps), ("timestep", args.timestep),
-                               ("solver", args.solver)) if v is not None}
+                               ("solver", args.solver), ("contact", args.contact)) if v is not None}
     scene = SceneConfig(substep_unroll=args.unroll, **extra)
     sc = Scenario(n_tasks=args.tasks, max_steps=args.max_steps, backend=args.backend, scene=scene, log_steps=False,
                   log_poses=False, task_ids=tuple(range(29)))
@@ -169,7 +215,8 @@ def main(argv=None):
 
     def run(mode, **kw):
         if mode == "parallel":
-            s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, sc, small_fraction=args.small_fraction,
+            s, t, info = rollout_pairs_parallel(key, lib, types, pid, tid, kw.get("sc", sc),
+                                                small_fraction=args.small_fraction,
                                                 verbose=True, **(rounds if not kw.get("exact") else {}))
             return s, t, info
         steps, tasks = rollout_pairs(key, lib, types, pid, tid, dataclasses.replace(sc, log_steps=True))
@@ -228,6 +275,34 @@ def main(argv=None):
         res["agreement"] = models_agreement(s0, t0_, s1, t1, args.policies, args.types, args.tasks)
         print(f"  exact run: {info0['rounds']} rounds; at most {args.max_rounds} rounds vs exact: "
               + json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res["agreement"].items()}))
+    if args.compare_scene and args.mode == "parallel":
+        ref_scene = SceneConfig(substep_unroll=1, **({"solver": args.solver} if args.solver else {}))
+        ident = np.asarray([args.policies, args.types, args.tasks, args.max_steps, args.seed,
+                            -1 if args.max_rounds is None else args.max_rounds])
+        if args.reference_tasks:
+            with np.load(args.reference_tasks) as z:
+                if not np.array_equal(z["grid"], ident):
+                    raise SystemExit(f"--reference-tasks {args.reference_tasks}: grid/keys/rounds {z['grid'].tolist()} "
+                                     f"!= this run's {ident.tolist()} (policies, types, tasks, max steps, seed, rounds)")
+                t_ref = {k: z["ref_" + k] for k in _TASK_FIELDS}
+            res["reference_scene"] = dict(scene=dataclasses.asdict(ref_scene), from_file=args.reference_tasks)
+        else:
+            t0 = time.perf_counter()
+            s_ref, t_ref, info_ref = run("parallel", sc=dataclasses.replace(sc, scene=ref_scene))
+            res["reference_scene"] = dict(scene=dataclasses.asdict(ref_scene), wall_s=time.perf_counter() - t0,
+                                          compile_s=info_ref["compile_s"],
+                                          **_counts(info_ref, t_ref, s_ref, ref_scene.n_substeps, args.tasks))
+            t_ref = {k: np.asarray(getattr(t_ref, k)) for k in _TASK_FIELDS}
+        t_new = {k: np.asarray(getattr(outs["parallel"][1], k)) for k in _TASK_FIELDS}
+        res["scene_agreement"] = paired_agreement(t_ref, t_new, args.policies, args.types, args.tasks)
+        print(f"  reference scene ({ref_scene.n_substeps} x {ref_scene.timestep} s, {ref_scene.solver}, "
+              f"{ref_scene.contact} contact"
+              + (f", from {args.reference_tasks}" if args.reference_tasks else
+                 f", {res['reference_scene']['rounds']} rounds, settled {res['reference_scene']['settled_after_round']}")
+              + "); this scene vs it: " + json.dumps(_rounded(res["scene_agreement"])))
+        if args.out:
+            np.savez(os.path.splitext(args.out)[0] + "_tasks.npz", grid=ident,
+                     **{"ref_" + k: v for k, v in t_ref.items()}, **{"new_" + k: v for k, v in t_new.items()})
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         with open(args.out, "w") as f:

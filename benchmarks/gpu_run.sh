@@ -6,6 +6,8 @@
 #   N6: the grid with the CG constraint solver (SceneConfig.solver), at 10 x 0.01 s and 5 x 0.02 s substeps;
 #   N7: the grid with XLA command buffers (CUDA graphs) over while-loops and conditionals, Newton and CG 5 x 0.02 s;
 #   N8: bounded rounds (2) with CG at 10 x 0.01 s, then experiment=paper (N8_FULL=1: then 5 x 0.02 s, command buffers); N8b: that pipeline again on the same warm machine (caches filled);
+#   N9: the grid at 2 rounds, CG, 5 x 0.02 s with the matched contact (sim.physics_contact=matched), compared with the
+#   paper physics (10 x 0.01 s) on the same keys, then experiment=paper with that scene, per stage (< 9 min);
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
 #   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
@@ -96,6 +98,21 @@ elif [ "$part" = N8 ] || [ "$part" = N8b ]; then  # issue 19 (< 9 min): bounded 
       --no-warm --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --out "$out/mjx_grid_r2_cg5_cb.json"
     grep -E "MJX paper grid|decisions/task" "$out/mjx_grid_r2_cg5_cb.log"
   fi
+elif [ "$part" = N9 ]; then  # issue 19 (< 9 min): the paper grid with 5 physics steps of 0.02 s per tick and the
+  # contact scaled to them (SceneConfig.contact="matched": the 10 x 0.01 s scene's rest depth and response per unit
+  # time), 2 rounds, CG; --compare-scene runs the paper physics (10 x 0.01 s, MuJoCo's contact) on the same keys and
+  # compares the task outcomes per (policy, type) (paired z of utility, success, decisions); then experiment=paper
+  # with that scene (sim.physics_substeps=5 sim.physics_contact=matched), per stage
+  run mjx_grid_r2_cg5m 230 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+    --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --contact matched --compare-scene \
+    --out "$out/mjx_grid_r2_cg5m.json"
+  grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task|reference scene" "$out/mjx_grid_r2_cg5m.log" | cut -c1-1500
+  d=/tmp/paper_N9; rm -rf "$d"
+  SECONDS=0
+  run paper_N9 270 python3 -m pipelines.train experiment=paper sim.physics_substeps=5 sim.physics_contact=matched \
+    hydra.run.dir="$d" progress=false
+  echo "paper pipeline wall s: $SECONDS (limit 270; goal 120 end to end)"
+  paper_stages paper_N9 "$d"
 elif [ "$part" = N3 ]; then  # issue 19's device profile (about 3-4 minutes): a traced 2-decision MJX rollout at 1,000
   # and 28,800 pairs side by side: ms, kernels and device busy fraction per dependent physics step, top kernels
   run mjx_profile 300 python3 benchmarks/bench_mjx_profile.py --widths 1000,28800 --decisions 2 \

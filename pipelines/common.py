@@ -69,7 +69,7 @@ def scenario(cfg: DictConfig, n_tasks: int, log_steps: bool = True):
     obs_model = "simulation" if cfg.model.name == "simulation" else "user_study"
     n_sub = int(cfg.sim.get("physics_substeps", 10))
     physics = dict(solver=str(cfg.sim.get("physics_solver", "Newton")), n_substeps=n_sub,
-                   timestep=SceneConfig().control_dt / n_sub)
+                   timestep=SceneConfig().control_dt / n_sub, contact=str(cfg.sim.get("physics_contact", "mujoco")))
     if setting == "simulation_study":
         physics["tray_x"] = (0.0,)  # one storage tray
     return Scenario(scene=SceneConfig(**physics), n_tasks=int(n_tasks), max_steps=int(cfg.sim.max_steps_per_task),

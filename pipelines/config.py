@@ -100,6 +100,9 @@ class SimConf:
     # physics steps per 0.1 s control tick (timestep 0.1 s / physics_substeps; 5..100: at most 0.02 s a step)
     physics_solver: str = "Newton"
     physics_substeps: int = 10
+    # the cube-table contact (SceneConfig.contact): mujoco (MuJoCo's defaults) | matched (scaled for physics_substeps=5,
+    # 0.02 s steps: the 10-substep scene's rest depth, half of MuJoCo's landing delay left; tests/test_mjx_physics_model.py)
+    physics_contact: str = "mujoco"
 
 
 @dataclass
@@ -207,6 +210,7 @@ _CHOICES = {
     "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
     "sim.physics_solver": ("Newton", "CG"),  # fabric_jax.sim.scene.SOLVERS
+    "sim.physics_contact": ("mujoco", "matched"),  # fabric_jax.sim.scene.CONTACTS
     "sim.setting": ("user_study", "simulation_study"),
     "abps.performance": ("gaussian", "ecdf"),
     "abps.obs_code": ("code6", "code9"),
@@ -304,6 +308,10 @@ def config_problems(cfg, experiment: str | None = None, conf_dir: str | Path | N
             ok = ok and (x <= hi if hi_in else x < hi)
         if not ok:
             problems.append(f"{key}={v!r}: out of range (expected {_range_text(lo, hi, lo_in, hi_in)})")
+    contact, n_sub = _get(cfg, "sim.physics_contact"), _get(cfg, "sim.physics_substeps")
+    if contact == "matched" and n_sub is not None and n_sub != 5:
+        problems.append(f"sim.physics_contact=matched: fitted for sim.physics_substeps=5 (0.02 s steps), "
+                        f"got sim.physics_substeps={n_sub!r}")
     methods = _get(cfg, "abps.methods")
     if methods is not None:
         bad = [m for m in methods if m not in _METHODS]

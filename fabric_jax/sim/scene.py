@@ -62,6 +62,21 @@ __all__ = [
 HUMAN_ACTIONS = ("graspAttempt", "lookAround", "idle", "walkAway", "warnRobot")
 ROBOT_ACTIONS = ("idle", "grasp", "cancel", "point", "graspPlanning")
 SOLVERS = ("Newton", "CG")  # the MuJoCo constraint solvers the scene may use (MJX has both)
+# the cube-table contact's parameters: "mujoco" = MuJoCo's defaults (solref 0.02 1, solimp 0.9 0.95 0.001 0.5 2;
+# the scene every calibration was measured in); "matched" = scaled to a coarser timestep so that the contact's
+# response per unit time and the cube's rest depth are the 10 x 0.01 s scene's, as far as the timestep allows
+# (MATCHED_CONTACT; tests/test_mjx_physics_model.py)
+CONTACTS = ("mujoco", "matched")
+# "matched" contact per timestep (s): MuJoCo's direct stiffness / damping (negative solref: -K, -B) and a constant
+# impedance D (solimp D D ...). At 0.02 s MuJoCo turns solref="0.02 1" into a time constant of 2 steps (0.04 s): the
+# recovery from the impact's penetration takes twice as long and a cube released above a tray rests ~0.21 s later
+# than at 0.01 s. Here B = 1/dt (the impact's velocity damped in one step, as the 0.01 s scene's contact does),
+# K = beta D / dt^2 with 1 - beta = 0.755^(dt / 0.01 s) (the 0.01 s scene's penetration decay per unit time) and D
+# so that the cube rests as deep (0.41 vs 0.37 mm). A faster recovery is out of reach at 0.02 s: one free-flight
+# step penetrates up to 31 mm (16 mm at 0.01 s) and a stiffer K launches the cube off the unilateral contact
+# (it hops or never settles). What is left: released cubes land ~0.12 s (1.1 ticks) later than at 0.01 s
+# (tests/test_mjx_physics_model.py).
+MATCHED_CONTACT = {0.02: dict(solref=(-1029.0, -50.0), solimp=(0.957, 0.957, 0.001, 0.5, 2.0))}
 
 
 class SceneConfigError(ValueError):
@@ -92,6 +107,8 @@ class SceneConfig:
     # the same computation (XLA may fuse across substeps: floats can differ in the last bits),
     # fewer dependent loop iterations on a GPU, a longer compile
     substep_unroll: int = 1
+    # the cube-table contact's parameters (CONTACTS): "matched" needs a timestep of MATCHED_CONTACT
+    contact: str = "mujoco"
     # belt
     belt_start: float = -0.8
     belt_end: float = 0.6
@@ -172,6 +189,11 @@ class SceneConfig:
                 bad(f, f"must hold finite numbers, got {v!r}")
         if self.solver not in SOLVERS:
             bad("solver", f"must be one of {SOLVERS}, got {self.solver!r}")
+        if self.contact not in CONTACTS:
+            bad("contact", f"must be one of {CONTACTS}, got {self.contact!r}")
+        if self.contact == "matched" and _matched_step(self.timestep) is None:
+            bad("contact", f"'matched' is fitted for timestep(s) {sorted(MATCHED_CONTACT)} s only, got timestep "
+                           f"{self.timestep!r} (e.g. n_substeps=5, timestep=0.02)")
         if not isinstance(self.substep_unroll, int) or isinstance(self.substep_unroll, bool) or not (
                 1 <= self.substep_unroll <= self.n_substeps):
             bad("substep_unroll", f"must be an integer in [1, n_substeps={self.n_substeps}], got {self.substep_unroll!r}")
@@ -197,6 +219,21 @@ class SceneConfig:
 
 def _f(*v) -> str:
     return " ".join(f"{float(x):.6g}" for x in v)
+
+
+def _matched_step(timestep: float):
+    """The MATCHED_CONTACT key equal to ``timestep`` (to 1e-9 s), else None."""
+    return next((k for k in MATCHED_CONTACT if abs(k - timestep) <= 1e-9), None)
+
+
+def _pair_xml(cfg: SceneConfig) -> str:
+    """The cube-table contact pair (the one contact of the scene)."""
+    extra = ""
+    if cfg.contact == "matched":
+        c = MATCHED_CONTACT[_matched_step(cfg.timestep)]
+        extra = f' solref="{_f(*c["solref"])}" solimp="{_f(*c["solimp"])}"'
+    return ('    <pair name="cube_table" geom1="table" geom2="cube_collider" condim="3" '
+            f'friction="1 1 0.005 0.0001 0.0001"{extra}/>')
 
 
 def build_mjcf(cfg: SceneConfig) -> str:
@@ -242,7 +279,7 @@ def build_mjcf(cfg: SceneConfig) -> str:
     </body>
   </worldbody>
   <contact>
-    <pair name="cube_table" geom1="table" geom2="cube_collider" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+{_pair_xml(cfg)}
   </contact>
 </mujoco>
 """
@@ -298,7 +335,7 @@ def physics_mjcf(cfg: SceneConfig) -> str:
     </body>
   </worldbody>
   <contact>
-    <pair name="cube_table" geom1="table" geom2="cube_collider" condim="3" friction="1 1 0.005 0.0001 0.0001"/>
+{_pair_xml(cfg)}
   </contact>
 </mujoco>
 """

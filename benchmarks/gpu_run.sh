@@ -7,7 +7,8 @@
 #   N7: the grid with XLA command buffers (CUDA graphs) over while-loops and conditionals, Newton and CG 5 x 0.02 s;
 #   N8: bounded rounds (2) with CG at 10 x 0.01 s, then experiment=paper (N8_FULL=1: then 5 x 0.02 s, command buffers); N8b: that pipeline again on the same warm machine (caches filled);
 #   N9: the grid at 2 rounds, CG, 5 x 0.02 s with the matched contact (sim.physics_contact=matched), compared with the
-#   paper physics (10 x 0.01 s) on the same keys, then experiment=paper with that scene, per stage (< 9 min);
+#   paper physics (10 x 0.01 s) on the same keys, then experiment=paper with that scene, per stage (< 9 min; N9_PLAIN=1:
+#   also MuJoCo's contact at 5 x 0.02 s against the same reference, about 1 minute more);
 #   N3: a jax.profiler trace of a short MJX rollout at 1,000 and 28,800 pairs, summarised, about 4 minutes;
 #   N4: the paper library stage's candidate evaluation (1,026 entries x 64 humans x 2 tasks) on the event backend
 #   calibrated from MJX, uncalibrated, and all in MJX: seconds, rounds, dependent steps, rank agreement, < 9 minutes;
@@ -107,6 +108,12 @@ elif [ "$part" = N9 ]; then  # issue 19 (< 9 min): the paper grid with 5 physics
     --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --contact matched --compare-scene \
     --out "$out/mjx_grid_r2_cg5m.json"
   grep -E "^rollout_pairs_parallel: round|MJX paper grid|decisions/task|reference scene" "$out/mjx_grid_r2_cg5m.log" | cut -c1-1500
+  if [ -n "${N9_PLAIN:-}" ]; then  # the check's power: MuJoCo's contact at 5 x 0.02 s against the same reference
+    run mjx_grid_r2_cg5 120 python3 benchmarks/bench_mjx_grid.py --policies 20 --types 16 --tasks 90 --no-warm \
+      --max-rounds 2 --solver CG --substeps 5 --timestep 0.02 --compare-scene \
+      --reference-tasks "$out/mjx_grid_r2_cg5m_tasks.npz" --out "$out/mjx_grid_r2_cg5.json"
+    grep -E "MJX paper grid|reference scene" "$out/mjx_grid_r2_cg5.log" | cut -c1-1500
+  fi
   d=/tmp/paper_N9; rm -rf "$d"
   SECONDS=0
   run paper_N9 270 python3 -m pipelines.train experiment=paper sim.physics_substeps=5 sim.physics_contact=matched \

@@ -97,9 +97,14 @@ _prepare = jax.jit(prepare, static_argnums=1)  # one program per model shape, no
 
 
 @functools.lru_cache(maxsize=None)
+def _ref_policy(seed):
+    """A long-run solve of ``_random_model(seed)`` (many beliefs, no grid), shared by the tests."""
+    return solve_pomdp(_random_model(seed), PBVIConfig(n_beliefs=48, max_iter=80, grid=0, tol=1e-6))
+
+
 def _ref_lower(seed):
-    """A long-run lower bound at b0 of ``_random_model(seed)`` (many beliefs, no grid), shared by the tests."""
-    return float(solve_pomdp(_random_model(seed), PBVIConfig(n_beliefs=48, max_iter=80, grid=0, tol=1e-6)).lower)
+    """Its lower bound at b0."""
+    return float(_ref_policy(seed).lower)
 
 
 def test_every_grid_iterate_is_an_upper_bound_and_never_rises():
@@ -225,3 +230,112 @@ def test_the_solvers_programs_multiply_in_full_float32_on_every_backend():
     text = batch_solver(cfg, map_fn=None).lower(inp, jax.random.PRNGKey(0)).as_text()
     dots = [ln for ln in text.splitlines() if "dot_general" in ln]
     assert dots and all("precision = [HIGHEST, HIGHEST]" in ln for ln in dots), dots[:3]
+
+
+# --------------------------------------------------------------------------- the tree search below b0
+
+
+def _search_args(tb):
+    return (np.asarray(tb.inp.T), np.asarray(tb.inp.O), np.asarray(tb.r), float(tb.inp.gamma),
+            np.asarray(tb.inp.b0), np.asarray(tb.Qf))
+
+
+def _tables(tb):
+    return [tuple(np.asarray(w, np.float64) for w in W) for W in (tb.W, tb.W3, tb.W4)]
+
+
+def test_tree_reads_compose_into_the_delayed_value_and_the_pruned_read_is_the_same():
+    """The search's reads of the k-step vectors (fabric_jax.solvers.tree_upper): the pruned, folded full read
+    equals ``delayed_value`` at random beliefs, and the restricted reads (j = 1, 2 levels below an ancestor)
+    compose into it level by level (the top recursion of the full read over their values), so their indexing
+    of the later pairs is the table's."""
+    from fabric_jax.solvers.tree_upper import FullReader, full_read, group_read
+
+    cfg = PBVIConfig(upper_delay=4, grid=0)
+    tb = _prepare(solver_inputs(_random_model(1), cfg), cfg)
+    g, ws = float(tb.inp.gamma), _tables(tb)[2]
+    A, S = tb.r.shape
+    P = ws[1].shape[0]
+    Z = P // A
+    B = np.random.default_rng(3).dirichlet(np.full(S, 0.5), size=9)
+    ref = np.asarray(udelay.delayed_value(tb.W4, tb.inp.gamma, jnp.asarray(B, tb.r.dtype)))
+    np.testing.assert_allclose(full_read(ws, g, B), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(FullReader(ws, g).read(B), full_read(ws, g, B), rtol=1e-12, atol=1e-10)
+    for b in B[:3]:
+        v1 = group_read(ws, g, b, 0, 1)  # (P,): first pairs
+        top = np.max(b @ ws[0][0].T + g * v1.reshape(A, Z).sum(-1))
+        assert top == pytest.approx(full_read(ws, g, b[None])[0], rel=1e-12)
+        for p1 in (0, P - 1):
+            v2 = group_read(ws, g, b, p1, 2)  # (P,): second pairs after p1
+            assert v1[p1] == pytest.approx(np.max(b @ ws[1][p1].T + g * v2.reshape(A, Z).sum(-1)), rel=1e-12)
+    with pytest.raises(ValueError, match="j=4"):
+        group_read(ws, g, B[0], 0, 4)
+
+
+def test_tree_search_bound_is_valid_below_its_start_and_never_rises_with_the_budget():
+    """On Tiger and small random models: the search's root value lies between a long-run lower bound (SARSOP's on
+    Tiger) and the informed bound it starts from (FIB min the delayed-state bounds at b0), falls with the node
+    budget (never rises: the trace and budgets 60 < 400 < 2,000), and is below a two-level full lookahead once the
+    budget covers it; its tree's lower value is a lower bound too."""
+    from fabric_jax.solvers.tree_upper import search_upper
+
+    cfg = PBVIConfig(upper_delay=4, grid=0)
+    runs = [(_tiger(), SARSOP_TIGER_LOWER, None)]
+    for seed in (0, 1):  # random 0: the tables are tight at b0 already (a read 1 % low would cross its lower bound)
+        pol = _ref_policy(seed)
+        runs.append((_random_model(seed), _ref_lower(seed), np.asarray(pol.alphas)[np.asarray(pol.valid)]))
+    for m, ref, al in runs:
+        tb = _prepare(solver_inputs(m, cfg), cfg)
+        start = float(_start_value(tb, tb.inp.b0))
+        la2 = float(_lookahead(tb, tb.inp.b0[None], 2)[0])
+        ups = []
+        for n in (60, 400, 2000):
+            res = search_upper(*_search_args(tb), _tables(tb), al, max_nodes=n)
+            assert res.start == pytest.approx(start, rel=1e-5, abs=1e-5)
+            assert ref - 1e-4 * abs(ref) <= res.upper <= res.start, (m.name, n, res.upper, ref)
+            assert res.lower <= ref + 1e-4 * abs(ref) and res.nodes <= n and res.crossed <= 1e-9
+            tr = np.array(res.trace)
+            assert (np.diff(tr[:, 2]) <= 0).all() and tr[-1, 2] == res.upper
+            ups.append(res.upper)
+        assert ups[2] <= ups[1] <= ups[0], (m.name, ups)
+        assert ups[2] < start - 1e-3 * abs(start) or start - ref < 1e-4 * abs(ref), (m.name, ups, start, ref)
+        assert ups[2] <= la2 + 1e-5 * abs(la2), (m.name, ups[2], la2)
+    with pytest.raises(ValueError, match="max_nodes=0"):
+        search_upper(*_search_args(tb), _tables(tb), None, max_nodes=0)
+    with pytest.raises(ValueError, match="refine_k=5"):
+        search_upper(*_search_args(tb), _tables(tb), None, refine_k=5)
+
+
+def test_upper_search_in_the_solve_keeps_the_lookahead_and_bad_values_are_refused_by_name(capsys):
+    """A FIB-only solve (``upper="fib"``) with a two-level lookahead at b0 keeps that value through its iterations
+    (b0's informed value is read once, in ``init``; the reported upper never rises); with ``upper_search`` the
+    reported upper is min(that, the search's root): lower on a random model, still above the lower bound. The
+    default config has the search off; bad values are refused by name (config, batch solve, ``fabric-solve``)."""
+    from fabric_jax.solvers.cli import main
+    from fabric_jax.solvers.pbvi import plan_inputs, solve_pomdp_batch, solve_searched
+
+    m = _random_model(1)
+    base = PBVIConfig(n_beliefs=8, max_iter=6, upper="fib", grid=0, upper_delay=2, upper_lookahead=2)
+    tb = _prepare(solver_inputs(m, PBVIConfig(upper_delay=4, grid=0)), PBVIConfig(upper_delay=4, grid=0))
+    la = float(_lookahead(tb._replace(W3=None, W4=None), tb.inp.b0[None], 2)[0])  # the two-step bound's lookahead
+    assert la < float(_start_value(tb._replace(W3=None, W4=None), tb.inp.b0)) - 1e-3
+    kept, none = solve_searched(solver_inputs(m, base), plan_inputs(base, solver_inputs(m, base), 1).config,
+                                jax.random.PRNGKey(0))  # the search off: the solve's program alone
+    assert none is None and float(kept.upper) == pytest.approx(la, abs=1e-5) and int(kept.iterations) == 6
+    searched = solve_pomdp(m, base.replace(upper_search=600))  # the same program, then the search
+    assert float(searched.lower) == float(kept.lower)
+    assert float(searched.lower) <= float(searched.upper) < float(kept.upper) - 1e-3
+    assert PBVIConfig().upper_search == 0 and PBVIConfig().upper_search_time is None
+    for bad in (-1, True, 2.5, "10"):
+        with pytest.raises(ValueError, match="upper_search="):
+            PBVIConfig(upper_search=bad)
+    for bad in (0, -1.0, float("inf"), True):
+        with pytest.raises(ValueError, match="upper_search_time="):
+            PBVIConfig(upper_search_time=bad)
+    with pytest.raises(ValueError, match="upper_search=5"):
+        solve_pomdp_batch(m, PBVIConfig(upper_search=5))
+    for argv, what in ((["--upper-search", "-3"], "--upper-search -3"),
+                       (["--upper-search-time", "5"], "--upper-search-time 5.0 needs --upper-search"),
+                       (["--upper-search", "10", "--upper-search-time", "0"], "--upper-search-time 0.0")):
+        assert main(["no_such_model.pomdp", *argv]) == 2
+        assert what in capsys.readouterr().err

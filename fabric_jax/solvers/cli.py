@@ -6,6 +6,7 @@ benchmark such as ``generator:rock_sample:n=7,k=8``, solved from its sparse list
     fabric-solve PATH [--time-limit S] [--clock wall|cpu] [--belief-points N] [--max-belief-points N]
                       [--out POLICY] [--memory-limit BYTES]
                       [--max-iter N] [--precision P] [--alphas K] [--seed N]
+                      [--upper-delay K] [--upper-lookahead D] [--upper-search NODES [--upper-search-time S]]
 
 Prints exactly one JSON line on stdout::
 
@@ -17,7 +18,9 @@ Prints exactly one JSON line on stdout::
 the wall time of the solve (compilation included; ``compile_seconds`` is its
 compilation part under ``--time-limit``, with the initial bounds (blind policies, FIB);
 null otherwise); ``policy_verified`` says the written file was read back and gives the
-same value at ``b0``. The default output is ``<model stem>.policy`` in the current directory.
+same value at ``b0``. With ``--upper-search`` the line also has ``upper_search`` (the search's start and root
+values, its tree's lower value, nodes, expansions, depth, seconds; ``upper`` is then the min of the solve's and
+the search's). The default output is ``<model stem>.policy`` in the current directory.
 
 Time limit: the limit counts the whole solve (compiles, initial bounds, iterations and
 the policy's compaction; not reading the model or writing the policy file). The solver
@@ -141,6 +144,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="the upper bound at b0 starts as the informed bound (FIB min the --upper-delay bounds) backed up "
                         "D times over the full tree below b0, (A Z)^D reads of that bound once (default 0; the user "
                         "study with --upper-delay 4 and D = 2: 4,900 reads)")
+    p.add_argument("--upper-search", type=int, default=None, metavar="NODES",
+                   help="after the solve, a best-first search of the belief tree below b0 with at most NODES nodes "
+                        "(leaves read FIB and the --upper-delay tables; host numpy, about 100 MB a 1e5 nodes): the "
+                        "reported upper bound is min(the solve's, the search's); not counted in --time-limit "
+                        "(default 0: off)")
+    p.add_argument("--upper-search-time", type=float, default=None, metavar="S",
+                   help="the search's time cap, seconds of --clock (default: the node budget alone)")
     p.add_argument("--memory-limit", type=_bytes, default=None, metavar="BYTES",
                    help="peak memory the solve may use, e.g. 2GB, 512MiB, 1.5e9 (default: half the device's memory); "
                         "the backups are chunked to fit, and a model that cannot fit exits 2 before solving")
@@ -186,19 +196,20 @@ def _finite(x: float):
 
 
 def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, precision=1e-3, alphas=None, seed=0,
-               memory_limit=None, max_belief_points=None, log=None, clock="wall", options=None):
+               memory_limit=None, max_belief_points=None, log=None, clock="wall", options=None, return_search=False):
     """Load ``path`` and solve it. Returns ``(model, policy, seconds, compile seconds or None)``;
     under ``time_limit`` compilation counts against the limit (and is reported apart), and the solve
     is anytime (``pbvi.solve_anytime``: no stall stop, the belief set grows when full, no iteration
     cap unless ``max_iter``). ``clock``: "wall" or "cpu" (process CPU seconds) for the limit. ``log`` (a callable)
-    gets the memory estimate before the solve. ``options``: further ``PBVIConfig`` fields (e.g. expansion).
-    Raises ``pbvi.MemoryLimitError`` when the model cannot fit ``memory_limit`` bytes."""
+    gets the memory estimate before the solve. ``options``: further ``PBVIConfig`` fields (e.g. expansion;
+    ``upper_search``: the tree search after the solve, whose ``SearchResult`` is appended to the tuple with
+    ``return_search``). Raises ``pbvi.MemoryLimitError`` when the model cannot fit ``memory_limit`` bytes."""
     import jax
 
     from fabric_jax.models.io import load_model
     from fabric_jax.models.pomdp import POMDP, SparsePOMDP
     from fabric_jax.solvers.pbvi import (PBVIConfig, batch_solver, check_solvable, plan_inputs, solve_anytime,
-                                         solver_inputs)
+                                         solve_searched, solver_inputs)
 
     model = generated_model(str(path)) if str(path).startswith("generator:") else load_model(path)
     if not isinstance(model, (POMDP, SparsePOMDP)):
@@ -230,14 +241,24 @@ def solve_file(path, *, time_limit=None, belief_points=256, max_iter=None, preci
             f"{'dense' if not inp.sparse else 'sparse' if inp.T is not None else 'as lists only'}; chunks: "
             f"{plan.config.chunk} beliefs, {plan.config.upper_chunk} sawtooth successors)")
     t0 = time.perf_counter()
-    if time_limit is None:
+    tick = time.process_time if clock == "cpu" else time.perf_counter
+    search = None
+    if time_limit is None and cfg.upper_search:
+        policy, search = solve_searched(inp, plan.config, key, clock=tick, log=log)
+        compile_s = None
+    elif time_limit is None:
         policy = jax.block_until_ready(batch_solver(plan.config, None)(inp, key))
         compile_s = None
     else:
         policy, info = solve_anytime(inp, cfg, key, float(time_limit), max_beliefs=max_belief_points, log=log,
-                                     clock=time.process_time if clock == "cpu" else time.perf_counter)
+                                     clock=tick)
         policy = jax.block_until_ready(policy)
-        compile_s = info.compile_s
+        compile_s, search = info.compile_s, info.search
+    if search is not None and log:
+        log(f"upper search: {search.start:.4f} -> {search.upper:.4f} at b0 ({search.nodes} nodes, "
+            f"{search.expansions} expansions, depth {search.max_depth}, {search.seconds:.1f} s)")
+    if return_search:
+        return model, policy.replace(action_names=tuple(model.actions)), time.perf_counter() - t0, compile_s, search
     return model, policy.replace(action_names=tuple(model.actions)), time.perf_counter() - t0, compile_s
 
 
@@ -268,6 +289,12 @@ def main(argv=None) -> int:
         errors.append(f"--trial-gap {args.trial_gap} (expected > 0)")
     if args.sweeps is not None and args.sweeps < 0:
         errors.append(f"--sweeps {args.sweeps} (expected >= 0)")
+    if args.upper_search is not None and args.upper_search < 0:
+        errors.append(f"--upper-search {args.upper_search} (expected a node budget >= 0; 0: off)")
+    if args.upper_search_time is not None and not (args.upper_search_time > 0 and math.isfinite(args.upper_search_time)):
+        errors.append(f"--upper-search-time {args.upper_search_time} (expected a positive number of seconds)")
+    if args.upper_search_time is not None and not args.upper_search:
+        errors.append(f"--upper-search-time {args.upper_search_time} needs --upper-search NODES (> 0)")
     if errors:
         for e in errors:
             print(f"fabric-solve: error: {e}", file=sys.stderr)
@@ -294,16 +321,18 @@ def main(argv=None) -> int:
     try:
         if not generated and not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
-        model, policy, seconds, compile_s = solve_file(
+        model, policy, seconds, compile_s, search = solve_file(
             path, time_limit=args.time_limit, belief_points=args.belief_points, max_iter=args.max_iter,
             precision=args.precision, alphas=args.alphas, seed=args.seed, memory_limit=args.memory_limit,
             max_belief_points=args.max_belief_points, clock=args.clock,
             options={k: v for k, v in (("expansion", args.expansion), ("n_trials", args.trials),
                                        ("trial_depth", args.trial_depth), ("trial_gap", args.trial_gap),
                                        ("sweeps", args.sweeps), ("upper_lookahead", args.upper_lookahead),
+                                       ("upper_search", args.upper_search),
+                                       ("upper_search_time", args.upper_search_time),
                                        ("upper_delay", args.upper_delay if args.upper_delay == "auto"
                                         else int(args.upper_delay))) if v is not None},
-            log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True),
+            log=lambda msg: print(f"fabric-solve: {msg}", file=sys.stderr, flush=True), return_search=True,
         )
     except MemoryLimitError as e:
         print(f"fabric-solve: error: {path}: {e}", file=sys.stderr)
@@ -346,6 +375,11 @@ def main(argv=None) -> int:
         "out": str(out),
         "policy_verified": verified,
     }
+    if search is not None:  # the solve's own upper bound and the search's, beside the reported min of both
+        record["upper_search"] = {"start": _finite(search.start), "upper": _finite(search.upper),
+                                  "tree_lower": _finite(search.lower), "nodes": search.nodes,
+                                  "expansions": search.expansions, "max_depth": search.max_depth,
+                                  "seconds": round(search.seconds, 2)}
     print(json.dumps(record, allow_nan=False), flush=True)
     return 0
 

@@ -33,7 +33,9 @@ that grows by reachable-belief expansion, and iterates:
    (``fabric_jax.solvers.delayed_bound``: the relaxation that tells the state two steps late; user study at
    b0 161.5 -> 147.8, with the grid and 60 CPU s 147.5); 3 and 4 also read the three- and four-step bounds at b0
    and the corners (142.72, 140.70), and ``upper_lookahead`` backs that bound up over the full tree below b0
-   (user study, 4 and two levels: 140.66).
+   (user study, 4 and two levels: 140.66). ``upper_search`` then searches the exact belief tree below b0
+   best-first after the solve (``fabric_jax.solvers.tree_upper``, host numpy; its leaves read those tables) and
+   reports min(the solve's upper bound, the search's root): user study, four steps, 1.6e5 nodes: 140.562.
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
@@ -107,12 +109,13 @@ import numpy as np
 from fabric_jax.models.pomdp import POMDP, ModelError, Problem, SparsePOMDP, check
 from fabric_jax.solvers.policy import Policy
 from fabric_jax.solvers import delayed_bound as udelay
+from fabric_jax.solvers import tree_upper
 from fabric_jax.solvers import upper_bound as ugrid
 
 __all__ = ["PBVIConfig", "PBVIState", "SolverInputs", "Tables", "MemoryPlan", "MemoryLimitError",
            "solver_inputs", "prepare", "init", "step", "run", "is_finished", "finish", "solve_kernel",
            "batch_solver", "solver_jit", "exact_matmuls", "SOLVER_MATMUL_PRECISION", "check_solvable", "check_batch", "plan_memory", "plan_inputs", "default_memory_limit", "grow_state",
-           "AnytimeInfo", "solve_anytime", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
+           "AnytimeInfo", "solve_anytime", "search_bound", "solve_searched", "solve_pomdp", "solve_pomdp_batch", "fib_bound", "blind_alphas"]
 
 _NEG = -1e30
 
@@ -189,6 +192,13 @@ class PBVIConfig:
         bound, once, in ``init``); 0: the informed bound itself. Where b0 is a corner its corner value starts there
         too. User study with ``upper_delay`` 4: 140.696 (d = 0; d = 1 gains nothing there, b0 knows its state),
         140.659 (d = 2, about 100 CPU s); with the three-step bound (tables to 1e-5): 142.749, 142.748, 142.667.
+    upper_search: after the solve, a best-first search of the exact belief tree below b0 with this many nodes at
+        most (``tree_upper.search_upper``, host numpy: leaves read FIB and the ``upper_delay`` tables, the
+        largest one's full read only at the upper-greedy action's children; backed up U, L from the solve's
+        vectors): the reported upper bound is min(the solve's, the search's root), both valid; 0: off (the
+        default: the solve is unchanged). User study with ``upper_delay`` 4: 140.695 -> 140.60 at 2e4 nodes
+        (68 CPU s), -0.014 per 1.6x nodes (BENCHMARKS). Needs a dense T. Not counted in ``solve_anytime``'s limit.
+    upper_search_time: the search's time cap in seconds (of the solve's clock; None: the node budget alone).
     upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
         sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);
         "auto": twice the observations possible after one step from b0 and one action (90th percentile,
@@ -232,6 +242,8 @@ class PBVIConfig:
     upper_delay: Any = 1
     delay_tol: float = 1e-5
     upper_lookahead: int = 0
+    upper_search: int = 0
+    upper_search_time: float | None = None
 
     def __post_init__(self):
         errs = []
@@ -281,6 +293,13 @@ class PBVIConfig:
             errs.append(f"upper_delay={self.upper_delay!r} (expected 'auto', 1, 2, 3 or 4)")
         if self.upper_lookahead not in (0, 1, 2, 3) or isinstance(self.upper_lookahead, bool):
             errs.append(f"upper_lookahead={self.upper_lookahead!r} (expected 0, 1, 2 or 3)")
+        if (not isinstance(self.upper_search, (int, np.integer)) or isinstance(self.upper_search, bool)
+                or self.upper_search < 0):
+            errs.append(f"upper_search={self.upper_search!r} (expected a node budget >= 0; 0: off)")
+        if self.upper_search_time is not None and (isinstance(self.upper_search_time, bool)
+                                                   or not isinstance(self.upper_search_time, (int, float))
+                                                   or not 0 < self.upper_search_time < float("inf")):
+            errs.append(f"upper_search_time={self.upper_search_time!r} (expected a positive number of seconds or None)")
         if not self.delay_tol > 0:
             errs.append(f"delay_tol={self.delay_tol} (expected > 0)")
         if self.sweeps < 0:
@@ -1095,10 +1114,13 @@ def _expand(tb: Tables, st: PBVIState, key, config: PBVIConfig) -> PBVIState:
 
 
 def _bounds(tb: Tables, st: PBVIState, config: PBVIConfig):
+    """(lower, upper) at b0: the best vector's value, and min(st.upper, the point set's and the grid's values
+    there). ``st.upper`` starts as b0's informed value (``init``: ``_start_value`` or its lookahead, read once), so
+    the upper bound never rises and a lookahead's value is kept with ``upper="fib"`` too."""
     al, _, av, _ = _all_alphas(tb, st)
     b0 = tb.inp.b0
     lo = jnp.max(jnp.where(av, al @ b0, _NEG))
-    up = _start_value(tb, b0)
+    up = st.upper
     if config.upper == "sawtooth":
         up = jnp.minimum(up, st.upper_points[0])
     if tb.grid is not None:
@@ -1380,6 +1402,25 @@ def _compact(al, ac, av, B, bvalid, b0, n_alphas):
     prio = jnp.where(av, support + 0.5, -1.0).at[k0].set(1e9)  # unsupported but valid vectors last
     _, keep = jax.lax.top_k(prio, n_alphas)
     return al[keep], ac[keep], av[keep]
+
+
+@functools.lru_cache(maxsize=None)
+def _solve_with_tables(config: PBVIConfig):
+    """``solve_kernel`` of one model, jitted, also returning its ``Tables`` (for ``search_bound``)."""
+
+    def fn(inp, key):
+        tb = prepare(inp, config)
+        return finish(tb, run(tb, init(tb, key, config), config, config.max_iter), config), tb
+
+    return solver_jit(fn)
+
+
+def solve_searched(inp: SolverInputs, config: PBVIConfig, key, clock: Callable[[], float] = time.perf_counter,
+                   log: Callable[[str], None] | None = None):
+    """One model's solve (``solve_kernel`` at ``config``, e.g. a memory plan's) then ``search_bound``:
+    (policy, ``SearchResult`` or None)."""
+    pol, tb = _solve_with_tables(config.replace(upper_search=0, upper_search_time=None))(inp, key)  # one program
+    return search_bound(tb, jax.block_until_ready(pol), config, clock=clock, log=log)
 
 
 def solve_kernel_batch(inp: SolverInputs, keys, config: PBVIConfig) -> Policy:
@@ -1694,11 +1735,40 @@ def plan_inputs(config: PBVIConfig, inp: SolverInputs, n_models: int = 1) -> Mem
 # --------------------------------------------------------------------------- anytime solving
 
 
+def _round_up(x: float, dtype) -> np.ndarray:
+    """x in ``dtype``, rounded up where the cast rounds down (an upper bound stays one)."""
+    y = np.asarray(x, dtype)
+    return np.nextafter(y, np.asarray(np.inf, dtype)) if float(y) < x else y
+
+
+def search_bound(tb: Tables, pol: Policy, config: PBVIConfig, clock: Callable[[], float] = time.perf_counter,
+                 log: Callable[[str], None] | None = None):
+    """``config.upper_search``: the best-first tree search below b0 (``tree_upper.search_upper``) on a solve's
+    tables (FIB, the ``upper_delay`` vectors; host copies) with its policy's vectors as the lower bound. Returns
+    (the policy with upper = min(its upper, the search's root, rounded up to its dtype), ``SearchResult``); the
+    policy unchanged and None where ``upper_search`` is 0. One model (no batch axes); a dense T."""
+    if not config.upper_search:
+        return pol, None
+    if tb.inp.T is None or np.ndim(tb.inp.T) != 3:
+        raise ValueError("PBVIConfig.upper_search needs one model with a dense T (this one has "
+                         + ("successor lists only)" if tb.inp.T is None else f"T of shape {np.shape(tb.inp.T)})"))
+    tabs = [tuple(np.asarray(w) for w in W) for W in (tb.W, tb.W3, tb.W4) if W is not None]
+    valid = np.asarray(pol.valid)
+    res = tree_upper.search_upper(np.asarray(tb.inp.T), np.asarray(tb.inp.O), np.asarray(tb.r),
+                                  float(tb.inp.gamma), np.asarray(tb.inp.b0), np.asarray(tb.Qf), tabs,
+                                  np.asarray(pol.alphas)[valid], max_nodes=int(config.upper_search),
+                                  time_limit=config.upper_search_time, clock=clock, log=log)
+    dt = np.asarray(pol.upper).dtype
+    up = jnp.minimum(pol.upper, jnp.asarray(_round_up(res.upper, dt)))
+    return pol.replace(upper=up, converged=_converged(pol.lower, up, config)), res
+
+
 class AnytimeInfo(NamedTuple):
     """What ``solve_anytime`` did, in seconds of its clock: compile_s (the first compiles, the initial bounds:
     blind policies and FIB, and the first timing of ``finish``), solve_s (the iterations and the final
     ``finish``: compile_s + solve_s is the whole call), finish_s (the last ``finish`` alone), the belief
-    capacity at the end, how often it grew, the memory plan of the last capacity."""
+    capacity at the end, how often it grew, the memory plan of the last capacity; search: the upper search's
+    ``tree_upper.SearchResult`` (``config.upper_search``; after the limit) or None."""
 
     compile_s: float
     solve_s: float
@@ -1706,6 +1776,7 @@ class AnytimeInfo(NamedTuple):
     grown: int
     plan: MemoryPlan
     finish_s: float = 0.0
+    search: Any = None
 
 
 def grow_state(st: PBVIState, n_beliefs: int) -> PBVIState:
@@ -1838,8 +1909,9 @@ def solve_anytime(inp: SolverInputs, config: PBVIConfig, key, time_limit: float,
     tf = clock()
     pol = jax.block_until_ready(fin_c(tb, st))
     tend = clock()
+    pol, res = search_bound(tb, pol, config, clock=clock, log=log)  # after the limit: not counted in it
     return pol, AnytimeInfo(compile_s=compile_s, solve_s=tend - t0, n_beliefs=cfg.n_beliefs, grown=grown, plan=plan,
-                            finish_s=tend - tf)
+                            finish_s=tend - tf, search=res)
 
 
 # --------------------------------------------------------------------------- public API
@@ -1886,6 +1958,8 @@ def solve_pomdp(model: POMDP | SparsePOMDP, config: PBVIConfig | None = None, ke
         if not time_limit > 0:
             raise ValueError(f"solve_pomdp: time_limit={time_limit} (expected a positive number of seconds)")
         pol, _ = solve_anytime(inp, config, key, float(time_limit))
+    elif config.upper_search:
+        pol, _ = solve_searched(inp, plan_inputs(config, inp, 1).config, key)
     else:
         pol = batch_solver(plan_inputs(config, inp, 1).config, None)(inp, key)
     return pol.replace(action_names=tuple(model.actions))
@@ -1898,6 +1972,9 @@ def solve_pomdp_batch(models: POMDP, config: PBVIConfig | None = None, key=None)
     ``solve_pomdp(model_i, config, that key)`` up to float rounding.
     """
     config = config or PBVIConfig()
+    if config.upper_search:
+        raise ValueError(f"solve_pomdp_batch: PBVIConfig.upper_search={config.upper_search} is a host search of one "
+                         "model's tree: use solve_pomdp (or fabric-solve) per model")
     check_batch(models)
     n = models.batch_shape[0]
     key = jax.random.PRNGKey(0) if key is None else key

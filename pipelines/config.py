@@ -78,6 +78,10 @@ class LibraryConf:
     cluster: str = "kmedoids"  # kmedoids | agglomerative
     policy_files: list[str] = field(default_factory=list)  # a published library (POMDPX robot models)
     include_reactive: bool = True
+    # the reactive entry's rules (fabric_jax.sim.controllers.REACTIVE_RULES): triggers, or observation_agent (the
+    # original simulator's reactive robot, the simulation study's) and its time limit (s without a placement)
+    reactive_rules: str = "triggers"
+    reactive_time_limit: float = 8.0
     evaluation: str = "sim"  # sim (sim.backend) | event | event_mjx (event, calibrated from an MJX run of base+reactive)
     side_by_side: bool = False  # the evaluation's tasks side by side (rollout_pairs_parallel): same utilities
     calibration_one_round: bool = False  # event_mjx: the MJX calibration's tasks side by side in one round
@@ -206,6 +210,7 @@ _CHOICES = {
     "humans.leaf": ("random", "zero", "optimal"),  # fabric_jax.humans.model.LOOKAHEAD_LEAVES
     "library.cluster": ("kmedoids", "agglomerative"),
     "library.evaluation": ("sim", "event", "event_mjx"),  # fabric_jax.abps.library.EVALUATIONS
+    "library.reactive_rules": ("triggers", "observation_agent"),  # fabric_jax.sim.controllers.REACTIVE_RULES
     "abps.evaluation": ("sim", "event_mjx"),
     "solver.upper": ("fib", "sawtooth"),
     "sim.backend": ("event", "mjx"),
@@ -241,6 +246,7 @@ _RANGES = {
     "library.eval_tasks": (1, None, True, True),
     "library.prune_fraction": (0, 1, True, False),
     "library.k": (1, None, True, True),
+    "library.reactive_time_limit": (0, None, False, True),
     "sim.recognition_accuracy": (0, 1, True, True),
     "sim.decision_latency": (0, None, True, True),
     "sim.same_action_timeout": (0, None, False, True),

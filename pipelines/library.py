@@ -31,7 +31,8 @@ def compute(ctx: engine.StageContext) -> dict:
     if lc.policy_files:
         with common.progress(ctx, len(lc.policy_files), "library: solving given models") as bar:
             lib = library_from_files(list(lc.policy_files), pbvi_config=common.pbvi_config(cfg), key=key,
-                                    solve_fn=common.solve_fn(cfg))
+                                    solve_fn=common.solve_fn(cfg), reactive_rules=str(lc.reactive_rules),
+                                    reactive_time_limit=float(lc.reactive_time_limit))
             bar.update(len(lc.policy_files))
     else:
         base = common.base_model(cfg)
@@ -42,6 +43,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 prune_fraction=float(lc.prune_fraction), k=int(lc.k), cluster=str(lc.cluster),
                 pbvi_config=common.pbvi_config(cfg), scenario=common.scenario(cfg, n_tasks=int(lc.eval_tasks)),
                 include_reactive=bool(lc.include_reactive), solve_fn=common.solve_fn(cfg),
+                reactive_time_limit=float(lc.reactive_time_limit), reactive_rules=str(lc.reactive_rules),
                 evaluation=str(lc.get("evaluation", "sim")), side_by_side=bool(lc.get("side_by_side", False)),
                 calibration_one_round=bool(lc.get("calibration_one_round", False)),
                 return_info=True)

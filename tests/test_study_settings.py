@@ -200,8 +200,16 @@ def test_simulation_study_experiment_builds_the_studys_humans():
     assert (hc.horizon, hc.rules) == (0, Rules())
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         bad = compose(config_name="config", overrides=["experiment=simulation_study", "humans.leaf=last"])
+        worse = compose(config_name="config", overrides=["experiment=simulation_study",
+                                                         "library.reactive_rules=psychic"])
     with pytest.raises(ConfigError, match="humans.leaf='last'"):
         check_config(bad)
+    # its reactive robot is the original simulator's (sim.study.SIM_REACTIVE); the default run keeps the triggers
+    assert dict(reactive_rules=sim.library.reactive_rules, reactive_time_limit=sim.library.reactive_time_limit) == \
+        st.SIM_REACTIVE
+    assert (default.library.reactive_rules, default.library.reactive_time_limit) == ("triggers", 8.0)
+    with pytest.raises(ConfigError, match="library.reactive_rules='psychic'"):
+        check_config(worse)
 
 
 def test_event_sensing_of_the_original_sampler_keeps_a_walked_away_human_out_of_range_while_it_idles():

@@ -26,6 +26,9 @@ sim:
   setting: simulation_study
   max_steps_per_task: 24
 library:
+  # the original simulator's reactive robot (sim.study.SIM_REACTIVE): its observation agent's state map, 15 s
+  reactive_rules: observation_agent
+  reactive_time_limit: 15.0
   policy_files:
     - ${fabric_data:models/data/sim_library/base.pomdpx}
     - ${fabric_data:models/data/sim_library/policy1.pomdpx}

@@ -190,11 +190,12 @@ def _agglomerative(X, k: int):
 # --------------------------------------------------------------------------- generation
 
 
-def _entries(models: POMDP, policies: Policy, kinds, reactive_time_limit):
+def _entries(models: POMDP, policies: Policy, kinds, reactive_time_limit, reactive_rules=ctl.TRIGGERS):
     """The stacked ``RobotPolicy`` of stacked models/policies (leading axis len(kinds)), built batched: the
     same pytree as stacking ``make_robot_policy`` per entry, without one slice and stack per entry."""
-    return jax.vmap(ctl.make_robot_policy, in_axes=(0, 0, 0, None))(
-        jnp.asarray(kinds, jnp.int32), models, policies, jnp.float32(reactive_time_limit))
+    rules = jnp.int32(ctl.reactive_rules_id(reactive_rules))
+    return jax.vmap(ctl.make_robot_policy, in_axes=(0, 0, 0, None, None))(
+        jnp.asarray(kinds, jnp.int32), models, policies, jnp.float32(reactive_time_limit), rules)
 
 
 def evaluate_entries(key, robot_policies: ctl.RobotPolicy, humans, scenario: Scenario, env_params=None,
@@ -271,6 +272,7 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
                      scenario: Scenario | None = None, include_reactive: bool = True,
                      reactive_time_limit: float = 8.0,
                      solve_fn: Callable[[POMDP, Any], Policy] | None = None, env_params=None,
+                     reactive_rules="triggers",
                      evaluation: str = "sim", side_by_side: bool = False, calibration_one_round: bool = False,
                      return_info: bool = False):
     """A K-entry library from ``n_candidates`` perturbations of ``base`` (see module docstring).
@@ -327,7 +329,7 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
         kinds[-1] = ctl.REACTIVE
         models_e = take(allm, np.r_[np.arange(n_all), 0], device=True)
         pols_e = take(pols, np.r_[np.arange(n_all), 0], device=True)
-    rps = _entries(models_e, pols_e, kinds, reactive_time_limit)
+    rps = _entries(models_e, pols_e, kinds, reactive_time_limit, reactive_rules)
 
     sc = dataclasses.replace(Scenario() if scenario is None else scenario, n_tasks=int(eval_tasks),
                              obs_model=obs_alpha, log_steps=False)
@@ -408,18 +410,24 @@ def generate_library(key, base: POMDP, n_candidates: int = 200, concentration: f
 
 def library_from_files(paths: Sequence, pbvi_config: PBVIConfig | None = None, key=None,
                        reactive_time_limit: float = 8.0,
-                       solve_fn: Callable[[POMDP, Any], Policy] | None = None) -> Library:
+                       solve_fn: Callable[[POMDP, Any], Policy] | None = None,
+                       reactive_rules="triggers") -> Library:
     """A library of POMDPX (or any ``load_model`` format) robot models, as they are.
 
     Every POMDP is solved (one batch; all must share shapes and names); an MDP file becomes a
-    REACTIVE entry (the reactive controller; it carries the first POMDP's model for shape).
-    Entry names are the file stems, in the order given.
+    REACTIVE entry (the reactive controller; it carries the first POMDP's model for shape), with
+    ``reactive_rules`` (``controllers.REACTIVE_RULES``: "triggers", or "observation_agent", the original
+    simulator's) and ``reactive_time_limit`` (s). Entry names are the file stems, in the order given.
     """
     from fabric_jax.models.io import load_model
 
     paths = [Path(p) for p in paths]
     if not paths:
         raise LibraryError("library_from_files: no files given")
+    try:  # before any solve
+        reactive_rules = ctl.reactive_rules_id(reactive_rules)
+    except ValueError as e:
+        raise LibraryError(f"library_from_files: {e}") from None
     loaded = [load_model(p) for p in paths]
     pom = [(p, m) for p, m in zip(paths, loaded) if isinstance(m, POMDP)]
     if not pom:
@@ -454,7 +462,7 @@ def library_from_files(paths: Sequence, pbvi_config: PBVIConfig | None = None, k
             raise LibraryError(f"{p}: unsupported model type {type(m).__name__}")
     kinds = np.asarray(kinds, np.int32)
     models_e, pols_e = take(models, idx, device=True), take(pols, idx, device=True)
-    rps = _entries(models_e, pols_e, kinds, reactive_time_limit)
+    rps = _entries(models_e, pols_e, kinds, reactive_time_limit, reactive_rules)
     names = tuple(p.stem for p in paths)
     for i, (p, kd) in enumerate(zip(paths, kinds)):
         rows.append(dict(candidate=i, name=names[i], source=str(p), mean_utility=np.nan,

@@ -70,6 +70,12 @@ def _write(path: Path, arrays: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------- library
 
 
+def _reactive_rules(robot_policies, n: int) -> np.ndarray:
+    """Each entry's reactive rule set id, (n,) int32 (an entry built without one has the triggers)."""
+    r = robot_policies.reactive_rules
+    return np.zeros(n, np.int32) if r is None else np.broadcast_to(np.asarray(r, np.int32), (n,)).copy()
+
+
 def save_library(path, library) -> None:
     """A ``fabric_jax.abps.library.Library`` as one npz (stacked arrays, names, kinds, metadata)."""
     m, p = library.models, library.policies
@@ -78,7 +84,8 @@ def save_library(path, library) -> None:
     arrays.update(schema=LIBRARY_SCHEMA, names=np.asarray(library.names), kinds=np.asarray(library.kinds),
                   obs_model=np.asarray(library.obs_model), states=np.asarray(m.states),
                   actions=np.asarray(m.actions), observations=np.asarray(m.observations),
-                  reactive_time_limit=np.asarray(library.robot_policies.reactive_time_limit))
+                  reactive_time_limit=np.asarray(library.robot_policies.reactive_time_limit),
+                  reactive_rules=_reactive_rules(library.robot_policies, len(library.names)))
     _write(path, arrays)
 
 
@@ -114,8 +121,13 @@ def load_library(path, report=None):
         models = POMDP(**{f: jnp.asarray(z[f"model.{f}"]) for f in _MODEL_FIELDS}, name="library", **meta)
         policies = Policy(**{f: jnp.asarray(z[f"policy.{f}"]) for f in _POLICY_FIELDS})
         rtl = np.asarray(z["reactive_time_limit"], np.float32)
+        # stores written before the field had the triggers only
+        rules = np.asarray(z["reactive_rules"], np.int32) if "reactive_rules" in z else np.zeros(n, np.int32)
+        if rules.shape != (n,):
+            raise StoreError(f"{path}: field 'reactive_rules' has shape {rules.shape}, expected ({n},)")
         # entries sliced and stacked on the host (numpy): no eager gather / stack programs to compile per leaf
-        rps = stack([ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]))
+        rps = stack([ctl.make_robot_policy(int(kinds[i]), take(models, i), take(policies, i), float(rtl[i]),
+                                           int(rules[i]))
                      for i in range(n)], host=True)
         lib = Library(names=names, robot_policies=rps, models=models, policies=policies, kinds=kinds,
                       obs_model=str(z["obs_model"]), report=pd.DataFrame() if report is None else report)

@@ -444,9 +444,8 @@ def _task(key, rp: ctl.RobotPolicy, traits, hs0: HumanState, bparams, scenario: 
                  else obsmod.abps_code6_sensed(rec, res.grasp_failed))
         reward = TEAM_SUCCESS * sub_success + TEAM_FAIL * sub_fail + TEAM_WARNING * warned
         # robot belief; a new cube resets it to b0
-        rs = ctl.robot_observe(rp, c.rs, r, cls, dur, placed, sub_fail)
-        fresh = ctl.RobotState(belief=rs0.belief, since_place=jnp.float32(0.0), last_failed=sub_fail,
-                               recovered=rs.recovered)
+        rs = ctl.robot_observe(rp, c.rs, r, cls, dur, placed, sub_fail, obs5=obs[:5])
+        fresh = rs0.replace(last_failed=jnp.asarray(sub_fail), recovered=rs.recovered)
         rs = jax.tree_util.tree_map(lambda a, b: jnp.where(sub_end, a, b), fresh, rs)
         truth = ground_truth(hs, apomdp_states)
         hit = jnp.argmax(rs.belief) == truth

@@ -137,6 +137,31 @@ def defects(raw_dir: Path) -> dict:
                 logged=n.tolist(), tasks=listed)
 
 
+def recorder(raw_dir: Path) -> dict:
+    """Per (policy, type) cell of the original's per-step logs: its tasks with a decision step (defective ones,
+    ``fidelity.reference.defective_tasks``, left out) and those whose first decision step has an OBSERVATION row,
+    in the schema of ``fidelity.reference.load_reference_recorder``."""
+    from fabric_jax.fidelity.reference import RECORDER_SCHEMA, defective_tasks
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    tasks = [k for k in parse_raw_steps(raw_dir) if k["steps"]]
+    bad = defective_tasks([k["outcome"] for k in tasks], [k["seconds"] if k["seconds"] is not None else 1e9
+                                                          for k in tasks])
+    P, T = len(SIM_POLICIES), len(SIM_TYPES)
+    n, f = np.zeros((P, T), int), np.zeros((P, T), int)
+    for k, b in zip(tasks, bad):
+        if not b:
+            n[k["p"], k["t"]] += 1
+            f[k["p"], k["t"]] += k["steps"][0][2] != -1
+    return dict(schema=RECORDER_SCHEMA, source="cangorur/human_robot_collaboration (GPL-3.0), code/results/"
+                "exp4_training/exp4_parts/*/raw_data.csv: HUMAN rows (the decision steps) and the OBSERVATION row "
+                "of the same step_count",
+                rule="a task's first decision step is recorded when an OBSERVATION row carries its step_count; "
+                     "defective tasks (fidelity.reference.defective_tasks) are left out",
+                policy_names=list(SIM_POLICIES), type_names=list(SIM_TYPES), tasks=n.tolist(),
+                first_recorded=f.tolist())
+
+
 #: Sensing rules of the original's simulated human and observation agent (``--decompose``; ``humans.model.Rules``
 #: ``sense_*``, ``sim.study.SENSING_RULE_FIELDS``): R1 a grasp reads "grasp failed" unless it stores the package
 #: (HumanAgent.cpp calls attempt_grasp for every outcome but GlobalSuccess); R2 a warning right after a look
@@ -289,10 +314,24 @@ def main(argv=None):
                     help="only decompose the held-out TV from the original's per-step logs (exp4 raw_data.csv files)")
     ap.add_argument("--defects", type=Path, default=None, metavar="RAW_DIR",
                     help="only count the reference run's defective tasks per cell in the original's per-step logs")
+    ap.add_argument("--recorder", type=Path, default=None, metavar="RAW_DIR",
+                    help="only count per cell the tasks whose first decision step the original's recorder caught")
     ap.add_argument("--write", action="store_true",
-                    help="with --defects: write them as the package's fabric_jax/fidelity/data/sim_exp4_defects.json")
+                    help="with --defects / --recorder: write them as the package's fabric_jax/fidelity/data/"
+                         "sim_exp4_defects.json / sim_exp4_recorder.json")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
+    if a.recorder is not None:
+        res = recorder(a.recorder)
+        out = Path("fabric_jax/fidelity/data/sim_exp4_recorder.json") if a.write else Path(
+            a.out or f"benchmarks/results/fidelity_recorder_{datetime.date.today().isoformat()}.json")
+        out.write_text(json.dumps(res, indent=None, separators=(",", ":")).replace("],[", "],\n[") + "\n")
+        n, f = np.asarray(res["tasks"]), np.asarray(res["first_recorded"])
+        for i, p in enumerate(res["policy_names"]):
+            if n[i].sum():
+                print(f"  {p}: first step recorded in {f[i].sum()} of {n[i].sum()} tasks ({f[i].sum() / n[i].sum():.3f})")
+        print(f"wrote {out}")
+        return res
     if a.defects is not None:
         res = defects(a.defects)
         out = Path("fabric_jax/fidelity/data/sim_exp4_defects.json") if a.write else Path(

@@ -267,6 +267,7 @@ def compute(ctx: engine.StageContext) -> dict:
                 backend=str(cfg.sim.backend), date=time.strftime("%Y-%m-%d"),
                 best_final=fin["best" if out["chosen"] == "base" else out["chosen"]],
                 base_final=fin["base"], chosen=out["chosen"], final_candidates=fin, humans=_humans_meta(cfg.calibrate),
+                reactive=dict(_study().SIM_REACTIVE), recorder=RECORDER_META,
                 ship=str(cfg.calibrate.get("ship", "choice")), start=start_record(cfg.calibrate.start),
                 bounds={n: [lo, hi] for n, lo, hi in zip(space.names, space.lo, space.hi)})
     write_calibration(ctx.out / "env_params.json", out["best"], space, meta)
@@ -288,6 +289,17 @@ def compute(ctx: engine.StageContext) -> dict:
             "spearman_base": round(z["spearman_all"], 3), "loss": round(b["loss"], 4),
             "search_s": round(out["seconds"]["search"], 1), "package": bool(cfg.calibrate.write_package),
             "chosen": out["chosen"]}
+
+
+#: How the fit measured the original's observation model: each task's first step recorded at the original
+#: recorder's rate (``fidelity.calibration.first_step_rates``); calibrations without it in their meta were not.
+RECORDER_META = "first step at fidelity.calibration.first_step_rates"
+
+
+def _study():
+    from fabric_jax.sim import study as st
+
+    return st
 
 
 def start_record(start) -> str:

@@ -388,6 +388,78 @@ def test_cell_arrays_with_task_histograms_weigh_tasks_not_steps():
         cell_arrays(counts, util, pid, tid, 1, 1, task_hist=th)
 
 
+def test_the_recorder_weighs_each_tasks_histogram_with_and_without_its_first_step():
+    from types import SimpleNamespace
+
+    from fabric_jax.fidelity.calibration import recorded_task_hists, summary_cells
+
+    th, th0 = np.zeros((1, 2, 64)), np.zeros((1, 2, 64))
+    th[0, :, 5] = 1.0  # one task per pair, from its second step: all "grasped"
+    th0[0, :, 5], th0[0, :, 33] = 0.5, 0.5  # with its first step ("detected + idle")
+    s = SimpleNamespace(code6_counts=np.ones((1, 2, 64)), utility=np.zeros((1, 2, 1)), policy_id=np.array([0, 1]),
+                        type_id=np.array([0, 0]), code6_task_hist=th, n_recorded_tasks=np.array([[1, 1]]),
+                        code6_task_hist0=th0, n_recorded_tasks0=np.array([[1, 1]]))
+    h, n = recorded_task_hists(s, np.array([0.0, 0.5]))
+    np.testing.assert_allclose(h[0, 0, [5, 33]], [1.0, 0.0])  # never recorded: as before
+    np.testing.assert_allclose(h[0, 1, [5, 33]], [0.75, 0.25])
+    np.testing.assert_allclose(n, [[1.0, 1.0]])
+    hist, _ = summary_cells(s, 2, 1, first_rate=np.array([1.0, 0.0]))
+    np.testing.assert_allclose(hist[0, :, 0, 33], [0.5, 0.0])
+    with pytest.raises(ValueError, match="first_rate must be in"):
+        recorded_task_hists(s, np.array([0.0, 1.5]))
+
+
+def test_the_recorders_first_step_rates_pool_the_fit_half_by_controller_kind():
+    from fabric_jax.fidelity.calibration import first_step_rates
+    from fabric_jax.fidelity.metrics import cell_split
+    from fabric_jax.fidelity.reference import reference_recorder
+    from fabric_jax.sim import controllers as ctl
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    rec = reference_recorder()
+    assert (rec.policy_names, rec.type_names) == (SIM_POLICIES, SIM_TYPES)
+    kinds = np.array([ctl.REACTIVE if p == "reactive" else ctl.APOMDP for p in SIM_POLICIES])
+    q = first_step_rates(SIM_POLICIES, kinds)
+    # by hand: the fit half's clean cells of each kind, pooled
+    use = cell_split(14, 10) & reference_defects().clean_mask(SIM_POLICIES, SIM_TYPES)
+    for k in (ctl.APOMDP, ctl.REACTIVE):
+        m = (kinds == k)[:, None] & use
+        assert q[kinds == k] == pytest.approx(rec.first_recorded[m].sum() / rec.tasks[m].sum())
+    # the reactive robot's first steps were recorded far more often than the A-POMDPs' (0.42 vs 0.12)
+    assert q[kinds == ctl.REACTIVE][0] > 3 * q[kinds == ctl.APOMDP][0] > 0.3
+    # held-out cells lend nothing: changing one moves no rate
+    other = type(rec)(tasks=rec.tasks, first_recorded=rec.first_recorded.copy(), policy_names=rec.policy_names,
+                      type_names=rec.type_names, rule="", source="")
+    held = np.argwhere(~use)[0]
+    other.first_recorded[tuple(held)] = 0
+    np.testing.assert_allclose(other.first_step_rates(SIM_POLICIES, kinds, use), q)
+    with pytest.raises(ValueError, match="no logged task of controller kind"):
+        rec.first_step_rates(SIM_POLICIES, kinds, use & (kinds != ctl.REACTIVE)[:, None])
+    with pytest.raises(ValueError, match="not policies of the simulation study"):
+        first_step_rates(["base", "candidate7"], kinds[:2])
+
+
+def test_bad_recorder_file_is_refused_naming_the_field(tmp_path):
+    from fabric_jax.fidelity.reference import load_reference_recorder, reference_recorder
+
+    r = reference_recorder()
+    blob = dict(schema="fabric_jax.fidelity_reference_recorder/1", policy_names=list(r.policy_names),
+                type_names=list(r.type_names), tasks=r.tasks.tolist(), first_recorded=r.first_recorded.tolist())
+    p = tmp_path / "recorder.json"
+    blob["first_recorded"][0][0] = blob["tasks"][0][0] + 1
+    p.write_text(json.dumps(blob))
+    with pytest.raises(ReferenceError, match=r"first_recorded\(0, 0\) = \d+ outside \[0, tasks = \d+\]"):
+        load_reference_recorder(p)
+    blob["first_recorded"] = blob["first_recorded"][:3]
+    p.write_text(json.dumps(blob))
+    with pytest.raises(ReferenceError, match="first_recorded \\(3, 10\\)"):
+        load_reference_recorder(p)
+    del blob["tasks"]
+    p.write_text(json.dumps(blob))
+    with pytest.raises(ReferenceError, match="field 'tasks' missing"):
+        load_reference_recorder(p)
+
+
 def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     """A calibration fitted for other humans (action model) is stale: re-fit it (python -m pipelines.calibrate
     calibrate.write_package=true) when ``sim.study.simulation_human_config`` changes."""
@@ -408,6 +480,11 @@ def test_shipped_calibration_was_fitted_for_the_simulation_study_humans():
     # and for the take-over rule and the humans' action source (planned, or the logged actions' prior weight)
     assert bool(got.get("takeover_ends_on_human_success", False)) == h.rules.takeover_ends_on_human_success, got
     assert got.get("action_prior") == h.action_prior, (got, h)
+    # and for the study's reactive robot and the original's recorder (calibrations before them had neither)
+    from pipelines.calibrate import RECORDER_META
+
+    assert meta.get("reactive") == st.SIM_REACTIVE, meta.get("reactive")
+    assert meta.get("recorder") == RECORDER_META, meta.get("recorder")
     # the start is recorded without this machine's checkout path (pipelines.calibrate.start_record)
     assert not str(meta.get("start", "")).startswith("/"), meta.get("start")
     # the fit never ships a setting worse than its start on the re-measured fit loss, unless it meets the ranking
@@ -485,3 +562,22 @@ def test_calibrate_can_start_from_a_calibration_file():
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
     assert not check(cfg(str(fidelity.calibrated_file())))
     assert any("calibrate.start='/nonexistent.json'" in p for p in check(cfg("/nonexistent.json")))
+
+
+def test_the_study_summary_keeps_each_tasks_histogram_with_its_first_step_too():
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from fabric_jax.sim.study import summarise
+
+    valid = jnp.array([[[True, True, True], [True, False, False]]])  # one pair, two tasks
+    code6 = jnp.array([[[33, 5, 5], [33, 0, 0]]])
+    steps = SimpleNamespace(valid=valid, code6=code6, robot_action=jnp.zeros_like(code6))
+    z = jnp.zeros((1, 2))
+    tasks = SimpleNamespace(utility=z, task_success=z, warnings=z, human_contribution=z, efficiency=z, success_rate=z)
+    s = summarise(steps, tasks)
+    np.testing.assert_allclose(np.asarray(s["code6_task_hist"])[0, [5, 33]], [1.0, 0.0])  # task 2 has no 2nd step
+    assert int(s["n_recorded_tasks"][0]) == 1
+    np.testing.assert_allclose(np.asarray(s["code6_task_hist0"])[0, [5, 33]], [2 / 3, 1 + 1 / 3])
+    assert int(s["n_recorded_tasks0"][0]) == 2

@@ -226,11 +226,47 @@ def cell_arrays(code6_counts, utility, policy_id, type_id, n_policies: int, n_ty
     return hist.reshape(n, n_policies, n_types, -1), mu
 
 
-def summary_cells(summary, n_policies: int, n_types: int):
+def recorded_task_hists(summary, first_rate=None):
+    """(task_hist, n_tasks) of a ``StudySummary`` as the original's recorder saw its tasks: each task's first step
+    recorded with probability ``first_rate[policy]`` ((P,), ``first_step_rates``), the expectation over that coin
+    (the summary's histograms without and with the first step, weighed); None: never (``code6_task_hist``)."""
+    th, nt = np.asarray(summary.code6_task_hist, np.float64), np.asarray(summary.n_recorded_tasks, np.float64)
+    if first_rate is None:
+        return th, nt
+    q = np.asarray(first_rate, np.float64)[np.asarray(summary.policy_id)]  # (n_pairs,)
+    if np.any(~np.isfinite(q)) or np.any((q < 0) | (q > 1)):
+        raise ValueError(f"recorded_task_hists: first_rate must be in [0, 1], got {np.asarray(first_rate)}")
+    th0, nt0 = np.asarray(summary.code6_task_hist0, np.float64), np.asarray(summary.n_recorded_tasks0, np.float64)
+    return (1 - q)[:, None] * th + q[:, None] * th0, (1 - q) * nt + q * nt0
+
+
+def first_step_rates(policy_names, kinds) -> np.ndarray:
+    """(P,) the share of tasks whose first decision step the original's recorder caught, per policy of the
+    simulation study (``reference.reference_recorder``), pooled by controller kind (``kinds``, e.g.
+    ``RobotPolicy.kind``) over the fit half of the whole study's cells (``metrics.cell_split`` of
+    ``SIM_POLICIES`` x ``SIM_TYPES``) without the reference's defective ones: 0.117 for the A-POMDPs, 0.420 for
+    the reactive robot. Held-out cells lend nothing."""
+    from fabric_jax.fidelity.metrics import cell_split
+    from fabric_jax.fidelity.reference import reference_defects, reference_recorder
+    from fabric_jax.sim.study import SIM_POLICIES, SIM_TYPES
+
+    rec = reference_recorder()
+    unknown = [p for p in policy_names if p not in SIM_POLICIES]
+    if unknown:
+        raise ValueError(f"first_step_rates: {unknown} are not policies of the simulation study ({list(SIM_POLICIES)})")
+    full = cell_split(len(SIM_POLICIES), len(SIM_TYPES))
+    fit = full[np.ix_([SIM_POLICIES.index(p) for p in policy_names], [SIM_TYPES.index(t) for t in rec.type_names])]
+    clean = reference_defects().clean_mask(policy_names, rec.type_names)
+    return rec.first_step_rates(policy_names, kinds, fit & clean)
+
+
+def summary_cells(summary, n_policies: int, n_types: int, first_rate=None):
     """(hist, mu) of a ``fabric_jax.sim.study.StudySummary`` in the original's terms: per cell the mean over its
-    tasks of each task's histogram of recorded steps (``cell_arrays`` with ``code6_task_hist``)."""
+    tasks of each task's histogram of recorded steps (``cell_arrays`` with ``recorded_task_hists``: the first
+    step recorded at ``first_rate`` per policy, default never)."""
+    th, nt = recorded_task_hists(summary, first_rate)
     return cell_arrays(summary.code6_counts, summary.utility, summary.policy_id, summary.type_id, n_policies,
-                       n_types, task_hist=summary.code6_task_hist, n_hist_tasks=summary.n_recorded_tasks)
+                       n_types, task_hist=th, n_hist_tasks=nt)
 
 
 def _spearman_rows(a, b):
@@ -450,11 +486,12 @@ def study_evaluator(key, study, reference, space: ParamSpace, base, fit_mask=Non
     reactive = list(study.policy_names).index("reactive") if "reactive" in study.policy_names else None
     base_i = list(study.policy_names).index("base") if "base" in study.policy_names else 0
     space.check(base)
+    q = first_step_rates(study.policy_names, np.asarray(study.robot_policies.kind))
 
     def evaluate(U):
         batch = space.batch(base, U)
         s = run(key, study.robot_policies, study.humans, study.scenario, batch, n_seeds=n_seeds, chunk=chunk)
-        hist, mu = summary_cells(s, P, T)
+        hist, mu = summary_cells(s, P, T, first_rate=q)
         out = study_fit(hist, mu, rh, rm, fit, w_rank=w_rank, w_mu=w_mu, reactive=reactive, base=base_i,
                         clean_mask=clean_mask, w_order=w_order)
         out["mean_mu"] = mu.mean((-1, -2))

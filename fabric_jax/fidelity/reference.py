@@ -18,6 +18,13 @@ run-off elsewhere is 30 s), counted per cell from the published per-step logs (`
 One broken segment of that run (tasks 3298-3426) failed every package within 2-3 s at its first step, so four cells
 of policy6 are partly or wholly made of such tasks (two of them wholly: a histogram of "detected + idle" only).
 ``ReferenceDefects.clean_mask`` is the (P, T) mask of the cells without such a task.
+
+``reference_recorder()`` returns ``ReferenceRecorder``: how often the original's recorder caught a task's *first*
+decision step (data/sim_exp4_recorder.json, counted from the same logs). The observation model averages each task's
+histogram of its recorded steps, and the first step (the human in TaskHuman, mostly "detected + idle") has an
+OBSERVATION row in about 12 % of the A-POMDP policies' tasks and 42 % of the reactive robot's (the fit half's clean
+cells): ``first_step_rates`` gives those rates per policy, pooled by controller kind over the cells asked for, and
+``fidelity.calibration.summary_cells`` weighs our tasks' histograms with and without their first step by them.
 """
 
 from __future__ import annotations
@@ -34,12 +41,15 @@ from fabric_jax.vocab import ABPS_BITS
 
 __all__ = ["Reference", "reference_models", "convert_mat", "load_reference_json", "ReferenceError",
            "DATA_FILE", "CODE6_BITS", "ReferenceDefects", "reference_defects", "load_reference_defects",
-           "defective_tasks", "DEFECTS_FILE", "DEFECT_MAX_SECONDS"]
+           "defective_tasks", "DEFECTS_FILE", "DEFECT_MAX_SECONDS", "ReferenceRecorder", "reference_recorder",
+           "load_reference_recorder", "RECORDER_FILE", "RECORDER_SCHEMA"]
 
 DATA_FILE = "sim_exp4_7000t.json"
 DEFECTS_FILE = "sim_exp4_defects.json"
 SCHEMA = "fabric_jax.fidelity_reference/1"
 DEFECTS_SCHEMA = "fabric_jax.fidelity_reference_defects/1"
+RECORDER_FILE = "sim_exp4_recorder.json"
+RECORDER_SCHEMA = "fabric_jax.fidelity_reference_recorder/1"
 #: A logged package that fails sooner than this after its start (s) is a defect of the run, not an outcome: the
 #: belt's shortest run-off in the original's logs outside the broken segment is 30 s (one other task logs 0 s).
 DEFECT_MAX_SECONDS = 10.0
@@ -265,3 +275,73 @@ def load_reference_defects(path) -> ReferenceDefects:
 def reference_defects() -> ReferenceDefects:
     """The shipped defects of the reference's run (``data/sim_exp4_defects.json``)."""
     return _shipped(DEFECTS_FILE, _parse_defects)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ReferenceRecorder:
+    """How the reference's recorder saw each cell's tasks.
+
+    tasks: (n_policies, n_types) int, the logged tasks with a decision step (the defective ones left out);
+    first_recorded: (n_policies, n_types) int, those whose first decision step has an observation record;
+    policy_names / type_names: the axes; rule, source: provenance text.
+    """
+
+    tasks: np.ndarray
+    first_recorded: np.ndarray
+    policy_names: tuple[str, ...]
+    type_names: tuple[str, ...]
+    rule: str
+    source: str
+
+    def first_step_rates(self, policy_names, kinds, cells) -> np.ndarray:
+        """(P,) float: per policy of ``policy_names`` the share of tasks whose first step was recorded, pooled
+        over every policy of the same controller kind (``kinds`` (P,), e.g. ``RobotPolicy.kind``) in the cells
+        ``cells`` ((P, T) bool over ``policy_names`` x this file's types, e.g. the fit half without defects).
+        A kind without a logged task in those cells is refused."""
+        pi = [_index(self.policy_names, n, "policy") for n in policy_names]
+        kinds = np.asarray(kinds)
+        cells = np.asarray(cells, bool)
+        if kinds.shape != (len(pi),) or cells.shape != (len(pi), len(self.type_names)):
+            raise ValueError(f"first_step_rates: kinds {kinds.shape} / cells {cells.shape} for {len(pi)} policies x "
+                             f"{len(self.type_names)} types")
+        n, f = self.tasks[pi] * cells, self.first_recorded[pi] * cells
+        out = np.zeros(len(pi))
+        for k in np.unique(kinds):
+            m = kinds == k
+            tot = n[m].sum()
+            if tot == 0:
+                raise ValueError(f"first_step_rates: no logged task of controller kind {int(k)} "
+                                 f"({[p for p, x in zip(policy_names, m) if x]}) in the cells given")
+            out[m] = f[m].sum() / tot
+        return out
+
+
+def _parse_recorder(d: dict, source: str) -> ReferenceRecorder:
+    if d.get("schema") != RECORDER_SCHEMA:
+        raise ReferenceError(f"{source}: field 'schema' is {d.get('schema')!r}, expected {RECORDER_SCHEMA!r}")
+    try:
+        n = np.asarray(d["tasks"], np.int64)
+        f = np.asarray(d["first_recorded"], np.int64)
+        pn = tuple(str(x) for x in d["policy_names"])
+        tn = tuple(str(x) for x in d["type_names"])
+    except KeyError as e:
+        raise ReferenceError(f"{source}: field {e.args[0]!r} missing") from None
+    if n.shape != (len(pn), len(tn)) or f.shape != n.shape:
+        raise ReferenceError(f"{source}: tasks {n.shape} / first_recorded {f.shape} for {len(pn)} policies x "
+                             f"{len(tn)} types")
+    if np.any(f < 0) or np.any(f > n):
+        i = tuple(int(x) for x in np.argwhere((f < 0) | (f > n))[0])
+        raise ReferenceError(f"{source}: first_recorded{i} = {f[i]} outside [0, tasks = {n[i]}]")
+    return ReferenceRecorder(tasks=n, first_recorded=f, policy_names=pn, type_names=tn, rule=str(d.get("rule", "")),
+                             source=str(d.get("source", source)))
+
+
+def load_reference_recorder(path) -> ReferenceRecorder:
+    """A recorder file in the shipped schema (e.g. one written by ``benchmarks/bench_fidelity.py --recorder``)."""
+    return _read(path, _parse_recorder)
+
+
+@lru_cache(maxsize=1)
+def reference_recorder() -> ReferenceRecorder:
+    """The shipped recorder counts of the reference's run (``data/sim_exp4_recorder.json``)."""
+    return _shipped(RECORDER_FILE, _parse_recorder)

@@ -41,13 +41,14 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     (``metrics.sampling_floor`` over the seeds' runs), what a perfect model would score; and the clean-cell figures
     (``tv_heldout_clean``, ...: the cells whose reference holds no defective task, ``reference.reference_defects``).
     """
-    from fabric_jax.fidelity.calibration import summary_cells
+    from fabric_jax.fidelity.calibration import first_step_rates, recorded_task_hists, summary_cells
     from fabric_jax.sim import study as st
 
     run = st.run_study if run is None else run
     s = run(key, study.robot_policies, study.humans, study.scenario, env_params, n_seeds=n_seeds)
     P, T = len(study.policy_names), len(study.type_names)
-    hist, mu = summary_cells(s, P, T)
+    q = first_step_rates(study.policy_names, np.asarray(study.robot_policies.kind))
+    hist, mu = summary_cells(s, P, T, first_rate=q)
     clean = reference_defects().clean_mask(study.policy_names, study.type_names)
     out = simulation_fidelity(hist[0], mu[0], reference_models(), study.policy_names, study.type_names, fit_mask,
                               clean_mask=clean)
@@ -56,12 +57,13 @@ def simulation_study_fidelity(key, study, env_params, n_seeds: int = 1, run=None
     out["n_steps"] = steps.reshape(P, T).tolist()
     out["task_success"] = float(np.asarray(s.task_success, float).mean())
     cell = np.asarray(s.policy_id) * T + np.asarray(s.type_id)
-    n_rec = np.asarray(s.n_recorded_tasks)[0]
+    th, n_rec = recorded_task_hists(s, q)
+    th, n_rec = th[0], n_rec[0]
     rec = n_rec > 0
     if np.bincount(cell[rec], minlength=P * T).min() >= 2:  # the floor needs two runs (seeds) of every cell
         held = ~np.asarray(out["fit_mask"], bool)
-        out["tv_floor"] = sampling_floor(np.asarray(s.code6_task_hist)[0][rec], n_rec[rec], cell[rec],
-                                         mask=held.ravel())["floor"]
+        out["tv_floor"] = sampling_floor(th[rec], n_rec[rec], cell[rec], mask=held.ravel())["floor"]
+    out["first_step_rates"] = q.tolist()
     out["histograms"] = hist[0]
     out["mu"] = mu[0]
     return out

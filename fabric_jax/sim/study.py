@@ -294,14 +294,22 @@ def simulation_types(human_config=None):
     return humans, names
 
 
+#: The simulation study's reactive robot: the original simulator's (its ObservationAgent's map from observations to
+#: the reactive MDP's states, ``fabric_jax.sim.controllers.OBSERVATION_AGENT``, with its 15 s time-out); the
+#: ``library_from_files`` arguments (conf/experiment/simulation_study.yaml's library.reactive_*).
+SIM_REACTIVE = dict(reactive_rules="observation_agent", reactive_time_limit=15.0)
+
+
 def simulation_study(n_tasks: int = 10, max_steps: int = 24, backend: str = "event", pbvi_config=None,
-                     solve_fn=None, human_config=None, log_steps: bool = False) -> Study:
+                     solve_fn=None, human_config=None, log_steps: bool = False, reactive=None) -> Study:
     """The simulation study: the 14 packaged policies (the 13 POMDPs solved in one batch) and the
-    10 packaged types."""
+    10 packaged types. reactive: the reactive entry's ``library_from_files`` arguments (default
+    ``SIM_REACTIVE``)."""
     from fabric_jax.abps.library import library_from_files
 
     pol, _ = simulation_files()
-    lib = library_from_files(pol, pbvi_config=pbvi_config, solve_fn=solve_fn)
+    lib = library_from_files(pol, pbvi_config=pbvi_config, solve_fn=solve_fn,
+                             **(SIM_REACTIVE if reactive is None else reactive))
     sc = simulation_scenario(n_tasks=n_tasks, max_steps=max_steps, backend=backend, log_steps=log_steps,
                              human_config=human_config)
     humans, names = simulation_types(sc.human_config)
@@ -320,6 +328,8 @@ class StudySummary(NamedTuple):
     histogram of its *recorded* steps (every valid step but the first ``RECORDED_FROM``), and
     n_recorded_tasks: (n_settings, n_pairs) the tasks with a recorded step: the original's observation
     model is their ratio per cell (``fabric_jax.fidelity.metrics``: how the original recorded it);
+    code6_task_hist0 / n_recorded_tasks0: the same with every valid step recorded, the first too (the
+    original's recorder caught a task's first step now and then, ``fidelity.reference.reference_recorder``);
     policy_id, type_id, seed: (n_pairs,) the grid.
     """
 
@@ -334,6 +344,8 @@ class StudySummary(NamedTuple):
     success_rate: Any
     code6_task_hist: Any
     n_recorded_tasks: Any
+    code6_task_hist0: Any
+    n_recorded_tasks0: Any
     policy_id: Any
     type_id: Any
     seed: Any
@@ -350,19 +362,24 @@ def summarise(steps: ro.StepLog, tasks: ro.TaskLog):
     code = jnp.where(valid, steps.code6, 64)
     counts = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=65)[:64])(code)
     n_tasks = valid.shape[1]
-    rec = valid & (jnp.arange(valid.shape[-1]) >= RECORDED_FROM)
-    slot = jnp.arange(n_tasks)[:, None] * 65 + jnp.where(rec, steps.code6, 64)  # (n_pairs, n_tasks, max_steps)
-    per_task = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=n_tasks * 65))(slot)
-    per_task = per_task.reshape(-1, n_tasks, 65)[..., :64].astype(jnp.float32)
-    n_rec = per_task.sum(-1, keepdims=True)
-    task_hist = jnp.where(n_rec > 0, per_task / jnp.maximum(n_rec, 1.0), 0.0).sum(-2)
+
+    def recorded(rec):  # (sum over tasks of each task's normalised histogram, tasks with a recorded step)
+        slot = jnp.arange(n_tasks)[:, None] * 65 + jnp.where(rec, steps.code6, 64)  # (n_pairs, n_tasks, max_steps)
+        per_task = jax.vmap(lambda c: jnp.bincount(c.ravel(), length=n_tasks * 65))(slot)
+        per_task = per_task.reshape(-1, n_tasks, 65)[..., :64].astype(jnp.float32)
+        n_rec = per_task.sum(-1, keepdims=True)
+        hist = jnp.where(n_rec > 0, per_task / jnp.maximum(n_rec, 1.0), 0.0).sum(-2)
+        return hist, (n_rec[..., 0] > 0).sum(-1).astype(jnp.int32)
+
+    task_hist, n_rec = recorded(valid & (jnp.arange(valid.shape[-1]) >= RECORDED_FROM))
+    task_hist0, n_rec0 = recorded(valid)
     grasps = jnp.sum((steps.robot_action == 1) & valid, axis=(1, 2)) if steps.robot_action is not None else \
         jnp.zeros(valid.shape[0], jnp.int32)
     return dict(code6_counts=counts.astype(jnp.int32), robot_grasps=grasps.astype(jnp.int32),
                 n_steps=valid.sum((1, 2)).astype(jnp.int32), utility=tasks.utility, task_success=tasks.task_success,
                 warnings=tasks.warnings, human_contribution=tasks.human_contribution, efficiency=tasks.efficiency,
-                success_rate=tasks.success_rate, code6_task_hist=task_hist,
-                n_recorded_tasks=(n_rec[..., 0] > 0).sum(-1).astype(jnp.int32))
+                success_rate=tasks.success_rate, code6_task_hist=task_hist, n_recorded_tasks=n_rec,
+                code6_task_hist0=task_hist0, n_recorded_tasks0=n_rec0)
 
 
 @jitcache.jit(static_argnames=("scenario",))  # traced programs cached on disk

@@ -276,7 +276,8 @@ def test_tree_search_bound_is_valid_below_its_start_and_never_rises_with_the_bud
     """On Tiger and small random models: the search's root value lies between a long-run lower bound (SARSOP's on
     Tiger) and the informed bound it starts from (FIB min the delayed-state bounds at b0), falls with the node
     budget (never rises: the trace and budgets 60 < 400 < 2,000), and is below a two-level full lookahead once the
-    budget covers it; its tree's lower value is a lower bound too."""
+    budget covers it; its tree's lower value is a lower bound too. The same with the children of probability
+    below 0.3 read in full only when they lead (fewer reads)."""
     from fabric_jax.solvers.tree_upper import search_upper
 
     cfg = PBVIConfig(upper_delay=4, grid=0)
@@ -297,6 +298,8 @@ def test_tree_search_bound_is_valid_below_its_start_and_never_rises_with_the_bud
             tr = np.array(res.trace)
             assert (np.diff(tr[:, 2]) <= 0).all() and tr[-1, 2] == res.upper
             ups.append(res.upper)
+        lazy = search_upper(*_search_args(tb), _tables(tb), al, max_nodes=2000, refine_min_prob=0.3)
+        assert ref - 1e-4 * abs(ref) <= lazy.upper <= lazy.start and lazy.refined < res.refined, (m.name, lazy)
         assert ups[2] <= ups[1] <= ups[0], (m.name, ups)
         assert ups[2] < start - 1e-3 * abs(start) or start - ref < 1e-4 * abs(ref), (m.name, ups, start, ref)
         assert ups[2] <= la2 + 1e-5 * abs(la2), (m.name, ups[2], la2)

@@ -208,13 +208,17 @@ def search_upper(T, O, r, gamma, b0, Qf, tables: Sequence[Sequence[np.ndarray]],
                  max_nodes: int = DEFAULT_SEARCH_NODES, time_limit: float | None = None,
                  clock: Callable[[], float] = time.perf_counter, refine_k: int | None = None,
                  dtype=np.float64, log: Callable[[str], None] | None = None,
-                 refine_read: Callable[[np.ndarray], np.ndarray] | None = None) -> SearchResult:
+                 refine_read: Callable[[np.ndarray], np.ndarray] | None = None,
+                 refine_min_prob: float = 0.0) -> SearchResult:
     """Best-first search of the belief tree below b0 (module docstring): T (A, S, S'), O (A, S', Z), r (A, S)
     expected rewards, b0 (S,), Qf (A, S) FIB, ``tables``: the delayed-state vectors (``delayed_vectors``' tuples)
     of each k >= 2 to read (any subset; [] reads FIB alone), ``alphas`` (K, S) lower-bound vectors (None: the
     blind lower bound min_s r / (1 - gamma)). Stops after ``max_nodes`` nodes (the budget; an expansion adds A Z)
     or ``time_limit`` seconds of ``clock``. ``refine_k``: the table whose j = 0 read refines the greedy children
-    (default the largest k given; k <= 3 reads are cheap and done at every child). Returns ``SearchResult``."""
+    (default the largest k given; k <= 3 reads are cheap and done at every child); the greedy children reached
+    with probability below ``refine_min_prob`` are refined only once one of them is the leaf to expand (0: all at
+    once, batched). ``refine_read``: a replacement for that read (B (N, S) -> (N,), e.g. jitted). Returns
+    ``SearchResult``."""
     T, O, r, Qf, b0 = (np.asarray(x, dtype) for x in (T, O, r, Qf, b0))
     gamma = float(gamma)
     A, S, _ = T.shape
@@ -224,6 +228,8 @@ def search_upper(T, O, r, gamma, b0, Qf, tables: Sequence[Sequence[np.ndarray]],
         raise ValueError(f"search_upper: max_nodes={max_nodes!r} (expected an int >= 1)")
     if time_limit is not None and not time_limit > 0:
         raise ValueError(f"search_upper: time_limit={time_limit!r} (expected > 0 seconds or None)")
+    if not 0.0 <= refine_min_prob <= 1.0:
+        raise ValueError(f"search_upper: refine_min_prob={refine_min_prob!r} (expected a probability in [0, 1])")
     tabs = {}
     for ws in tables:
         k = len(ws)
@@ -330,9 +336,10 @@ def search_upper(T, O, r, gamma, b0, Qf, tables: Sequence[Sequence[np.ndarray]],
             qu, ql = q_values(n)
             a = int(np.argmax(qu))
             cs = tr.child0[n] + a * Z + np.arange(Z)
-            if tr.refined[cs].all():
+            now = cs[~tr.refined[cs] & (tr.prob[cs] >= refine_min_prob)]
+            if not len(now):
                 break
-            refine(cs)
+            refine(now)
         tr.u[n] = min(tr.uleaf[n], float(qu[a]))
         tr.lo[n] = min(max(tr.lleaf[n], float(ql.max())), tr.u[n])
         i = int(np.argmax(tr.best[cs]))
@@ -353,11 +360,15 @@ def search_upper(T, O, r, gamma, b0, Qf, tables: Sequence[Sequence[np.ndarray]],
     expansions, max_depth = 0, 0
     while tr.n + P <= cap and (time_limit is None or clock() - t0 < time_limit):
         leaf = int(tr.bestleaf[0]) if tr.child0[0] >= 0 else 0
-        if tr.child0[leaf] >= 0 or not add_children(leaf):
+        if not tr.refined[leaf]:  # a child left unrefined (refine_min_prob) that now leads: read it first
+            refine(np.array([leaf]))
+            m = int(tr.par[leaf])
+        elif tr.child0[leaf] >= 0 or not add_children(leaf):
             break
-        expansions += 1
-        max_depth = max(max_depth, int(tr.depth[leaf]) + 1)
-        m = leaf
+        else:
+            expansions += 1
+            max_depth = max(max_depth, int(tr.depth[leaf]) + 1)
+            m = leaf
         while m >= 0:  # back up the path
             settle(m)
             m = int(tr.par[m])

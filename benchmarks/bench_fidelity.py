@@ -319,6 +319,7 @@ def main(argv=None):
     ap.add_argument("--write", action="store_true",
                     help="with --defects / --recorder: write them as the package's fabric_jax/fidelity/data/"
                          "sim_exp4_defects.json / sim_exp4_recorder.json")
+    ap.add_argument("--sim-key", type=int, default=0, help="the simulation study's PRNG key (default 0)")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     if a.recorder is not None:
@@ -400,7 +401,7 @@ def main(argv=None):
         res["solve_simulation_library_s"] = time.perf_counter() - t
         env = _env(a.env, S.scenario, "simulation_study")
         t = time.perf_counter()
-        sim = simulation_study_fidelity(jax.random.PRNGKey(0), S, env, n_seeds=a.sim_seeds)
+        sim = simulation_study_fidelity(jax.random.PRNGKey(a.sim_key), S, env, n_seeds=a.sim_seeds)
         res["simulation_study_s"] = time.perf_counter() - t
         res["simulation_study"] = {k: v for k, v in sim.items()
                                    if k not in ("histograms", "mu", "tv_cells", "fit_mask")}

@@ -36,7 +36,7 @@ def regret():
     pol, typ = st.simulation_files()
     pol = [p for p in pol if p.stem in POLICIES]
     typ = [t for t in typ if t.stem in TYPES]
-    lib = library_from_files(pol, solve_fn=cheap_solve)
+    lib = library_from_files(pol, solve_fn=cheap_solve, **st.SIM_REACTIVE)  # the study's reactive robot
     sc = st.simulation_scenario(n_tasks=1, max_steps=24)
     every, all_names = st.simulation_types(sc.human_config)  # the study's humans (on the logged actions' fit half)
     idx = np.array([list(all_names).index(t.stem) for t in typ])

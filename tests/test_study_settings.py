@@ -32,7 +32,7 @@ def test_a_batch_of_settings_runs_in_one_call_and_matches_single_rollouts(librar
     pid = np.repeat(np.arange(3, dtype=np.int32), len(TYPES))
     tid = np.tile(TYPES, 3)
     key = jax.random.key(3)
-    summ = st.run_study(key, library, known_types().traits, SC, batch, policy_ids=pid, type_ids=tid)
+    summ = st.run_study(key, library, known_types().traits, SC, batch, policy_ids=pid, type_ids=tid, common_keys=False)
     assert summ.code6_counts.shape == (2, len(pid), 64) and summ.utility.shape == (2, len(pid), SC.n_tasks)
     for i, p in enumerate(settings):
         # rollout_pairs splits its key the same way: pass the parent key
@@ -41,6 +41,20 @@ def test_a_batch_of_settings_runs_in_one_call_and_matches_single_rollouts(librar
         np.testing.assert_array_equal(summ.n_steps[i], np.asarray(steps.valid).sum((1, 2)))
     # the settings are different worlds: a 2 s belt wait loses cubes the 10 s wait does not
     assert summ.success_rate[1].mean() < summ.success_rate[0].mean() - 0.05
+
+
+def test_common_keys_pair_the_policies_of_a_type_and_seed():
+    """run_study's default draws a (type, seed)'s numbers alike under every policy: two copies of one policy give
+    the same cells; with independent keys per pair they do not."""
+    twins = controller_library(kinds=(ctl.APOMDP, ctl.APOMDP))
+    env = default_env_params(SC)
+    paired = st.run_study(jax.random.key(5), twins, known_types().traits, SC, env, n_seeds=2)
+    u = paired.utility[0].reshape(2, 16, 2, SC.n_tasks)  # (policy, type, seed, task)
+    np.testing.assert_array_equal(u[0], u[1])
+    assert not np.array_equal(u[:, :, 0], u[:, :, 1])  # the seeds differ
+    apart = st.run_study(jax.random.key(5), twins, known_types().traits, SC, env, n_seeds=2, common_keys=False)
+    v = apart.utility[0].reshape(2, 16, 2, SC.n_tasks)
+    assert not np.array_equal(v[0], v[1])
 
 
 def test_env_params_round_trip_and_bad_values_name_the_field(tmp_path):

@@ -101,12 +101,14 @@ SIM_STATE_HUMANS = dict(temperature=2.0, epsilon=0.0, horizon=8, leaf="random", 
 #: on the fit half of the cells (``logged_action_counts``: the held-out cells never lend their actions).
 SIM_LOGGED_HUMANS = dict(SIM_STATE_HUMANS, action_prior=2.0)
 
-#: The simulation study's humans (since 2026-12-20, its third fit): ``SIM_LOGGED_HUMANS``. With the shipped
-#: calibration (fitted for them: ``python -m pipelines.calibrate calibrate.start=calibrated``, the w_order 2 fit
-#: re-measured at 200 x 4 packages per cell) bench_fidelity 200 x 4 gives held-out TV 0.099 (the belief humans 0.122),
-#: 0.091 on the cells without the reference's defects, Spearman 0.823, reactive best 0, base - random +0.008, type
-#: separation 0.384; EI's regret on tests/test_fidelity_regret.py's grid 0.129 below the best fixed policy's 0.143
-#: (EI - fixed -0.014, SE 0.013, 30 seeds; the belief humans -0.025, SE 0.037).
+#: The simulation study's humans (since 2026-12-20, its third fit): ``SIM_LOGGED_HUMANS``. With the original's
+#: reactive robot (``SIM_REACTIVE``), the original's recorder (``fidelity.calibration.first_step_rates``), common
+#: random numbers across policies (``run_study``) and the shipped calibration fitted for all of them (2026-12-20,
+#: ``python -m pipelines.calibrate calibrate.start=calibrated``) bench_fidelity 200 x 4 under keys 0, 1, 2 gives
+#: held-out TV 0.087 / 0.091 / 0.091 (0.080-0.083 on the cells without the reference's defects; floor 0.055),
+#: Spearman 0.826-0.832, reactive best 0, base - random +0.022 / +0.015 / +0.026, type separation 0.366-0.371; EI's
+#: regret on tests/test_fidelity_regret.py's grid 0.159 below the best fixed policy's 0.213 and random's 0.669
+#: (EI - fixed -0.054, SE 0.030, 30 seeds). Before the recorder and reactive robot: TV 0.099, base - random +0.008.
 SIM_HUMAN_TEMPERATURE = SIM_LOGGED_HUMANS["temperature"]
 SIM_HUMAN_EPSILON = SIM_LOGGED_HUMANS["epsilon"]
 SIM_HUMAN_HORIZON = SIM_LOGGED_HUMANS["horizon"]
@@ -398,12 +400,16 @@ def n_settings(env_params: EnvParams) -> int:
 
 
 def run_study(key, robot_policies, humans, scenario: ro.Scenario, env_params: EnvParams, n_seeds: int = 1,
-              chunk: int = 64, policy_ids=None, type_ids=None) -> StudySummary:
+              chunk: int = 64, policy_ids=None, type_ids=None, common_keys: bool = True) -> StudySummary:
     """Every (policy, type, seed) under every setting of ``env_params``; one compile per chunk size.
 
     env_params: a batch (leading axis n_settings on every leaf) or one setting. The same keys
     (common random numbers) are used under every setting, so settings differ only by their
-    parameters. policy_ids / type_ids: a subset of the grid (default: the full grid x n_seeds).
+    parameters; with ``common_keys`` (default) also under every policy: a (type, seed)'s tasks draw
+    the same numbers whichever robot works with the human, so policies are compared paired (their
+    differences, the rankings and base - random, carry less sampling noise; each cell's own
+    statistics are unchanged in distribution). policy_ids / type_ids: a subset of the grid
+    (default: the full grid x n_seeds).
     The backend is ``scenario.backend`` (event or mjx); steps need not be logged
     (``log_steps=False`` keeps only the codes).
     """
@@ -420,7 +426,11 @@ def run_study(key, robot_policies, humans, scenario: ro.Scenario, env_params: En
         pid, tid = np.asarray(policy_ids, np.int32), np.asarray(type_ids, np.int32)
         seed = np.zeros_like(pid)
     ro.check_batch(robot_policies, humans, pid, tid)
-    keys = jax.random.split(key, len(pid))
+    if common_keys:  # one key per (type, seed), shared by the policies
+        n_typ = ro.n_humans(humans)
+        keys = jax.random.split(key, n_typ * (int(seed.max()) + 1))[tid * (int(seed.max()) + 1) + seed]
+    else:
+        keys = jax.random.split(key, len(pid))
     hum = humans if isinstance(humans, ro.TableType) else jnp.asarray(humans, jnp.float32)
     n = n_settings(env_params)
     chunk = max(1, min(int(chunk), n))

@@ -74,8 +74,10 @@ CONTACTS = ("mujoco", "matched")
 # K = beta D / dt^2 with 1 - beta = 0.755^(dt / 0.01 s) (the 0.01 s scene's penetration decay per unit time) and D
 # so that the cube rests as deep (0.41 vs 0.37 mm). A faster recovery is out of reach at 0.02 s: one free-flight
 # step penetrates up to 31 mm (16 mm at 0.01 s) and a stiffer K launches the cube off the unilateral contact
-# (it hops or never settles). What is left: released cubes land ~0.12 s (1.1 ticks) later than at 0.01 s
-# (tests/test_mjx_physics_model.py).
+# (it hops or never settles). What is left: released cubes land ~0.10 s (1 tick) later than at 0.01 s
+# (tests/test_mjx_physics_model.py). Not the paper default: on the grid (bench_mjx_grid --compare-scene, 3 x 16 x 90,
+# same keys) 5 x 0.02 s gives +0.37 decisions per task (pooled z 4.6) and -0.009 task success (z -2.7) against
+# 10 x 0.01 s, with this contact as with MuJoCo's (the same figures): the difference is not the contact's.
 MATCHED_CONTACT = {0.02: dict(solref=(-1029.0, -50.0), solimp=(0.957, 0.957, 0.001, 0.5, 2.0))}
 
 

@@ -282,6 +282,8 @@ def main(argv=None):
     ap.add_argument("--n-beliefs", type=int, default=64)
     ap.add_argument("--n-alphas", type=int, default=128)
     ap.add_argument("--max-iter", type=int, default=200)
+    ap.add_argument("--upper", default="fib", choices=("fib", "sawtooth"),
+                    help="the solver's upper bound (default fib, the pipeline's conf/solver; before 2026-12-20 d sawtooth)")
     ap.add_argument("--backend", default="event")
     ap.add_argument("--no-user", action="store_true")
     ap.add_argument("--no-sim", action="store_true", help="skip the simulation study (user study only)")
@@ -373,7 +375,8 @@ def main(argv=None):
                env=a.env if a.env != "calibrated" or fidelity.has_calibration() else "default (no calibration)")
     if a.env == "calibrated" and not fidelity.has_calibration():
         a.env = "default"
-    pbvi = PBVIConfig(n_beliefs=a.n_beliefs, n_alphas=a.n_alphas, max_iter=a.max_iter, tol=0.01)
+    # the pipeline's solver (conf/solver: upper fib), so the library is the one the calibration and stage measure
+    pbvi = PBVIConfig(n_beliefs=a.n_beliefs, n_alphas=a.n_alphas, max_iter=a.max_iter, tol=0.01, upper=a.upper)
     hc = HumanConfig(temperature=0.5, epsilon=0.0)  # the pipeline's humans defaults
     sim = S = env = None
     if not a.no_sim:

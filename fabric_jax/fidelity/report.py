@@ -24,10 +24,11 @@ TARGET_COLUMNS = ("setting", "target", "metric", "ours", "original", "op", "thre
 
 SIM_NOTES = {
     "tv_heldout": "mean TV distance of the per-(policy, type) 6-bit code histograms (task-weighted, as the original "
-                  "built them), held-out cells",
+                  "built them, each task's first step recorded at the original recorder's rate), held-out cells",
     "spearman": "Spearman of the 10 x 14 performance means with mu_model",
     "reactive_best_types": "types for which the reactive model is the best policy",
-    "base_minus_random": "base A-POMDP's mean performance minus random selection's",
+    "base_minus_random": "base A-POMDP's mean performance minus random selection's (policies paired by common "
+                         "random numbers)",
     "type_separation": "mean pairwise TV distance between type histograms (mean over policies)",
 }
 

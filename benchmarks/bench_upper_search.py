@@ -11,6 +11,12 @@ are the search's lower bound L (the leaves' weighted excess P gamma^d (U - L) or
 b0 is the certified lower bound of the gap (upper - lower) / |lower|; without it the blind lower bound. Printed:
 one JSON row per doubling of the node count (nodes, CPU seconds of the search, upper at b0, gap), then the totals
 (CPU seconds of the process: all threads; ``/proc/loadavg`` before and after).
+
+2026-12-20, 2-core VM at load 3-7, ``--delay 4 --nodes 400000 --policy us4b.policy`` (the policy of ``fabric-solve
+user_study.pomdp --upper-delay 4 --upper-lookahead 2 --expansion trials --belief-points 256 --memory-limit 8GB
+--time-limit 2400 --clock cpu``: lower 139.168): tables 329 CPU s (140.696 at b0), upper 140.565 at 1.4e5 nodes
+(566 CPU s, gap 1.003 %), 140.549 at 2.9e5 (1,110 s, 0.992 %), **140.542 at 4e5 (1,454 s, gap 0.987 %)**; 1,785
+CPU s and 46 min wall in all, peak RSS 3.3 GB.
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 # the four-step delayed-state bound (on the GPU, SOLVE_SECONDS wall; H200 at 420 s, TF32 then: lower 139.188), then
 # the best-first search of the belief tree below b0 (fabric_jax.solvers.tree_upper, host numpy on the machine's
 # CPUs, NODES nodes or SEARCH_SECONDS wall): the JSON's "upper" is min(the solve's, the search's root) and
-# "relative_gap" the certified gap (1 % at lower 139.188 needs upper <= 140.580; the 2-core CPU, 2026-12-20:
-# 140.562 at 158k nodes, 410 CPU s, with the CPU solve's vectors). Also (2) the search alone on the same tables
+# "relative_gap" the certified gap (1 % at lower 139.188 needs upper <= 140.580; the 2-core CPU, 2026-12-20, with
+# the CPU solve's vectors: 140.587 at 36k nodes / 141 CPU s, 140.565 at 143k / 566 s, 140.542 at 400k / 1,454 s).
+# Also (2) the search alone on the same tables
 # with that solve's policy file, its upper against its node budget (benchmarks/bench_upper_search.py).
 #   bash benchmarks/gpu/solver_us_search.sh OUT_DIR [SOLVE_SECONDS] [NODES] [SEARCH_SECONDS]
 #   (about 5 + SOLVE_SECONDS/60 + SEARCH_SECONDS/60 minutes at most)

@@ -146,7 +146,8 @@ def _parser() -> argparse.ArgumentParser:
                         "study with --upper-delay 4 and D = 2: 4,900 reads)")
     p.add_argument("--upper-search", type=int, default=None, metavar="NODES",
                    help="after the solve, a best-first search of the belief tree below b0 with at most NODES nodes "
-                        "(leaves read FIB and the --upper-delay tables; host numpy, about 100 MB a 1e5 nodes): the "
+                        "(leaves read FIB and the --upper-delay tables; host numpy, about 25 MB a 1e5 nodes beside float64 "
+                        "copies of the tables, 0.25 GB for --upper-delay 4 on the user study): the "
                         "reported upper bound is min(the solve's, the search's); not counted in --time-limit "
                         "(default 0: off)")
     p.add_argument("--upper-search-time", type=float, default=None, metavar="S",

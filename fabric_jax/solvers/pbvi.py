@@ -35,7 +35,7 @@ that grows by reachable-belief expansion, and iterates:
    and the corners (142.72, 140.70), and ``upper_lookahead`` backs that bound up over the full tree below b0
    (user study, 4 and two levels: 140.66). ``upper_search`` then searches the exact belief tree below b0
    best-first after the solve (``fabric_jax.solvers.tree_upper``, host numpy; its leaves read those tables) and
-   reports min(the solve's upper bound, the search's root): user study, four steps, 1.6e5 nodes: 140.562.
+   reports min(the solve's upper bound, the search's root): user study, four steps, 4e5 nodes: 140.542.
 3. **Expansion** — ``n_walkers`` belief trajectories from ``b0`` take actions greedy
    on the upper bound (one-step lookahead, like HSVI), greedy on the lower bound,
    or random, sample observations from ``P(z | b, a)``, and add each new belief to
@@ -196,8 +196,10 @@ class PBVIConfig:
         most (``tree_upper.search_upper``, host numpy: leaves read FIB and the ``upper_delay`` tables, the
         largest one's full read only at the upper-greedy action's children; backed up U, L from the solve's
         vectors): the reported upper bound is min(the solve's, the search's root), both valid; 0: off (the
-        default: the solve is unchanged). User study with ``upper_delay`` 4: 140.695 -> 140.60 at 2e4 nodes
-        (68 CPU s), -0.014 per 1.6x nodes (BENCHMARKS). Needs a dense T. Not counted in ``solve_anytime``'s limit.
+        default: the solve is unchanged). User study with ``upper_delay`` 4: 140.696 -> 140.607 at 1.8e4 nodes
+        (70 CPU s), 140.565 at 1.4e5 (566 s), 140.542 at 4e5 (1,454 s): with the 2,400 CPU s solve's lower bound
+        139.168, a certified gap of 0.987 %. Host memory about 0.3 KB a node besides the tables. Needs a dense T.
+        Not counted in ``solve_anytime``'s limit.
     upper_search_time: the search's time cap in seconds (of the solve's clock; None: the node budget alone).
     upper_obs: with ``expansion="trials"``, observations per (belief, action) whose successors' upper bound is the
         sawtooth (the most likely ones; FIB at the others: valid, looser where the skipped ones are possible);

@@ -26,6 +26,14 @@ the greedy action's children (repeated while the greedy action changes to one no
 ``best`` along the path. U(root) is certified at every moment and non-increasing in the node budget.
 
     res = search_upper(T, O, r, gamma, b0, Qf, [W2, W3, W4], alphas, max_nodes=200_000, time_limit=600)
+
+User-study A-POMDP (12 states, A Z = 70, gamma 0.98), ``pbvi.prepare``'s tables k = 2, 3, 4 (140.696 at b0), L from
+the 2,400 CPU s solve's 15,208 vectors (139.168 at b0), 2-core VM at load 3-7 (2026-12-20): U(b0) 140.661 at 1e3
+nodes (4 CPU s), 140.619 at 8.9e3 (35 s), 140.587 at 3.6e4 (141 s), 140.565 at 1.4e5 (566 s), 140.549 at 2.9e5
+(1,110 s), 140.542 at 4e5 (1,454 s; 5,714 expansions, 84,322 four-step reads, depth 19, 3.3 GB peak RSS with
+the tables): about -0.013 per doubling of the nodes; the gap (U - L) / L crosses 1 % near 2e5 nodes (0.987 % at
+4e5). The full-depth lookahead over the same bound stopped at 140.659 (depth 2, 4,900 reads). The gap left sits in
+the greedy subtree's leaves at depths 3-4 (90 CPU s: 0.93 of the 1.43 at depth 3, 0.41 at depth 4).
 """
 
 from __future__ import annotations

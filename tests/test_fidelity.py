@@ -452,7 +452,7 @@ def test_bad_recorder_file_is_refused_naming_the_field(tmp_path):
         load_reference_recorder(p)
     blob["first_recorded"] = blob["first_recorded"][:3]
     p.write_text(json.dumps(blob))
-    with pytest.raises(ReferenceError, match="first_recorded \\(3, 10\\)"):
+    with pytest.raises(ReferenceError, match="first_recorded \\(3, 10\\) / tasks \\(14, 10\\)"):
         load_reference_recorder(p)
     del blob["tasks"]
     p.write_text(json.dumps(blob))

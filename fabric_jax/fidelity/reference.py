@@ -243,23 +243,33 @@ class ReferenceDefects:
         return self.defective[np.ix_(pi, ti)] == 0
 
 
-def _parse_defects(d: dict, source: str) -> ReferenceDefects:
-    if d.get("schema") != DEFECTS_SCHEMA:
-        raise ReferenceError(f"{source}: field 'schema' is {d.get('schema')!r}, expected {DEFECTS_SCHEMA!r}")
+def _cell_counts(d: dict, source: str, schema: str, part: str, whole: str):
+    """(part, whole, policy_names, type_names) of a per-cell counts file: (P, T) int arrays with 0 <= part <= whole,
+    the schema and every field checked by name."""
+    if d.get("schema") != schema:
+        raise ReferenceError(f"{source}: field 'schema' is {d.get('schema')!r}, expected {schema!r}")
     try:
-        bad = np.asarray(d["defective"], np.int64)
-        n = np.asarray(d["logged"], np.int64)
+        a = np.asarray(d[part], np.int64)
+        n = np.asarray(d[whole], np.int64)
         pn = tuple(str(x) for x in d["policy_names"])
         tn = tuple(str(x) for x in d["type_names"])
+    except KeyError as e:
+        raise ReferenceError(f"{source}: field {e.args[0]!r} missing") from None
+    if a.shape != (len(pn), len(tn)) or n.shape != a.shape:
+        raise ReferenceError(f"{source}: {part} {a.shape} / {whole} {n.shape} for {len(pn)} policies x "
+                             f"{len(tn)} types")
+    if np.any(a < 0) or np.any(a > n):
+        i = tuple(int(x) for x in np.argwhere((a < 0) | (a > n))[0])
+        raise ReferenceError(f"{source}: {part}{i} = {a[i]} outside [0, {whole} = {n[i]}]")
+    return a, n, pn, tn
+
+
+def _parse_defects(d: dict, source: str) -> ReferenceDefects:
+    bad, n, pn, tn = _cell_counts(d, source, DEFECTS_SCHEMA, "defective", "logged")
+    try:
         tasks = tuple(tuple(x) for x in d["tasks"])
     except KeyError as e:
         raise ReferenceError(f"{source}: field {e.args[0]!r} missing") from None
-    if bad.shape != (len(pn), len(tn)) or n.shape != bad.shape:
-        raise ReferenceError(f"{source}: defective {bad.shape} / logged {n.shape} for {len(pn)} policies x "
-                             f"{len(tn)} types")
-    if np.any(bad < 0) or np.any(bad > n):
-        i = tuple(int(x) for x in np.argwhere((bad < 0) | (bad > n))[0])
-        raise ReferenceError(f"{source}: defective{i} = {bad[i]} outside [0, logged = {n[i]}]")
     if len(tasks) != int(bad.sum()):
         raise ReferenceError(f"{source}: {len(tasks)} tasks listed, defective sums to {int(bad.sum())}")
     return ReferenceDefects(defective=bad, logged=n, policy_names=pn, type_names=tn, tasks=tasks,
@@ -317,21 +327,7 @@ class ReferenceRecorder:
 
 
 def _parse_recorder(d: dict, source: str) -> ReferenceRecorder:
-    if d.get("schema") != RECORDER_SCHEMA:
-        raise ReferenceError(f"{source}: field 'schema' is {d.get('schema')!r}, expected {RECORDER_SCHEMA!r}")
-    try:
-        n = np.asarray(d["tasks"], np.int64)
-        f = np.asarray(d["first_recorded"], np.int64)
-        pn = tuple(str(x) for x in d["policy_names"])
-        tn = tuple(str(x) for x in d["type_names"])
-    except KeyError as e:
-        raise ReferenceError(f"{source}: field {e.args[0]!r} missing") from None
-    if n.shape != (len(pn), len(tn)) or f.shape != n.shape:
-        raise ReferenceError(f"{source}: tasks {n.shape} / first_recorded {f.shape} for {len(pn)} policies x "
-                             f"{len(tn)} types")
-    if np.any(f < 0) or np.any(f > n):
-        i = tuple(int(x) for x in np.argwhere((f < 0) | (f > n))[0])
-        raise ReferenceError(f"{source}: first_recorded{i} = {f[i]} outside [0, tasks = {n[i]}]")
+    f, n, pn, tn = _cell_counts(d, source, RECORDER_SCHEMA, "first_recorded", "tasks")
     return ReferenceRecorder(tasks=n, first_recorded=f, policy_names=pn, type_names=tn, rule=str(d.get("rule", "")),
                              source=str(d.get("source", source)))
 

@@ -125,7 +125,7 @@ PAPER = SceneConfig(solver="CG")  # the paper experiment's physics: 10 x 0.01 s,
 FIVE = SceneConfig(solver="CG", n_substeps=5, timestep=0.02)  # MuJoCo's contact at 0.02 s
 MATCHED = FIVE.replace(contact="matched")
 _CARRY_Z = np.linspace(0.111, 0.118, 36)  # cube bottom where the carry controllers release (within reach_tol)
-_REST_Z = 0.004  # physics.py's landing test: a free cube this close to the table and slower than 0.01 m/s
+_REST_Z = 0.004  # physics.py's landing test: a free cube this close to the table and slower than cfg.rest_speed
 
 
 def _model(cfg, **pair):
@@ -136,16 +136,17 @@ def _model(cfg, **pair):
     return mujoco.MjModel.from_xml_string(xml)
 
 
-def _drop(m, cfg, z0, seconds):
+def _drop(m, cfg, z0, seconds, rest_speed=0.01):
     """A cube released from rest with its bottom ``z0`` above a tray, stepped ``seconds``: (the physics step after
-    which physics.py's landing test first holds, or None; bottom heights (m) after each step)."""
+    which physics.py's landing test first holds, or None; bottom heights (m) after each step). ``rest_speed``: the
+    test's speed (m/s; 0.01 is MuJoCo's contact's, ``SceneConfig.rest_speed``)."""
     d = mujoco.MjData(m)
     d.qpos[:] = (cfg.tray_x[0], cfg.tray_y, z0 + cfg.cube_half)
     landed, zs = None, []
     for i in range(int(round(seconds / cfg.timestep))):
         mujoco.mj_step(m, d)
         zs.append(d.qpos[2] - cfg.cube_half)
-        if landed is None and zs[-1] < _REST_Z and np.linalg.norm(d.qvel) < 0.01:
+        if landed is None and zs[-1] < _REST_Z and np.linalg.norm(d.qvel) < rest_speed:
             landed = i
     return landed, np.asarray(zs), d.qpos.copy()
 
@@ -184,6 +185,35 @@ def test_matched_contact_halves_the_landing_delay_left_at_five_substeps(drops):
     p, five, mat = (drops[k]["delay"] for k in ("paper", "five", "matched"))
     assert five - p > 0.15, (five, p)
     assert 0.0 <= mat - p <= 0.12 and mat - p < 0.6 * (five - p), (mat, p, five)
+
+
+def test_matched_rest_speed_reads_released_cubes_landed_in_the_paper_scenes_tick():
+    """Issue 19: 5 x 0.02 s gave +0.37 decisions per task on the grid because placements read landed late (the
+    landing test waits out the soft contact's slower recovery at 0.02 s): +1.0 tick on average with 0.01 m/s, from
+    the carry heights, released at any phase of a tick (the reactive robot's 3.2 s grasp-and-place then overran its
+    decision step). The matched scene's ``rest_speed`` reads them landed in the paper scene's tick on average; the
+    paper scene and MuJoCo's contact keep 0.01 m/s."""
+    from fabric_jax.sim.scene import MATCHED_CONTACT
+
+    assert PAPER.rest_speed == SceneConfig().rest_speed == FIVE.rest_speed == 0.01
+    assert MATCHED.rest_speed == MATCHED_CONTACT[0.02]["rest_speed"] > 0.01
+    tick = PAPER.control_dt
+    phases = (np.arange(10) + 0.5) / 10 * tick  # release times within a tick (s)
+    mp, mm = _model(PAPER), _model(MATCHED)
+
+    def shift(rest_speed):
+        out = []
+        for z in _CARRY_Z[::3]:
+            lp = _drop(mp, PAPER, z, 1.0)[0] + 1
+            lm = _drop(mm, MATCHED, z, 1.0, rest_speed)[0] + 1
+            for tau in phases:
+                tp = (np.ceil(tau / PAPER.timestep) + lp) * PAPER.timestep
+                tm = (np.ceil(tau / MATCHED.timestep) + lm) * MATCHED.timestep
+                out.append(np.ceil(tm / tick - 1e-9) - np.ceil(tp / tick - 1e-9))
+        return float(np.mean(out))
+
+    assert abs(shift(MATCHED.rest_speed)) < 0.2, shift(MATCHED.rest_speed)
+    assert shift(0.01) > 0.8  # the check can tell: MuJoCo's rest speed reads them a tick late
 
 
 @pytest.mark.parametrize("beta", [0.6, 0.8, 1.0])

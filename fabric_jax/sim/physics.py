@@ -79,7 +79,6 @@ assert ROBOT_ACTIONS[R_GRASP] == "grasp" and ROBOT_ACTIONS[R_PLAN] == "graspPlan
 
 # controller phases
 _P_POSE, _P_REACH, _P_CARRY, _P_BACK = 0, 1, 2, 3
-_REST_SPEED = 0.01  # m/s: a free cube slower than this (and at table height) has landed
 
 
 class ActorParamsError(ValueError):
@@ -518,7 +517,7 @@ def _substep(params: SceneParams, actors: ActorParams, rnd, s: PhysState, ev: Ev
     # --- outcomes --------------------------------------------------------------
     free_now = holder == HOLDER_NONE
     speed = jnp.sqrt(jnp.sum(d.qvel ** 2))
-    resting = free_now & (cube[2] < h + 0.004) & (speed < _REST_SPEED + cfg.belt_speed * 0)
+    resting = free_now & (cube[2] < h + 0.004) & (speed < cfg.rest_speed)  # landed (SceneConfig.rest_speed)
     in_tray = (jnp.abs(cube[0] - tray_x) <= cfg.tray_half) & (jnp.abs(cube[1] - cfg.tray_y) <= cfg.tray_half)
     landed_tray = resting & jnp.any(in_tray)
     tray_k = jnp.argmax(in_tray).astype(jnp.int32)

@@ -74,11 +74,21 @@ CONTACTS = ("mujoco", "matched")
 # K = beta D / dt^2 with 1 - beta = 0.755^(dt / 0.01 s) (the 0.01 s scene's penetration decay per unit time) and D
 # so that the cube rests as deep (0.41 vs 0.37 mm). A faster recovery is out of reach at 0.02 s: one free-flight
 # step penetrates up to 31 mm (16 mm at 0.01 s) and a stiffer K launches the cube off the unilateral contact
-# (it hops or never settles). What is left: released cubes land ~0.10 s (1 tick) later than at 0.01 s
+# (it hops or never settles). What is left: released cubes come to rest ~0.10 s (1 tick) later than at 0.01 s
 # (tests/test_mjx_physics_model.py). Not the paper default: on the grid (bench_mjx_grid --compare-scene, 3 x 16 x 90,
 # same keys) 5 x 0.02 s gives +0.37 decisions per task (pooled z 4.6) and -0.009 task success (z -2.7) against
-# 10 x 0.01 s, with this contact as with MuJoCo's (the same figures): the difference is not the contact's.
-MATCHED_CONTACT = {0.02: dict(solref=(-1029.0, -50.0), solimp=(0.957, 0.957, 0.001, 0.5, 2.0))}
+# 10 x 0.01 s, with this contact as with MuJoCo's alike. The cause is the landing test (a free cube at table height
+# slower than the rest speed has landed), not the contact's fit: the cube meets the table at the same time at both
+# steps, but the soft contact's recovery from the impact's penetration, which the test waits out, is slower at 0.02 s
+# whatever the contact, so at 0.01 m/s every placement read landed +1.0 tick late on average (env_step, human and
+# robot placements at 31 speeds x 3 trays each: +1.04 / +1.25 ticks, 85 / 92 % of them late) and the reactive
+# robot's grasp-and-place, ~3.1 s at 10 x 0.01 s, overran its 3.2 s decision step (one more decision). "rest_speed":
+# the matched scene's landing threshold (m/s), fitted on those placements: -0.03 / +0.08 ticks (31 / 23 % of single
+# placements one tick off, either way). Left: 13 % of robot releases come a tick late (each carry phase ends at the
+# end of the substep it reaches its target in), and holds (idle, warning) end up to one substep early.
+MATCHED_CONTACT = {0.02: dict(solref=(-1029.0, -50.0), solimp=(0.957, 0.957, 0.001, 0.5, 2.0), rest_speed=0.2)}
+# m/s: a free cube at table height slower than this has landed (MuJoCo's contact; "matched": its own rest_speed)
+REST_SPEED = 0.01
 
 
 class SceneConfigError(ValueError):
@@ -148,6 +158,14 @@ class SceneConfig:
     @property
     def control_dt(self) -> float:
         return self.timestep * self.n_substeps
+
+    @property
+    def rest_speed(self) -> float:
+        """m/s: a free cube at table height slower than this has landed (``REST_SPEED``; the matched contact's
+        ``rest_speed`` with ``contact="matched"``)."""
+        if self.contact == "matched":
+            return MATCHED_CONTACT[_matched_step(self.timestep)]["rest_speed"]
+        return REST_SPEED
 
     @property
     def n_trays(self) -> int:

@@ -86,6 +86,8 @@ CONTACTS = ("mujoco", "matched")
 # the matched scene's landing threshold (m/s), fitted on those placements: -0.03 / +0.08 ticks (31 / 23 % of single
 # placements one tick off, either way). Left: 13 % of robot releases come a tick late (each carry phase ends at the
 # end of the substep it reaches its target in), and holds (idle, warning) end up to one substep early.
+# With it, the grid check (3 x 16 x 90, same keys): utility -0.0002 (z -0.00), task success +0.0005 (z +0.23),
+# decisions per task -0.056 (z -1.25), 20 % of tasks differing (54 % before). Still not the paper default.
 MATCHED_CONTACT = {0.02: dict(solref=(-1029.0, -50.0), solimp=(0.957, 0.957, 0.001, 0.5, 2.0), rest_speed=0.2)}
 # m/s: a free cube at table height slower than this has landed (MuJoCo's contact; "matched": its own rest_speed)
 REST_SPEED = 0.01

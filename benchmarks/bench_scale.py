@@ -79,7 +79,8 @@ def _library(models, pols, n):
     take = lambda tree: jax.tree_util.tree_map(lambda x: np.asarray(x)[idx], tree)  # noqa: E731
     m, p = take(models), take(pols)
     rps = ctl.RobotPolicy(kind=np.full(n, ctl.APOMDP, np.int32), model=m, policy=p,
-                          reactive_time_limit=np.full(n, 8.0, np.float32))
+                          reactive_time_limit=np.full(n, 8.0, np.float32),
+                          reactive_rules=np.full(n, ctl.TRIGGERS, np.int32))
     return Library(names=tuple(f"cand_{i:05d}" for i in range(n)), robot_policies=rps, models=m, policies=p,
                    kinds=np.full(n, ctl.APOMDP, np.int32), obs_model="user_study", report=pd.DataFrame())
 

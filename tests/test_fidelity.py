@@ -307,7 +307,8 @@ def test_user_study_targets_met_and_not_met():
 
 def test_stack_controllers_kinds():
     lib = controller_library((ctl.APOMDP,))
-    one = type(lib)(**{f: getattr(lib, f) for f in ("kind", "model", "policy", "reactive_time_limit")})
+    one = type(lib)(**{f: getattr(lib, f) for f in ("kind", "model", "policy", "reactive_time_limit",
+                                                          "reactive_rules")})
     import jax
 
     single = jax.tree_util.tree_map(lambda x: x[0], one)

@@ -70,12 +70,6 @@ def _write(path: Path, arrays: dict[str, Any]) -> None:
 # --------------------------------------------------------------------------- library
 
 
-def _reactive_rules(robot_policies, n: int) -> np.ndarray:
-    """Each entry's reactive rule set id, (n,) int32 (an entry built without one has the triggers)."""
-    r = robot_policies.reactive_rules
-    return np.zeros(n, np.int32) if r is None else np.broadcast_to(np.asarray(r, np.int32), (n,)).copy()
-
-
 def save_library(path, library) -> None:
     """A ``fabric_jax.abps.library.Library`` as one npz (stacked arrays, names, kinds, metadata)."""
     m, p = library.models, library.policies
@@ -85,7 +79,7 @@ def save_library(path, library) -> None:
                   obs_model=np.asarray(library.obs_model), states=np.asarray(m.states),
                   actions=np.asarray(m.actions), observations=np.asarray(m.observations),
                   reactive_time_limit=np.asarray(library.robot_policies.reactive_time_limit),
-                  reactive_rules=_reactive_rules(library.robot_policies, len(library.names)))
+                  reactive_rules=np.asarray(library.robot_policies.reactive_rules, np.int32))
     _write(path, arrays)
 
 

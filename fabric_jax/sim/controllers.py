@@ -52,13 +52,11 @@ _TASK_HUMAN, _NEEDS_HELP, _WARNED = 0, 1, 2  # the observation agent's reactive 
 
 def reactive_rules_id(rules) -> int:
     """The id of a reactive rule set given by name (``REACTIVE_RULES``) or id; a clear error otherwise."""
-    if isinstance(rules, str):
-        if rules not in REACTIVE_RULES:
-            raise ValueError(f"reactive_rules: unknown {rules!r} (expected one of {', '.join(REACTIVE_RULES)})")
+    if isinstance(rules, str) and rules in REACTIVE_RULES:
         return REACTIVE_RULES.index(rules)
-    if isinstance(rules, (bool, np.bool_)) or int(rules) not in (TRIGGERS, OBSERVATION_AGENT):
-        raise ValueError(f"reactive_rules: unknown {rules!r} (expected one of {', '.join(REACTIVE_RULES)})")
-    return int(rules)
+    if not isinstance(rules, (str, bool, np.bool_)) and int(rules) in (TRIGGERS, OBSERVATION_AGENT):
+        return int(rules)
+    raise ValueError(f"reactive_rules: unknown {rules!r} (expected one of {', '.join(REACTIVE_RULES)})")
 
 
 @struct.dataclass
@@ -69,7 +67,7 @@ class RobotPolicy:
     model: POMDP  # the policy's own A-POMDP
     policy: Policy  # its alpha vectors
     reactive_time_limit: Any  # () float32 seconds
-    reactive_rules: Any = None  # () int32: TRIGGERS or OBSERVATION_AGENT (reactive entries; None: TRIGGERS)
+    reactive_rules: Any  # () int32: TRIGGERS or OBSERVATION_AGENT (read by reactive entries)
 
 
 @struct.dataclass
@@ -80,8 +78,8 @@ class RobotState:
     since_place: Any  # () float32 seconds since the last placement
     last_failed: Any  # () bool
     recovered: Any  # () int32 number of zero-probability observations recovered
-    react: Any = None  # () int32 the observation agent's reactive state (TaskHuman 0, HumanNeedsHelp 1, Warned 2)
-    attempted: Any = None  # () bool: a grasp attempt seen and nothing placed since (observation agent)
+    react: Any  # () int32 the observation agent's reactive state (TaskHuman 0, HumanNeedsHelp 1, Warned 2)
+    attempted: Any  # () bool: a grasp attempt seen and nothing placed since (observation agent)
 
 
 def make_robot_policy(kind: int, model: POMDP, policy: Policy, reactive_time_limit: float = 8.0,
@@ -93,10 +91,6 @@ def make_robot_policy(kind: int, model: POMDP, policy: Policy, reactive_time_lim
                        policy=jax.tree_util.tree_map(jnp.asarray, policy),
                        reactive_time_limit=jnp.asarray(reactive_time_limit, jnp.float32),
                        reactive_rules=jnp.asarray(rules, jnp.int32))
-
-
-def _rules(rp: RobotPolicy):
-    return jnp.int32(TRIGGERS) if rp.reactive_rules is None else rp.reactive_rules
 
 
 def robot_reset(rp: RobotPolicy) -> RobotState:
@@ -111,34 +105,30 @@ def robot_act(rp: RobotPolicy, rs: RobotState, warning_seen, human_detected):
     a_pomdp = policy_action(rp.policy, rs.belief)
     needs_help = (rs.since_place > rp.reactive_time_limit) | (~human_detected) | rs.last_failed
     a_trig = jnp.where(warning_seen, CANCEL, jnp.where(needs_help, GRASP, IDLE))
-    react = jnp.int32(_TASK_HUMAN) if rs.react is None else rs.react
-    a_agent = jnp.select([react == _NEEDS_HELP, react == _WARNED], [GRASP, CANCEL], IDLE)
-    a_react = jnp.where(_rules(rp) == OBSERVATION_AGENT, a_agent, a_trig)
+    a_agent = jnp.select([rs.react == _NEEDS_HELP, rs.react == _WARNED], [GRASP, CANCEL], IDLE)
+    a_react = jnp.where(rp.reactive_rules == OBSERVATION_AGENT, a_agent, a_trig)
     return jnp.select([rp.kind == APOMDP, rp.kind == REACTIVE], [a_pomdp, a_react], IDLE).astype(jnp.int32)
 
 
 def robot_observe(rp: RobotPolicy, rs: RobotState, action, obs_class, duration, placed, failed,
-                  obs5=None) -> RobotState:
+                  obs5) -> RobotState:
     """Belief update from the step's (action, observation class) and the reactive timers and state.
 
     obs5: the step's recognised observables (detected, looking around, grasp attempt, warning, idle), (5,)
-    bool, for the observation agent's state (``OBSERVATION_AGENT``; None keeps it)."""
+    bool, for the observation agent's state (``OBSERVATION_AGENT``)."""
     upd = belief_update(rp.model, rs.belief, action, obs_class)
     stored = placed | failed
     since = jnp.where(stored, 0.0, rs.since_place + duration)
-    react = jnp.int32(_TASK_HUMAN) if rs.react is None else rs.react
-    attempted = jnp.bool_(False) if rs.attempted is None else rs.attempted
-    if obs5 is not None:
-        det, grasp, warn = obs5[0], obs5[2], obs5[3]
-        helpless = react != _NEEDS_HELP
-        timeout = helpless & (since >= rp.reactive_time_limit) & ~stored
-        after_attempt = helpless & attempted & ~stored
-        seen_grasp = grasp & det & ~warn
-        # not detected and not acting: the original's observations 0 and 32/33 (ours cannot look around unseen)
-        mapped = jnp.select([warn, seen_grasp, ~det & ~grasp], [_WARNED, _TASK_HUMAN, _NEEDS_HELP], react)
-        react = jnp.where(timeout | after_attempt, _NEEDS_HELP, mapped).astype(jnp.int32)
-        attempted = jnp.where(after_attempt, False, jnp.where(timeout, attempted, attempted | seen_grasp))
-        attempted = attempted & ~stored
+    det, grasp, warn = obs5[0], obs5[2], obs5[3]
+    helpless = rs.react != _NEEDS_HELP
+    timeout = helpless & (since >= rp.reactive_time_limit) & ~stored
+    after_attempt = helpless & rs.attempted & ~stored
+    seen_grasp = grasp & det & ~warn
+    # not detected and not acting: the original's observations 0 and 32/33 (ours cannot look around unseen)
+    mapped = jnp.select([warn, seen_grasp, ~det & ~grasp], [_WARNED, _TASK_HUMAN, _NEEDS_HELP], rs.react)
+    react = jnp.where(timeout | after_attempt, _NEEDS_HELP, mapped)
+    attempted = jnp.where(after_attempt, False, jnp.where(timeout, rs.attempted, rs.attempted | seen_grasp))
+    attempted = attempted & ~stored
     return RobotState(belief=upd.belief.astype(jnp.float32), since_place=since.astype(jnp.float32),
                       last_failed=jnp.asarray(failed), recovered=rs.recovered + upd.recovered.astype(jnp.int32),
                       react=jnp.asarray(react, jnp.int32), attempted=jnp.asarray(attempted))

@@ -427,8 +427,8 @@ def run_study(key, robot_policies, humans, scenario: ro.Scenario, env_params: En
         seed = np.zeros_like(pid)
     ro.check_batch(robot_policies, humans, pid, tid)
     if common_keys:  # one key per (type, seed), shared by the policies
-        n_typ = ro.n_humans(humans)
-        keys = jax.random.split(key, n_typ * (int(seed.max()) + 1))[tid * (int(seed.max()) + 1) + seed]
+        n_sd = int(seed.max()) + 1
+        keys = jax.random.split(key, ro.n_humans(humans) * n_sd)[tid * n_sd + seed]
     else:
         keys = jax.random.split(key, len(pid))
     hum = humans if isinstance(humans, ro.TableType) else jnp.asarray(humans, jnp.float32)
